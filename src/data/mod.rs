@@ -1,0 +1,127 @@
+//! The tactile data: the public flat dataset or the built-in synthetic one, aligned,
+//! preprocessed (STUDY §1–2), scaled, windowed, and shown to models as taxels or images.
+
+pub mod cache;
+pub mod fetch;
+pub mod flat;
+pub mod image;
+pub mod inspect;
+pub mod preprocess;
+pub mod scaler;
+pub mod synthetic;
+pub mod windows;
+
+use serde::{Deserialize, Serialize};
+
+/// Taxels per sensor.
+pub const TAXELS: usize = 16;
+/// Values per tactile frame: 16 taxels × (shear x, shear y, normal z).
+pub const TACTILE_DIM: usize = 48;
+
+/// The metadata row of a trial (`meta_data.csv`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrialMeta {
+    /// Integer object id.
+    pub object_id: u32,
+    /// Object class, e.g. `box`.
+    pub object_class: String,
+    /// Whether the object also appears in train.
+    pub seen: bool,
+    /// Whether the object was dropped.
+    pub dropped: bool,
+    /// Free-text notes.
+    pub notes: String,
+    /// Sampling rate of the trial.
+    pub frequency_hz: f64,
+}
+
+/// One trial as recorded, streams aligned to the shortest, nothing else changed.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RawTrial {
+    /// Folder name, e.g. `data_sample_2021-11-25-13-07-20`.
+    pub name: String,
+    /// Dataset folder it came from: `train` or `test`.
+    pub folder: String,
+    /// Metadata row.
+    pub meta: TrialMeta,
+    /// Sensor rows as in the file, row-major `frames × 48`, taxel-major within a row
+    /// (x1, y1, z1, x2, ...).
+    pub tactile: Vec<f32>,
+    /// End-effector position (x, y, z) and orientation quaternion (x, y, z, w) per frame.
+    pub ee: Vec<[f64; 7]>,
+    /// Marker-1 position z per frame, `None` where the marker was not seen (sentinel 10.0).
+    pub marker_z: Vec<Option<f64>>,
+    /// Rows of each stream in the files, when they differed and were truncated.
+    pub truncation: Option<Truncation>,
+}
+
+/// Stream lengths of a trial whose files disagreed (all truncated to the shortest).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+pub struct Truncation {
+    /// Rows of the tactile file.
+    pub tactile_rows: usize,
+    /// Rows of `robot_state.csv`.
+    pub robot_rows: usize,
+    /// Rows of `marker.csv`.
+    pub marker_rows: usize,
+}
+
+/// A preprocessed trial (STUDY §2 steps 1–3): offset, axis-major, poses, smoothing; not
+/// yet scaled.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Trial {
+    /// Folder name.
+    pub name: String,
+    /// Dataset folder: `train` or `test`.
+    pub folder: String,
+    /// Metadata row.
+    pub meta: TrialMeta,
+    /// Tactile frames, row-major `frames × 48`, axis-major within a row:
+    /// x1..x16, y1..y16, z1..z16.
+    pub tactile: Vec<f32>,
+    /// Poses: position then the angle values (`pose_dim` per frame, row-major).
+    pub pose: Vec<f32>,
+    /// Values per pose.
+    pub pose_dim: usize,
+    /// Marker-1 z per frame, `None` where missing.
+    pub marker_z: Vec<Option<f64>>,
+    /// Rows of the tactile file before alignment and smoothing.
+    pub raw_frames: usize,
+    /// Stream lengths, where they were truncated for alignment.
+    pub truncation: Option<Truncation>,
+}
+
+impl Trial {
+    /// Frames in the trial.
+    pub fn len(&self) -> usize {
+        self.tactile.len() / TACTILE_DIM
+    }
+
+    /// Whether the trial has no frame.
+    pub fn is_empty(&self) -> bool {
+        self.tactile.is_empty()
+    }
+
+    /// Tactile frame `i` (48 values, axis-major).
+    pub fn frame(&self, i: usize) -> &[f32] {
+        &self.tactile[i * TACTILE_DIM..(i + 1) * TACTILE_DIM]
+    }
+
+    /// Frames whose marker 1 was not seen.
+    pub fn missing_marker_frames(&self) -> usize {
+        self.marker_z.iter().filter(|z| z.is_none()).count()
+    }
+}
+
+/// All trials of a source, in deterministic order (train then test, by folder name).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Dataset {
+    /// Preprocessed trials.
+    pub trials: Vec<Trial>,
+    /// SHA-256 over the source files (or the synthetic settings), hex.
+    pub hash: String,
+    /// Human-readable source: a folder, or `synthetic(seed=…)`.
+    pub source: String,
+    /// Notes made while loading (alignment truncations and the like).
+    pub notes: Vec<String>,
+}

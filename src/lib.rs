@@ -1,0 +1,17 @@
+//! tactile-bench: a benchmark harness for action-conditioned tactile prediction.
+//!
+//! The pipeline runs in the order data flows: [`spec`] (the experiment, from YAML) →
+//! [`data`] (the flat dataset or the synthetic one, preprocessed and windowed) → [`models`]
+//! (every predictor behind one trait, registered in one place) → [`train`] → [`eval`]
+//! (metrics per trial and horizon step) → [`report`] (the study's tables), tied together by
+//! [`runner`] and driven from [`cli`].
+
+pub mod cli;
+pub mod data;
+pub mod eval;
+pub mod models;
+pub mod record;
+pub mod report;
+pub mod runner;
+pub mod spec;
+pub mod train;

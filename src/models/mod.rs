@@ -1,0 +1,180 @@
+//! Every predictor behind one trait, [`Model`], and one [`Registry`] that maps spec names to
+//! constructors. Each model lives in its own file and is registered in [`registry`]; nothing
+//! else in the crate names a concrete model.
+
+mod persistence;
+pub mod registry;
+
+pub use registry::{Constructor, Registry};
+
+use crate::spec::LossKind;
+use candle_core::{Device, Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// How a model sees a tactile frame.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum Representation {
+    /// The 48 taxel values (x1..x16, y1..y16, z1..z16): tensors `[B, T, 48]`.
+    Taxels,
+    /// The 4×4×3 grid upsampled bicubically to `size`×`size`: tensors `[B, T, 3, S, S]`.
+    Image {
+        /// Side of the square image.
+        size: usize,
+    },
+}
+
+impl Representation {
+    /// Short label for tables: `taxels` or `image 32`.
+    pub fn label(&self) -> String {
+        match self {
+            Representation::Taxels => "taxels".into(),
+            Representation::Image { size } => format!("image {size}"),
+        }
+    }
+}
+
+/// The feature flags of the study's first table (STUDY §4).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+pub struct Features {
+    /// Conditioned on the robot's actions.
+    pub action_conditioned: bool,
+    /// Predicts by moving pixels (optical flow).
+    pub optical_flow: bool,
+    /// Draws random latents.
+    pub stochastic: bool,
+    /// Works on tactile images.
+    pub image: bool,
+    /// Works on the taxel vector.
+    pub linear: bool,
+    /// Has an encoder-decoder structure.
+    pub encoder_decoder: bool,
+}
+
+/// A model's study training settings (STUDY §5), before spec overrides.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct TrainingDefaults {
+    /// Loss over the horizon predictions.
+    pub loss: LossKind,
+    /// Maximum epochs.
+    pub epochs: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Windows per batch.
+    pub batch_size: usize,
+}
+
+impl Default for TrainingDefaults {
+    fn default() -> Self {
+        TrainingDefaults { loss: LossKind::L1, epochs: 50, learning_rate: 1e-3, batch_size: 32 }
+    }
+}
+
+/// What a model is: the facts `list` and table 1 show.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ModelInfo {
+    /// Registered name, as written in specs.
+    pub name: String,
+    /// Name in tables (the study's spelling, e.g. `PMN-AC`).
+    pub display_name: String,
+    /// How it sees frames.
+    pub representation: Representation,
+    /// Table 1 flags.
+    pub features: Features,
+    /// Number of trainable scalars.
+    pub parameters: usize,
+    /// Whether it can roll out past the horizon it was built for.
+    pub extends_horizon: bool,
+    /// Study training settings.
+    pub training: TrainingDefaults,
+}
+
+/// Whether a forward pass is for training or evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Training: stochastic models may use the posterior, normalisation uses batch statistics.
+    Train,
+    /// Evaluation: only the context frames and the poses may be used.
+    Eval,
+}
+
+/// A batch of windows in a model's representation.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// All `context + horizon` frames: `[B, T, 48]` or `[B, T, 3, S, S]`.
+    pub frames: Tensor,
+    /// All `context + horizon` poses, normalised: `[B, T, P]`.
+    pub poses: Tensor,
+    /// Context frames c.
+    pub context: usize,
+    /// Predicted frames h.
+    pub horizon: usize,
+}
+
+impl Batch {
+    /// Windows in the batch.
+    pub fn len(&self) -> usize {
+        self.frames.dims()[0]
+    }
+
+    /// Whether the batch holds no window.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The context frames: `[B, c, ...]`.
+    pub fn context_frames(&self) -> Result<Tensor> {
+        self.frames.narrow(1, 0, self.context)
+    }
+
+    /// The frames to be predicted: `[B, h, ...]`.
+    pub fn target(&self) -> Result<Tensor> {
+        self.frames.narrow(1, self.context, self.horizon)
+    }
+}
+
+/// Everything a constructor needs to build a model for one cell.
+#[derive(Debug, Clone)]
+pub struct ModelConfig {
+    /// Context frames c.
+    pub context: usize,
+    /// Predicted frames h.
+    pub horizon: usize,
+    /// Values per pose (6, or 9 with `angles: sincos`).
+    pub pose_dim: usize,
+    /// Seed for weight initialisation and sampling.
+    pub seed: u64,
+    /// Where tensors live.
+    pub device: Device,
+    /// Model-specific options from the spec (`models[i].options`).
+    pub options: serde_yaml_ng::Mapping,
+}
+
+impl ModelConfig {
+    /// The study's configuration: c = 10, h = 10, 6-D poses, seed 42, CPU.
+    pub fn study() -> Self {
+        ModelConfig {
+            context: 10,
+            horizon: 10,
+            pose_dim: 6,
+            seed: 42,
+            device: Device::Cpu,
+            options: Default::default(),
+        }
+    }
+}
+
+/// A tactile predictor: from a window's context frames and all its poses to the horizon.
+pub trait Model {
+    /// What the model is.
+    fn info(&self) -> &ModelInfo;
+
+    /// Predicts the `h` horizon frames of every window: `[B, h, ...]` in the model's
+    /// representation. In [`Mode::Eval`] it must not read the horizon frames of `batch`.
+    fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor>;
+
+    /// The trainable variables, or `None` for a model that needs no training.
+    fn varmap(&self) -> Option<&candle_nn::VarMap> {
+        None
+    }
+}

@@ -1,0 +1,40 @@
+//! Persistence: predicts the last context frame for every horizon step. No training; the
+//! floor every model must beat.
+
+use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use candle_core::{Result, Tensor};
+
+/// The persistence baseline.
+pub struct Persistence {
+    info: ModelInfo,
+}
+
+impl Persistence {
+    /// Builds the baseline; it works on taxels, and on images of any size alike.
+    pub fn new(_cfg: &ModelConfig) -> Self {
+        Persistence {
+            info: ModelInfo {
+                name: "persistence".into(),
+                display_name: "Persistence".into(),
+                representation: Representation::Taxels,
+                features: Features { linear: true, ..Features::default() },
+                parameters: 0,
+                extends_horizon: true,
+                training: TrainingDefaults { epochs: 0, ..TrainingDefaults::default() },
+            },
+        }
+    }
+}
+
+impl Model for Persistence {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn forward(&self, batch: &Batch, _mode: Mode) -> Result<Tensor> {
+        let last = batch.frames.narrow(1, batch.context - 1, 1)?;
+        let mut dims = last.dims().to_vec();
+        dims[1] = batch.horizon;
+        last.broadcast_as(dims)?.contiguous()
+    }
+}

@@ -1,0 +1,538 @@
+//! The experiment spec: what a study runs, read from YAML.
+//!
+//! Every choice STUDY.md marks as ours is a field here with a default that reproduces the
+//! study or, where the study leaked test data, the honest setting. Unknown keys are rejected;
+//! [`validate`] checks values and names the key path of anything wrong.
+
+mod load;
+mod validate;
+
+pub use load::{load_spec, parse_spec, SpecError};
+pub use validate::validate;
+
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// A whole experiment: data, preprocessing, splits, models, training, evaluation, output.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Spec {
+    /// Name of the study; results go to `<output.dir>/<name>/`.
+    pub name: String,
+    /// Free text shown in the report.
+    #[serde(default)]
+    pub description: String,
+    /// Where the trials come from.
+    #[serde(default)]
+    pub data: DataSpec,
+    /// STUDY §2 preprocessing options.
+    #[serde(default)]
+    pub preprocess: PreprocessSpec,
+    /// Which trials train, which test.
+    #[serde(default)]
+    pub splits: SplitsSpec,
+    /// The models to run, in table order.
+    pub models: Vec<ModelSpec>,
+    /// Training defaults for every model (each model may override them).
+    #[serde(default)]
+    pub training: TrainingSpec,
+    /// Metrics and conventions.
+    #[serde(default)]
+    pub evaluation: EvaluationSpec,
+    /// One cell per seed and model.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// Where and how results are written.
+    #[serde(default)]
+    pub output: OutputSpec,
+}
+
+fn default_seeds() -> Vec<u64> {
+    vec![42]
+}
+
+/// Dataset source.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, rename_all = "snake_case")]
+pub struct DataSpec {
+    /// `flat` (the public dataset) or `synthetic` (built in, generated from a seed).
+    #[serde(default)]
+    pub source: DataSource,
+    /// Folder of the flat dataset; when absent, `$TACTILE_DATA`, else
+    /// `data/tactile_prediction_flat_dataset`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<PathBuf>,
+    /// Which finger's sensor: 1 (the study) or 2.
+    #[serde(default = "default_sensor")]
+    pub sensor: u8,
+    /// Settings of the synthetic dataset (used when `source: synthetic`).
+    #[serde(default)]
+    pub synthetic: SyntheticSpec,
+    /// Folder for the preprocessed-data cache.
+    #[serde(default = "default_cache_dir")]
+    pub cache_dir: PathBuf,
+}
+
+fn default_sensor() -> u8 {
+    1
+}
+fn default_cache_dir() -> PathBuf {
+    PathBuf::from(".tactile-cache")
+}
+
+impl Default for DataSpec {
+    fn default() -> Self {
+        DataSpec {
+            source: DataSource::Flat,
+            path: None,
+            sensor: 1,
+            synthetic: SyntheticSpec::default(),
+            cache_dir: default_cache_dir(),
+        }
+    }
+}
+
+/// Where trials come from.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum DataSource {
+    /// The public flat dataset on disk.
+    #[default]
+    Flat,
+    /// The built-in synthetic dataset.
+    Synthetic,
+}
+
+/// Size and seed of the synthetic dataset.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticSpec {
+    /// Trials in the train folder.
+    #[serde(default = "default_syn_train")]
+    pub train_trials: usize,
+    /// Trials in the test folder.
+    #[serde(default = "default_syn_test")]
+    pub test_trials: usize,
+    /// Frames per trial.
+    #[serde(default = "default_syn_frames")]
+    pub frames: usize,
+    /// Generator seed.
+    #[serde(default = "default_syn_seed")]
+    pub seed: u64,
+}
+
+fn default_syn_train() -> usize {
+    8
+}
+fn default_syn_test() -> usize {
+    4
+}
+fn default_syn_frames() -> usize {
+    200
+}
+fn default_syn_seed() -> u64 {
+    7
+}
+
+impl Default for SyntheticSpec {
+    fn default() -> Self {
+        SyntheticSpec {
+            train_trials: default_syn_train(),
+            test_trials: default_syn_test(),
+            frames: default_syn_frames(),
+            seed: default_syn_seed(),
+        }
+    }
+}
+
+/// How the Euler angles of the pose are presented (STUDY §2.2).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Angles {
+    /// Degrees in (-180, 180], jumps left in (the study).
+    #[default]
+    Wrapped,
+    /// Degrees unwrapped along each trial.
+    Unwrapped,
+    /// sin and cos of each angle: 9 pose values instead of 6.
+    Sincos,
+}
+
+/// Which trials the min-max scaler is fitted on (STUDY §2.4).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ScalerFit {
+    /// Train trials only (honest).
+    #[default]
+    Train,
+    /// Train and test trials together (the study; leaks test ranges).
+    All,
+}
+
+/// Where windows start (STUDY §2.5).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum WindowStarts {
+    /// Every start 0 ..= N - (c+h): N - c - h + 1 windows per trial.
+    #[default]
+    All,
+    /// The study's code: one window fewer per trial.
+    Study,
+}
+
+/// STUDY §2 preprocessing.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PreprocessSpec {
+    /// Remove the taxel-to-taxel rest bias (STUDY §2.1).
+    #[serde(default = "yes")]
+    pub offset: bool,
+    /// Euler-angle presentation.
+    #[serde(default)]
+    pub angles: Angles,
+    /// Moving average over the tactile channels, trimming the trial ends (STUDY §2.3).
+    #[serde(default = "yes")]
+    pub smoothing: bool,
+    /// Taps of the moving average.
+    #[serde(default = "default_smoothing_window")]
+    pub smoothing_window: usize,
+    /// Which trials the scaler is fitted on.
+    #[serde(default)]
+    pub scaler_fit: ScalerFit,
+    /// Context frames c.
+    #[serde(default = "default_ten")]
+    pub context: usize,
+    /// Predicted frames h.
+    #[serde(default = "default_ten")]
+    pub horizon: usize,
+    /// Step between window starts.
+    #[serde(default = "default_one")]
+    pub stride: usize,
+    /// Where windows start.
+    #[serde(default)]
+    pub window_starts: WindowStarts,
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_smoothing_window() -> usize {
+    6
+}
+fn default_ten() -> usize {
+    10
+}
+fn default_one() -> usize {
+    1
+}
+
+impl Default for PreprocessSpec {
+    fn default() -> Self {
+        PreprocessSpec {
+            offset: true,
+            angles: Angles::Wrapped,
+            smoothing: true,
+            smoothing_window: 6,
+            scaler_fit: ScalerFit::Train,
+            context: 10,
+            horizon: 10,
+            stride: 1,
+            window_starts: WindowStarts::All,
+        }
+    }
+}
+
+/// A rule that selects trials. Every given field must match.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct TrialSelector {
+    /// Dataset folder: `train` or `test`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub folder: Option<String>,
+    /// The `seen` flag of the trial's metadata.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seen: Option<bool>,
+    /// Object ids.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub objects: Option<Vec<u32>>,
+}
+
+/// Which trials train and which test.
+///
+/// Either the three named splits, or `folds` (leave one object out: each listed object is
+/// held out once, trained on every other trial).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SplitsSpec {
+    /// Training trials.
+    #[serde(default = "default_train_sel")]
+    pub train: TrialSelector,
+    /// Test trials of objects also in train.
+    #[serde(default = "default_seen_sel")]
+    pub test_seen: TrialSelector,
+    /// Test trials of objects not in train.
+    #[serde(default = "default_novel_sel")]
+    pub test_novel: TrialSelector,
+    /// Leave-one-object-out folds; replaces the three splits when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub folds: Option<FoldsSpec>,
+}
+
+/// Leave-one-object-out folds.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FoldsSpec {
+    /// The objects to hold out, one fold each.
+    pub holdout: Vec<u32>,
+}
+
+fn default_train_sel() -> TrialSelector {
+    TrialSelector { folder: Some("train".into()), ..Default::default() }
+}
+fn default_seen_sel() -> TrialSelector {
+    TrialSelector { folder: Some("test".into()), seen: Some(true), objects: None }
+}
+fn default_novel_sel() -> TrialSelector {
+    TrialSelector { folder: Some("test".into()), seen: Some(false), objects: None }
+}
+
+impl Default for SplitsSpec {
+    fn default() -> Self {
+        SplitsSpec {
+            train: default_train_sel(),
+            test_seen: default_seen_sel(),
+            test_novel: default_novel_sel(),
+            folds: None,
+        }
+    }
+}
+
+/// One model of the study, with its overrides.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    /// Registered model name (`tactile-bench list`).
+    pub name: String,
+    /// Context frames for this model (else `preprocess.context`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub context: Option<usize>,
+    /// Predicted frames for this model (else `preprocess.horizon`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<usize>,
+    /// Training overrides for this model.
+    #[serde(default)]
+    pub training: TrainingOverrides,
+    /// A saved state_dict / safetensors checkpoint to evaluate instead of training.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<PathBuf>,
+    /// Model-specific options, passed to its constructor.
+    #[serde(default, skip_serializing_if = "serde_yaml_ng::Mapping::is_empty")]
+    pub options: serde_yaml_ng::Mapping,
+}
+
+/// Validation split of the train windows (STUDY §5).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Validation {
+    /// The last fraction of train windows in trial order (the study).
+    #[default]
+    Tail,
+    /// A random fraction of train windows.
+    Random,
+    /// Whole trials of these objects.
+    Objects(Vec<u32>),
+}
+
+/// Training settings shared by every model unless overridden.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingSpec {
+    /// Fraction of train windows held out for validation.
+    #[serde(default = "default_val_fraction")]
+    pub validation_fraction: f64,
+    /// How validation windows are chosen.
+    #[serde(default)]
+    pub validation: Validation,
+    /// Epochs of rising validation loss before stopping.
+    #[serde(default = "default_patience")]
+    pub patience: usize,
+    /// CPU threads for training and evaluation (0: all cores).
+    #[serde(default = "default_one")]
+    pub threads: usize,
+    /// Wall-clock budget per model in seconds (0: none). Training stops after the epoch that
+    /// crosses it, and the record says so.
+    #[serde(default)]
+    pub time_budget_s: f64,
+    /// Keep only every n-th train window (1: all). A reduced protocol for quick runs.
+    #[serde(default = "default_one")]
+    pub train_subsample: usize,
+    /// Maximum epochs for every model (else each model's study setting).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
+    /// Windows per batch for every model (else each model's study setting).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
+}
+
+impl TrainingSpec {
+    /// The spec-wide overrides, as applied below each model's own.
+    pub fn overrides(&self) -> TrainingOverrides {
+        TrainingOverrides { epochs: self.epochs, batch_size: self.batch_size, ..Default::default() }
+    }
+}
+
+fn default_val_fraction() -> f64 {
+    0.1
+}
+fn default_patience() -> usize {
+    4
+}
+
+impl Default for TrainingSpec {
+    fn default() -> Self {
+        TrainingSpec {
+            validation_fraction: 0.1,
+            validation: Validation::Tail,
+            patience: 4,
+            threads: 1,
+            time_budget_s: 0.0,
+            train_subsample: 1,
+            epochs: None,
+            batch_size: None,
+        }
+    }
+}
+
+/// Per-model training settings; anything left out takes the model's own study default.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingOverrides {
+    /// Maximum epochs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
+    /// Adam learning rate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learning_rate: Option<f64>,
+    /// Windows per batch.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batch_size: Option<usize>,
+    /// Loss function.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<LossKind>,
+}
+
+/// Training losses of STUDY §5.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum LossKind {
+    /// Mean squared error.
+    Mse,
+    /// Mean absolute error.
+    L1,
+    /// (1/h)·Σ γ_t·L1 with γ = linspace(0, 1, h) (ACTVP).
+    WeightedL1,
+}
+
+/// Metrics and their conventions (STUDY §6).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationSpec {
+    /// Compute SSIM (the costliest metric).
+    #[serde(default = "yes")]
+    pub ssim: bool,
+    /// Horizon steps shown in table 4 (1-based).
+    #[serde(default = "default_steps")]
+    pub table_steps: Vec<usize>,
+    /// Windows per evaluation batch.
+    #[serde(default = "default_eval_batch")]
+    pub batch_size: usize,
+}
+
+fn default_steps() -> Vec<usize> {
+    vec![1, 5, 10]
+}
+fn default_eval_batch() -> usize {
+    256
+}
+
+impl Default for EvaluationSpec {
+    fn default() -> Self {
+        EvaluationSpec { ssim: true, table_steps: default_steps(), batch_size: 256 }
+    }
+}
+
+/// Table output formats.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    /// Box-drawn tables on stdout and in `tables.txt`.
+    Terminal,
+    /// `tables.md`.
+    Markdown,
+    /// One `table<N>.csv` per table.
+    Csv,
+    /// `tables.tex`.
+    Latex,
+    /// `tables.json`.
+    Json,
+}
+
+/// Output folder and formats.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSpec {
+    /// Results root; a study writes to `<dir>/<name>/`.
+    #[serde(default = "default_out_dir")]
+    pub dir: PathBuf,
+    /// Table formats written.
+    #[serde(default = "default_formats")]
+    pub formats: Vec<Format>,
+}
+
+fn default_out_dir() -> PathBuf {
+    PathBuf::from("results")
+}
+fn default_formats() -> Vec<Format> {
+    vec![Format::Terminal, Format::Markdown, Format::Csv, Format::Latex, Format::Json]
+}
+
+impl Default for OutputSpec {
+    fn default() -> Self {
+        OutputSpec { dir: default_out_dir(), formats: default_formats() }
+    }
+}
+
+impl ModelSpec {
+    /// Context and horizon of this model: its own, else the spec's.
+    pub fn window(&self, p: &PreprocessSpec) -> (usize, usize) {
+        (self.context.unwrap_or(p.context), self.horizon.unwrap_or(p.horizon))
+    }
+}
+
+impl Spec {
+    /// SHA-256 of the normalised spec (defaults filled in, canonical JSON), hex.
+    pub fn hash(&self) -> String {
+        let json = serde_json::to_vec(&canonical(serde_json::to_value(self).expect("spec serialises")))
+            .expect("json");
+        crate::record::sha256_hex(&json)
+    }
+
+    /// The folder this study's results go to.
+    pub fn results_dir(&self) -> PathBuf {
+        self.output.dir.join(&self.name)
+    }
+}
+
+/// Sorts object keys so equal specs hash equally.
+fn canonical(v: serde_json::Value) -> serde_json::Value {
+    use serde_json::Value;
+    match v {
+        Value::Object(m) => {
+            let sorted: std::collections::BTreeMap<_, _> =
+                m.into_iter().map(|(k, v)| (k, canonical(v))).collect();
+            Value::Object(sorted.into_iter().collect())
+        }
+        Value::Array(a) => Value::Array(a.into_iter().map(canonical).collect()),
+        other => other,
+    }
+}

@@ -1,0 +1,130 @@
+//! Value checks on a parsed spec; each error names the key path and what was expected.
+
+use super::{DataSource, Spec, SpecError};
+use crate::models::Registry;
+
+/// Checks every value of `spec` that can be checked without the data.
+///
+/// Returns the warnings (models of the study not registered in this build) or every error
+/// found, each naming its key path. Checks that need the data (a split that selects no
+/// trial, an object id that does not exist) happen when the data is loaded.
+pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<String>, Vec<SpecError>> {
+    let mut errors = Vec::new();
+    let mut warnings = Vec::new();
+    let mut err = |path: &str, message: String| {
+        errors.push(SpecError { file: file.to_string(), path: path.to_string(), message })
+    };
+    if spec.name.is_empty() || !spec.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
+        err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
+    }
+    let p = &spec.preprocess;
+    for (key, v) in [("context", p.context), ("horizon", p.horizon), ("stride", p.stride)] {
+        if v < 1 {
+            err(&format!("preprocess.{key}"), format!("must be >= 1, got {v}"));
+        }
+    }
+    if p.smoothing && p.smoothing_window < 2 {
+        err("preprocess.smoothing_window", format!("must be >= 2 when smoothing is on, got {}", p.smoothing_window));
+    }
+    if !(1..=2).contains(&spec.data.sensor) {
+        err("data.sensor", format!("must be 1 or 2, got {}", spec.data.sensor));
+    }
+    if spec.data.source == DataSource::Synthetic {
+        let s = &spec.data.synthetic;
+        let longest = spec.models.iter().map(|m| { let (c, h) = m.window(p); c + h }).max().unwrap_or(0);
+        let need = longest + if p.smoothing { p.smoothing_window } else { 0 };
+        if s.frames < need {
+            err("data.synthetic.frames", format!("must be >= {need} (one window after smoothing), got {}", s.frames));
+        }
+        if s.train_trials < 1 {
+            err("data.synthetic.train_trials", format!("must be >= 1, got {}", s.train_trials));
+        }
+        if s.test_trials < 1 {
+            err("data.synthetic.test_trials", format!("must be >= 1, got {}", s.test_trials));
+        }
+    }
+    if let Some(folds) = &spec.splits.folds {
+        if folds.holdout.is_empty() {
+            err("splits.folds.holdout", "must list at least one object id".into());
+        }
+    }
+    if spec.models.is_empty() {
+        err("models", "must list at least one model".into());
+    }
+    let t = &spec.training;
+    if !(0.0..1.0).contains(&t.validation_fraction) {
+        err("training.validation_fraction", format!("must be in [0, 1), got {}", t.validation_fraction));
+    }
+    if t.train_subsample < 1 {
+        err("training.train_subsample", format!("must be >= 1, got {}", t.train_subsample));
+    }
+    if t.time_budget_s < 0.0 {
+        err("training.time_budget_s", format!("must be >= 0, got {}", t.time_budget_s));
+    }
+    check_overrides(&mut err, "training", &t.overrides());
+    for (i, m) in spec.models.iter().enumerate() {
+        let path = format!("models[{i}]");
+        if !registry.contains(&m.name) {
+            match registry.planned_reason(&m.name) {
+                Some(reason) => warnings.push(format!(
+                    "{path}: model {:?} is not registered in this build ({reason}); its row is left out",
+                    m.name
+                )),
+                None => err(&format!("{path}.name"), format!(
+                    "model {:?} is not registered; registered models: {}",
+                    m.name,
+                    registry.names().join(", ")
+                )),
+            }
+        }
+        for (key, v) in [("context", m.context), ("horizon", m.horizon)] {
+            if let Some(v) = v.filter(|v| *v < 1) {
+                err(&format!("{path}.{key}"), format!("must be >= 1, got {v}"));
+            }
+        }
+        check_overrides(&mut err, &format!("{path}.training"), &m.training);
+        if let Some(ckpt) = &m.checkpoint {
+            if !ckpt.exists() {
+                err(&format!("{path}.checkpoint"), format!("file {} does not exist", ckpt.display()));
+            }
+        }
+    }
+    if spec.seeds.is_empty() {
+        err("seeds", "must list at least one seed".into());
+    }
+    let shortest = spec.models.iter().map(|m| m.window(p).1).min().unwrap_or(p.horizon);
+    for (i, s) in spec.evaluation.table_steps.iter().enumerate() {
+        if *s < 1 || *s > shortest {
+            err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={shortest} (the shortest model horizon), got {s}"));
+        }
+    }
+    if spec.evaluation.batch_size < 1 {
+        err("evaluation.batch_size", "must be >= 1, got 0".into());
+    }
+    if spec.output.formats.is_empty() {
+        err("output.formats", "must list at least one format".into());
+    }
+    if errors.is_empty() {
+        Ok(warnings)
+    } else {
+        Err(errors)
+    }
+}
+
+fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::TrainingOverrides) {
+    if let Some(e) = o.epochs {
+        if e < 1 {
+            err(&format!("{path}.epochs"), format!("must be >= 1, got {e}"));
+        }
+    }
+    if let Some(b) = o.batch_size {
+        if b < 1 {
+            err(&format!("{path}.batch_size"), format!("must be >= 1, got {b}"));
+        }
+    }
+    if let Some(lr) = o.learning_rate {
+        if !(lr > 0.0 && lr.is_finite()) {
+            err(&format!("{path}.learning_rate"), format!("must be a positive number, got {lr}"));
+        }
+    }
+}
