@@ -113,6 +113,38 @@ impl Trial {
     }
 }
 
+/// A window: `context + horizon` consecutive frames of one trial.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct WindowRef {
+    /// Index of the trial in the list the window was cut from.
+    pub trial: usize,
+    /// First frame of the window.
+    pub start: usize,
+}
+
+/// A trial scaled to [0, 1] (STUDY §2.4), ready for windowing.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScaledTrial {
+    /// Tactile frames, row-major `frames × 48`, axis-major within a row.
+    pub tactile: Vec<f32>,
+    /// Poses, row-major `frames × pose_dim`.
+    pub pose: Vec<f32>,
+    /// Values per pose.
+    pub pose_dim: usize,
+}
+
+impl ScaledTrial {
+    /// Frames in the trial.
+    pub fn len(&self) -> usize {
+        self.tactile.len() / TACTILE_DIM
+    }
+
+    /// Whether the trial has no frame.
+    pub fn is_empty(&self) -> bool {
+        self.tactile.is_empty()
+    }
+}
+
 /// All trials of a source, in deterministic order (train then test, by folder name).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dataset {
