@@ -1,9 +1,189 @@
-//! The command line.
+//! The command line: `run`, `report`, `list`, `data inspect`, `data fetch`.
 
-use crate::models::Registry;
+use crate::models::{ModelConfig, Registry};
+use crate::runner::{self, RunOptions};
+use crate::spec::{DataSpec, Format, PreprocessSpec};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Runs the CLI with `registry` (a library user passes their own, extended one).
-pub fn main_with(_registry: Registry) -> ExitCode {
-    ExitCode::SUCCESS
+/// tactile-bench: reproducible benchmarks of action-conditioned tactile prediction.
+#[derive(Debug, Parser)]
+#[command(name = "tactile-bench", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run every cell of a spec, write result records and tables.
+    Run {
+        /// The experiment spec (YAML).
+        spec: PathBuf,
+        /// Recompute cells that already have a record.
+        #[arg(long)]
+        force: bool,
+        /// List the cells and which are cached; compute nothing.
+        #[arg(long)]
+        dry_run: bool,
+    },
+    /// Re-render the tables of a results folder from its saved records.
+    Report {
+        /// A results folder written by `run` (e.g. results/quick).
+        dir: PathBuf,
+        /// Formats to write (default: every format).
+        #[arg(long, value_enum, value_delimiter = ',')]
+        format: Vec<FormatArg>,
+    },
+    /// List the registered models with their features and parameter counts.
+    List,
+    /// Inspect or fetch the dataset.
+    Data {
+        /// What to do with the data.
+        #[command(subcommand)]
+        command: DataCommand,
+    },
+}
+
+/// `data` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// Trials, frames, windows, missing marker frames and truncated streams per split and object.
+    Inspect {
+        /// Take the dataset and preprocessing options from this spec.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+    },
+    /// Clone the public dataset into the configured folder.
+    Fetch {
+        /// Take the dataset folder from this spec.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+    },
+}
+
+/// Output formats on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum FormatArg {
+    /// Box-drawn text.
+    Terminal,
+    /// Markdown.
+    Markdown,
+    /// CSV, one file per table.
+    Csv,
+    /// LaTeX.
+    Latex,
+    /// JSON.
+    Json,
+}
+
+impl From<FormatArg> for Format {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Terminal => Format::Terminal,
+            FormatArg::Markdown => Format::Markdown,
+            FormatArg::Csv => Format::Csv,
+            FormatArg::Latex => Format::Latex,
+            FormatArg::Json => Format::Json,
+        }
+    }
+}
+
+/// Runs the CLI with `registry`: the binary passes the built-in one; a library user passes
+/// their own, extended with [`Registry::register`].
+pub fn main_with(registry: Registry) -> ExitCode {
+    match execute(Cli::parse(), &registry) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Executes one parsed command.
+pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Run { spec, force, dry_run } => {
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run })?;
+            print!("{}", out.tables);
+            if !dry_run {
+                eprintln!("results: {}", out.dir.display());
+            }
+        }
+        Command::Report { dir, format } => {
+            let formats: Vec<Format> = if format.is_empty() {
+                crate::spec::OutputSpec::default().formats
+            } else {
+                format.into_iter().map(Format::from).collect()
+            };
+            print!("{}", crate::report::report(&dir, &formats)?);
+        }
+        Command::List => print!("{}", list(registry)?),
+        Command::Data { command } => match command {
+            DataCommand::Inspect { spec } => {
+                let (data, pre) = data_options(spec, registry)?;
+                let ds = crate::data::source::load_dataset(&data, &pre)?;
+                let inspection =
+                    crate::data::inspect::inspect(&ds, true, pre.context, pre.horizon, pre.stride, pre.window_starts);
+                println!("{} ({} trials)", ds.source, ds.trials.len());
+                for note in &ds.notes {
+                    println!("note: {note}");
+                }
+                print!("{}", inspection.render());
+            }
+            DataCommand::Fetch { spec } => {
+                let (data, _) = data_options(spec, registry)?;
+                let dir = data.path.clone().or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from)).unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_DIR));
+                crate::data::fetch::fetch(&dir)?;
+            }
+        },
+    }
+    Ok(())
+}
+
+/// The data and preprocessing options of a spec, or the defaults.
+fn data_options(spec: Option<PathBuf>, registry: &Registry) -> anyhow::Result<(DataSpec, PreprocessSpec)> {
+    match spec {
+        Some(path) => {
+            let (spec, _) = runner::load_validated(&path, registry)?;
+            Ok((spec.data, spec.preprocess))
+        }
+        None => Ok((DataSpec::default(), PreprocessSpec::default())),
+    }
+}
+
+/// The registered models as a table, and the study models this build lacks.
+pub fn list(registry: &Registry) -> anyhow::Result<String> {
+    let mut table = comfy_table::Table::new();
+    table.load_style(comfy_table::presets::UTF8_FULL).set_header(vec![
+        "name", "model", "input", "AC", "OF", "St", "Image", "Linear", "E-D", "params", "loss", "epochs",
+    ]);
+    let mark = |b: bool| if b { "✓" } else { "×" };
+    for name in registry.names() {
+        let model = registry.build(name, &ModelConfig::study())?;
+        let (i, f) = (model.info(), model.info().features);
+        table.add_row(vec![
+            name.to_string(),
+            i.display_name.clone(),
+            i.representation.label(),
+            mark(f.action_conditioned).into(),
+            mark(f.optical_flow).into(),
+            mark(f.stochastic).into(),
+            mark(f.image).into(),
+            mark(f.linear).into(),
+            mark(f.encoder_decoder).into(),
+            i.parameters.to_string(),
+            format!("{:?}", i.training.loss),
+            i.training.epochs.to_string(),
+        ]);
+    }
+    let mut out = format!("{table}\n");
+    for (name, reason) in registry.planned() {
+        out += &format!("not registered: {name} ({reason})\n");
+    }
+    Ok(out)
 }

@@ -1,9 +1,311 @@
-//! Result records: one JSON file per cell, with provenance, written atomically.
+//! Result records: one JSON file per cell with its scores and provenance, written atomically.
 
+use crate::models::ModelInfo;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+/// Version of the record layout; bumped when fields change meaning.
+pub const RECORD_SCHEMA: u32 = 1;
 
 /// SHA-256 of `bytes`, lower-case hex.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     let d = Sha256::digest(bytes);
     d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Writes `bytes` to `path` so that readers see the old file or the whole new one, never a
+/// part: a temporary file in the same folder, fsync, rename, fsync of the folder.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Which part of a study a trial was scored in.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// A training trial (scored for the per-object table only).
+    Train,
+    /// A test trial of an object also in train.
+    TestSeen,
+    /// A test trial of an object not in train.
+    TestNovel,
+}
+
+impl Role {
+    /// Whether the role is one of the test roles.
+    pub fn is_test(self) -> bool {
+        self != Role::Train
+    }
+}
+
+/// Scores of one trial per horizon step (index 0 = t+1); each is the mean over the trial's
+/// windows. Metrics not computed for a role are `None`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
+pub struct StepScores {
+    /// Mean absolute error.
+    pub mae: Vec<f64>,
+    /// Mean absolute error per force axis (x, y, z).
+    pub mae_axis: Vec<[f64; 3]>,
+    /// PSNR, study convention (peak 255 on [0, 1] data).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub psnr_study: Option<Vec<f64>>,
+    /// PSNR, standard convention (peak 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub psnr_standard: Option<Vec<f64>>,
+    /// SSIM, study convention (window 32, zero padding).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ssim_study: Option<Vec<f64>>,
+    /// SSIM, standard convention (11×11 Gaussian, valid region).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ssim_standard: Option<Vec<f64>>,
+}
+
+/// The scores of one trial in one cell.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrialScore {
+    /// Trial folder name.
+    pub trial: String,
+    /// Dataset folder (`train` / `test`).
+    pub folder: String,
+    /// Object id.
+    pub object: u32,
+    /// Role in this cell.
+    pub role: Role,
+    /// Windows scored.
+    pub windows: usize,
+    /// Scores on the 48 taxels (image models: their predictions downsampled to 4×4).
+    pub taxels: StepScores,
+    /// Scores on the model's own images (image models only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<StepScores>,
+}
+
+/// Which cell of a study a record is.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct CellId {
+    /// Registered model name.
+    pub model: String,
+    /// Seed.
+    pub seed: u64,
+    /// Held-out object of a leave-one-object-out fold.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fold: Option<u32>,
+}
+
+impl CellId {
+    /// File stem of the cell's record, e.g. `actp-seed42` or `actp-seed42-fold7`.
+    pub fn stem(&self) -> String {
+        match self.fold {
+            Some(f) => format!("{}-seed{}-fold{f}", self.model, self.seed),
+            None => format!("{}-seed{}", self.model, self.seed),
+        }
+    }
+}
+
+/// The machine a record was produced on.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Machine {
+    /// CPU model name.
+    pub cpu: String,
+    /// Logical cores available.
+    pub cores: usize,
+    /// Threads the run used.
+    pub threads: usize,
+    /// Operating system and architecture.
+    pub os: String,
+}
+
+impl Machine {
+    /// Reads this machine's facts; `threads` is the thread count the run uses.
+    pub fn current(threads: usize) -> Self {
+        let cpu = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("model name"))
+                    .and_then(|l| l.split(':').nth(1))
+                    .map(|m| m.trim().to_string())
+            })
+            .unwrap_or_else(|| "unknown".into());
+        Machine {
+            cpu,
+            cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            threads,
+            os: format!("{}-{}", std::env::consts::OS, std::env::consts::ARCH),
+        }
+    }
+}
+
+/// Where a record's numbers came from.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Provenance {
+    /// Hash of the normalised spec.
+    pub spec_hash: String,
+    /// Hash of the cell's inputs (data, preprocessing, model, training, seed, fold, code version).
+    pub cell_key: String,
+    /// Hash of the source data.
+    pub data_hash: String,
+    /// The data source, e.g. a folder or `synthetic(seed=7)`.
+    pub data_source: String,
+    /// `git rev-parse HEAD` of the working directory (`-dirty` when it had changes).
+    pub git_commit: String,
+    /// tactile-bench version.
+    pub crate_version: String,
+    /// Versions of the crates that compute the numbers.
+    pub crates: BTreeMap<String, String>,
+    /// The machine.
+    pub machine: Machine,
+    /// Seconds since the Unix epoch when the record was written.
+    pub created_unix: u64,
+}
+
+/// Wall-clock times of a cell.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Default)]
+pub struct Timings {
+    /// Training, seconds.
+    pub train_s: f64,
+    /// Evaluation, seconds.
+    pub eval_s: f64,
+}
+
+/// Everything one cell produced.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ResultRecord {
+    /// [`RECORD_SCHEMA`].
+    pub schema: u32,
+    /// The spec's name.
+    pub spec_name: String,
+    /// The cell.
+    pub cell: CellId,
+    /// The model, as built for the cell.
+    pub model: ModelInfo,
+    /// Context frames.
+    pub context: usize,
+    /// Predicted frames.
+    pub horizon: usize,
+    /// Where the numbers came from.
+    pub provenance: Provenance,
+    /// Wall times.
+    pub timings: Timings,
+    /// The min-max scaler the cell's data was normalised with.
+    pub scaler: serde_json::Value,
+    /// Training report (loss curves, epochs), for trained models.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<serde_json::Value>,
+    /// Per-trial scores.
+    pub trials: Vec<TrialScore>,
+}
+
+impl ResultRecord {
+    /// Reads a record, naming the file in errors.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read result record: {e}", path.display()))?;
+        let rec: ResultRecord = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: not a valid result record: {e}", path.display()))?;
+        if rec.schema != RECORD_SCHEMA {
+            anyhow::bail!("{}: record schema {} (this build reads {RECORD_SCHEMA})", path.display(), rec.schema);
+        }
+        Ok(rec)
+    }
+
+    /// Writes the record atomically as pretty JSON.
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let json = serde_json::to_vec_pretty(self)?;
+        write_atomic(path, &json).map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))
+    }
+}
+
+/// `git rev-parse HEAD` of the current folder, with `-dirty` when tracked files changed;
+/// `unknown` outside a checkout.
+pub fn git_commit() -> String {
+    let run = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match run(&["rev-parse", "HEAD"]) {
+        Some(head) => {
+            let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            if dirty {
+                format!("{head}-dirty")
+            } else {
+                head
+            }
+        }
+        None => "unknown".into(),
+    }
+}
+
+/// Versions of the crates behind the numbers, read from Cargo.lock at build time.
+pub fn crate_versions() -> BTreeMap<String, String> {
+    let mut map = BTreeMap::new();
+    map.insert("tactile-bench".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    for line in env!("TACTILE_LOCKED_VERSIONS").split(',').filter(|s| !s.is_empty()) {
+        if let Some((name, version)) = line.split_once('=') {
+            map.insert(name.to_string(), version.to_string());
+        }
+    }
+    map
+}
+
+/// What a run produced: the spec, its cells' record files, and what was left out. The report
+/// is rendered from this and the records alone.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    /// [`RECORD_SCHEMA`].
+    pub schema: u32,
+    /// The spec's name.
+    pub spec_name: String,
+    /// The spec's description.
+    pub description: String,
+    /// Hash of the normalised spec.
+    pub spec_hash: String,
+    /// The normalised spec itself.
+    pub spec: serde_json::Value,
+    /// Models in table order (registered ones).
+    pub models: Vec<String>,
+    /// Models of the spec not registered in the build that ran it, with the reason.
+    pub not_registered: Vec<(String, String)>,
+    /// Record files (relative to the results folder), in cell order.
+    pub records: Vec<String>,
+    /// Horizon steps of table 4.
+    pub table_steps: Vec<usize>,
+}
+
+impl Manifest {
+    /// File name of the manifest inside a results folder.
+    pub const FILE: &'static str = "manifest.json";
+
+    /// Reads `dir/manifest.json`, naming the file in errors.
+    pub fn read(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(Self::FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            anyhow::anyhow!("{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?", path.display(), dir.display())
+        })?;
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid manifest: {e}", path.display()))
+    }
 }

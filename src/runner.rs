@@ -1,1 +1,242 @@
-//! Runner (in progress)
+//! The runner: a spec becomes cells (model × seed × fold); each cell builds its model,
+//! trains it if it has parameters, scores every trial, and writes its record; then the
+//! tables are rendered from the records.
+
+use crate::data::scaler::Scaler;
+use crate::data::splits::{self, Fold};
+use crate::data::{Dataset, ScaledTrial};
+use crate::eval::{self, EvalSettings};
+use crate::models::{Model, ModelConfig, Registry};
+use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, TrialScore};
+use crate::report;
+use crate::spec::{self, ModelSpec, ScalerFit, Spec};
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// How `run` behaves.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Recompute cells whose record is already there.
+    pub force: bool,
+    /// Print the cells and which are cached; compute nothing.
+    pub dry_run: bool,
+}
+
+/// What a finished run leaves behind.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    /// The results folder.
+    pub dir: PathBuf,
+    /// The tables as printed on the terminal.
+    pub tables: String,
+}
+
+/// Reads and validates a spec file; returns it with its warnings, or every error.
+pub fn load_validated(path: &Path, registry: &Registry) -> anyhow::Result<(Spec, Vec<String>)> {
+    let spec = spec::load_spec(path)?;
+    let file = path.display().to_string();
+    match spec::validate(&spec, registry, &file) {
+        Ok(warnings) => Ok((spec, warnings)),
+        Err(errors) => {
+            let lines: Vec<String> = errors.iter().map(|e| e.to_string()).collect();
+            anyhow::bail!("invalid spec:\n  {}", lines.join("\n  "))
+        }
+    }
+}
+
+/// One cell of a study.
+struct Cell<'a> {
+    id: CellId,
+    model: &'a ModelSpec,
+    fold: &'a Fold,
+}
+
+/// Runs every cell of the spec at `path` and writes results and tables.
+pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
+    let (spec, warnings) = load_validated(path, registry)?;
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    let t0 = Instant::now();
+    let ds = crate::data::source::load_dataset(&spec.data, &spec.preprocess)?;
+    eprintln!("data: {} trials from {} ({:.1} s)", ds.trials.len(), ds.source, t0.elapsed().as_secs_f64());
+    for note in &ds.notes {
+        eprintln!("data: {note}");
+    }
+    let folds = splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let dir = spec.results_dir();
+    let models: Vec<&ModelSpec> = spec.models.iter().filter(|m| registry.contains(&m.name)).collect();
+    let mut cells = Vec::new();
+    for fold in &folds {
+        for m in &models {
+            for &seed in &spec.seeds {
+                cells.push(Cell { id: CellId { model: m.name.clone(), seed, fold: fold.holdout }, model: m, fold });
+            }
+        }
+    }
+    let keys: Vec<String> = cells.iter().map(|c| cell_key(&spec, &ds, c)).collect();
+    let record_path = |c: &Cell| dir.join("records").join(format!("{}.json", c.id.stem()));
+    let cached = |c: &Cell, key: &str| {
+        !opts.force && ResultRecord::read(&record_path(c)).is_ok_and(|r| r.provenance.cell_key == key)
+    };
+    if opts.dry_run {
+        let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, path.display());
+        for (c, key) in cells.iter().zip(&keys) {
+            let state = if cached(c, key) { "cached" } else { "to run" };
+            out += &format!("  {:<32} {state}\n", c.id.stem());
+        }
+        return Ok(RunOutcome { dir, tables: out });
+    }
+    let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone() };
+    for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
+        if cached(c, key) {
+            eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
+            continue;
+        }
+        eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
+        let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
+        let (scaler, trials) = &scaled[fold_index];
+        let record = run_cell(&study, c, key, scaler, trials)?;
+        record.write(&record_path(c))?;
+    }
+    let manifest = Manifest {
+        schema: record::RECORD_SCHEMA,
+        spec_name: spec.name.clone(),
+        description: spec.description.clone(),
+        spec_hash: study.spec_hash.clone(),
+        spec: serde_json::to_value(&spec)?,
+        models: models.iter().map(|m| m.name.clone()).collect(),
+        not_registered: spec
+            .models
+            .iter()
+            .filter_map(|m| registry.planned_reason(&m.name).map(|r| (m.name.clone(), r.to_string())))
+            .collect(),
+        records: cells.iter().map(|c| format!("records/{}.json", c.id.stem())).collect(),
+        table_steps: spec.evaluation.table_steps.clone(),
+    };
+    record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    let tables = report::report(&dir, &spec.output.formats)?;
+    Ok(RunOutcome { dir, tables })
+}
+
+/// Fits the fold's scaler (on its train trials, or on all of its trials) and scales every
+/// trial of the dataset with it.
+fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
+    let fit_on: Vec<usize> = match spec.preprocess.scaler_fit {
+        ScalerFit::Train => fold.train.clone(),
+        ScalerFit::All => fold.scored().into_iter().map(|(i, _)| i).collect(),
+    };
+    let refs: Vec<&crate::data::Trial> = fit_on.iter().map(|&i| &ds.trials[i]).collect();
+    let scaler = Scaler::fit(&refs);
+    let scaled = ds.trials.iter().map(|t| scaler.apply(t)).collect();
+    (scaler, scaled)
+}
+
+/// Hash of everything that affects a cell's numbers.
+fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
+    let inputs = serde_json::json!({
+        "data_hash": ds.hash,
+        "sensor": spec.data.sensor,
+        "preprocess": spec.preprocess,
+        "splits": spec.splits,
+        "model": c.model,
+        "training": spec.training,
+        "evaluation": { "ssim": spec.evaluation.ssim },
+        "seed": c.id.seed,
+        "fold": c.id.fold,
+        "code": env!("CARGO_PKG_VERSION"),
+        "schema": record::RECORD_SCHEMA,
+    });
+    record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// What every cell of one run shares.
+struct Study<'a> {
+    spec: &'a Spec,
+    spec_hash: String,
+    ds: &'a Dataset,
+    registry: &'a Registry,
+    dir: PathBuf,
+}
+
+fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
+    let (spec, ds) = (study.spec, study.ds);
+    let (context, horizon) = c.model.window(&spec.preprocess);
+    let cfg = ModelConfig {
+        context,
+        horizon,
+        pose_dim: trials.first().map_or(6, |t| t.pose_dim),
+        seed: c.id.seed,
+        device: Device::Cpu,
+        options: c.model.options.clone(),
+    };
+    let model = study.registry.build(&c.model.name, &cfg)?;
+    let t_train = Instant::now();
+    let training = train_model(study, c, key, model.as_ref(), trials)?;
+    let train_s = t_train.elapsed().as_secs_f64();
+    let t_eval = Instant::now();
+    let settings = EvalSettings {
+        context,
+        horizon,
+        starts: spec.preprocess.window_starts,
+        batch_size: spec.evaluation.batch_size,
+        ssim: spec.evaluation.ssim,
+        device: cfg.device.clone(),
+    };
+    let mut scores = Vec::new();
+    for (index, role) in c.fold.scored() {
+        let t = &ds.trials[index];
+        let s = eval::score_trial(model.as_ref(), trials, index, role, &settings)?;
+        scores.push(TrialScore {
+            trial: t.name.clone(),
+            folder: t.folder.clone(),
+            object: t.meta.object_id,
+            role,
+            windows: s.windows,
+            taxels: s.taxels,
+            image: s.image,
+        });
+    }
+    let eval_s = t_eval.elapsed().as_secs_f64();
+    eprintln!("  trained {train_s:.1} s, evaluated {} trials in {eval_s:.1} s", scores.len());
+    Ok(ResultRecord {
+        schema: record::RECORD_SCHEMA,
+        spec_name: spec.name.clone(),
+        cell: c.id.clone(),
+        model: model.info().clone(),
+        context,
+        horizon,
+        provenance: Provenance {
+            spec_hash: study.spec_hash.clone(),
+            cell_key: key.to_string(),
+            data_hash: ds.hash.clone(),
+            data_source: ds.source.clone(),
+            git_commit: record::git_commit(),
+            crate_version: env!("CARGO_PKG_VERSION").to_string(),
+            crates: record::crate_versions(),
+            machine: Machine::current(spec.training.threads),
+            created_unix: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+        },
+        timings: Timings { train_s, eval_s },
+        scaler: serde_json::to_value(scaler)?,
+        training,
+        trials: scores,
+    })
+}
+
+fn train_model(
+    _study: &Study,
+    _c: &Cell,
+    _key: &str,
+    model: &dyn Model,
+    _trials: &[ScaledTrial],
+) -> anyhow::Result<Option<serde_json::Value>> {
+    if model.varmap().is_some() {
+        anyhow::bail!("training is not wired in yet");
+    }
+    Ok(None)
+}

@@ -8,6 +8,8 @@ pub mod image;
 pub mod inspect;
 pub mod preprocess;
 pub mod scaler;
+pub mod source;
+pub mod splits;
 pub mod synthetic;
 pub mod windows;
 

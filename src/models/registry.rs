@@ -57,6 +57,11 @@ impl Registry {
         self.planned.iter().find(|(n, _)| n == name).map(|(_, r)| r.as_str())
     }
 
+    /// Study models this build lacks, with the reason.
+    pub fn planned(&self) -> impl Iterator<Item = (&str, &str)> {
+        self.planned.iter().map(|(n, r)| (n.as_str(), r.as_str()))
+    }
+
     /// Registered names, in registration order.
     pub fn names(&self) -> Vec<&str> {
         self.entries.iter().map(|(n, _)| n.as_str()).collect()

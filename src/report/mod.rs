@@ -1,1 +1,75 @@
-//! Report (in progress)
+//! The study's tables (STUDY §8), rendered from result records alone: `run` and `report`
+//! produce the same bytes from the same records.
+
+mod aggregate;
+mod render;
+mod tables;
+
+pub use aggregate::{Metric, Space, Summary};
+pub use render::render;
+
+use crate::record::{Manifest, ResultRecord};
+use crate::spec::Format;
+use serde::Serialize;
+use std::path::Path;
+
+/// A rendered-independent table: title, column headers, rows of formatted cells, caption.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Table {
+    /// Identifier, e.g. `1` or `3b`; CSV files are named `table<id>.csv`.
+    pub id: String,
+    /// Title line.
+    pub title: String,
+    /// Column headers.
+    pub header: Vec<String>,
+    /// Rows of cells.
+    pub rows: Vec<Vec<String>>,
+    /// What the numbers are and how they were computed.
+    pub caption: String,
+}
+
+/// Builds every table from a manifest and its records.
+pub fn build_tables(manifest: &Manifest, records: &[ResultRecord]) -> Vec<Table> {
+    tables::all(manifest, &Summary::new(manifest, records))
+}
+
+/// Reads a results folder's manifest and records.
+pub fn load_results(dir: &Path) -> anyhow::Result<(Manifest, Vec<ResultRecord>)> {
+    let manifest = Manifest::read(dir)?;
+    let records = manifest.records.iter().map(|r| ResultRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
+    Ok((manifest, records))
+}
+
+/// File name a format is written to inside a results folder (CSV: one file per table).
+fn file_name(format: Format, table: Option<&Table>) -> String {
+    match (format, table) {
+        (Format::Terminal, _) => "tables.txt".into(),
+        (Format::Markdown, _) => "tables.md".into(),
+        (Format::Latex, _) => "tables.tex".into(),
+        (Format::Json, _) => "tables.json".into(),
+        (Format::Csv, Some(t)) => format!("table{}.csv", t.id),
+        (Format::Csv, None) => "table.csv".into(),
+    }
+}
+
+/// Writes the tables in every format atomically into `dir`; returns the terminal rendering.
+pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow::Result<String> {
+    for &format in formats {
+        if format == Format::Csv {
+            for t in tables {
+                let path = dir.join(file_name(format, Some(t)));
+                crate::record::write_atomic(&path, render::csv(t)?.as_bytes())?;
+            }
+        } else {
+            let path = dir.join(file_name(format, None));
+            crate::record::write_atomic(&path, render(tables, format)?.as_bytes())?;
+        }
+    }
+    render(tables, Format::Terminal)
+}
+
+/// Re-renders the tables of a results folder from its saved records (no recomputation).
+pub fn report(dir: &Path, formats: &[Format]) -> anyhow::Result<String> {
+    let (manifest, records) = load_results(dir)?;
+    write_tables(dir, &build_tables(&manifest, &records), formats)
+}

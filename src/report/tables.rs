@@ -1,0 +1,209 @@
+//! Tables 1–4 of STUDY §8 from a [`Summary`].
+
+use super::aggregate::{Metric, Space, Stat, Steps, Summary};
+use super::Table;
+use crate::record::{Manifest, Role, TrialScore};
+
+/// Formats a statistic: `mean` for one seed, `mean ± std` for several; `—` when absent.
+fn cell(stat: Option<Stat>, scale: f64, decimals: usize) -> String {
+    match stat {
+        None => "—".into(),
+        Some(s) if s.n > 1 => format!("{:.*} ± {:.*}", decimals, s.mean * scale, decimals, s.std * scale),
+        Some(s) => format!("{:.*}", decimals, s.mean * scale),
+    }
+}
+
+fn mark(b: bool) -> String {
+    if b { "✓" } else { "×" }.into()
+}
+
+fn is_test(t: &TrialScore) -> bool {
+    t.role.is_test()
+}
+
+/// Every table, in order; tables with nothing to show are left out.
+pub fn all(manifest: &Manifest, s: &Summary) -> Vec<Table> {
+    let mut tables = vec![features(manifest, s), per_object(s), whole_horizon(s, Space::Taxels)];
+    if s.models.iter().any(|r| r.model.features.image) {
+        tables.push(whole_horizon(s, Space::Image));
+    }
+    tables.push(per_step(manifest, s));
+    tables
+}
+
+fn seeds_note(s: &Summary) -> String {
+    match s.max_seeds() {
+        1 => "One seed.".into(),
+        n => format!("Mean ± standard deviation over {n} seeds (each seed: mean over trials)."),
+    }
+}
+
+fn features(manifest: &Manifest, s: &Summary) -> Table {
+    let rows = s
+        .models
+        .iter()
+        .map(|r| {
+            let (m, f) = (&r.model, &r.model.features);
+            vec![
+                m.display_name.clone(),
+                mark(f.action_conditioned),
+                mark(f.optical_flow),
+                mark(f.stochastic),
+                mark(f.image),
+                mark(f.linear),
+                mark(f.encoder_decoder),
+                m.representation.label(),
+                m.parameters.to_string(),
+            ]
+        })
+        .collect();
+    let mut caption = "AC: action-conditioned; OF: optical flow; St: stochastic; E-D: encoder-decoder. \
+        Params: trainable scalars."
+        .to_string();
+    if !manifest.not_registered.is_empty() {
+        let names: Vec<&str> = manifest.not_registered.iter().map(|(n, _)| n.as_str()).collect();
+        caption.push_str(&format!(" Not registered in this build, so not run: {}.", names.join(", ")));
+    }
+    Table {
+        id: "1".into(),
+        title: "Model features".into(),
+        header: ["Model", "AC", "OF", "St", "Image", "Linear", "E-D", "Input", "Params"].map(String::from).to_vec(),
+        rows,
+        caption,
+    }
+}
+
+fn per_object(s: &Summary) -> Table {
+    let train_objects = s.objects(|r| r == Role::Train);
+    let test_objects = s.objects(Role::is_test);
+    let mut header = vec!["Model".to_string()];
+    header.extend(train_objects.iter().map(|o| format!("{o} (train)")));
+    header.extend(test_objects.iter().map(|o| format!("{o} (test)")));
+    header.extend(["Seen", "Novel", "Dif"].map(String::from));
+    let rows = s
+        .models
+        .iter()
+        .map(|r| {
+            let name = &r.cell.model;
+            let mae = |keep: &dyn Fn(&TrialScore) -> bool| s.stat(name, Space::Taxels, Metric::Mae, Steps::Whole, keep);
+            let mut row = vec![r.model.display_name.clone()];
+            row.extend(train_objects.iter().map(|&o| cell(mae(&|t| t.role == Role::Train && t.object == o), 100.0, 3)));
+            row.extend(test_objects.iter().map(|&o| cell(mae(&|t| t.role.is_test() && t.object == o), 100.0, 3)));
+            let seen = mae(&|t| t.role == Role::TestSeen);
+            let novel = mae(&|t| t.role == Role::TestNovel);
+            row.push(cell(seen, 100.0, 3));
+            row.push(cell(novel, 100.0, 3));
+            let dif = match (seen, novel) {
+                (Some(a), Some(b)) => Some(Stat { mean: a.mean - b.mean, std: 0.0, n: 1 }),
+                _ => None,
+            };
+            row.push(cell(dif, 100.0, 3));
+            row
+        })
+        .collect();
+    Table {
+        id: "2".into(),
+        title: "MAE × 100 per object".into(),
+        header,
+        rows,
+        caption: format!(
+            "Whole-horizon MAE on the normalised 48 taxels (image models: predictions downsampled to 4×4), \
+             mean over each object's trials; train objects are scored on their train trials. \
+             Seen/Novel: test trials of objects in / not in train; Dif = Seen − Novel (of the means). {}",
+            seeds_note(s)
+        ),
+    }
+}
+
+fn whole_horizon(s: &Summary, space: Space) -> Table {
+    let (id, title, what) = match space {
+        Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
+        Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
+    };
+    let rows = s
+        .models
+        .iter()
+        .filter(|r| space == Space::Taxels || r.model.features.image)
+        .map(|r| {
+            let name = &r.cell.model;
+            let st = |m| s.stat(name, space, m, Steps::Whole, is_test);
+            let mut row = vec![r.model.display_name.clone(), cell(st(Metric::Mae), 100.0, 3)];
+            if space == Space::Taxels {
+                row.extend((0..3).map(|a| cell(st(Metric::MaeAxis(a)), 100.0, 3)));
+            }
+            row.push(cell(st(Metric::PsnrStudy), 1.0, 2));
+            row.push(cell(st(Metric::PsnrStandard), 1.0, 2));
+            row.push(cell(st(Metric::SsimStudy), 1.0, 4));
+            row.push(cell(st(Metric::SsimStandard), 1.0, 4));
+            row
+        })
+        .collect();
+    let mut header = vec!["Model".to_string(), "MAE×100".to_string()];
+    if space == Space::Taxels {
+        header.extend(["MAE×100 x", "MAE×100 y", "MAE×100 z"].map(String::from));
+    }
+    header.extend(["PSNR‡ dB", "PSNR dB", "SSIM‡", "SSIM"].map(String::from));
+    Table {
+        id: id.into(),
+        title: title.into(),
+        header,
+        rows,
+        caption: format!(
+            "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
+             ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
+             SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region). {}",
+            seeds_note(s)
+        ),
+    }
+}
+
+fn per_step(manifest: &Manifest, s: &Summary) -> Table {
+    let steps = &manifest.table_steps;
+    let (first, last) = (steps.first().copied().unwrap_or(1), steps.last().copied().unwrap_or(1));
+    let mut header = vec!["Model".to_string()];
+    let groups = [
+        (Metric::Mae, "MAE×100", 100.0, 3),
+        (Metric::PsnrStudy, "PSNR‡", 1.0, 2),
+        (Metric::PsnrStandard, "PSNR", 1.0, 2),
+        (Metric::SsimStudy, "SSIM‡", 1.0, 4),
+        (Metric::SsimStandard, "SSIM", 1.0, 4),
+    ];
+    for (i, (_, label, _, _)) in groups.iter().enumerate() {
+        header.extend(steps.iter().map(|k| format!("{label} t+{k}")));
+        if i == 0 {
+            header.push(format!("ΔMAE×100 t+{last}−t+{first}"));
+        }
+    }
+    let rows = s
+        .models
+        .iter()
+        .map(|r| {
+            let name = &r.cell.model;
+            let mut row = vec![r.model.display_name.clone()];
+            for (i, &(metric, _, scale, dec)) in groups.iter().enumerate() {
+                let at = |k: usize| s.stat(name, Space::Taxels, metric, Steps::At(k - 1), is_test);
+                row.extend(steps.iter().map(|&k| cell(at(k), scale, dec)));
+                if i == 0 {
+                    let growth = match (at(first), at(last)) {
+                        (Some(a), Some(b)) => Some(Stat { mean: b.mean - a.mean, std: 0.0, n: 1 }),
+                        _ => None,
+                    };
+                    row.push(cell(growth, scale, dec));
+                }
+            }
+            row
+        })
+        .collect();
+    Table {
+        id: "4".into(),
+        title: "Scores per horizon step on the test split (taxels)".into(),
+        header,
+        rows,
+        caption: format!(
+            "Test trials (seen and novel), scores as in table 3 at single horizon steps; ΔMAE is the growth \
+             of the mean MAE from the first to the last listed step. ‡ study conventions. {}",
+            seeds_note(s)
+        ),
+    }
+}
