@@ -44,9 +44,15 @@ pub fn parse_spec(text: &str, file: &str) -> Result<Spec, SpecError> {
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
+        let text = strip_location(&inner.to_string());
+        // serde_yaml_ng may start its message with (part of) the key path: drop it.
+        let text = match text.split_once(": ") {
+            Some((head, rest)) if !head.contains(' ') && path.starts_with(head) => rest.to_string(),
+            _ => text,
+        };
         let message = match inner.location() {
-            Some(loc) => format!("line {}, column {}: {}", loc.line(), loc.column(), strip_location(&inner.to_string())),
-            None => inner.to_string(),
+            Some(loc) => format!("line {}, column {}: {text}", loc.line(), loc.column()),
+            None => text,
         };
         SpecError { file: file.to_string(), path, message }
     })

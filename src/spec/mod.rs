@@ -205,7 +205,7 @@ pub struct PreprocessSpec {
     /// Predicted frames h.
     #[serde(default = "default_ten")]
     pub horizon: usize,
-    /// Step between window starts.
+    /// Step between the starts of training windows (evaluation always scores every window).
     #[serde(default = "default_one")]
     pub stride: usize,
     /// Where windows start.
@@ -363,9 +363,6 @@ pub struct TrainingSpec {
     /// crosses it, and the record says so.
     #[serde(default)]
     pub time_budget_s: f64,
-    /// Keep only every n-th train window (1: all). A reduced protocol for quick runs.
-    #[serde(default = "default_one")]
-    pub train_subsample: usize,
     /// Maximum epochs for every model (else each model's study setting).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub epochs: Option<usize>,
@@ -396,7 +393,6 @@ impl Default for TrainingSpec {
             patience: 4,
             threads: 1,
             time_budget_s: 0.0,
-            train_subsample: 1,
             epochs: None,
             batch_size: None,
         }

@@ -55,9 +55,6 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if !(0.0..1.0).contains(&t.validation_fraction) {
         err("training.validation_fraction", format!("must be in [0, 1), got {}", t.validation_fraction));
     }
-    if t.train_subsample < 1 {
-        err("training.train_subsample", format!("must be >= 1, got {}", t.train_subsample));
-    }
     if t.time_budget_s < 0.0 {
         err("training.time_budget_s", format!("must be >= 0, got {}", t.time_budget_s));
     }

@@ -1,0 +1,23 @@
+# Everything on the built-in synthetic dataset: no download needed. A first try.
+#
+#   cargo run --release -- run configs/synthetic.yaml
+name: synthetic
+description: Every registered model on the built-in synthetic dataset (a first try, no data needed).
+data:
+  source: synthetic
+  synthetic: { train_trials: 8, test_trials: 4, frames: 240, seed: 7 }
+preprocess:
+  scaler_fit: train
+splits:
+  train: { folder: train }
+  test_seen: { folder: test, seen: true }
+  test_novel: { folder: test, seen: false }
+models:
+  - name: persistence
+  - name: mlp
+  - name: mlp_ac
+  - name: actp
+training:
+  epochs: 5
+  threads: 2
+seeds: [42]
