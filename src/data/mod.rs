@@ -8,6 +8,7 @@ pub mod image;
 pub mod inspect;
 pub mod preprocess;
 pub mod scaler;
+pub mod source;
 pub mod synthetic;
 pub mod windows;
 
