@@ -1,0 +1,113 @@
+//! Where a run's trials come from: the flat dataset (through the cache) or the synthetic one.
+
+use super::{cache, flat, preprocess::prepare, synthetic, Dataset, RawTrial, Trial};
+use crate::spec::{DataSource, DataSpec, PreprocessSpec};
+use anyhow::{bail, Result};
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+
+/// Environment variable naming the flat dataset folder when the spec gives none.
+pub const DATA_ENV: &str = "TACTILE_DATA";
+/// Folder of the flat dataset when neither the spec nor [`DATA_ENV`] names one.
+pub const DEFAULT_DATA_PATH: &str = "data/tactile_prediction_flat_dataset";
+
+/// The flat dataset folder: `spec.path` if given; else `$TACTILE_DATA` if set (an error if
+/// that folder does not exist or lacks `train/`); else [`DEFAULT_DATA_PATH`].
+pub fn resolve_data_path(spec: &DataSpec) -> Result<PathBuf> {
+    resolve_with_env(spec, std::env::var_os(DATA_ENV))
+}
+
+fn resolve_with_env(spec: &DataSpec, env: Option<OsString>) -> Result<PathBuf> {
+    if let Some(p) = &spec.path {
+        return Ok(p.clone());
+    }
+    let Some(env) = env else { return Ok(PathBuf::from(DEFAULT_DATA_PATH)) };
+    let dir = PathBuf::from(env);
+    if !dir.is_dir() {
+        bail!("{DATA_ENV} is set to {}, which is not a folder: point it at the flat dataset or unset it", dir.display());
+    }
+    if !dir.join("train").is_dir() {
+        bail!("{DATA_ENV} is set to {}, which has no `train/` folder: point it at the flat dataset or unset it", dir.display());
+    }
+    Ok(dir)
+}
+
+/// Loads and preprocesses every trial of the configured source.
+///
+/// Flat: resolves the folder, then returns the cached trials when the cache in
+/// `data.cache_dir` holds them for this data hash and these options; otherwise parses the
+/// CSVs, prepares every trial and writes the cache. A corrupt cache file, or a cache that
+/// cannot be written, is reported in the notes, never an error. Synthetic: generates the
+/// trials from `data.synthetic` (no cache); the hash is that of the serialised settings.
+pub fn load_dataset(data: &DataSpec, pre: &PreprocessSpec) -> Result<Dataset> {
+    match data.source {
+        DataSource::Flat => load_flat_cached(&resolve_data_path(data)?, data, pre),
+        DataSource::Synthetic => Ok(load_synthetic(data, pre)),
+    }
+}
+
+fn prepare_all(raw: &[RawTrial], pre: &PreprocessSpec) -> Vec<Trial> {
+    raw.iter().map(|r| prepare(r, pre)).collect()
+}
+
+fn load_flat_cached(dir: &Path, data: &DataSpec, pre: &PreprocessSpec) -> Result<Dataset> {
+    let source = dir.display().to_string();
+    let hash = flat::hash_flat(dir, data.sensor)?;
+    let key = cache::cache_key(&hash, data.sensor, pre);
+    let mut extra = Vec::new();
+    match cache::read_cache(&cache::cache_path(&data.cache_dir, &key), &key) {
+        Ok(Some((trials, notes))) => return Ok(Dataset { trials, hash, source, notes }),
+        Ok(None) => {}
+        Err(e) => extra.push(format!("{e:#}: rebuilt")),
+    }
+    // The hash of what was parsed keys the new file (the same unless the files changed).
+    let (raw, hash, mut notes) = flat::load_flat(dir, data.sensor)?;
+    let trials = prepare_all(&raw, pre);
+    let key = cache::cache_key(&hash, data.sensor, pre);
+    if let Err(e) = cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &notes) {
+        extra.push(format!("{e:#} (continuing without a cache)"));
+    }
+    notes.extend(extra);
+    Ok(Dataset { trials, hash, source, notes })
+}
+
+fn load_synthetic(data: &DataSpec, pre: &PreprocessSpec) -> Dataset {
+    let raw = synthetic::generate(&data.synthetic);
+    let settings = serde_json::to_vec(&data.synthetic).expect("synthetic settings serialise");
+    Dataset {
+        trials: prepare_all(&raw, pre),
+        hash: crate::record::sha256_hex(&settings),
+        source: format!("synthetic(seed={})", data.synthetic.seed),
+        notes: raw.iter().filter_map(flat::truncation_note).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_path_wins() {
+        let spec = DataSpec { path: Some("/x/y".into()), ..Default::default() };
+        let got = resolve_with_env(&spec, Some("/nowhere".into())).expect("path");
+        assert_eq!(got, PathBuf::from("/x/y"));
+    }
+
+    #[test]
+    fn default_without_env() {
+        let got = resolve_with_env(&DataSpec::default(), None).expect("path");
+        assert_eq!(got, PathBuf::from(DEFAULT_DATA_PATH));
+    }
+
+    #[test]
+    fn env_must_point_at_a_dataset() {
+        let e = resolve_with_env(&DataSpec::default(), Some("/no/such/dir".into())).unwrap_err();
+        assert!(e.to_string().contains("TACTILE_DATA"), "{e}");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let e = resolve_with_env(&DataSpec::default(), Some(dir.path().into())).unwrap_err();
+        assert!(e.to_string().contains("TACTILE_DATA") && e.to_string().contains("train/"), "{e}");
+        std::fs::create_dir(dir.path().join("train")).expect("mkdir");
+        let got = resolve_with_env(&DataSpec::default(), Some(dir.path().into())).expect("ok");
+        assert_eq!(got, dir.path());
+    }
+}
