@@ -214,6 +214,7 @@ mod tests {
     /// where QS is the list of quaternions below. scipy returns -180.0 for the first angle
     /// of `[0, 0, -1, 0]` and the third of `[0, 1, 0, 0]`; the harness's convention is
     /// (-180, 180], so those expected values read +180 (marked).
+    #[allow(clippy::approx_constant)] // inputs pasted as printed by python
     const GOLDEN: &[([f64; 4], [f64; 3])] = &[
         ([0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0]),
         ([0.0, 0.0, 1.0, 0.0], [180.0, 0.0, 0.0]),
@@ -231,10 +232,7 @@ mod tests {
             [0.1, 0.706489444943837, 0.2, 0.7077235789366842],
             [101.26965944586189, 82.08553822598734, -77.31619896368896],
         ),
-        (
-            [0.7071, 0.0, 0.7071, 0.0001],
-            [89.99594853773034, 89.99189707548095, 89.99594853773034],
-        ),
+        ([0.7071, 0.0, 0.7071, 0.0001], [89.99594853773034, 89.99189707548095, 89.99594853773034]),
         (
             [1e-09, 0.999, 1e-09, 0.0447],
             [-179.99999989020642, 5.1239523406381595, -179.99999989020642],
@@ -285,6 +283,92 @@ mod tests {
         let mut x = [0.0, 190.0, 20.0];
         unwrap_deg(&mut x);
         assert_eq!(x, [0.0, -170.0, -340.0]);
+    }
+
+    /// A trial whose file column c at frame i reads `1000 c + i²`, pose rotating about z.
+    fn raw(n: usize) -> RawTrial {
+        let tactile =
+            (0..n).flat_map(|i| (0..TACTILE_DIM).map(move |c| (1000 * c + i * i) as f32)).collect();
+        let ee = (0..n)
+            .map(|i| {
+                let half = (170.0 + 5.0 * i as f64).to_radians() / 2.0;
+                [i as f64, 0.5, 0.25, 0.0, 0.0, half.sin(), half.cos()]
+            })
+            .collect();
+        RawTrial {
+            name: "t".into(),
+            folder: "train".into(),
+            meta: crate::data::TrialMeta {
+                object_id: 1,
+                object_class: "box".into(),
+                seen: true,
+                dropped: false,
+                notes: String::new(),
+                frequency_hz: 40.0,
+            },
+            tactile,
+            ee,
+            marker_z: (0..n).map(|i| (i % 3 != 0).then_some(i as f64)).collect(),
+            truncation: None,
+        }
+    }
+
+    #[test]
+    fn prepare_offset_order_smoothing_and_trim() {
+        let n = 12;
+        let p = PreprocessSpec { offset: false, ..Default::default() };
+        let t = prepare(&raw(n), &p);
+        assert_eq!((t.len(), t.pose_dim, t.raw_frames), (n - 6, 6, n));
+        // Frame 0 of the trial is raw frame 3: mean of raw frames 0..=5 of i².
+        let mean_sq = (0..=5).map(|j| (j * j) as f64).sum::<f64>() / 6.0;
+        // Axis-major: output channel 16 is y of taxel 1 = file column 1.
+        assert_eq!(t.frame(0)[16], (1000.0 + mean_sq) as f32);
+        assert_eq!(t.frame(0)[1], (3000.0 + mean_sq) as f32, "x of taxel 2 = file column 3");
+        assert_eq!(t.pose[0], 3.0, "pose trimmed, not smoothed");
+        assert_eq!(
+            t.marker_z,
+            (3..n - 3).map(|i| (i % 3 != 0).then_some(i as f64)).collect::<Vec<_>>()
+        );
+
+        let p = PreprocessSpec { smoothing: false, ..Default::default() };
+        let t = prepare(&raw(n), &p);
+        assert_eq!(t.len(), n);
+        // x axis, first frame: columns 0, 3, .., 45 → mean 22500; y: 23500; z: 24500.
+        assert!(t.frame(0)[..16].iter().all(|&v| v == 22500.0));
+        assert!(t.frame(0)[32..].iter().all(|&v| v == 24500.0));
+        assert_eq!(t.frame(2)[0], 22500.0 + 4.0);
+    }
+
+    #[test]
+    fn angle_presentations() {
+        let n = 6;
+        let at = |angles| {
+            let p = PreprocessSpec { smoothing: false, angles, ..Default::default() };
+            prepare(&raw(n), &p).pose
+        };
+        let wrapped = at(Angles::Wrapped);
+        let yaw: Vec<f32> = (0..n).map(|i| wrapped[i * 6 + 3]).collect();
+        assert!((yaw[0] - 170.0).abs() < 1e-4, "{yaw:?}");
+        assert!((yaw[3] + 175.0).abs() < 1e-4, "wrapped past 180: {yaw:?}");
+        let unwrapped = at(Angles::Unwrapped);
+        for i in 0..n {
+            assert!((unwrapped[i * 6 + 3] - (170.0 + 5.0 * i as f32)).abs() < 1e-4);
+        }
+        let sincos = at(Angles::Sincos);
+        assert_eq!(sincos.len(), n * 9);
+        let a = 185.0f32.to_radians();
+        assert!(
+            (sincos[3 * 9 + 3] - a.sin()).abs() < 1e-5
+                && (sincos[3 * 9 + 4] - a.cos()).abs() < 1e-5
+        );
+        assert_eq!(sincos[3 * 9], 3.0);
+    }
+
+    #[test]
+    fn too_short_to_smooth() {
+        let t = prepare(&raw(2), &PreprocessSpec::default());
+        assert!(t.is_empty() && t.pose.is_empty() && t.marker_z.is_empty());
+        assert_eq!(t.raw_frames, 2);
     }
 
     #[test]
