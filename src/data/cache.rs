@@ -159,7 +159,8 @@ impl Enc {
         }
         self.u64(t.raw_frames as u64);
         self.u8(t.truncation.is_some() as u8);
-        let tr = t.truncation.unwrap_or(Truncation { tactile_rows: 0, robot_rows: 0, marker_rows: 0 });
+        let tr =
+            t.truncation.unwrap_or(Truncation { tactile_rows: 0, robot_rows: 0, marker_rows: 0 });
         for v in [tr.tactile_rows, tr.robot_rows, tr.marker_rows] {
             self.u64(v as u64);
         }
@@ -199,7 +200,10 @@ impl<'a> Dec<'a> {
     /// A length or count: must fit in what is left of the input.
     fn len(&mut self) -> Result<usize> {
         let v = self.u64()?;
-        usize::try_from(v).ok().filter(|&n| n <= self.0.len()).ok_or_else(|| anyhow!("bad length {v}"))
+        usize::try_from(v)
+            .ok()
+            .filter(|&n| n <= self.0.len())
+            .ok_or_else(|| anyhow!("bad length {v}"))
     }
     fn f64(&mut self) -> Result<f64> {
         Ok(f64::from_le_bytes(self.array()?))

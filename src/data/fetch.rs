@@ -24,7 +24,10 @@ pub fn fetch(dir: &Path) -> Result<()> {
          the TACTILE_DATA environment variable to its folder"
     );
     if dir.exists() && !is_empty_dir(dir) {
-        bail!("{} exists but is not the flat dataset (no train/ and test/): {advice}", dir.display());
+        bail!(
+            "{} exists but is not the flat dataset (no train/ and test/): {advice}",
+            dir.display()
+        );
     }
     if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)

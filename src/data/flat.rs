@@ -185,8 +185,8 @@ fn trial_files(dir: &Path, folder: &str, name: &str, sensor: u8) -> Result<Trial
 
 /// Reads a file's bytes and feeds them to the data hash.
 fn read_hashed(file: &TrialFile, hasher: &mut Sha256) -> Result<Vec<u8>> {
-    let bytes =
-        std::fs::read(&file.path).with_context(|| format!("{}: cannot read", file.path.display()))?;
+    let bytes = std::fs::read(&file.path)
+        .with_context(|| format!("{}: cannot read", file.path.display()))?;
     hasher.update(file.rel.as_bytes());
     hasher.update([0u8]);
     hasher.update((bytes.len() as u64).to_le_bytes());
@@ -231,10 +231,8 @@ impl<'a> CsvFile<'a> {
     /// Opens `bytes` as a CSV file with a header of exactly `columns` columns (any count
     /// when `None`).
     fn open(path: &'a Path, bytes: &'a [u8], columns: Option<usize>) -> Result<Self> {
-        let mut reader = csv::ReaderBuilder::new()
-            .has_headers(false)
-            .flexible(true)
-            .from_reader(bytes);
+        let mut reader =
+            csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(bytes);
         let mut record = csv::StringRecord::new();
         let got = reader
             .read_record(&mut record)
@@ -265,7 +263,10 @@ impl<'a> CsvFile<'a> {
             .iter()
             .map(|name| {
                 index.get(name).copied().ok_or_else(|| {
-                    anyhow!("{}: line 1: missing column `{name}` in the header", self.path.display())
+                    anyhow!(
+                        "{}: line 1: missing column `{name}` in the header",
+                        self.path.display()
+                    )
                 })
             })
             .collect()
@@ -331,9 +332,8 @@ fn csv_error(e: &csv::Error) -> String {
 /// Tactile rows, taxel-major as in the file: `txl1_x, txl1_y, txl1_z, txl2_x, ...`.
 fn parse_tactile(path: &Path, bytes: &[u8]) -> Result<Vec<f32>> {
     let mut file = CsvFile::open(path, bytes, Some(TACTILE_DIM))?;
-    let names: Vec<String> = (1..=TAXELS)
-        .flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}")))
-        .collect();
+    let names: Vec<String> =
+        (1..=TAXELS).flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}"))).collect();
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     let cols = file.columns(&names)?;
     let mut out = Vec::new();
@@ -369,10 +369,8 @@ fn parse_marker(path: &Path, bytes: &[u8]) -> Result<Vec<Option<f64>>> {
 /// The metadata record. `notes` may be absent (most train trials) and then is empty.
 fn parse_meta(path: &Path, bytes: &[u8]) -> Result<TrialMeta> {
     let mut reader = csv::ReaderBuilder::new().has_headers(true).flexible(true).from_reader(bytes);
-    let header = reader
-        .headers()
-        .map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?
-        .clone();
+    let header =
+        reader.headers().map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?.clone();
     if header.is_empty() {
         bail!("{}: empty file: expected a header line", path.display());
     }
@@ -383,7 +381,10 @@ fn parse_meta(path: &Path, bytes: &[u8]) -> Result<TrialMeta> {
     };
     if let Some(extra) = records.next() {
         let line = extra.ok().and_then(|r| r.position().map(|p| p.line())).unwrap_or(0);
-        bail!("{}: line {line}: expected one record after the header, found another", path.display());
+        bail!(
+            "{}: line {line}: expected one record after the header, found another",
+            path.display()
+        );
     }
     let meta = MetaRecord { path, header: &header, record: &record };
     if record.len() != header.len() {

@@ -89,8 +89,16 @@ impl Inspection {
     pub fn render(&self) -> String {
         let mut table = Table::new();
         table.load_style(UTF8_FULL).set_header(vec![
-            "folder", "object", "seen", "trials", "raw frames", "aligned", "frames", "windows",
-            "no marker", "truncated",
+            "folder",
+            "object",
+            "seen",
+            "trials",
+            "raw frames",
+            "aligned",
+            "frames",
+            "windows",
+            "no marker",
+            "truncated",
         ]);
         for r in &self.rows {
             let c = &r.counts;
@@ -152,7 +160,12 @@ pub fn inspect(
         };
         let folder_counts = count(&|_| true);
         add_counts(&mut total, &folder_counts);
-        rows.push(InspectRow { folder: folder.into(), object: None, seen: None, counts: folder_counts });
+        rows.push(InspectRow {
+            folder: folder.into(),
+            object: None,
+            seen: None,
+            counts: folder_counts,
+        });
         for o in objects {
             let seen = trials.iter().find(|t| t.meta.object_id == o).map(|t| t.meta.seen);
             let counts = count(&|t| t.meta.object_id == o);
@@ -172,9 +185,8 @@ pub fn inspect(
 fn add_trial(c: &mut Counts, t: &super::Trial, windows: usize) {
     c.trials += 1;
     c.raw_frames += t.raw_frames;
-    c.aligned_frames += t.truncation.map_or(t.raw_frames, |r| {
-        r.tactile_rows.min(r.robot_rows).min(r.marker_rows)
-    });
+    c.aligned_frames +=
+        t.truncation.map_or(t.raw_frames, |r| r.tactile_rows.min(r.robot_rows).min(r.marker_rows));
     c.frames += t.len();
     c.windows += windows;
     c.missing_marker_frames += t.missing_marker_frames();

@@ -64,7 +64,9 @@ fn load_flat_cached(dir: &Path, data: &DataSpec, pre: &PreprocessSpec) -> Result
     let (raw, hash, mut notes) = flat::load_flat(dir, data.sensor)?;
     let trials = prepare_all(&raw, pre);
     let key = cache::cache_key(&hash, data.sensor, pre);
-    if let Err(e) = cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &notes) {
+    if let Err(e) =
+        cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &notes)
+    {
         extra.push(format!("{e:#} (continuing without a cache)"));
     }
     notes.extend(extra);
