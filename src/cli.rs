@@ -137,7 +137,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;
-                let dir = data.path.clone().or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from)).unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_DIR));
+                let dir = data.path.clone().or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from)).unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_PATH));
                 crate::data::fetch::fetch(&dir)?;
             }
         },
