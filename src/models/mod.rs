@@ -2,8 +2,14 @@
 //! constructors. Each model lives in its own file and is registered in [`registry`]; nothing
 //! else in the crate names a concrete model.
 
+pub mod actp;
+pub mod layers;
+pub mod mlp;
+pub mod mlp_ac;
 mod persistence;
 pub mod registry;
+pub mod rollout;
+pub mod torch_import;
 
 pub use registry::{Constructor, Registry};
 
@@ -176,5 +182,12 @@ pub trait Model {
     /// The trainable variables, or `None` for a model that needs no training.
     fn varmap(&self) -> Option<&candle_nn::VarMap> {
         None
+    }
+
+    /// The scalar the trainer minimises on one batch. By default `kind` over the horizon
+    /// predictions of a [`Mode::Train`] forward pass; a model whose objective differs (a KL
+    /// term, every rollout step) overrides it.
+    fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
+        crate::train::loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
     }
 }

@@ -1,1 +1,408 @@
-//! Training (in progress)
+//! Training: one loop for every model with trainable variables (STUDY §5).
+//!
+//! [`fit`] runs Adam ([`adam`]) over shuffled batches, evaluates the validation windows after
+//! every epoch, stops early after `patience` consecutive rises of the validation loss, keeps
+//! the best-validation weights, and checkpoints every epoch so that an interrupted run resumes
+//! where it stopped with results identical to an uninterrupted one ([`checkpoint`]).
+
+pub mod adam;
+pub mod checkpoint;
+pub mod loss;
+mod progress;
+
+pub use progress::Progress;
+
+use crate::data::WindowRef;
+use crate::models::{Batch, Mode, Model, TrainingDefaults};
+use crate::spec::{LossKind, TrainingOverrides, TrainingSpec, Validation};
+use adam::Adam;
+use anyhow::Context;
+use checkpoint::{TrainState, BEST, LAST, STATE};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Sets the number of CPU threads candle's kernels use (`RAYON_NUM_THREADS`; 0 = all cores).
+///
+/// Call it first, before any candle operation: rayon sizes its global thread pool once, on
+/// first use, and the setting is process-wide.
+pub fn set_threads(n: usize) {
+    let n = if n == 0 { std::thread::available_parallelism().map_or(1, |p| p.get()) } else { n };
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+}
+
+/// Everything [`fit`] needs to know about one training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainSettings {
+    /// Loss over the horizon predictions.
+    pub loss: LossKind,
+    /// Maximum epochs.
+    pub epochs: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Windows per batch (train and validation).
+    pub batch_size: usize,
+    /// Consecutive rises of the validation loss that stop training (0: never stop early).
+    pub patience: usize,
+    /// Seed of the per-epoch shuffles.
+    pub seed: u64,
+    /// Wall-clock budget in seconds, all sessions of the run together (0: none); training
+    /// stops after the epoch that crosses it.
+    pub time_budget_s: f64,
+    /// Folder of the checkpoints (`best.safetensors`, `last.safetensors`, `state.json`).
+    pub checkpoint_dir: PathBuf,
+    /// Identifies the run (spec hash + cell key); stored in the checkpoint, a resume requires
+    /// the same tag.
+    pub tag: String,
+}
+
+impl TrainSettings {
+    /// The settings of one cell: the model's own spec overrides, else the spec-wide
+    /// `training.epochs` / `training.batch_size`, else the model's study defaults; patience
+    /// and time budget from the spec.
+    pub fn resolve(
+        defaults: &TrainingDefaults,
+        spec: &TrainingSpec,
+        model_overrides: &TrainingOverrides,
+        seed: u64,
+        checkpoint_dir: PathBuf,
+        tag: String,
+    ) -> Self {
+        TrainSettings {
+            loss: model_overrides.loss.unwrap_or(defaults.loss),
+            epochs: model_overrides.epochs.or(spec.epochs).unwrap_or(defaults.epochs),
+            learning_rate: model_overrides.learning_rate.unwrap_or(defaults.learning_rate),
+            batch_size: model_overrides.batch_size.or(spec.batch_size).unwrap_or(defaults.batch_size),
+            patience: spec.patience,
+            seed,
+            time_budget_s: spec.time_budget_s,
+            checkpoint_dir,
+            tag,
+        }
+    }
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Epochs finished, all sessions together.
+    pub epochs_run: usize,
+    /// The epoch (1-based) whose weights the model holds at the end; 0 if none ran.
+    pub best_epoch: usize,
+    /// Mean train loss per epoch.
+    pub train_loss: Vec<f64>,
+    /// Mean validation loss per epoch (empty without validation windows).
+    pub val_loss: Vec<f64>,
+    /// Why training ended.
+    pub stop_reason: String,
+    /// The epochs already done when this call started from a checkpoint.
+    pub resumed_from: Option<usize>,
+    /// Training wall time, all sessions together.
+    pub wall_s: f64,
+    /// Train windows per second in this call's training batches (0 if it trained none).
+    pub windows_per_s: f64,
+}
+
+/// Trains `model` on `train`, selecting on `val`, as `settings` says.
+///
+/// Each epoch shuffles `train` with a ChaCha8 generator seeded by `settings.seed` on stream
+/// `epoch` (0-based), so the order depends on nothing else; the last batch may be short.
+/// After every epoch the validation loss (the same loss over the horizon predictions of a
+/// [`Mode::Eval`] forward pass, no gradients, in batches) is computed. The validation loss
+/// *rose* in an epoch when it is strictly greater than the previous epoch's; training stops
+/// once it has risen in `patience` consecutive epochs. The best epoch (lowest validation
+/// loss; without validation windows, lowest train loss) is saved as `best.safetensors` and
+/// loaded back into the model at the end. A run whose `state.json` carries the same tag
+/// resumes after its last finished epoch (a finished run returns at once with its best
+/// weights loaded); a checkpoint of another tag is discarded. A model without variables is
+/// not trained. Training also stops when a loss is not finite.
+pub fn fit(
+    model: &dyn Model,
+    settings: &TrainSettings,
+    train: &[WindowRef],
+    val: &[WindowRef],
+    make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<Batch>,
+    progress: &Progress,
+) -> anyhow::Result<TrainReport> {
+    let Some(varmap) = model.varmap() else {
+        return Ok(TrainReport {
+            epochs_run: 0,
+            best_epoch: 0,
+            train_loss: Vec::new(),
+            val_loss: Vec::new(),
+            stop_reason: "no trainable parameters".into(),
+            resumed_from: None,
+            wall_s: 0.0,
+            windows_per_s: 0.0,
+        });
+    };
+    anyhow::ensure!(settings.batch_size > 0, "training batch size must be positive");
+    anyhow::ensure!(!train.is_empty(), "no train windows to fit {}", model.info().name);
+    let dir = &settings.checkpoint_dir;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let device = varmap
+        .all_vars()
+        .first()
+        .map(|v| v.device().clone())
+        .context("the model's varmap holds no variable")?;
+    let mut adam = Adam::new(varmap, settings.learning_rate);
+
+    let mut state = TrainState {
+        tag: settings.tag.clone(),
+        epochs_done: 0,
+        train_loss: Vec::new(),
+        val_loss: Vec::new(),
+        best_epoch: 0,
+        best_loss: None,
+        rises: 0,
+        adam_steps: 0,
+        wall_s: 0.0,
+        stop_reason: None,
+    };
+    let mut resumed_from = None;
+    match checkpoint::read_state(dir)? {
+        Some(prev) if prev.tag == settings.tag => {
+            if prev.stop_reason.is_some() {
+                progress.note(&format!("training already finished after epoch {}; loading its best weights", prev.epochs_done));
+                load_best(varmap, &prev, dir, &device)?;
+                return Ok(report(&prev, Some(prev.epochs_done), 0.0));
+            }
+            if prev.epochs_done > 0 {
+                let path = dir.join(LAST);
+                let (tensors, meta) = checkpoint::load_tensors(&path, &device)?;
+                let epoch = meta.get("epochs_done").and_then(|e| e.parse::<usize>().ok());
+                anyhow::ensure!(
+                    epoch == Some(prev.epochs_done),
+                    "{} is from epoch {epoch:?} but {} says {}",
+                    path.display(),
+                    STATE,
+                    prev.epochs_done
+                );
+                checkpoint::set_weights(varmap, &tensors, &path)?;
+                adam.load_state(&tensors, prev.adam_steps)?;
+                resumed_from = Some(prev.epochs_done);
+                progress.note(&format!("resuming after epoch {}", prev.epochs_done));
+            }
+            state = prev;
+        }
+        other => {
+            if let Some(prev) = other {
+                progress.note(&format!("discarding the checkpoint of another run (tag {:?})", prev.tag));
+            }
+            for name in [STATE, BEST, LAST] {
+                let path = dir.join(name);
+                if path.exists() {
+                    std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+                }
+            }
+        }
+    }
+
+    let started = Instant::now();
+    let wall_before = state.wall_s;
+    let (mut trained_windows, mut train_secs) = (0usize, 0.0f64);
+    let batches = train.len().div_ceil(settings.batch_size);
+    while state.stop_reason.is_none() {
+        let epoch = state.epochs_done;
+        if epoch >= settings.epochs {
+            state.stop_reason = Some(format!("reached the maximum of {} epochs", settings.epochs));
+            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            checkpoint::write_state(dir, &state)?;
+            break;
+        }
+        let mut order = train.to_vec();
+        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+        rng.set_stream(epoch as u64);
+        order.shuffle(&mut rng);
+
+        let bar = progress.epoch(epoch + 1, settings.epochs, batches);
+        let t0 = Instant::now();
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for chunk in order.chunks(settings.batch_size) {
+            let batch = make_batch(chunk)?;
+            let loss = model.training_loss(&batch, settings.loss)?;
+            let grads = loss.backward()?;
+            adam.step(&grads)?;
+            sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+            n += chunk.len();
+            bar.batch(sum / n as f64, n as f64 / t0.elapsed().as_secs_f64());
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        train_secs += secs;
+        trained_windows += n;
+        let train_loss = sum / n as f64;
+        let val_loss = if val.is_empty() {
+            None
+        } else {
+            Some(validation_loss(model, val, settings.batch_size, settings.loss, make_batch)?)
+        };
+        let selection = val_loss.unwrap_or(train_loss);
+        if !train_loss.is_finite() || !selection.is_finite() {
+            state.stop_reason = Some(format!("the loss is not finite in epoch {}", epoch + 1));
+            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            checkpoint::write_state(dir, &state)?;
+            bar.finish(&format!("epoch {}: the loss is not finite; stopping", epoch + 1));
+            break;
+        }
+
+        if let (Some(v), Some(&prev)) = (val_loss, state.val_loss.last()) {
+            state.rises = if v > prev { state.rises + 1 } else { 0 };
+        }
+        state.train_loss.push(train_loss);
+        state.val_loss.extend(val_loss);
+        state.epochs_done = epoch + 1;
+        state.adam_steps = adam.steps();
+        if state.best_loss.is_none_or(|b| selection < b) {
+            state.best_loss = Some(selection);
+            state.best_epoch = epoch + 1;
+            let meta = HashMap::from([("tag".to_string(), settings.tag.clone()), ("epoch".to_string(), (epoch + 1).to_string())]);
+            checkpoint::save_tensors(&dir.join(BEST), &checkpoint::named_weights(varmap), meta)?;
+        }
+        state.wall_s = wall_before + started.elapsed().as_secs_f64();
+        if settings.patience > 0 && state.rises >= settings.patience {
+            state.stop_reason = Some(format!(
+                "early stopping: the validation loss rose in {} consecutive epochs",
+                state.rises
+            ));
+        } else if state.epochs_done >= settings.epochs {
+            state.stop_reason = Some(format!("reached the maximum of {} epochs", settings.epochs));
+        } else if settings.time_budget_s > 0.0 && state.wall_s >= settings.time_budget_s {
+            state.stop_reason = Some(format!("time budget of {} s spent", settings.time_budget_s));
+        }
+
+        let mut tensors = checkpoint::named_weights(varmap);
+        tensors.extend(adam.state_tensors()?);
+        let meta = HashMap::from([
+            ("tag".to_string(), settings.tag.clone()),
+            ("epochs_done".to_string(), state.epochs_done.to_string()),
+        ]);
+        checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
+        checkpoint::write_state(dir, &state)?;
+
+        let remaining = settings.epochs - state.epochs_done;
+        let eta = if state.stop_reason.is_some() { 0.0 } else { remaining as f64 * (started.elapsed().as_secs_f64() / (state.epochs_done - resumed_from.unwrap_or(0)) as f64) };
+        let val_text = val_loss.map_or("-".to_string(), |v| format!("{v:.6}"));
+        bar.finish(&format!(
+            "epoch {}/{}: train {train_loss:.6} val {val_text} (best epoch {}) | {:.0} windows/s | {secs:.1} s | eta ≤ {}",
+            epoch + 1,
+            settings.epochs,
+            state.best_epoch,
+            n as f64 / secs,
+            format_duration(eta)
+        ));
+    }
+    if let Some(reason) = &state.stop_reason {
+        progress.note(reason);
+    }
+    load_best(varmap, &state, dir, &device)?;
+    let windows_per_s = if train_secs > 0.0 { trained_windows as f64 / train_secs } else { 0.0 };
+    Ok(report(&state, resumed_from, windows_per_s))
+}
+
+/// Loads `best.safetensors` into `varmap` when an epoch has been selected.
+fn load_best(varmap: &candle_nn::VarMap, state: &TrainState, dir: &std::path::Path, device: &candle_core::Device) -> anyhow::Result<()> {
+    if state.best_epoch > 0 {
+        let path = dir.join(BEST);
+        let (tensors, _) = checkpoint::load_tensors(&path, device)?;
+        checkpoint::set_weights(varmap, &tensors, &path)?;
+    }
+    Ok(())
+}
+
+fn report(state: &TrainState, resumed_from: Option<usize>, windows_per_s: f64) -> TrainReport {
+    TrainReport {
+        epochs_run: state.epochs_done,
+        best_epoch: state.best_epoch,
+        train_loss: state.train_loss.clone(),
+        val_loss: state.val_loss.clone(),
+        stop_reason: state.stop_reason.clone().unwrap_or_default(),
+        resumed_from,
+        wall_s: state.wall_s,
+        windows_per_s,
+    }
+}
+
+/// The mean loss `kind` of `model`'s [`Mode::Eval`] predictions over `windows`, in batches
+/// of `batch_size` (each batch weighted by its windows).
+pub fn validation_loss(
+    model: &dyn Model,
+    windows: &[WindowRef],
+    batch_size: usize,
+    kind: LossKind,
+    make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<Batch>,
+) -> anyhow::Result<f64> {
+    anyhow::ensure!(!windows.is_empty() && batch_size > 0, "validation needs windows and a positive batch size");
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for chunk in windows.chunks(batch_size) {
+        let batch = make_batch(chunk)?;
+        let pred = model.forward(&batch, Mode::Eval)?;
+        let loss = loss::horizon_loss(kind, &pred, &batch.target()?)?;
+        sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+        n += chunk.len();
+    }
+    Ok(sum / n as f64)
+}
+
+/// Splits the train windows into (train, validation) as `spec.validation` says:
+///
+/// - `Tail`: the last `validation_fraction` of the windows in trial order (sorted by trial,
+///   then start): the first ⌊n·(1 − fraction)⌋ train, the rest validate (the study).
+/// - `Random`: the same number of windows drawn at random (ChaCha8 from `seed`).
+/// - `Objects(ids)`: every window of a trial whose object (`objects_of_trial(trial)`) is
+///   listed; the fraction is not used.
+///
+/// Both parts keep the order of `train`.
+pub fn split_validation(
+    train: &[WindowRef],
+    spec: &TrainingSpec,
+    objects_of_trial: &dyn Fn(usize) -> u32,
+    seed: u64,
+) -> (Vec<WindowRef>, Vec<WindowRef>) {
+    let n = train.len();
+    let fraction = spec.validation_fraction.clamp(0.0, 1.0);
+    let n_val = n - ((n as f64) * (1.0 - fraction)).floor() as usize;
+    let held: Vec<bool> = match &spec.validation {
+        Validation::Tail => {
+            let mut idx: Vec<usize> = (0..n).collect();
+            idx.sort_by_key(|&i| train[i]);
+            let mut held = vec![false; n];
+            for &i in &idx[n - n_val..] {
+                held[i] = true;
+            }
+            held
+        }
+        Validation::Random => {
+            let mut idx: Vec<usize> = (0..n).collect();
+            idx.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+            let mut held = vec![false; n];
+            for &i in &idx[..n_val] {
+                held[i] = true;
+            }
+            held
+        }
+        Validation::Objects(ids) => train.iter().map(|w| ids.contains(&objects_of_trial(w.trial))).collect(),
+    };
+    let (mut kept, mut validation) = (Vec::new(), Vec::new());
+    for (w, h) in train.iter().zip(held) {
+        if h {
+            validation.push(*w);
+        } else {
+            kept.push(*w);
+        }
+    }
+    (kept, validation)
+}
+
+/// `1h 02m`, `3m 05s` or `12s`.
+fn format_duration(secs: f64) -> String {
+    let s = secs.round() as u64;
+    match (s / 3600, (s / 60) % 60, s % 60) {
+        (0, 0, s) => format!("{s}s"),
+        (0, m, s) => format!("{m}m {s:02}s"),
+        (h, m, _) => format!("{h}h {m:02}m"),
+    }
+}

@@ -1,0 +1,59 @@
+//! The closed-loop rollout every recurrent model shares (STUDY §4).
+//!
+//! For i = 0 ..= c+h-2 the cell sees frame x_i (ground truth while i < c, its own previous
+//! output afterwards), the "action" p_{i+1} (the pose at the frame being predicted) and the
+//! "state" p_0 (the pose at the window's first frame); its output at step i predicts frame
+//! i+1, and the outputs of steps c-1 ..= c+h-2 are the h predictions. The recurrent state
+//! starts at zero in every window. Frames may have any shape (`[B, 48]`, `[B, 3, S, S]`).
+
+use super::Batch;
+use candle_core::{Result, Tensor};
+
+/// One step of a recurrent model, as the rollout drives it.
+pub trait RecurrentCell {
+    /// The recurrent state carried from step to step.
+    type State;
+
+    /// The state at the start of every window, for `batch` windows.
+    fn zero_state(&self, batch: usize) -> Result<Self::State>;
+
+    /// One step: input frame `x` (`[B, ...]`), `action` p_{i+1} and `state_pose` p_0
+    /// (`[B, P]`), state `s`; returns the predicted next frame (shaped like `x`) and the new
+    /// state.
+    fn step(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)>;
+}
+
+/// Runs `cell` over every window of `batch` and stacks the h predictions: `[B, h, ...]`.
+///
+/// Reads only the context frames and the first c+h poses of `batch`, so it is safe in
+/// evaluation (the horizon frames are never seen).
+pub fn rollout<C: RecurrentCell>(cell: &C, batch: &Batch) -> Result<Tensor> {
+    let (c, h) = (batch.context, batch.horizon);
+    if c == 0 || h == 0 {
+        candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
+    }
+    let pose_frames = batch.poses.dims()[1];
+    if pose_frames < c + h {
+        candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
+    }
+    // Time-major copies so that every step takes a contiguous [B, ...] slice.
+    let frames = batch.context_frames()?.transpose(0, 1)?.contiguous()?;
+    let poses = batch.poses.narrow(1, 0, c + h)?.transpose(0, 1)?.contiguous()?;
+    let state_pose = poses.get(0)?;
+    let mut state = cell.zero_state(batch.len())?;
+    let mut outputs = Vec::with_capacity(h);
+    let mut previous: Option<Tensor> = None;
+    for i in 0..c + h - 1 {
+        let x = match previous.take() {
+            Some(y) if i >= c => y,
+            _ => frames.get(i)?,
+        };
+        let (y, next) = cell.step(&x, &poses.get(i + 1)?, &state_pose, state)?;
+        state = next;
+        if i + 1 >= c {
+            outputs.push(y.clone());
+        }
+        previous = Some(y);
+    }
+    Tensor::stack(&outputs, 1)
+}

@@ -1,0 +1,88 @@
+//! Training progress on stderr: an `indicatif` bar (epoch, batch, loss, windows/s, ETA) when
+//! stderr is a terminal, else one plain line per epoch with the same numbers.
+
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Style {
+    Bar,
+    Lines,
+    Quiet,
+}
+
+/// How [`fit`](super::fit) reports progress.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    label: String,
+    style: Style,
+}
+
+impl Progress {
+    /// A bar when stderr is a terminal, else lines; `label` prefixes everything (e.g. the cell).
+    pub fn auto(label: impl Into<String>) -> Self {
+        let style = if std::io::stderr().is_terminal() { Style::Bar } else { Style::Lines };
+        Progress { label: label.into(), style }
+    }
+
+    /// One plain line per epoch on stderr, whatever stderr is.
+    pub fn lines(label: impl Into<String>) -> Self {
+        Progress { label: label.into(), style: Style::Lines }
+    }
+
+    /// Nothing at all (tests).
+    pub fn quiet() -> Self {
+        Progress { label: String::new(), style: Style::Quiet }
+    }
+
+    /// A one-off message (resume notes and the like).
+    pub(crate) fn note(&self, msg: &str) {
+        if self.style != Style::Quiet {
+            eprintln!("{}: {msg}", self.label);
+        }
+    }
+
+    /// Starts epoch `epoch` (1-based) of `epochs`, `batches` batches long.
+    pub(crate) fn epoch(&self, epoch: usize, epochs: usize, batches: usize) -> EpochProgress {
+        let bar = (self.style == Style::Bar).then(|| {
+            let bar = ProgressBar::new(batches as u64);
+            bar.set_style(
+                ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches {msg} eta {eta}")
+                    .expect("valid template")
+                    .progress_chars("=> "),
+            );
+            bar.set_prefix(format!("{} epoch {epoch}/{epochs}", self.label));
+            bar
+        });
+        EpochProgress { bar, style: self.style, label: self.label.clone() }
+    }
+}
+
+/// Progress within one epoch.
+pub(crate) struct EpochProgress {
+    bar: Option<ProgressBar>,
+    style: Style,
+    label: String,
+}
+
+impl EpochProgress {
+    /// A batch is done; `loss` is the running mean train loss of the epoch.
+    pub(crate) fn batch(&self, loss: f64, windows_per_s: f64) {
+        if let Some(bar) = &self.bar {
+            bar.set_message(format!("loss {loss:.5} | {windows_per_s:.0} windows/s"));
+            bar.inc(1);
+        }
+    }
+
+    /// The epoch is done; `summary` is its line (kept on screen above the next bar).
+    pub(crate) fn finish(self, summary: &str) {
+        match (self.bar, self.style) {
+            (Some(bar), _) => {
+                bar.finish_and_clear();
+                eprintln!("{}: {summary}", self.label);
+            }
+            (None, Style::Lines) => eprintln!("{}: {summary}", self.label),
+            (None, _) => {}
+        }
+    }
+}
