@@ -380,3 +380,21 @@ fn cached_weights_equal_fresh_ones() {
     assert_eq!(Bicubic::cached(32), &Bicubic::new(32));
     assert!(std::ptr::eq(Bicubic::cached(32), Bicubic::cached(32)));
 }
+
+/// Frames per second of the upsample alone (one thread). Run with
+/// `cargo test --release --test image_golden -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn upsample_speed() {
+    for s in [32, 64] {
+        let mut img = vec![0.0; 3 * s * s];
+        let g = grid();
+        let n = 200_000;
+        let t = std::time::Instant::now();
+        for i in 0..n {
+            taxels_to_image(&g, s, &mut img);
+            std::hint::black_box(&img[i % 10]);
+        }
+        println!("{s}: {:.0} frames/s", n as f64 / t.elapsed().as_secs_f64());
+    }
+}

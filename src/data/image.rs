@@ -7,9 +7,11 @@
 //! four taps at `floor(src) − 1 ..= floor(src) + 2`, out-of-range taps replicated from the
 //! edge, no clamping of values. OpenCV uses the same plain 4-tap kernel when shrinking (no
 //! anti-aliasing): checked against `cv2.resize` 5.1 for 32→4 and 64→4 (see
-//! `tests/image_golden.rs`). Results agree with OpenCV to float rounding (≈1e-7).
+//! `tests/image_golden.rs`). Results agree with OpenCV to float rounding (≈1e-7). Upsampling
+//! widens rows first, then mixes them down the columns, as OpenCV does.
 
 use crate::data::{TACTILE_DIM, TAXELS};
+use std::cell::RefCell;
 use std::sync::{OnceLock, RwLock};
 
 /// Side of the taxel grid.
@@ -56,6 +58,11 @@ fn cubic(x: f32) -> f32 {
     } else {
         0.0
     }
+}
+
+thread_local! {
+    /// The widened grid rows of [`Bicubic::upsample`], kept per thread to avoid allocating.
+    static ROWS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Precomputed resize weights between the 4×4 taxel grid and `size`×`size` images.
@@ -120,26 +127,32 @@ impl Bicubic {
             "image: expected 3×{0}×{0} values",
             self.size
         );
-        for c in 0..CHANNELS {
-            let grid = &taxels[c * TAXELS..(c + 1) * TAXELS];
-            self.upsample_plane(grid, &mut out[c * plane..(c + 1) * plane]);
-        }
+        ROWS.with(|rows| {
+            let mut rows = rows.borrow_mut();
+            rows.resize(GRID * self.size, 0.0);
+            for c in 0..CHANNELS {
+                let grid = &taxels[c * TAXELS..(c + 1) * TAXELS];
+                self.upsample_plane(grid, &mut out[c * plane..(c + 1) * plane], &mut rows);
+            }
+        });
     }
 
-    /// Upsamples one 4×4 plane into `out`: per output row, the column taps mix the grid rows
-    /// into four values, which the row taps then widen to the full row.
-    fn upsample_plane(&self, grid: &[f32], out: &mut [f32]) {
+    /// Upsamples one 4×4 plane into `out`: the row taps widen each grid row into `rows`
+    /// (`4 × size`), then each output row mixes four of them with its column taps.
+    fn upsample_plane(&self, grid: &[f32], out: &mut [f32], rows: &mut [f32]) {
         let n = self.size;
-        for (y, ty) in self.up.iter().enumerate() {
-            let mut v = [0.0f32; GRID];
-            for i in 0..4 {
-                let row = &grid[ty.index[i] * GRID..(ty.index[i] + 1) * GRID];
-                for (vj, g) in v.iter_mut().zip(row) {
-                    *vj += ty.weight[i] * g;
-                }
+        for (r, wide) in rows.chunks_exact_mut(n).enumerate() {
+            let g = &grid[r * GRID..(r + 1) * GRID];
+            for (o, tx) in wide.iter_mut().zip(&self.up) {
+                *o = (0..4).map(|j| tx.weight[j] * g[tx.index[j]]).sum();
             }
-            for (o, tx) in out[y * n..(y + 1) * n].iter_mut().zip(&self.up) {
-                *o = (0..4).map(|j| tx.weight[j] * v[tx.index[j]]).sum();
+        }
+        for (line, ty) in out.chunks_exact_mut(n).zip(&self.up) {
+            let row = |i: usize| &rows[ty.index[i] * n..(ty.index[i] + 1) * n];
+            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+            let [w0, w1, w2, w3] = ty.weight;
+            for (x, o) in line.iter_mut().enumerate() {
+                *o = w0 * r0[x] + w1 * r1[x] + w2 * r2[x] + w3 * r3[x];
             }
         }
     }

@@ -294,4 +294,30 @@ mod tests {
         assert_eq!(b.poses.dims(), &[0, 20, 9]);
         Ok(())
     }
+
+    /// Windows per second of batch building (one thread), 256 windows of 10 + 10 frames.
+    /// Run with `cargo test --release --lib build_batch_speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn build_batch_speed() -> Result<()> {
+        let trials: Vec<_> = (0..4).map(|i| trial(i, 400, 6)).collect();
+        let refs: Vec<_> = windows(&trials, 10, 10, 1, WindowStarts::All)
+            .into_iter()
+            .take(256)
+            .collect();
+        for repr in [
+            Representation::Taxels,
+            Representation::Image { size: 32 },
+            Representation::Image { size: 64 },
+        ] {
+            let reps = 20;
+            let start = std::time::Instant::now();
+            for _ in 0..reps {
+                build_batch(&trials, &refs, 10, 10, repr, &Device::Cpu)?;
+            }
+            let per_s = (reps * refs.len()) as f64 / start.elapsed().as_secs_f64();
+            println!("{}: {per_s:.0} windows/s", repr.label());
+        }
+        Ok(())
+    }
 }
