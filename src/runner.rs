@@ -4,12 +4,14 @@
 
 use crate::data::scaler::Scaler;
 use crate::data::splits::{self, Fold};
-use crate::data::{Dataset, ScaledTrial};
+use crate::data::windows::{build_batch, window_starts};
+use crate::data::{Dataset, ScaledTrial, WindowRef};
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, TrialScore};
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
+use crate::train;
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -55,6 +57,7 @@ struct Cell<'a> {
 /// Runs every cell of the spec at `path` and writes results and tables.
 pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
     let (spec, warnings) = load_validated(path, registry)?;
+    train::set_threads(spec.training.threads);
     for w in &warnings {
         eprintln!("warning: {w}");
     }
@@ -228,15 +231,54 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     })
 }
 
+/// Trains a model that has parameters on the fold's train windows (or loads the spec's
+/// checkpoint instead); returns the training report for the record.
 fn train_model(
-    _study: &Study,
-    _c: &Cell,
-    _key: &str,
+    study: &Study,
+    c: &Cell,
+    key: &str,
     model: &dyn Model,
-    _trials: &[ScaledTrial],
+    trials: &[ScaledTrial],
 ) -> anyhow::Result<Option<serde_json::Value>> {
-    if model.varmap().is_some() {
-        anyhow::bail!("training is not wired in yet");
+    if model.varmap().is_none() {
+        return Ok(None);
     }
-    Ok(None)
+    if let Some(path) = &c.model.checkpoint {
+        crate::models::torch_import::load_state_dict(model, path)?;
+        return Ok(Some(serde_json::json!({ "checkpoint": path })));
+    }
+    let spec = study.spec;
+    let (context, horizon) = c.model.window(&spec.preprocess);
+    let windows: Vec<WindowRef> = c
+        .fold
+        .train
+        .iter()
+        .flat_map(|&trial| {
+            window_starts(trials[trial].len(), context, horizon, spec.preprocess.stride, spec.preprocess.window_starts)
+                .into_iter()
+                .map(move |start| WindowRef { trial, start })
+        })
+        .collect();
+    let objects = |trial: usize| study.ds.trials[trial].meta.object_id;
+    let (train, val) = train::split_validation(&windows, &spec.training, &objects, c.id.seed);
+    let settings = train::TrainSettings::resolve(
+        &model.info().training,
+        &spec.training,
+        &c.model.training,
+        c.id.seed,
+        study.dir.join("checkpoints").join(c.id.stem()),
+        key.to_string(),
+    );
+    let repr = model.info().representation;
+    let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &Device::Cpu);
+    eprintln!(
+        "  training on {} windows ({} validation), at most {} epochs, batch {}, lr {}",
+        train.len(),
+        val.len(),
+        settings.epochs,
+        settings.batch_size,
+        settings.learning_rate
+    );
+    let report = train::fit(model, &settings, &train, &val, &make_batch, &train::Progress::auto(c.id.stem()))?;
+    Ok(Some(serde_json::to_value(report)?))
 }
