@@ -100,6 +100,28 @@ pub struct TrialScore {
     pub image: Option<StepScores>,
 }
 
+/// Predictions at a few horizon steps over one whole test trial, for the figures.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Trace {
+    /// Trial folder name.
+    pub trial: String,
+    /// Ground-truth taxels of every frame (normalised), `frames × 48`.
+    pub truth: Vec<f32>,
+    /// One series per traced horizon step.
+    pub steps: Vec<TraceStep>,
+}
+
+/// The predictions of one horizon step over a trial.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TraceStep {
+    /// Horizon step, 1-based (t+k).
+    pub step: usize,
+    /// Frame predicted by the first window.
+    pub first_frame: usize,
+    /// Predicted taxels of consecutive frames from `first_frame`, `n × 48`.
+    pub values: Vec<f32>,
+}
+
 /// Which cell of a study a record is.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct CellId {
@@ -214,6 +236,9 @@ pub struct ResultRecord {
     pub training: Option<serde_json::Value>,
     /// Per-trial scores.
     pub trials: Vec<TrialScore>,
+    /// Predictions over one test trial, for the figures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace: Option<Trace>,
 }
 
 impl ResultRecord {

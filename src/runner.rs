@@ -8,7 +8,7 @@ use crate::data::windows::{build_batch, window_starts};
 use crate::data::{Dataset, ScaledTrial, WindowRef};
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
-use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, TrialScore};
+use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -188,10 +188,15 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         ssim: spec.evaluation.ssim,
         device: cfg.device.clone(),
     };
+    let traced = trace_trial(spec, ds, c.fold)?;
     let mut scores = Vec::new();
+    let mut trace = None;
     for (index, role) in c.fold.scored() {
         let t = &ds.trials[index];
         let s = eval::score_trial(model.as_ref(), trials, index, role, &settings)?;
+        if index == traced {
+            trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
+        }
         scores.push(TrialScore {
             trial: t.name.clone(),
             folder: t.folder.clone(),
@@ -228,7 +233,45 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         scaler: serde_json::to_value(scaler)?,
         training,
         trials: scores,
+        trace,
     })
+}
+
+/// The test trial whose predictions the figures show: the spec's, else the first novel one.
+fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> {
+    match &spec.evaluation.trace_trial {
+        Some(name) => fold
+            .test
+            .iter()
+            .map(|&(i, _)| i)
+            .find(|&i| ds.trials[i].name == *name || format!("{}/{}", ds.trials[i].folder, ds.trials[i].name) == *name)
+            .ok_or_else(|| anyhow::anyhow!("evaluation.trace_trial: {name:?} is not a test trial of this study")),
+        None => Ok(fold
+            .test
+            .iter()
+            .find(|(_, r)| *r == crate::record::Role::TestNovel)
+            .or(fold.test.first())
+            .map(|&(i, _)| i)
+            .expect("a fold has test trials")),
+    }
+}
+
+/// Keeps a trial's predictions at the table steps (consecutive windows, stride 1).
+fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: usize, steps: &[usize]) -> Trace {
+    let d = crate::data::TACTILE_DIM;
+    let first = s.starts.first().copied().unwrap_or(0);
+    Trace {
+        trial: name.to_string(),
+        truth: trial.tactile.clone(),
+        steps: steps
+            .iter()
+            .map(|&k| TraceStep {
+                step: k,
+                first_frame: first + c + k - 1,
+                values: (0..s.windows).flat_map(|w| s.predictions[(w * h + k - 1) * d..(w * h + k) * d].iter().copied()).collect(),
+            })
+            .collect(),
+    }
 }
 
 /// Trains a model that has parameters on the fold's train windows (or loads the spec's

@@ -103,11 +103,17 @@ fn ssim_pair(size: usize) -> (Ssim, Ssim) {
     (Ssim::new(SsimConvention::Study, size), Ssim::new(SsimConvention::Standard, size))
 }
 
-/// Scores of one trial: taxel-space scores for every model, image-space for image models.
+/// Scores of one trial: taxel-space scores for every model, image-space for image models,
+/// and the predicted taxels themselves (for slip prediction and figures).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scored {
     /// Windows scored.
     pub windows: usize,
+    /// First frame of each window, in order.
+    pub starts: Vec<usize>,
+    /// Predicted taxels (normalised), `[windows, h, 48]` row-major; image models' predictions
+    /// downsampled to 4×4.
+    pub predictions: Vec<f32>,
     /// On the 48 taxels.
     pub taxels: StepScores,
     /// On the model's images.
@@ -137,6 +143,7 @@ pub fn score_trial(
     let up = TAXEL_SSIM_SIZE * TAXEL_SSIM_SIZE * 3;
     let (mut pred_img, mut gt_img) = (vec![0f32; up], vec![0f32; up]);
     let mut pred_taxels = vec![0f32; TACTILE_DIM];
+    let mut predictions = Vec::with_capacity(refs.len() * h * TACTILE_DIM);
     for chunk in refs.chunks(s.batch_size.max(1)) {
         let batch = build_batch(trials, chunk, c, h, repr, &s.device)?;
         let pred = model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
@@ -166,12 +173,15 @@ pub fn score_trial(
                     None
                 };
                 taxel_acc.add(t, &pred_taxels, gt, true, images);
+                predictions.extend_from_slice(&pred_taxels);
             }
         }
     }
     let windows = refs.len();
     Ok(Scored {
         windows,
+        starts: refs.iter().map(|r| r.start).collect(),
+        predictions,
         taxels: taxel_acc.finish(windows, true),
         image: image_acc.map(|a| a.finish(windows, false)),
     })

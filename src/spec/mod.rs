@@ -442,6 +442,55 @@ pub struct EvaluationSpec {
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
+    /// Test trial whose predictions are kept for the figures (default: the first test trial
+    /// of a novel object, else the first test trial).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace_trial: Option<String>,
+    /// Which taxel signal the prediction figure draws.
+    #[serde(default)]
+    pub figure: FigureSpec,
+}
+
+/// The taxel signal drawn in the prediction figure.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FigureSpec {
+    /// Taxel number, 1..=16.
+    #[serde(default = "default_taxel")]
+    pub taxel: usize,
+    /// Force axis: x, y (shear) or z (normal).
+    #[serde(default)]
+    pub axis: Axis,
+}
+
+fn default_taxel() -> usize {
+    1
+}
+
+impl Default for FigureSpec {
+    fn default() -> Self {
+        FigureSpec { taxel: 1, axis: Axis::Z }
+    }
+}
+
+/// A force axis of a taxel.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Axis {
+    /// Shear x.
+    X,
+    /// Shear y.
+    Y,
+    /// Normal force.
+    #[default]
+    Z,
+}
+
+impl Axis {
+    /// 0, 1, 2 for x, y, z: the block of the axis-major 48-vector.
+    pub fn index(self) -> usize {
+        self as usize
+    }
 }
 
 fn default_steps() -> Vec<usize> {
@@ -453,7 +502,13 @@ fn default_eval_batch() -> usize {
 
 impl Default for EvaluationSpec {
     fn default() -> Self {
-        EvaluationSpec { ssim: true, table_steps: default_steps(), batch_size: 256 }
+        EvaluationSpec {
+            ssim: true,
+            table_steps: default_steps(),
+            batch_size: 256,
+            trace_trial: None,
+            figure: FigureSpec::default(),
+        }
     }
 }
 

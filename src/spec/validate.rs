@@ -98,6 +98,10 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.evaluation.batch_size < 1 {
         err("evaluation.batch_size", "must be >= 1, got 0".into());
     }
+    let taxel = spec.evaluation.figure.taxel;
+    if !(1..=16).contains(&taxel) {
+        err("evaluation.figure.taxel", format!("must be in 1..=16, got {taxel}"));
+    }
     if spec.output.formats.is_empty() {
         err("output.formats", "must list at least one format".into());
     }
