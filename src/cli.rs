@@ -2,7 +2,7 @@
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
-use crate::spec::{DataSpec, Format, PreprocessSpec};
+use crate::spec::{Axis, DataSpec, Format, PreprocessSpec};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +37,12 @@ pub enum Command {
         /// Formats to write (default: every format).
         #[arg(long, value_enum, value_delimiter = ',')]
         format: Vec<FormatArg>,
+        /// Taxel (1..=16) drawn in the prediction figures (default: the spec's).
+        #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
+        taxel: Option<u8>,
+        /// Force axis drawn in the prediction figures (default: the spec's).
+        #[arg(long, value_enum)]
+        axis: Option<AxisArg>,
     },
     /// List the registered models with their features and parameter counts.
     List,
@@ -63,6 +69,17 @@ pub enum DataCommand {
         #[arg(long)]
         spec: Option<PathBuf>,
     },
+}
+
+/// Force axes on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum AxisArg {
+    /// Shear x.
+    X,
+    /// Shear y.
+    Y,
+    /// Normal force.
+    Z,
 }
 
 /// Output formats on the command line.
@@ -114,13 +131,24 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 eprintln!("results: {}", out.dir.display());
             }
         }
-        Command::Report { dir, format } => {
+        Command::Report { dir, format, taxel, axis } => {
             let formats: Vec<Format> = if format.is_empty() {
                 crate::spec::OutputSpec::default().formats
             } else {
                 format.into_iter().map(Format::from).collect()
             };
-            print!("{}", crate::report::report(&dir, &formats)?);
+            let figure = (taxel.is_some() || axis.is_some()).then(|| {
+                let default = crate::spec::FigureSpec::default();
+                crate::spec::FigureSpec {
+                    taxel: taxel.map_or(default.taxel, usize::from),
+                    axis: match axis {
+                        Some(AxisArg::X) => Axis::X,
+                        Some(AxisArg::Y) => Axis::Y,
+                        Some(AxisArg::Z) | None => default.axis,
+                    },
+                }
+            });
+            print!("{}", crate::report::report(&dir, &formats, figure.as_ref())?);
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {

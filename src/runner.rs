@@ -120,7 +120,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         table_steps: spec.evaluation.table_steps.clone(),
     };
     record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
-    let tables = report::report(&dir, &spec.output.formats)?;
+    let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
 }
 

@@ -56,8 +56,15 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
         assert!(out.dir.join(name).is_file(), "missing {name}");
     }
 
+    for m in &models {
+        for ext in ["png", "svg"] {
+            let fig = out.dir.join(format!("figures/prediction-{m}.{ext}"));
+            assert!(std::fs::metadata(&fig).is_ok_and(|m| m.len() > 1000), "missing figure {}", fig.display());
+        }
+    }
+
     let before = files(&out.dir);
-    let printed = tactile_bench::report::report(&out.dir, &tactile_bench::spec::OutputSpec::default().formats).unwrap();
+    let printed = tactile_bench::report::report(&out.dir, &tactile_bench::spec::OutputSpec::default().formats, None).unwrap();
     assert_eq!(printed, out.tables);
     assert_eq!(files(&out.dir), before, "report must re-render the same bytes");
 

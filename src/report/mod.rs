@@ -2,6 +2,8 @@
 //! produce the same bytes from the same records.
 
 mod aggregate;
+mod figures;
+pub mod plot;
 mod render;
 mod tables;
 
@@ -9,7 +11,7 @@ pub use aggregate::{Metric, Space, Summary};
 pub use render::render;
 
 use crate::record::{Manifest, ResultRecord};
-use crate::spec::Format;
+use crate::spec::{FigureSpec, Format};
 use serde::Serialize;
 use std::path::Path;
 
@@ -68,8 +70,11 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
     render(tables, Format::Terminal)
 }
 
-/// Re-renders the tables of a results folder from its saved records (no recomputation).
-pub fn report(dir: &Path, formats: &[Format]) -> anyhow::Result<String> {
+/// Re-renders the tables and figures of a results folder from its saved records (no
+/// recomputation). `figure` overrides the spec's choice of taxel signal.
+pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> anyhow::Result<String> {
     let (manifest, records) = load_results(dir)?;
+    let spec_figure: FigureSpec = serde_json::from_value(manifest.spec["evaluation"]["figure"].clone()).unwrap_or_default();
+    figures::prediction_figures(dir, &manifest, &records, figure.unwrap_or(&spec_figure))?;
     write_tables(dir, &build_tables(&manifest, &records), formats)
 }
