@@ -44,6 +44,25 @@ pub enum Command {
         #[arg(long, value_enum)]
         axis: Option<AxisArg>,
     },
+    /// Compare a run's metrics with a baseline; exits non-zero on a regression.
+    Check {
+        /// A results folder written by `run`.
+        dir: PathBuf,
+        /// The baseline file (e.g. results/ci/baseline.json).
+        #[arg(long)]
+        baseline: PathBuf,
+    },
+    /// Make a run's metrics the new baseline, saying why.
+    Baseline {
+        /// A results folder written by `run`.
+        dir: PathBuf,
+        /// Where the baseline goes (default: <dir>/baseline.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Why the baseline changes (recorded in the file).
+        #[arg(long)]
+        reason: String,
+    },
     /// List the registered models with their features and parameter counts.
     List,
     /// Inspect or fetch the dataset.
@@ -149,6 +168,17 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 }
             });
             print!("{}", crate::report::report(&dir, &formats, figure.as_ref())?);
+        }
+        Command::Check { dir, baseline } => {
+            let (report, passed) = crate::check::check(&dir, &baseline)?;
+            print!("{report}");
+            anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
+            println!("check passed against {}", baseline.display());
+        }
+        Command::Baseline { dir, out, reason } => {
+            let path = out.unwrap_or_else(|| dir.join("baseline.json"));
+            let b = crate::check::update_baseline(&dir, &path, &reason)?;
+            println!("wrote {} ({} models) for spec {}: {reason}", path.display(), b.metrics.len(), b.spec_name);
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {

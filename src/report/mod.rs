@@ -7,7 +7,7 @@ pub mod plot;
 mod render;
 mod tables;
 
-pub use aggregate::{Metric, Space, Summary};
+pub use aggregate::{Metric, Space, Stat, Steps, Summary};
 pub use render::render;
 
 use crate::record::{Manifest, ResultRecord};

@@ -45,6 +45,53 @@ pub struct Spec {
     /// Where and how results are written.
     #[serde(default)]
     pub output: OutputSpec,
+    /// Tolerances of the metric-regression check (`check`).
+    #[serde(default)]
+    pub check: CheckSpec,
+}
+
+/// How far a metric may move against a baseline before `check` calls it a regression.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Tolerance {
+    /// Allowed change in the worse direction, in the metric's units.
+    #[serde(default)]
+    pub abs: f64,
+    /// Allowed change in the worse direction, as a fraction of the baseline value.
+    #[serde(default)]
+    pub rel: f64,
+}
+
+/// Tolerances per metric family; a metric takes the family its name starts with
+/// (`mae` covers `mae`, `mae_seen`, `mae_t10`, ...).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CheckSpec {
+    /// MAE (lower is better).
+    #[serde(default = "default_mae_tol")]
+    pub mae: Tolerance,
+    /// PSNR in dB (higher is better).
+    #[serde(default = "default_psnr_tol")]
+    pub psnr: Tolerance,
+    /// SSIM (higher is better).
+    #[serde(default = "default_ssim_tol")]
+    pub ssim: Tolerance,
+}
+
+fn default_mae_tol() -> Tolerance {
+    Tolerance { abs: 1e-5, rel: 0.01 }
+}
+fn default_psnr_tol() -> Tolerance {
+    Tolerance { abs: 0.05, rel: 0.0 }
+}
+fn default_ssim_tol() -> Tolerance {
+    Tolerance { abs: 0.002, rel: 0.0 }
+}
+
+impl Default for CheckSpec {
+    fn default() -> Self {
+        CheckSpec { mae: default_mae_tol(), psnr: default_psnr_tol(), ssim: default_ssim_tol() }
+    }
 }
 
 fn default_seeds() -> Vec<u64> {
