@@ -268,3 +268,37 @@ fn mlp_ac_forward_matches_a_plain_implementation() {
         }
     }
 }
+
+/// The fused CPU gate operations agree with the composed tensor operations, values and
+/// gradients.
+#[test]
+fn fused_lstm_gates_match_composed_operations() {
+    use candle_core::Var;
+    use tactile_bench::models::layers::{lstm_activations, lstm_cell_state, lstm_gates_composed, lstm_hidden};
+    let (b, hd) = (3, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut draw = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-scale..scale)).collect() };
+    let pre = Var::from_vec(draw(b * 4 * hd, 3.0), (b, 4 * hd), &Device::Cpu).unwrap();
+    let bias = Var::from_vec(draw(4 * hd, 1.0), 4 * hd, &Device::Cpu).unwrap();
+    let c0 = Var::from_vec(draw(b * hd, 2.0), (b, hd), &Device::Cpu).unwrap();
+    let wh = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
+    let wc = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
+    let objective = |h: &Tensor, c: &Tensor| ((h * &wh).unwrap().sum_all().unwrap() + (c * &wc).unwrap().sum_all().unwrap()).unwrap();
+
+    let act = lstm_activations(pre.as_tensor(), bias.as_tensor()).unwrap();
+    let c_f = lstm_cell_state(&act, c0.as_tensor()).unwrap();
+    let h_f = lstm_hidden(&act, &c_f).unwrap();
+    let gates = pre.as_tensor().broadcast_add(bias.as_tensor()).unwrap();
+    let (h_c, c_c) = lstm_gates_composed(&gates, Some(c0.as_tensor()), hd).unwrap();
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{what}: max difference {d}");
+    };
+    close(&h_f, &h_c, "h");
+    close(&c_f, &c_c, "c");
+    let g_f = objective(&h_f, &c_f).backward().unwrap();
+    let g_c = objective(&h_c, &c_c).backward().unwrap();
+    for (v, what) in [(&pre, "d pre"), (&bias, "d bias"), (&c0, "d c")] {
+        close(g_f.get(v.as_tensor()).unwrap(), g_c.get(v.as_tensor()).unwrap(), what);
+    }
+}

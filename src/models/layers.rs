@@ -12,7 +12,7 @@
 //! repeat (transposed contiguous weights, the two LSTM biases summed).
 
 use super::{Mode, ModelConfig};
-use candle_core::{Device, Result, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp2, Device, Layout, Result, Shape, Storage, Tensor, Var};
 use candle_nn::VarMap;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -103,14 +103,12 @@ impl Linear {
 
     /// The layer as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundLinear> {
-        Ok(BoundLinear {
-            weight_t: weight_for(&self.weight, mode).t()?.contiguous()?,
-            bias: weight_for(&self.bias, mode),
-        })
+        Ok(BoundLinear { weight_t: weight_for(&self.weight, mode).t()?, bias: weight_for(&self.bias, mode) })
     }
 }
 
-/// A [`Linear`] bound for one forward pass: weight transposed to `[in, out]`, contiguous.
+/// A [`Linear`] bound for one forward pass (the weight as a transposed `[in, out]` view,
+/// which the matrix product reads without a copy).
 pub struct BoundLinear {
     weight_t: Tensor,
     bias: Tensor,
@@ -149,11 +147,10 @@ impl Lstm {
 
     /// The layer as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundLstm> {
-        let bias = (weight_for(&self.bias_ih, mode) + weight_for(&self.bias_hh, mode))?;
         Ok(BoundLstm {
-            w_ih_t: weight_for(&self.weight_ih, mode).t()?.contiguous()?,
-            w_hh_t: weight_for(&self.weight_hh, mode).t()?.contiguous()?,
-            bias,
+            w_ih_t: weight_for(&self.weight_ih, mode).t()?,
+            w_hh_t: weight_for(&self.weight_hh, mode).t()?,
+            bias: (weight_for(&self.bias_ih, mode) + weight_for(&self.bias_hh, mode))?,
             hidden: self.hidden,
         })
     }
@@ -171,7 +168,7 @@ impl LstmState {
     }
 }
 
-/// An [`Lstm`] bound for one forward pass: `[in, 4H]` and `[H, 4H]` weights, one summed bias.
+/// An [`Lstm`] bound for one forward pass: transposed weight views and the two biases summed.
 pub struct BoundLstm {
     w_ih_t: Tensor,
     w_hh_t: Tensor,
@@ -181,23 +178,225 @@ pub struct BoundLstm {
 
 impl BoundLstm {
     /// One time step on `x` (`[B, in]`): returns the output h (`[B, H]`) and the new state.
+    ///
+    /// On the CPU the gate arithmetic runs as three fused operations with hand-written
+    /// gradients ([`lstm_activations`], [`lstm_cell_state`], [`lstm_hidden`]); on other
+    /// devices as composed tensor operations ([`lstm_gates_composed`]).
     pub fn step(&self, x: &Tensor, state: &LstmState) -> Result<(Tensor, LstmState)> {
-        let hd = self.hidden;
-        let mut gates = x.matmul(&self.w_ih_t)?;
+        let mut pre = x.matmul(&self.w_ih_t)?;
         if let Some((h, _)) = &state.0 {
-            gates = (gates + h.matmul(&self.w_hh_t)?)?;
+            pre = (pre + h.matmul(&self.w_hh_t)?)?;
         }
-        let gates = gates.broadcast_add(&self.bias)?;
-        let input_forget = candle_nn::ops::sigmoid(&gates.narrow(1, 0, 2 * hd)?)?;
-        let i = input_forget.narrow(1, 0, hd)?;
-        let g = gates.narrow(1, 2 * hd, hd)?.tanh()?;
-        let o = candle_nn::ops::sigmoid(&gates.narrow(1, 3 * hd, hd)?)?;
-        let c = match &state.0 {
-            Some((_, c)) => ((input_forget.narrow(1, hd, hd)? * c)? + (i * g)?)?,
-            None => (i * g)?,
+        let (h, c) = if pre.device().is_cpu() {
+            let act = lstm_activations(&pre, &self.bias)?;
+            let c_prev = match &state.0 {
+                Some((_, c)) => c.clone(),
+                None => Tensor::zeros((x.dims()[0], self.hidden), pre.dtype(), pre.device())?,
+            };
+            let c = lstm_cell_state(&act, &c_prev)?;
+            (lstm_hidden(&act, &c)?, c)
+        } else {
+            lstm_gates_composed(&pre.broadcast_add(&self.bias)?, state.0.as_ref().map(|(_, c)| c), self.hidden)?
         };
-        let h = (o * c.tanh()?)?;
         Ok((h.clone(), LstmState(Some((h, c)))))
+    }
+}
+
+/// The LSTM gate arithmetic as composed tensor operations: from pre-activation gates
+/// `[B, 4H]` (i, f, g, o, bias included) and the previous cell state (`None`: zero) to (h, c).
+pub fn lstm_gates_composed(gates: &Tensor, c_prev: Option<&Tensor>, hd: usize) -> Result<(Tensor, Tensor)> {
+    let input_forget = candle_nn::ops::sigmoid(&gates.narrow(1, 0, 2 * hd)?)?;
+    let i = input_forget.narrow(1, 0, hd)?;
+    let g = gates.narrow(1, 2 * hd, hd)?.tanh()?;
+    let o = candle_nn::ops::sigmoid(&gates.narrow(1, 3 * hd, hd)?)?;
+    let c = match c_prev {
+        Some(c) => ((input_forget.narrow(1, hd, hd)? * c)? + (i * g)?)?,
+        None => (i * g)?,
+    };
+    let h = (o * c.tanh()?)?;
+    Ok((h, c))
+}
+
+/// The activated gates `[B, 4H]`: σ(i), σ(f), tanh(g), σ(o) of `pre + bias` (pre `[B, 4H]`,
+/// bias `[4H]`), as one CPU operation with a hand-written gradient (from its output, so the
+/// backward pass evaluates no exponential).
+pub fn lstm_activations(pre: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    pre.contiguous()?.apply_op2(&bias.contiguous()?, Activations)
+}
+
+/// c' = f·c + i·g from activated gates `[B, 4H]` and the cell state c `[B, H]`, as one CPU
+/// operation with a hand-written gradient.
+pub fn lstm_cell_state(act: &Tensor, c: &Tensor) -> Result<Tensor> {
+    act.contiguous()?.apply_op2(&c.contiguous()?, CellState)
+}
+
+/// h = o·tanh(c') from activated gates `[B, 4H]` and the new cell state c' `[B, H]`, as one
+/// CPU operation with a hand-written gradient.
+pub fn lstm_hidden(act: &Tensor, c: &Tensor) -> Result<Tensor> {
+    act.contiguous()?.apply_op2(&c.contiguous()?, Hidden)
+}
+
+/// σ(x) = 1 / (1 + e^(−x)).
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// tanh(x) = 1 − 2 / (1 + e^(2x)): one exponential, several times faster than libm's `tanhf`;
+/// absolute error below 1e-7.
+fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (1.0 + (2.0 * x).exp())
+}
+
+/// The f32 values of a contiguous CPU storage.
+fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensors only") };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("{op}: contiguous tensors only"),
+    }
+}
+
+/// Gates `[B, 4H]` checked against a state `[B, H]` or a bias `[4H]`: (B, H).
+fn gate_dims(gates: &Layout, other: &Layout, op: &str) -> Result<(usize, usize)> {
+    match (gates.dims(), other.dims()) {
+        (&[b, g], &[b2, hd]) if b == b2 && g == 4 * hd => Ok((b, hd)),
+        (&[b, g], &[g2]) if g == g2 && g % 4 == 0 => Ok((b, g / 4)),
+        (g, c) => candle_core::bail!("{op}: gates {g:?} and {c:?} do not fit"),
+    }
+}
+
+/// Runs `f` on the f32 values of `tensors` (made contiguous), for gradients on the CPU.
+fn with_f32<const N: usize, R>(tensors: [&Tensor; N], f: impl FnOnce([&[f32]; N]) -> R) -> Result<R> {
+    let tensors: Vec<Tensor> = tensors.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices: Vec<&[f32]> = Vec::with_capacity(N);
+    for (storage, layout) in &guards {
+        let Storage::Cpu(cpu) = &**storage else { candle_core::bail!("fused LSTM gradients run on the CPU") };
+        slices.push(cpu_f32(cpu, layout, "fused LSTM gradient")?);
+    }
+    let slices: [&[f32]; N] = slices.try_into().expect("N slices");
+    Ok(f(slices))
+}
+
+/// The operation behind [`lstm_activations`].
+struct Activations;
+
+impl CustomOp2 for Activations {
+    fn name(&self) -> &'static str {
+        "lstm-activations"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, hd) = gate_dims(l1, l2, self.name())?;
+        let (pre, bias) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
+        let mut out = Vec::with_capacity(b * 4 * hd);
+        for row in pre.chunks_exact(4 * hd) {
+            for (k, (&p, &bk)) in row.iter().zip(bias).enumerate() {
+                let z = p + bk;
+                out.push(if (2 * hd..3 * hd).contains(&k) { tanh(z) } else { sigmoid(z) });
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, 4 * hd))))
+    }
+
+    fn bwd(&self, pre: &Tensor, bias: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, g4) = pre.dims2()?;
+        let hd = g4 / 4;
+        let (dpre, dbias) = with_f32([res, grad], |[act, d]| {
+            let mut dpre = Vec::with_capacity(b * g4);
+            let mut dbias = vec![0f32; g4];
+            for (arow, drow) in act.chunks_exact(g4).zip(d.chunks_exact(g4)) {
+                for (k, (&a, &dk)) in arow.iter().zip(drow).enumerate() {
+                    let v = if (2 * hd..3 * hd).contains(&k) { dk * (1.0 - a * a) } else { dk * a * (1.0 - a) };
+                    dpre.push(v);
+                    dbias[k] += v;
+                }
+            }
+            (dpre, dbias)
+        })?;
+        Ok((Some(Tensor::from_vec(dpre, (b, g4), pre.device())?), Some(Tensor::from_vec(dbias, g4, bias.device())?)))
+    }
+}
+
+/// The operation behind [`lstm_cell_state`].
+struct CellState;
+
+impl CustomOp2 for CellState {
+    fn name(&self) -> &'static str {
+        "lstm-cell-state"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, hd) = gate_dims(l1, l2, self.name())?;
+        let (act, c) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
+        let mut out = Vec::with_capacity(b * hd);
+        for (a, cr) in act.chunks_exact(4 * hd).zip(c.chunks_exact(hd)) {
+            for k in 0..hd {
+                out.push(a[hd + k] * cr[k] + a[k] * a[2 * hd + k]);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, hd))))
+    }
+
+    fn bwd(&self, act: &Tensor, c: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, hd) = c.dims2()?;
+        let (dact, dc) = with_f32([act, c, grad], |[act, c, dcn]| {
+            let mut dact = vec![0f32; b * 4 * hd];
+            let mut dc = Vec::with_capacity(b * hd);
+            for r in 0..b {
+                let a = &act[r * 4 * hd..(r + 1) * 4 * hd];
+                let da = &mut dact[r * 4 * hd..(r + 1) * 4 * hd];
+                for k in 0..hd {
+                    let d = dcn[r * hd + k];
+                    da[k] = d * a[2 * hd + k];
+                    da[hd + k] = d * c[r * hd + k];
+                    da[2 * hd + k] = d * a[k];
+                    dc.push(d * a[hd + k]);
+                }
+            }
+            (dact, dc)
+        })?;
+        Ok((Some(Tensor::from_vec(dact, (b, 4 * hd), act.device())?), Some(Tensor::from_vec(dc, (b, hd), c.device())?)))
+    }
+}
+
+/// The operation behind [`lstm_hidden`].
+struct Hidden;
+
+impl CustomOp2 for Hidden {
+    fn name(&self) -> &'static str {
+        "lstm-hidden"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, hd) = gate_dims(l1, l2, self.name())?;
+        let (act, c) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
+        let mut out = Vec::with_capacity(b * hd);
+        for (a, cr) in act.chunks_exact(4 * hd).zip(c.chunks_exact(hd)) {
+            for k in 0..hd {
+                out.push(a[3 * hd + k] * tanh(cr[k]));
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, hd))))
+    }
+
+    fn bwd(&self, act: &Tensor, c: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, hd) = c.dims2()?;
+        let (dact, dc) = with_f32([act, c, grad], |[act, c, dh]| {
+            let mut dact = vec![0f32; b * 4 * hd];
+            let mut dc = Vec::with_capacity(b * hd);
+            for r in 0..b {
+                for k in 0..hd {
+                    let o = act[r * 4 * hd + 3 * hd + k];
+                    let t = tanh(c[r * hd + k]);
+                    let d = dh[r * hd + k];
+                    dact[r * 4 * hd + 3 * hd + k] = d * t;
+                    dc.push(d * o * (1.0 - t * t));
+                }
+            }
+            (dact, dc)
+        })?;
+        Ok((Some(Tensor::from_vec(dact, (b, 4 * hd), act.device())?), Some(Tensor::from_vec(dc, (b, hd), c.device())?)))
     }
 }
 
