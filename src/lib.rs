@@ -13,5 +13,6 @@ pub mod models;
 pub mod record;
 pub mod report;
 pub mod runner;
+pub mod slip;
 pub mod spec;
 pub mod train;
