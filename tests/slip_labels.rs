@@ -2,7 +2,7 @@
 //! `TACTILE_DATA` set — the calibration of the defaults on the train split and the sanity
 //! anchors from the trial notes.
 
-use std::path::{Path, PathBuf};
+mod slip_data;
 
 use tactile_bench::slip::{calibrate, slip_labels, summarize, Sided, SlipDuration, SlipLabels, SlipSpec, TrialLabelInfo};
 
@@ -123,59 +123,7 @@ fn summary_pools_frames() {
 
 // ---- real data ----
 
-struct Trial {
-    name: String,
-    split: &'static str,
-    object: u32,
-    dropped: bool,
-    marker_z: Vec<Option<f64>>,
-}
-
-/// `TACTILE_DATA`, or `None` (with a message) when unset. Panics when set but not a dataset.
-fn data_dir() -> Option<PathBuf> {
-    let Some(dir) = std::env::var_os("TACTILE_DATA").map(PathBuf::from) else {
-        eprintln!("TACTILE_DATA is not set: skipping the real-data slip label checks");
-        return None;
-    };
-    assert!(dir.join("train").is_dir() && dir.join("test").is_dir(), "TACTILE_DATA={} has no train/ and test/", dir.display());
-    Some(dir)
-}
-
-/// Marker-1 z per row (`None` where all 7 marker-1 fields are 10.0), cut to the tactile length.
-fn read_marker_z(trial: &Path) -> Vec<Option<f64>> {
-    let mut r = csv::Reader::from_path(trial.join("marker.csv")).unwrap();
-    let mut z: Vec<Option<f64>> = r
-        .records()
-        .map(|rec| {
-            let rec = rec.unwrap();
-            let m1: Vec<f64> = (0..7).map(|i| rec[i].trim().parse().unwrap()).collect();
-            if m1.iter().all(|&v| v == 10.0) {
-                None
-            } else {
-                Some(m1[2])
-            }
-        })
-        .collect();
-    let tactile_rows = csv::Reader::from_path(trial.join("xela_sensor1.csv")).unwrap().records().count();
-    z.truncate(tactile_rows);
-    z
-}
-
-fn read_trials(dir: &Path, split: &'static str) -> Vec<Trial> {
-    let mut names: Vec<String> = std::fs::read_dir(dir.join(split)).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("data_sample_")).collect();
-    names.sort();
-    names
-        .into_iter()
-        .map(|name| {
-            let path = dir.join(split).join(&name);
-            let mut meta = csv::Reader::from_path(path.join("meta_data.csv")).unwrap();
-            let header = meta.headers().unwrap().clone();
-            let row = meta.records().next().unwrap().unwrap();
-            let field = |f: &str| row[header.iter().position(|h| h == f).unwrap()].trim().to_string();
-            Trial { object: field("object_name").parse().unwrap(), dropped: field("dropped") == "1", marker_z: read_marker_z(&path), name, split }
-        })
-        .collect()
-}
+use slip_data::{data_dir, read_trials};
 
 fn fraction(l: &SlipLabels) -> f64 {
     l.slip_frames() as f64 / l.labels.len() as f64

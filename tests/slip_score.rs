@@ -149,3 +149,36 @@ fn pooling_trials_sums_counts() {
 fn alarms_past_the_labels_panic() {
     score_of("0000000", "00000", 0, 3);
 }
+
+#[test]
+fn score_and_classification_plots_are_written_as_png_and_svg() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = vec![
+        ("ground truth".to_string(), 0.81, 0.62, 0.95),
+        ("ACTP".to_string(), 0.55, 0.31, 0.70),
+        ("persistence".to_string(), 0.42, 0.20, 0.61),
+    ];
+    let stem = dir.path().join("slip_scores");
+    tactile_bench::slip::plots::plot_slip_scores(&stem, &rows).unwrap();
+    let labels = flags("0000000000111111100000000000001111111111000000000000");
+    let gt: Vec<bool> = labels.iter().enumerate().map(|(i, &l)| l != (i % 17 == 0)).collect();
+    let h = 5;
+    let pred: Vec<bool> = (9..labels.len() - h).map(|t| labels[t + h - 1]).collect();
+    let stem2 = dir.path().join("nested").join("trial");
+    tactile_bench::slip::plots::plot_trial_classification(&stem2, "test trial, t+5", &labels, &gt, &pred, 9, h).unwrap();
+    for stem in [&stem, &stem2] {
+        let png = std::fs::read(stem.with_extension("png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let svg = std::fs::read_to_string(stem.with_extension("svg")).unwrap();
+        assert!(svg.contains("<svg"));
+    }
+    assert!(std::fs::read_to_string(stem.with_extension("svg")).unwrap().contains("persistence"));
+    // No temporary file is left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().starts_with('.')).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    if let Some(keep) = std::env::var_os("SLIP_KEEP_PLOTS") {
+        for f in ["slip_scores.png", "nested/trial.png"] {
+            std::fs::copy(dir.path().join(f), std::path::Path::new(&keep).join(f.replace('/', "_"))).unwrap();
+        }
+    }
+}

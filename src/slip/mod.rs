@@ -40,6 +40,7 @@ pub mod labels;
 pub mod plots;
 pub mod score;
 mod spec;
+pub mod synthetic;
 
 pub use features::{frame_features, SlipFeatures};
 pub use forest::{SlipForest, SlipForestError, SlipForestParams};

@@ -95,7 +95,7 @@ where
         .x_label_area_size(32)
         .y_label_area_size(64)
         .build_cartesian_2d(0f64..n as f64, y.clone())?;
-    chart.configure_mesh().x_desc("frame").y_desc(y_desc).light_line_style(WHITE).draw()?;
+    chart.configure_mesh().x_desc("frame").x_label_formatter(&|x| format!("{x:.0}")).y_desc(y_desc).light_line_style(WHITE).draw()?;
     chart.draw_series(runs(labels).into_iter().map(|r| Rectangle::new([(r.start as f64, y.start), (r.end as f64, y.end)], SLIP_SHADE.filled())))?;
     chart.draw_series(LineSeries::new(values.iter().enumerate().map(|(i, &v)| (i as f64, v)), color.stroke_width(2)))?;
     Ok(())
@@ -184,6 +184,7 @@ where
             }
         })
         .x_desc("frame")
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .draw()?;
     for (j, (_, flags, color)) in lanes.iter().enumerate() {
         let y = (k - 1 - j) as f64;
