@@ -139,7 +139,7 @@ pub fn read_baseline(path: &Path) -> anyhow::Result<Baseline> {
 
 /// Checks the results in `dir` against `baseline`; returns the report and whether it passed.
 pub fn check(dir: &Path, baseline: &Path) -> anyhow::Result<(String, bool)> {
-    let (manifest, records) = crate::report::load_results(dir)?;
+    let crate::report::Results { manifest, records, .. } = crate::report::load_results(dir)?;
     let spec: CheckSpec = serde_json::from_value(manifest.spec["check"].clone()).unwrap_or_default();
     let base = read_baseline(baseline)?;
     let comparisons = compare(&headline_metrics(&manifest, &records), &base.metrics, &spec);
@@ -150,7 +150,7 @@ pub fn check(dir: &Path, baseline: &Path) -> anyhow::Result<(String, bool)> {
 /// Writes the metrics of the results in `dir` as the baseline at `path`, with the reason.
 pub fn update_baseline(dir: &Path, path: &Path, reason: &str) -> anyhow::Result<Baseline> {
     anyhow::ensure!(!reason.trim().is_empty(), "a baseline update needs a reason (--reason \"...\")");
-    let (manifest, records) = crate::report::load_results(dir)?;
+    let crate::report::Results { manifest, records, .. } = crate::report::load_results(dir)?;
     let baseline = Baseline {
         spec_name: manifest.spec_name.clone(),
         spec_hash: manifest.spec_hash.clone(),

@@ -122,6 +122,77 @@ pub struct TraceStep {
     pub values: Vec<f32>,
 }
 
+/// The slip counts of one test trial.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SlipTrial {
+    /// Trial folder name.
+    pub trial: String,
+    /// Object id.
+    pub object: u32,
+    /// Role in the cell.
+    pub role: Role,
+    /// TP/FP/FN/TN, instances, predicted instances and distances.
+    pub counts: crate::slip::SlipCounts,
+}
+
+/// Slip prediction at one horizon: a forest on the train predictions (or true frames),
+/// scored on every test trial.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SlipResult {
+    /// Frames ahead the forest classifies (k in t+k).
+    pub horizon: usize,
+    /// Train samples the forest was fitted on.
+    pub samples: usize,
+    /// Of them, slip-labelled.
+    pub slip_samples: usize,
+    /// Forest fit wall time, seconds.
+    pub fit_s: f64,
+    /// Per test trial counts.
+    pub trials: Vec<SlipTrial>,
+    /// The traced trial's alarms A(t) for t = first_t, first_t + 1, ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace: Option<SlipTrace>,
+}
+
+/// One trial's alarms over time, for the classification figure.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SlipTrace {
+    /// Trial folder name.
+    pub trial: String,
+    /// Frame of the first test time.
+    pub first_t: usize,
+    /// A(t) from `first_t` on.
+    pub alarms: Vec<bool>,
+    /// The trial's slip labels, every frame.
+    pub labels: Vec<bool>,
+}
+
+/// The forest on ground-truth tactile frames, for one fold: the slip reference row.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct GroundTruthRecord {
+    /// [`RECORD_SCHEMA`].
+    pub schema: u32,
+    /// Hash of its inputs (data, preprocessing, splits, slip settings, fold).
+    pub key: String,
+    /// Held-out object of the fold, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fold: Option<u32>,
+    /// Context frames of the test times.
+    pub context: usize,
+    /// Slip results per horizon.
+    pub slip: Vec<SlipResult>,
+    /// Slip-labelled fraction of the fold's train frames.
+    pub train_slip_fraction: f64,
+}
+
+impl GroundTruthRecord {
+    /// Reads a record, naming the file in errors.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid ground-truth slip record: {e}", path.display()))
+    }
+}
+
 /// Which cell of a study a record is.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct CellId {
@@ -239,6 +310,9 @@ pub struct ResultRecord {
     /// Predictions over one test trial, for the figures.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trace: Option<Trace>,
+    /// Slip prediction from this model's predicted frames, per slip horizon.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub slip: Vec<SlipResult>,
 }
 
 impl ResultRecord {
@@ -317,6 +391,9 @@ pub struct Manifest {
     pub not_registered: Vec<(String, String)>,
     /// Record files (relative to the results folder), in cell order.
     pub records: Vec<String>,
+    /// Ground-truth slip records (relative to the results folder), one per fold.
+    #[serde(default)]
+    pub ground_truth: Vec<String>,
     /// Horizon steps of table 4.
     pub table_steps: Vec<usize>,
 }

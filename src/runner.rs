@@ -8,7 +8,8 @@ use crate::data::windows::{build_batch, window_starts};
 use crate::data::{Dataset, ScaledTrial, WindowRef};
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
-use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
+use crate::record::{self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
+use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -92,7 +93,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         return Ok(RunOutcome { dir, tables: out });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone() };
+    let labels = if spec.slip.enabled {
+        ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &spec.slip).labels).collect()
+    } else {
+        Vec::new()
+    };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels };
+    let mut ground_truth = Vec::new();
+    if spec.slip.enabled {
+        for (fold, (_, trials)) in folds.iter().zip(&scaled) {
+            ground_truth.push(ground_truth_slip(&study, fold, trials, opts.force)?);
+        }
+    }
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
         if cached(c, key) {
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
@@ -117,6 +129,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
             .filter_map(|m| registry.planned_reason(&m.name).map(|r| (m.name.clone(), r.to_string())))
             .collect(),
         records: cells.iter().map(|c| format!("records/{}.json", c.id.stem())).collect(),
+        ground_truth,
         table_steps: spec.evaluation.table_steps.clone(),
     };
     record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
@@ -162,6 +175,8 @@ struct Study<'a> {
     ds: &'a Dataset,
     registry: &'a Registry,
     dir: PathBuf,
+    /// Slip labels of every trial (empty when slip prediction is off).
+    labels: Vec<Vec<bool>>,
 }
 
 fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
@@ -189,6 +204,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         device: cfg.device.clone(),
     };
     let traced = trace_trial(spec, ds, c.fold)?;
+    let steps = slip_steps(spec, horizon);
+    let kind = spec.slip.features;
+    let mut train_samples: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
+    let mut test_samples: Vec<(usize, crate::record::Role, usize, Vec<Samples>)> = Vec::new();
     let mut scores = Vec::new();
     let mut trace = None;
     for (index, role) in c.fold.scored() {
@@ -196,6 +215,14 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         let s = eval::score_trial(model.as_ref(), trials, index, role, &settings)?;
         if index == traced {
             trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
+        }
+        if !steps.is_empty() {
+            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, horizon, &steps, kind);
+            if role.is_test() {
+                test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
+            } else {
+                train_samples.iter_mut().zip(per_step).for_each(|(all, one)| all.append(one));
+            }
         }
         scores.push(TrialScore {
             trial: t.name.clone(),
@@ -207,8 +234,24 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             image: s.image,
         });
     }
+    let mut slip = Vec::new();
+    for (j, &k) in steps.iter().enumerate() {
+        let tests: Vec<TestTrial> = test_samples
+            .iter()
+            .map(|(i, role, first_t, per_step)| TestTrial {
+                index: *i,
+                name: &ds.trials[*i].name,
+                object: ds.trials[*i].meta.object_id,
+                role: *role,
+                first_t: *first_t,
+                samples: &per_step[j],
+                labels: &study.labels[*i],
+            })
+            .collect();
+        slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
+    }
     let eval_s = t_eval.elapsed().as_secs_f64();
-    eprintln!("  trained {train_s:.1} s, evaluated {} trials in {eval_s:.1} s", scores.len());
+    eprintln!("  trained {train_s:.1} s, evaluated {} trials and slip in {eval_s:.1} s", scores.len());
     Ok(ResultRecord {
         schema: record::RECORD_SCHEMA,
         spec_name: spec.name.clone(),
@@ -234,7 +277,116 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         training,
         trials: scores,
         trace,
+        slip,
     })
+}
+
+/// The slip horizons scored for a model of horizon `horizon`.
+fn slip_steps(spec: &Spec, horizon: usize) -> Vec<usize> {
+    if spec.slip.enabled {
+        spec.slip.horizons.iter().copied().filter(|&k| k <= horizon).collect()
+    } else {
+        Vec::new()
+    }
+}
+
+/// Forest samples of one trial from a model's predictions: per slip horizon k, one row per
+/// window (the predicted frame t+k and its predecessor), labelled with the slip of t+k.
+fn predicted_samples(
+    labels: &[bool],
+    trial: &ScaledTrial,
+    s: &eval::Scored,
+    context: usize,
+    horizon: usize,
+    steps: &[usize],
+    kind: crate::slip::SlipFeatures,
+) -> Vec<Samples> {
+    let mut per_step: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
+    for (w, &start) in s.starts.iter().enumerate() {
+        let t = start + context - 1;
+        for (samples, &k) in per_step.iter_mut().zip(steps) {
+            let (predicted, previous) = predicted_pair(&s.predictions, w, horizon, k, frame(&trial.tactile, t));
+            samples.push(predicted, Some(previous), labels[t + k]);
+        }
+    }
+    per_step
+}
+
+/// The forest on ground-truth frames for one fold (the reference row of table 5): fitted on
+/// every frame of the train trials, scored at the same test times as the models. Reused
+/// from its record when its inputs are unchanged.
+fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<String> {
+    let spec = study.spec;
+    let (c, h) = (spec.preprocess.context, spec.preprocess.horizon);
+    let file = match fold.holdout {
+        Some(o) => format!("records/ground-truth-fold{o}.json"),
+        None => "records/ground-truth.json".to_string(),
+    };
+    let key = record::sha256_hex(
+        serde_json::json!({
+            "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
+            "splits": spec.splits, "slip": spec.slip, "fold": fold.holdout,
+            "code": env!("CARGO_PKG_VERSION"), "schema": record::RECORD_SCHEMA,
+        })
+        .to_string()
+        .as_bytes(),
+    );
+    let path = study.dir.join(&file);
+    if !force && GroundTruthRecord::read(&path).is_ok_and(|r| r.key == key) {
+        eprintln!("ground-truth slip forest: cached");
+        return Ok(file);
+    }
+    let kind = spec.slip.features;
+    let mut train = Samples::new(kind);
+    for &i in &fold.train {
+        let tactile = &trials[i].tactile;
+        for f in 0..trials[i].len() {
+            train.push(frame(tactile, f), (f > 0).then(|| frame(tactile, f - 1)), study.labels[i][f]);
+        }
+    }
+    let traced = trace_trial(spec, study.ds, fold)?;
+    let steps = slip_steps(spec, h);
+    let mut slip = Vec::new();
+    for &k in &steps {
+        let per_trial: Vec<(usize, crate::record::Role, usize, Samples)> = fold
+            .test
+            .iter()
+            .map(|&(i, role)| {
+                let tactile = &trials[i].tactile;
+                let mut samples = Samples::new(kind);
+                let starts = window_starts(trials[i].len(), c, h, 1, spec.preprocess.window_starts);
+                for &start in &starts {
+                    let f = start + c - 1 + k;
+                    samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);
+                }
+                (i, role, starts.first().map_or(0, |s0| s0 + c - 1), samples)
+            })
+            .collect();
+        let tests: Vec<TestTrial> = per_trial
+            .iter()
+            .map(|(i, role, first_t, samples)| TestTrial {
+                index: *i,
+                name: &study.ds.trials[*i].name,
+                object: study.ds.trials[*i].meta.object_id,
+                role: *role,
+                first_t: *first_t,
+                samples,
+                labels: &study.labels[*i],
+            })
+            .collect();
+        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?);
+    }
+    let rec = GroundTruthRecord {
+        schema: record::RECORD_SCHEMA,
+        key,
+        fold: fold.holdout,
+        context: c,
+        slip,
+        train_slip_fraction: train.slip_rows() as f64 / train.len().max(1) as f64,
+    };
+    record::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
+    eprintln!("ground-truth slip forest: {} train frames, {:.1} % slip", train.len(), 100.0 * rec.train_slip_fraction);
+    Ok(file)
 }
 
 /// The test trial whose predictions the figures show: the spec's, else the first novel one.

@@ -5,12 +5,13 @@ mod aggregate;
 mod figures;
 pub mod plot;
 mod render;
+mod slip;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
 pub use render::render;
 
-use crate::record::{Manifest, ResultRecord};
+use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
 use crate::spec::{FigureSpec, Format};
 use serde::Serialize;
 use std::path::Path;
@@ -30,16 +31,30 @@ pub struct Table {
     pub caption: String,
 }
 
-/// Builds every table from a manifest and its records.
-pub fn build_tables(manifest: &Manifest, records: &[ResultRecord]) -> Vec<Table> {
-    tables::all(manifest, &Summary::new(manifest, records))
+/// Builds every table from a manifest, its records and its ground-truth slip records.
+pub fn build_tables(results: &Results) -> Vec<Table> {
+    let mut tables = tables::all(&results.manifest, &Summary::new(&results.manifest, &results.records));
+    tables.extend(slip::table(&results.manifest, &results.records, &results.ground_truth));
+    tables
+}
+
+/// Everything a results folder holds.
+pub struct Results {
+    /// The run's manifest.
+    pub manifest: Manifest,
+    /// One record per cell.
+    pub records: Vec<ResultRecord>,
+    /// The ground-truth slip forests, one per fold.
+    pub ground_truth: Vec<GroundTruthRecord>,
 }
 
 /// Reads a results folder's manifest and records.
-pub fn load_results(dir: &Path) -> anyhow::Result<(Manifest, Vec<ResultRecord>)> {
+pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
     let manifest = Manifest::read(dir)?;
     let records = manifest.records.iter().map(|r| ResultRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
-    Ok((manifest, records))
+    let ground_truth =
+        manifest.ground_truth.iter().map(|r| GroundTruthRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(Results { manifest, records, ground_truth })
 }
 
 /// File name a format is written to inside a results folder (CSV: one file per table).
@@ -73,8 +88,10 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
 /// Re-renders the tables and figures of a results folder from its saved records (no
 /// recomputation). `figure` overrides the spec's choice of taxel signal.
 pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> anyhow::Result<String> {
-    let (manifest, records) = load_results(dir)?;
-    let spec_figure: FigureSpec = serde_json::from_value(manifest.spec["evaluation"]["figure"].clone()).unwrap_or_default();
-    figures::prediction_figures(dir, &manifest, &records, figure.unwrap_or(&spec_figure))?;
-    write_tables(dir, &build_tables(&manifest, &records), formats)
+    let results = load_results(dir)?;
+    let spec_figure: FigureSpec =
+        serde_json::from_value(results.manifest.spec["evaluation"]["figure"].clone()).unwrap_or_default();
+    figures::prediction_figures(dir, &results.manifest, &results.records, figure.unwrap_or(&spec_figure))?;
+    slip::figures(dir, &results.manifest, &results.records, &results.ground_truth)?;
+    write_tables(dir, &build_tables(&results), formats)
 }

@@ -37,6 +37,7 @@ pub mod cusum;
 pub mod features;
 pub mod forest;
 pub mod labels;
+pub mod pipeline;
 pub mod plots;
 pub mod score;
 mod spec;

@@ -48,6 +48,9 @@ pub struct Spec {
     /// Tolerances of the metric-regression check (`check`).
     #[serde(default)]
     pub check: CheckSpec,
+    /// Slip labels, forests and the slip score (STUDY §3, §7).
+    #[serde(default)]
+    pub slip: crate::slip::SlipSpec,
 }
 
 /// How far a metric may move against a baseline before `check` calls it a regression.

@@ -102,6 +102,17 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if !(1..=16).contains(&taxel) {
         err("evaluation.figure.taxel", format!("must be in 1..=16, got {taxel}"));
     }
+    for message in spec.slip.validate("slip") {
+        let (path, message) = message.split_once(": ").unwrap_or(("slip", &message));
+        err(path, message.to_string());
+    }
+    if spec.slip.enabled {
+        for (i, &k) in spec.slip.horizons.iter().enumerate() {
+            if k > shortest {
+                err(&format!("slip.horizons[{i}]"), format!("must be <= {shortest} (the shortest model horizon), got {k}"));
+            }
+        }
+    }
     if spec.output.formats.is_empty() {
         err("output.formats", "must list at least one format".into());
     }

@@ -1,0 +1,136 @@
+//! Slip prediction over a study's windows: the samples a forest learns from (a model's
+//! predicted frame t+k with its predecessor, or the true frames), the alarms it raises, and
+//! the per-trial counts of the score. Alignment as in the module docs of [`crate::slip`].
+
+use super::features::push_features;
+use super::{SlipCounts, SlipFeatures, SlipForest, SlipForestParams, ForestSpec};
+use crate::data::TACTILE_DIM;
+use linfa::prelude::{Fit, Predict};
+use crate::record::{Role, SlipResult, SlipTrace, SlipTrial};
+use ndarray::{Array1, Array2};
+
+/// Feature rows and slip targets for fitting a forest.
+#[derive(Debug, Clone)]
+pub struct Samples {
+    kind: SlipFeatures,
+    features: Vec<f64>,
+    targets: Vec<bool>,
+}
+
+impl Samples {
+    /// An empty set of `kind` features.
+    pub fn new(kind: SlipFeatures) -> Self {
+        Samples { kind, features: Vec::new(), targets: Vec::new() }
+    }
+
+    /// Rows so far.
+    pub fn len(&self) -> usize {
+        self.targets.len()
+    }
+
+    /// Whether no row was added.
+    pub fn is_empty(&self) -> bool {
+        self.targets.is_empty()
+    }
+
+    /// Adds the row of `frame` (with `previous`, the frame before it) labelled `slip`.
+    pub fn push(&mut self, frame: &[f32], previous: Option<&[f32]>, slip: bool) {
+        push_features(frame, previous, self.kind, &mut self.features);
+        self.targets.push(slip);
+    }
+
+    /// Fits a forest on the rows.
+    pub fn fit(&self, spec: &ForestSpec) -> anyhow::Result<SlipForest> {
+        let x = Array2::from_shape_vec((self.len(), self.kind.dim()), self.features.clone())?;
+        let dataset = linfa::Dataset::new(x, Array1::from(self.targets.clone()));
+        Ok(SlipForestParams(spec.clone()).fit(&dataset)?)
+    }
+
+    /// The forest's slip alarm for every row, in order.
+    pub fn alarms(&self, forest: &SlipForest) -> anyhow::Result<Vec<bool>> {
+        let x = Array2::from_shape_vec((self.len(), self.kind.dim()), self.features.clone())?;
+        Ok(forest.predict(&x).to_vec())
+    }
+}
+
+/// The predicted frame `step` (1-based) of window `w` and the frame before it: the window's
+/// own prediction of `step - 1`, or for step 1 the last context frame `last_context`.
+///
+/// `predictions` is `[windows, horizon, 48]` row-major.
+pub fn predicted_pair<'a>(
+    predictions: &'a [f32],
+    w: usize,
+    horizon: usize,
+    step: usize,
+    last_context: &'a [f32],
+) -> (&'a [f32], &'a [f32]) {
+    let at = |k: usize| &predictions[(w * horizon + k - 1) * TACTILE_DIM..(w * horizon + k) * TACTILE_DIM];
+    (at(step), if step > 1 { at(step - 1) } else { last_context })
+}
+
+/// Frame `i` of a trial's row-major taxels.
+pub fn frame(tactile: &[f32], i: usize) -> &[f32] {
+    &tactile[i * TACTILE_DIM..(i + 1) * TACTILE_DIM]
+}
+
+/// Adds one trial's alarms to `counts`: `alarms[i]` is A(first_t + i) for a slip expected
+/// `step` frames later.
+pub fn count_trial(alarms: &[bool], labels: &[bool], first_t: usize, step: usize) -> SlipCounts {
+    let mut counts = SlipCounts::default();
+    counts.add_trial(alarms, labels, first_t, step);
+    counts
+}
+
+impl Samples {
+    /// Moves the rows of `other` (of the same feature kind) to the end of `self`.
+    pub fn append(&mut self, mut other: Samples) {
+        self.features.append(&mut other.features);
+        self.targets.append(&mut other.targets);
+    }
+
+    /// Rows labelled slip.
+    pub fn slip_rows(&self) -> usize {
+        self.targets.iter().filter(|t| **t).count()
+    }
+}
+
+/// One test trial's samples for a forest: row i is the frame expected at `first_t + i + step`.
+pub struct TestTrial<'a> {
+    /// Index of the trial in the dataset.
+    pub index: usize,
+    /// Trial folder name.
+    pub name: &'a str,
+    /// Object id.
+    pub object: u32,
+    /// Role in the cell.
+    pub role: Role,
+    /// Frame of the first test time.
+    pub first_t: usize,
+    /// One row per test time.
+    pub samples: &'a Samples,
+    /// The trial's slip labels, every frame.
+    pub labels: &'a [bool],
+}
+
+/// Fits a forest on `train` and scores it on every test trial at `step` frames ahead; keeps
+/// the alarms of trial `traced` for the figure.
+pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &ForestSpec, traced: usize) -> anyhow::Result<SlipResult> {
+    let t0 = std::time::Instant::now();
+    let forest = train.fit(spec)?;
+    let fit_s = t0.elapsed().as_secs_f64();
+    let mut trials = Vec::with_capacity(tests.len());
+    let mut trace = None;
+    for t in tests {
+        let alarms = if t.samples.is_empty() { Vec::new() } else { t.samples.alarms(&forest)? };
+        trials.push(SlipTrial {
+            trial: t.name.to_string(),
+            object: t.object,
+            role: t.role,
+            counts: count_trial(&alarms, t.labels, t.first_t, step),
+        });
+        if t.index == traced {
+            trace = Some(SlipTrace { trial: t.name.to_string(), first_t: t.first_t, alarms, labels: t.labels.to_vec() });
+        }
+    }
+    Ok(SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace })
+}
