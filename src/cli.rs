@@ -82,6 +82,16 @@ pub enum DataCommand {
         #[arg(long)]
         spec: Option<PathBuf>,
     },
+    /// Slip labels (STUDY §3): slip fraction overall, per split, object and trial, and a plot
+    /// per trial of marker z, the CUSUM statistic and the labels.
+    Labels {
+        /// Take the dataset, preprocessing and slip options from this spec.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Folder for the per-trial plots.
+        #[arg(long, default_value = "results/labels")]
+        out: PathBuf,
+    },
     /// Clone the public dataset into the configured folder.
     Fetch {
         /// Take the dataset folder from this spec.
@@ -192,6 +202,29 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                     println!("note: {note}");
                 }
                 print!("{}", inspection.render());
+            }
+            DataCommand::Labels { spec, out } => {
+                let (data, pre, slip) = match spec {
+                    Some(path) => {
+                        let (spec, _) = runner::load_validated(&path, registry)?;
+                        (spec.data, spec.preprocess, spec.slip)
+                    }
+                    None => (DataSpec::default(), PreprocessSpec::default(), crate::slip::SlipSpec::default()),
+                };
+                let ds = crate::data::source::load_dataset(&data, &pre)?;
+                let labels: Vec<_> = ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &slip)).collect();
+                for (t, l) in ds.trials.iter().zip(&labels) {
+                    let path = out.join(format!("{}-{}.png", t.folder, t.name));
+                    crate::slip::plots::plot_labels(&path, &format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id), &l.z_filled, &l.statistic, &l.labels)?;
+                }
+                let info: Vec<_> = ds
+                    .trials
+                    .iter()
+                    .zip(&labels)
+                    .map(|(t, l)| crate::slip::TrialLabelInfo { name: &t.name, split: &t.folder, object: t.meta.object_id, dropped: t.meta.dropped, labels: l })
+                    .collect();
+                print!("{}", crate::slip::summarize(&info).render());
+                println!("study: 10.5 % of frames labelled slip; plots per trial in {}", out.display());
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;
