@@ -200,6 +200,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         horizon,
         starts: spec.preprocess.window_starts,
         batch_size: spec.evaluation.batch_size,
+        train_stride: spec.evaluation.train_stride,
         ssim: spec.evaluation.ssim,
         device: cfg.device.clone(),
     };
@@ -444,12 +445,13 @@ fn train_model(
     }
     let spec = study.spec;
     let (context, horizon) = c.model.window(&spec.preprocess);
+    let stride = c.model.training.stride.unwrap_or(spec.preprocess.stride);
     let windows: Vec<WindowRef> = c
         .fold
         .train
         .iter()
         .flat_map(|&trial| {
-            window_starts(trials[trial].len(), context, horizon, spec.preprocess.stride, spec.preprocess.window_starts)
+            window_starts(trials[trial].len(), context, horizon, stride, spec.preprocess.window_starts)
                 .into_iter()
                 .map(move |start| WindowRef { trial, start })
         })

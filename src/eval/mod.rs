@@ -30,6 +30,8 @@ pub struct EvalSettings {
     pub starts: WindowStarts,
     /// Windows per forward pass.
     pub batch_size: usize,
+    /// Step between the scored windows of train trials (test trials: every window).
+    pub train_stride: usize,
     /// Whether SSIM is computed.
     pub ssim: bool,
     /// Device of the model.
@@ -132,7 +134,7 @@ pub fn score_trial(
     let trial = &trials[index];
     let (c, h) = (s.context, s.horizon);
     let refs: Vec<WindowRef> =
-        window_starts(trial.len(), c, h, 1, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
+        window_starts(trial.len(), c, h, if role.is_test() { 1 } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
     let full = role.is_test();
     let repr = model.info().representation;
     let mut taxel_acc = Accumulator::new(h, full, (full && s.ssim).then(|| ssim_pair(TAXEL_SSIM_SIZE)));

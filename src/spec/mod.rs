@@ -465,6 +465,9 @@ pub struct TrainingOverrides {
     /// Loss function.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub loss: Option<LossKind>,
+    /// Step between training windows for this model (else `preprocess.stride`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stride: Option<usize>,
 }
 
 /// Training losses of STUDY §5.
@@ -492,6 +495,10 @@ pub struct EvaluationSpec {
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
+    /// Step between the scored windows of train trials (table 2's train columns and the slip
+    /// forests' samples); test trials always score every window.
+    #[serde(default = "default_one")]
+    pub train_stride: usize,
     /// Test trial whose predictions are kept for the figures (default: the first test trial
     /// of a novel object, else the first test trial).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -556,6 +563,7 @@ impl Default for EvaluationSpec {
             ssim: true,
             table_steps: default_steps(),
             batch_size: 256,
+            train_stride: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
         }

@@ -95,6 +95,9 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={shortest} (the shortest model horizon), got {s}"));
         }
     }
+    if spec.evaluation.train_stride < 1 {
+        err("evaluation.train_stride", "must be >= 1, got 0".into());
+    }
     if spec.evaluation.batch_size < 1 {
         err("evaluation.batch_size", "must be >= 1, got 0".into());
     }
@@ -128,6 +131,9 @@ fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::Tr
         if e < 1 {
             err(&format!("{path}.epochs"), format!("must be >= 1, got {e}"));
         }
+    }
+    if let Some(s) = o.stride.filter(|s| *s < 1) {
+        err(&format!("{path}.stride"), format!("must be >= 1, got {s}"));
     }
     if let Some(b) = o.batch_size {
         if b < 1 {
