@@ -236,15 +236,38 @@ pub fn lstm_hidden(act: &Tensor, c: &Tensor) -> Result<Tensor> {
     act.contiguous()?.apply_op2(&c.contiguous()?, Hidden)
 }
 
-/// σ(x) = 1 / (1 + e^(−x)).
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+/// e^x in f32 (Cephes' `expf`: x = n·ln 2 + r, a degree-6 polynomial in r, 2^n from the
+/// exponent bits), within 2 ulp of `f32::exp` on [-87, 88] and clamped there; branch-free, so
+/// loops over slices vectorise.
+#[inline(always)]
+fn exp_fast(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest through the 1.5·2^23 trick (no rounding instruction needed).
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
-/// tanh(x) = 1 − 2 / (1 + e^(2x)): one exponential, several times faster than libm's `tanhf`;
-/// absolute error below 1e-7.
-fn tanh(x: f32) -> f32 {
-    1.0 - 2.0 / (1.0 + (2.0 * x).exp())
+/// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
+fn sigmoid_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = 1.0 / (1.0 + exp_fast(-*x));
+    }
+}
+
+/// tanh(x) = 1 − 2 / (1 + e^(2x)) for every element of `v`, in place (absolute error about
+/// 1e-7 near 0, exact ±1 in the tails).
+fn tanh_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = 1.0 - 2.0 / (1.0 + exp_fast(2.0 * *x));
+    }
 }
 
 /// The f32 values of a contiguous CPU storage.
@@ -289,12 +312,16 @@ impl CustomOp2 for Activations {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, hd) = gate_dims(l1, l2, self.name())?;
         let (pre, bias) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
-        let mut out = Vec::with_capacity(b * 4 * hd);
-        for row in pre.chunks_exact(4 * hd) {
-            for (k, (&p, &bk)) in row.iter().zip(bias).enumerate() {
-                let z = p + bk;
-                out.push(if (2 * hd..3 * hd).contains(&k) { tanh(z) } else { sigmoid(z) });
+        let mut out = vec![0f32; b * 4 * hd];
+        for (row, orow) in pre.chunks_exact(4 * hd).zip(out.chunks_exact_mut(4 * hd)) {
+            for ((o, &p), &bk) in orow.iter_mut().zip(row).zip(bias) {
+                *o = p + bk;
             }
+            let (input_forget, rest) = orow.split_at_mut(2 * hd);
+            let (g, o) = rest.split_at_mut(hd);
+            sigmoid_in_place(input_forget);
+            tanh_in_place(g);
+            sigmoid_in_place(o);
         }
         Ok((CpuStorage::F32(out), Shape::from((b, 4 * hd))))
     }
@@ -371,10 +398,11 @@ impl CustomOp2 for Hidden {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, hd) = gate_dims(l1, l2, self.name())?;
         let (act, c) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
-        let mut out = Vec::with_capacity(b * hd);
-        for (a, cr) in act.chunks_exact(4 * hd).zip(c.chunks_exact(hd)) {
-            for k in 0..hd {
-                out.push(a[3 * hd + k] * tanh(cr[k]));
+        let mut out = c.to_vec();
+        tanh_in_place(&mut out);
+        for (a, orow) in act.chunks_exact(4 * hd).zip(out.chunks_exact_mut(hd)) {
+            for (o, &og) in orow.iter_mut().zip(&a[3 * hd..]) {
+                *o *= og;
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((b, hd))))
@@ -383,15 +411,18 @@ impl CustomOp2 for Hidden {
     fn bwd(&self, act: &Tensor, c: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (b, hd) = c.dims2()?;
         let (dact, dc) = with_f32([act, c, grad], |[act, c, dh]| {
+            let mut t = c.to_vec();
+            tanh_in_place(&mut t);
             let mut dact = vec![0f32; b * 4 * hd];
-            let mut dc = Vec::with_capacity(b * hd);
+            let mut dc = vec![0f32; b * hd];
             for r in 0..b {
+                let o = &act[r * 4 * hd + 3 * hd..(r + 1) * 4 * hd];
+                let do_ = &mut dact[r * 4 * hd + 3 * hd..(r + 1) * 4 * hd];
+                let rows = r * hd..(r + 1) * hd;
                 for k in 0..hd {
-                    let o = act[r * 4 * hd + 3 * hd + k];
-                    let t = tanh(c[r * hd + k]);
-                    let d = dh[r * hd + k];
-                    dact[r * 4 * hd + 3 * hd + k] = d * t;
-                    dc.push(d * o * (1.0 - t * t));
+                    let (tk, d) = (t[rows.start + k], dh[rows.start + k]);
+                    do_[k] = d * tk;
+                    dc[rows.start + k] = d * o[k] * (1.0 - tk * tk);
                 }
             }
             (dact, dc)
@@ -418,5 +449,23 @@ impl HorizonHead {
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         let b = x.dims()[0];
         self.fc.bind(mode)?.forward(x)?.tanh()?.reshape((b, self.horizon, self.frame))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::exp_fast;
+
+    #[test]
+    fn exp_fast_is_within_two_ulp() {
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let (got, want) = (exp_fast(x), x.exp());
+            let ulp = (want.to_bits() as i64 - got.to_bits() as i64).abs();
+            assert!(ulp <= 2, "exp({x}) = {got}, want {want} ({ulp} ulp)");
+            x += 0.0137;
+        }
+        assert!(exp_fast(f32::NAN).is_nan());
+        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
     }
 }

@@ -26,13 +26,15 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
-/// Sets the number of CPU threads candle's kernels use (`RAYON_NUM_THREADS`; 0 = all cores).
+/// Sets the number of CPU threads candle's kernels use (0 = all cores), through
+/// `RAYON_NUM_THREADS` (matrix products) and `CANDLE_NUM_THREADS` (element-wise operations).
 ///
-/// Call it first, before any candle operation: rayon sizes its global thread pool once, on
-/// first use, and the setting is process-wide.
+/// Call it first, before any candle operation: both thread pools are sized once, on first use,
+/// and the setting is process-wide.
 pub fn set_threads(n: usize) {
     let n = if n == 0 { std::thread::available_parallelism().map_or(1, |p| p.get()) } else { n };
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
 }
 
 /// Everything [`fit`] needs to know about one training run.
