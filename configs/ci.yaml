@@ -1,8 +1,10 @@
-# The CI study: every registered model on the real data, reduced so it runs in a few minutes
-# on a 2-core machine. Training sees every 8th train window (stride 8) for at most 2 epochs; evaluation
-# scores every test window (stride 1), as in the full study.
+# The CI study: every registered model on the real data, reduced so that it runs in a few
+# minutes on a 2-core machine, checked against results/ci-baseline.json by .ci/run.
+# Reduced: training sees every 8th train window (stride 8; image models every 64th) for at
+# most 2 epochs (image models 1), train trials are scored on every 8th window, and the slip
+# forests have 20 trees. Test trials are scored on every window, as in the full study.
 name: ci
-description: CI protocol (reduced training; full evaluation on the test split).
+description: CI protocol (reduced training; full evaluation of the test split).
 data:
   source: flat
 preprocess:
@@ -18,4 +20,7 @@ training:
   threads: 2
 evaluation:
   ssim: true
+  train_stride: 8
+slip:
+  forest: { trees: 20 }
 seeds: [42]

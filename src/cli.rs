@@ -29,6 +29,9 @@ pub enum Command {
         /// List the cells and which are cached; compute nothing.
         #[arg(long)]
         dry_run: bool,
+        /// Write results under this folder instead of the spec's `output.dir`.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Re-render the tables of a results folder from its saved records.
     Report {
@@ -153,8 +156,8 @@ pub fn main_with(registry: Registry) -> ExitCode {
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { spec, force, dry_run } => {
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run })?;
+        Command::Run { spec, force, dry_run, out } => {
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());

@@ -24,6 +24,8 @@ pub struct RunOptions {
     pub force: bool,
     /// Print the cells and which are cached; compute nothing.
     pub dry_run: bool,
+    /// Results root instead of the spec's `output.dir`.
+    pub out: Option<PathBuf>,
 }
 
 /// What a finished run leaves behind.
@@ -57,7 +59,10 @@ struct Cell<'a> {
 
 /// Runs every cell of the spec at `path` and writes results and tables.
 pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
-    let (spec, warnings) = load_validated(path, registry)?;
+    let (mut spec, warnings) = load_validated(path, registry)?;
+    if let Some(out) = &opts.out {
+        spec.output.dir = out.clone();
+    }
     train::set_threads(spec.training.threads);
     for w in &warnings {
         eprintln!("warning: {w}");
