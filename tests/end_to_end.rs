@@ -162,3 +162,28 @@ fn real_data_persistence_scores_every_test_window() {
     assert_eq!(rec.trials.iter().filter(|t| t.role == Role::TestSeen).count(), 7);
     assert_eq!(rec.trials.iter().filter(|t| t.role == Role::TestNovel).count(), 16);
 }
+
+#[test]
+fn leave_one_object_out_folds_run_one_cell_per_held_out_object() {
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = spec_yaml(tmp.path(), &["persistence"]) + "splits:\n  folds: { holdout: [2, 4] }\n";
+    let spec = common::write_spec(tmp.path(), &yaml);
+    let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
+    let manifest = Manifest::read(&out.dir).unwrap();
+    assert_eq!(manifest.records, ["records/persistence-seed42-fold2.json", "records/persistence-seed42-fold4.json"]);
+    for (file, held) in manifest.records.iter().zip([2u32, 4]) {
+        let r = ResultRecord::read(&out.dir.join(file)).unwrap();
+        assert!(r.trials.iter().filter(|t| t.role.is_test()).all(|t| t.object == held && t.role == Role::TestNovel));
+        assert!(r.trials.iter().filter(|t| t.role == Role::Train).all(|t| t.object != held));
+    }
+    let table2 = out.tables.split("Table 2").nth(1).unwrap().split("Table 3").next().unwrap();
+    assert!(table2.contains("2 (test)") && table2.contains("4 (test)"), "{table2}");
+    let err = run(
+        &common::write_spec(tmp.path(), &(spec_yaml(tmp.path(), &["persistence"]) + "splits:\n  folds: { holdout: [42] }\n")),
+        &Registry::builtin(),
+        &RunOptions::default(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("splits.folds.holdout[0]: object 42 does not exist"), "{err}");
+}
