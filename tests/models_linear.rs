@@ -178,7 +178,7 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// One PyTorch LSTM step (gates i, f, g, o) on one window.
-fn lstm_step(model: &dyn Model, layer: &str, x: &[f32], h: &mut Vec<f32>, c: &mut Vec<f32>) {
+fn lstm_step(model: &dyn Model, layer: &str, x: &[f32], h: &mut [f32], c: &mut [f32]) {
     let hd = h.len();
     let gi = affine(&param(model, &format!("{layer}.weight_ih_l0")), &param(model, &format!("{layer}.bias_ih_l0")), x);
     let gh = affine(&param(model, &format!("{layer}.weight_hh_l0")), &param(model, &format!("{layer}.bias_hh_l0")), h);

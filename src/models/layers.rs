@@ -9,7 +9,7 @@
 //! A layer holds its parameters; [`Linear::bind`] and [`Lstm::bind`] give the form used in a
 //! forward pass. Binding in [`Mode::Eval`] detaches the weights, so evaluation builds no
 //! gradient graph; binding also does once per forward pass the work every step would otherwise
-//! repeat (transposed contiguous weights, the two LSTM biases summed).
+//! repeat (transposed weight views, the two LSTM biases summed).
 
 use super::{Mode, ModelConfig};
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Result, Shape, Storage, Tensor, Var};
