@@ -33,8 +33,10 @@ fn build(name: &str, cfg: &ModelConfig) -> Box<dyn Model> {
 
 fn weights(model: &dyn Model) -> Vec<(String, Vec<f32>)> {
     let data = model.varmap().unwrap().data().lock().unwrap();
-    let mut v: Vec<_> =
-        data.iter().map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+    let mut v: Vec<_> = data
+        .iter()
+        .map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -135,7 +137,15 @@ fn init_is_determined_by_the_seed() {
         assert!(max <= bound && max > 0.9 * bound, "{name}: max |w| {max}, bound {bound}");
     }
     let names: Vec<String> = weights(actp.as_ref()).into_iter().map(|(k, _)| k).collect();
-    for n in ["lstm1.weight_ih_l0", "lstm1.weight_hh_l0", "lstm1.bias_ih_l0", "lstm1.bias_hh_l0", "lstm2.weight_ih_l0", "fc1.weight", "fc2.bias"] {
+    for n in [
+        "lstm1.weight_ih_l0",
+        "lstm1.weight_hh_l0",
+        "lstm1.bias_ih_l0",
+        "lstm1.bias_hh_l0",
+        "lstm2.weight_ih_l0",
+        "fc1.weight",
+        "fc2.bias",
+    ] {
         assert!(names.iter().any(|k| k == n), "missing {n}");
     }
 }
@@ -206,8 +216,10 @@ fn actp_reference(model: &dyn Model, frames: &[Vec<f32>], poses: &[Vec<f32>], c:
         let in2: Vec<f32> = h1.iter().chain(&tile).copied().collect();
         lstm_step(model, "lstm2", &in2, &mut h2, &mut c2);
         let skip: Vec<f32> = h2.iter().chain(&x).copied().collect();
-        let f1: Vec<f32> = affine(&param(model, "fc1.weight"), &param(model, "fc1.bias"), &skip).iter().map(|v| v.tanh()).collect();
-        let y: Vec<f32> = affine(&param(model, "fc2.weight"), &param(model, "fc2.bias"), &f1).iter().map(|v| v.tanh()).collect();
+        let f1: Vec<f32> =
+            affine(&param(model, "fc1.weight"), &param(model, "fc1.bias"), &skip).iter().map(|v| v.tanh()).collect();
+        let y: Vec<f32> =
+            affine(&param(model, "fc2.weight"), &param(model, "fc2.bias"), &f1).iter().map(|v| v.tanh()).collect();
         if i + 1 >= c {
             outs.push(y.clone());
         }
@@ -283,7 +295,9 @@ fn fused_lstm_gates_match_composed_operations() {
     let c0 = Var::from_vec(draw(b * hd, 2.0), (b, hd), &Device::Cpu).unwrap();
     let wh = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
     let wc = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
-    let objective = |h: &Tensor, c: &Tensor| ((h * &wh).unwrap().sum_all().unwrap() + (c * &wc).unwrap().sum_all().unwrap()).unwrap();
+    let objective = |h: &Tensor, c: &Tensor| {
+        ((h * &wh).unwrap().sum_all().unwrap() + (c * &wc).unwrap().sum_all().unwrap()).unwrap()
+    };
 
     let act = lstm_activations(pre.as_tensor(), bias.as_tensor()).unwrap();
     let c_f = lstm_cell_state(&act, c0.as_tensor()).unwrap();

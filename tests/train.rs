@@ -100,8 +100,10 @@ fn settings(dir: &Path, loss: LossKind, epochs: usize, lr: f64) -> TrainSettings
 
 fn weights(model: &dyn Model) -> Vec<(String, Vec<f32>)> {
     let data = model.varmap().unwrap().data().lock().unwrap();
-    let mut v: Vec<_> =
-        data.iter().map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+    let mut v: Vec<_> = data
+        .iter()
+        .map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -134,12 +136,19 @@ fn losses_on_hand_made_tensors() {
 #[test]
 fn settings_resolve_by_precedence() {
     let defaults = TrainingDefaults { loss: LossKind::Mse, epochs: 50, learning_rate: 1e-3, batch_size: 32 };
-    let spec = TrainingSpec { epochs: Some(7), batch_size: Some(8), patience: 3, time_budget_s: 60.0, ..TrainingSpec::default() };
+    let spec = TrainingSpec {
+        epochs: Some(7),
+        batch_size: Some(8),
+        patience: 3,
+        time_budget_s: 60.0,
+        ..TrainingSpec::default()
+    };
     let none = TrainingOverrides::default();
     let s = TrainSettings::resolve(&defaults, &spec, &none, 5, "ck".into(), "t".into());
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size, s.patience), (LossKind::Mse, 7, 1e-3, 8, 3));
     assert_eq!((s.seed, s.time_budget_s, s.tag.as_str()), (5, 60.0, "t"));
-    let own = TrainingOverrides { epochs: Some(2), learning_rate: Some(0.1), batch_size: Some(4), loss: Some(LossKind::L1) };
+    let own =
+        TrainingOverrides { epochs: Some(2), learning_rate: Some(0.1), batch_size: Some(4), loss: Some(LossKind::L1) };
     let s = TrainSettings::resolve(&defaults, &spec, &own, 5, "ck".into(), "t".into());
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size), (LossKind::L1, 2, 0.1, 4));
     let s = TrainSettings::resolve(&defaults, &TrainingSpec::default(), &none, 5, "ck".into(), "t".into());
@@ -237,7 +246,8 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let mut other = s.clone();
     other.tag = "another".into();
     other.epochs = 1;
-    let fresh = fit(model("actp", "hidden: 8").as_ref(), &other, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    let fresh =
+        fit(model("actp", "hidden: 8").as_ref(), &other, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
     assert_eq!((fresh.resumed_from, fresh.epochs_run), (None, 1));
     assert_eq!(fresh.train_loss[0], whole.train_loss[0]);
 }
@@ -281,7 +291,10 @@ fn validation_splits() {
 
     let spec = TrainingSpec { validation_fraction: 0.1, ..TrainingSpec::default() };
     let (train, val) = split_validation(&windows, &spec, &objects, 1);
-    assert_eq!(val, vec![WindowRef { trial: 2, start: 9 }, WindowRef { trial: 2, start: 8 }, WindowRef { trial: 2, start: 7 }]);
+    assert_eq!(
+        val,
+        vec![WindowRef { trial: 2, start: 9 }, WindowRef { trial: 2, start: 8 }, WindowRef { trial: 2, start: 7 }]
+    );
     assert_eq!(train.len(), 27);
     assert_eq!(train[0], windows[3], "train keeps the given order");
 
@@ -310,8 +323,15 @@ fn without_validation_windows_the_train_loss_selects() {
     let toy = Toy::new(1, 30, 6, false);
     let dir = tempfile::tempdir().unwrap();
     let m = model("mlp", "{}");
-    let r = fit(m.as_ref(), &settings(dir.path(), LossKind::L1, 3, 1e-3), &toy.windows(), &[], &|w| toy.batch(w), &Progress::quiet())
-        .unwrap();
+    let r = fit(
+        m.as_ref(),
+        &settings(dir.path(), LossKind::L1, 3, 1e-3),
+        &toy.windows(),
+        &[],
+        &|w| toy.batch(w),
+        &Progress::quiet(),
+    )
+    .unwrap();
     assert!(r.val_loss.is_empty());
     assert_eq!(r.train_loss.len(), 3);
     assert!(r.best_epoch >= 1);

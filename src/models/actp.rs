@@ -6,7 +6,7 @@
 
 use super::layers::{parse_options, BoundLinear, BoundLstm, Linear, Lstm, LstmState, ParamStore};
 use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};

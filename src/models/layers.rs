@@ -326,7 +326,13 @@ impl CustomOp2 for Activations {
         Ok((CpuStorage::F32(out), Shape::from((b, 4 * hd))))
     }
 
-    fn bwd(&self, pre: &Tensor, bias: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        pre: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (b, g4) = pre.dims2()?;
         let hd = g4 / 4;
         let (dpre, dbias) = with_f32([res, grad], |[act, d]| {

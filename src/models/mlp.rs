@@ -2,7 +2,7 @@
 //! all h frames at once. Not action-conditioned.
 
 use super::layers::{parse_options, HorizonHead, ParamStore};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};

@@ -2,7 +2,7 @@
 //! time-major) → Linear((c+h)·P + c·48 → h·48) → tanh, all h frames at once.
 
 use super::layers::{parse_options, HorizonHead, ParamStore};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};

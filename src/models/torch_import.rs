@@ -52,7 +52,12 @@ pub fn load_state_dict(model: &dyn Model, path: &Path) -> anyhow::Result<()> {
     let mut converted = Vec::with_capacity(data.len());
     for pname in names {
         let (t, var) = (&tensors[pname], &data[pname]);
-        anyhow::ensure!(t.dtype().is_float(), "parameter {pname} in {} is {:?}, not a float", path.display(), t.dtype());
+        anyhow::ensure!(
+            t.dtype().is_float(),
+            "parameter {pname} in {} is {:?}, not a float",
+            path.display(),
+            t.dtype()
+        );
         converted.push((var, t.to_dtype(var.dtype())?.to_device(var.device())?));
     }
     for (var, t) in converted {
@@ -74,10 +79,7 @@ fn read_state_dict(path: &Path) -> anyhow::Result<BTreeMap<String, Tensor>> {
     };
     anyhow::ensure!(!tensors.is_empty(), "{} holds no tensor", path.display());
     let strip = tensors.iter().all(|(k, _)| k.starts_with("module."));
-    Ok(tensors
-        .into_iter()
-        .map(|(k, t)| (if strip { k["module.".len()..].to_string() } else { k }, t))
-        .collect())
+    Ok(tensors.into_iter().map(|(k, t)| (if strip { k["module.".len()..].to_string() } else { k }, t)).collect())
 }
 
 fn list(names: &[&str]) -> String {
@@ -87,4 +89,3 @@ fn list(names: &[&str]) -> String {
         names.join(", ")
     }
 }
-

@@ -79,18 +79,27 @@ pub fn named_weights(varmap: &VarMap) -> Vec<(String, Tensor)> {
 }
 
 /// Writes `tensors` with string `metadata` as a safetensors file, atomically.
-pub fn save_tensors(path: &Path, tensors: &[(String, Tensor)], metadata: HashMap<String, String>) -> anyhow::Result<()> {
+pub fn save_tensors(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    metadata: HashMap<String, String>,
+) -> anyhow::Result<()> {
     let bytes = safetensors::tensor::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
         .with_context(|| format!("serialising {}", path.display()))?;
     write_atomic(path, &bytes)
 }
 
 /// Reads a safetensors file: its tensors and its metadata.
-pub fn load_tensors(path: &Path, device: &Device) -> anyhow::Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+pub fn load_tensors(
+    path: &Path,
+    device: &Device,
+) -> anyhow::Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("reading {}", path.display()))?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("reading {}", path.display()))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
-    let tensors = candle_core::safetensors::load_buffer(&bytes, device).with_context(|| format!("reading {}", path.display()))?;
+    let tensors =
+        candle_core::safetensors::load_buffer(&bytes, device).with_context(|| format!("reading {}", path.display()))?;
     Ok((tensors, metadata))
 }
 

@@ -146,11 +146,8 @@ pub fn fit(
     anyhow::ensure!(!train.is_empty(), "no train windows to fit {}", model.info().name);
     let dir = &settings.checkpoint_dir;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let device = varmap
-        .all_vars()
-        .first()
-        .map(|v| v.device().clone())
-        .context("the model's varmap holds no variable")?;
+    let device =
+        varmap.all_vars().first().map(|v| v.device().clone()).context("the model's varmap holds no variable")?;
     let mut adam = Adam::new(varmap, settings.learning_rate);
 
     let mut state = TrainState {
@@ -169,7 +166,10 @@ pub fn fit(
     match checkpoint::read_state(dir)? {
         Some(prev) if prev.tag == settings.tag => {
             if prev.stop_reason.is_some() {
-                progress.note(&format!("training already finished after epoch {}; loading its best weights", prev.epochs_done));
+                progress.note(&format!(
+                    "training already finished after epoch {}; loading its best weights",
+                    prev.epochs_done
+                ));
                 load_best(varmap, &prev, dir, &device)?;
                 return Ok(report(&prev, Some(prev.epochs_done), 0.0));
             }
@@ -261,15 +261,16 @@ pub fn fit(
         if state.best_loss.is_none_or(|b| selection < b) {
             state.best_loss = Some(selection);
             state.best_epoch = epoch + 1;
-            let meta = HashMap::from([("tag".to_string(), settings.tag.clone()), ("epoch".to_string(), (epoch + 1).to_string())]);
+            let meta = HashMap::from([
+                ("tag".to_string(), settings.tag.clone()),
+                ("epoch".to_string(), (epoch + 1).to_string()),
+            ]);
             checkpoint::save_tensors(&dir.join(BEST), &checkpoint::named_weights(varmap), meta)?;
         }
         state.wall_s = wall_before + started.elapsed().as_secs_f64();
         if settings.patience > 0 && state.rises >= settings.patience {
-            state.stop_reason = Some(format!(
-                "early stopping: the validation loss rose in {} consecutive epochs",
-                state.rises
-            ));
+            state.stop_reason =
+                Some(format!("early stopping: the validation loss rose in {} consecutive epochs", state.rises));
         } else if state.epochs_done >= settings.epochs {
             state.stop_reason = Some(format!("reached the maximum of {} epochs", settings.epochs));
         } else if settings.time_budget_s > 0.0 && state.wall_s >= settings.time_budget_s {
@@ -286,7 +287,12 @@ pub fn fit(
         checkpoint::write_state(dir, &state)?;
 
         let remaining = settings.epochs - state.epochs_done;
-        let eta = if state.stop_reason.is_some() { 0.0 } else { remaining as f64 * (started.elapsed().as_secs_f64() / (state.epochs_done - resumed_from.unwrap_or(0)) as f64) };
+        let eta = if state.stop_reason.is_some() {
+            0.0
+        } else {
+            remaining as f64
+                * (started.elapsed().as_secs_f64() / (state.epochs_done - resumed_from.unwrap_or(0)) as f64)
+        };
         let val_text = val_loss.map_or("-".to_string(), |v| format!("{v:.6}"));
         bar.finish(&format!(
             "epoch {}/{}: train {train_loss:.6} val {val_text} (best epoch {}) | {:.0} windows/s | {secs:.1} s | eta ≤ {}",
@@ -306,7 +312,12 @@ pub fn fit(
 }
 
 /// Loads `best.safetensors` into `varmap` when an epoch has been selected.
-fn load_best(varmap: &candle_nn::VarMap, state: &TrainState, dir: &std::path::Path, device: &candle_core::Device) -> anyhow::Result<()> {
+fn load_best(
+    varmap: &candle_nn::VarMap,
+    state: &TrainState,
+    dir: &std::path::Path,
+    device: &candle_core::Device,
+) -> anyhow::Result<()> {
     if state.best_epoch > 0 {
         let path = dir.join(BEST);
         let (tensors, _) = checkpoint::load_tensors(&path, device)?;
