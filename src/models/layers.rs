@@ -9,7 +9,7 @@
 //! A layer holds its parameters; [`Linear::bind`] and [`Lstm::bind`] give the form used in a
 //! forward pass. Binding in [`Mode::Eval`] detaches the weights, so evaluation builds no
 //! gradient graph; binding also does once per forward pass the work every step would otherwise
-//! repeat (transposed contiguous weights, the two LSTM biases summed).
+//! repeat (transposed weight views, the two LSTM biases summed).
 
 use super::{Mode, ModelConfig};
 use candle_core::{CpuStorage, CustomOp2, Device, Layout, Result, Shape, Storage, Tensor, Var};
@@ -326,7 +326,13 @@ impl CustomOp2 for Activations {
         Ok((CpuStorage::F32(out), Shape::from((b, 4 * hd))))
     }
 
-    fn bwd(&self, pre: &Tensor, bias: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        pre: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (b, g4) = pre.dims2()?;
         let hd = g4 / 4;
         let (dpre, dbias) = with_f32([res, grad], |[act, d]| {
