@@ -41,7 +41,7 @@ training:
   validation: tail      # the last 10 % of train windows in trial order, as the study
   validation_fraction: 0.1
   patience: 4
-  threads: 2
+  threads: 1
 evaluation:
   ssim: true
   table_steps: [1, 5, 10]

@@ -17,7 +17,7 @@ models:
   - name: actp
 training:
   epochs: 2
-  threads: 2
+  threads: 1
 evaluation:
   ssim: true
   train_stride: 8

@@ -20,7 +20,7 @@ models:
 training:
   epochs: 10
   time_budget_s: 240
-  threads: 2
+  threads: 1
 evaluation:
   ssim: true
 seeds: [42]

@@ -19,5 +19,5 @@ models:
   - name: actp
 training:
   epochs: 5
-  threads: 2
+  threads: 1
 seeds: [42]

@@ -9,4 +9,4 @@ models:
   - name: actp
 training:
   epochs: 3
-  threads: 2
+  threads: 1

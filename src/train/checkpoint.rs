@@ -11,8 +11,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// File of the best weights.
 pub const BEST: &str = "best.safetensors";
@@ -46,23 +45,10 @@ pub struct TrainState {
     pub stop_reason: Option<String>,
 }
 
-/// Writes `bytes` to `path` atomically.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let mut tmp = PathBuf::from(path);
-    tmp.as_mut_os_string().push(".tmp");
-    {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        // Persists the rename; not every platform can sync a folder, which is harmless.
-        let _ = d.sync_all();
-    }
-    Ok(())
+/// Writes `bytes` to `path` atomically ([`crate::record::write_atomic`]), naming the file in
+/// errors.
+fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    crate::record::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The variables of `varmap` as named tensors, in name order.
