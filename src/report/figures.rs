@@ -1,7 +1,7 @@
 //! The prediction figure (the study's qualitative figures): for each model, one test trial's
 //! taxel signal, ground truth against the predictions at the traced horizon steps over time.
 
-use super::plot::{write_png_and_svg, LineChart, Series, PALETTE};
+use super::plot::{LineChart, Series, PALETTE};
 use crate::data::{TACTILE_DIM, TAXELS};
 use crate::record::{Manifest, ResultRecord};
 use crate::spec::{Axis, FigureSpec};
@@ -37,7 +37,7 @@ pub fn prediction_figures(dir: &Path, manifest: &Manifest, records: &[ResultReco
         let title = format!("{}: taxel {} {axis}, test trial {}", rec.model.display_name, figure.taxel, trace.trial);
         let stem = format!("figures/prediction-{model}");
         let chart = LineChart { title, x_label: "frame".into(), y_label: "normalised value".into(), series };
-        write_png_and_svg(&dir.join(&stem), (1000, 420), &chart)
+        chart.write(&dir.join(&stem), (1000, 420))
         .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(&stem).display()))?;
         written.push(stem);
     }

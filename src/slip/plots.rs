@@ -1,16 +1,15 @@
 //! Slip figures: a trial's marker z, CUSUM statistic and labels; the slip score per model;
-//! one trial's labels against the forest's classifications. PNGs are rendered to a temporary
-//! file in the target folder and renamed into place; SVGs are written with
-//! [`crate::record::write_atomic`].
+//! one trial's labels against the forest's classifications. Files are written atomically by
+//! [`crate::report::plot`].
 
 use std::ops::Range;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::record::write_atomic;
+use crate::report::plot::{span, with_ext, write_png, write_svg};
 
 const SLIP_SHADE: RGBColor = RGBColor(255, 200, 200);
 
@@ -29,57 +28,6 @@ fn runs(flags: &[bool]) -> Vec<Range<usize>> {
         }
     }
     out
-}
-
-/// Min and max of `v` with a margin, never an empty range.
-fn span(v: &[f64]) -> Range<f64> {
-    let (lo, hi) = v.iter().filter(|x| x.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
-    if !lo.is_finite() {
-        return 0.0..1.0;
-    }
-    let pad = ((hi - lo) * 0.05).max(1e-9);
-    (lo - pad)..(hi + pad)
-}
-
-/// Renders a PNG with `draw` to a temporary file beside `path`, then renames it into place.
-fn write_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create folder", dir.display()))?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("plot.png");
-    let tmp = dir.join(format!(".{name}.{}.tmp.png", std::process::id()));
-    let result = (|| -> Result<()> {
-        {
-            let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-            root.fill(&WHITE)?;
-            draw(&root)?;
-            root.present()?;
-        }
-        std::fs::rename(&tmp, path)?;
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.with_context(|| format!("{}: cannot write plot", path.display()))
-}
-
-/// Renders an SVG with `draw` and writes it atomically.
-fn write_svg(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Result<()>) -> Result<()> {
-    let mut svg = String::new();
-    {
-        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
-        root.fill(&WHITE)?;
-        draw(&root)?;
-        root.present()?;
-    }
-    write_atomic(path, svg.as_bytes()).with_context(|| format!("{}: cannot write plot", path.display()))
-}
-
-fn with_ext(stem: &Path, ext: &str) -> PathBuf {
-    let mut s = stem.as_os_str().to_os_string();
-    s.push(".");
-    s.push(ext);
-    PathBuf::from(s)
 }
 
 /// One panel: `values` over frames with the slip runs of `labels` shaded.
