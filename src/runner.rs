@@ -242,18 +242,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
-        let tests: Vec<TestTrial> = test_samples
-            .iter()
-            .map(|(i, role, first_t, per_step)| TestTrial {
-                index: *i,
-                name: &ds.trials[*i].name,
-                object: ds.trials[*i].meta.object_id,
-                role: *role,
-                first_t: *first_t,
-                samples: &per_step[j],
-                labels: &study.labels[*i],
-            })
-            .collect();
+        let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
         slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
     }
     let eval_s = t_eval.elapsed().as_secs_f64();
@@ -285,6 +274,23 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         trace,
         slip,
     })
+}
+
+/// Test trials for a forest from (trial index, role, first test time, samples).
+fn test_trials<'a>(
+    study: &'a Study,
+    rows: impl Iterator<Item = (usize, crate::record::Role, usize, &'a Samples)>,
+) -> Vec<TestTrial<'a>> {
+    rows.map(|(index, role, first_t, samples)| TestTrial {
+        index,
+        name: &study.ds.trials[index].name,
+        object: study.ds.trials[index].meta.object_id,
+        role,
+        first_t,
+        samples,
+        labels: &study.labels[index],
+    })
+    .collect()
 }
 
 /// The slip horizons scored for a model of horizon `horizon`.
@@ -368,18 +374,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
                 (i, role, starts.first().map_or(0, |s0| s0 + c - 1), samples)
             })
             .collect();
-        let tests: Vec<TestTrial> = per_trial
-            .iter()
-            .map(|(i, role, first_t, samples)| TestTrial {
-                index: *i,
-                name: &study.ds.trials[*i].name,
-                object: study.ds.trials[*i].meta.object_id,
-                role: *role,
-                first_t: *first_t,
-                samples,
-                labels: &study.labels[*i],
-            })
-            .collect();
+        let tests = test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
         slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?);
     }
     let rec = GroundTruthRecord {
