@@ -3,6 +3,8 @@
 //! else in the crate names a concrete model.
 
 pub mod actp;
+pub mod actvp;
+pub mod conv;
 pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;

@@ -24,6 +24,7 @@ impl Registry {
         r.register("mlp", |cfg| Ok(Box::new(super::mlp::Mlp::new(cfg)?)));
         r.register("mlp_ac", |cfg| Ok(Box::new(super::mlp_ac::MlpAc::new(cfg)?)));
         r.register("actp", |cfg| Ok(Box::new(super::actp::Actp::new(cfg)?)));
+        r.register("actvp", |cfg| Ok(Box::new(super::actvp::Actvp::new(cfg)?)));
         for name in ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"] {
             r.plan(name, "a model of the study not yet implemented in tactile-bench");
         }

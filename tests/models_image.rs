@@ -1,0 +1,439 @@
+//! The image models (ACTVP, PMN, PMN-AC, PMN-AC-NA) and their building blocks: the fast
+//! convolution and the fused ConvLSTM gates against candle's own ops, a ConvLSTM step and
+//! whole rollouts against plain-f32 implementations written from STUDY §4 and the study's
+//! PyTorch code, sizes, shapes, seeded determinism and learning.
+
+use candle_core::{Device, Tensor, Var};
+use std::collections::HashMap;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tactile_bench::models::conv::{conv2d_same, convlstm_gates, max_pool2, upsample_nearest2, ConvLstm, ConvLstmState};
+use tactile_bench::models::layers::ParamStore;
+use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
+use tactile_bench::spec::LossKind;
+use tactile_bench::train::adam::Adam;
+
+// ---- Helpers --------------------------------------------------------------------------------
+
+fn uniform(rng: &mut ChaCha8Rng, n: usize, lo: f32, hi: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(lo..hi)).collect()
+}
+
+fn tensor(rng: &mut ChaCha8Rng, dims: &[usize], lo: f32, hi: f32) -> Tensor {
+    Tensor::from_vec(uniform(rng, dims.iter().product(), lo, hi), dims, &Device::Cpu).unwrap()
+}
+
+fn var(rng: &mut ChaCha8Rng, dims: &[usize], lo: f32, hi: f32) -> Var {
+    Var::from_tensor(&tensor(rng, dims, lo, hi)).unwrap()
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (k, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{what}: value {k}: {x} vs {y}");
+    }
+}
+
+/// A batch of `b` random windows of `s`×`s` images, values in [0, 1).
+fn image_batch(b: usize, s: usize, cfg: &ModelConfig, seed: u64) -> Batch {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let t = cfg.context + cfg.horizon;
+    Batch {
+        frames: tensor(&mut rng, &[b, t, 3, s, s], 0.0, 1.0),
+        poses: tensor(&mut rng, &[b, t, cfg.pose_dim], 0.0, 1.0),
+        context: cfg.context,
+        horizon: cfg.horizon,
+    }
+}
+
+fn build(name: &str, cfg: &ModelConfig) -> Box<dyn Model> {
+    Registry::builtin().build(name, cfg).unwrap()
+}
+
+fn weights(model: &dyn Model) -> Vec<(String, Vec<f32>)> {
+    let data = model.varmap().unwrap().data().lock().unwrap();
+    let mut v: Vec<_> = data.iter().map(|(k, var)| (k.clone(), flat(var.as_tensor()))).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// The variables of `varmap` by name.
+fn params(varmap: &candle_nn::VarMap) -> HashMap<String, Vec<f32>> {
+    varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), flat(v.as_tensor()))).collect()
+}
+
+fn param<'a>(p: &'a HashMap<String, Vec<f32>>, name: &str) -> &'a [f32] {
+    p.get(name).unwrap_or_else(|| panic!("no parameter {name}"))
+}
+
+const IMAGE_MODELS: [(&str, &str, usize); 1] = [("actvp", "ACTVP", 66_123)];
+
+// ---- Plain-f32 reference implementations ----------------------------------------------------
+
+/// A stride-1 "same" convolution of one image `x` (`[cin, h, w]`) with a PyTorch kernel
+/// `[cout, cin, k, k]`, by direct summation.
+fn conv_ref(x: &[f32], cin: usize, h: usize, w: usize, weight: &[f32], bias: &[f32], k: usize) -> Vec<f32> {
+    let cout = bias.len();
+    let pad = (k / 2) as isize;
+    let mut out = vec![0f32; cout * h * w];
+    for o in 0..cout {
+        for y in 0..h {
+            for xx in 0..w {
+                let mut acc = bias[o] as f64;
+                for c in 0..cin {
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let (sy, sx) = (y as isize + ky as isize - pad, xx as isize + kx as isize - pad);
+                            if sy >= 0 && sy < h as isize && sx >= 0 && sx < w as isize {
+                                let v = x[(c * h + sy as usize) * w + sx as usize];
+                                acc += (weight[((o * cin + c) * k + ky) * k + kx] * v) as f64;
+                            }
+                        }
+                    }
+                }
+                out[(o * h + y) * w + xx] = acc as f32;
+            }
+        }
+    }
+    out
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// One ConvLSTM step on one image, from the PyTorch `ConvLSTMCell.forward`: returns (h, c).
+fn convlstm_ref(p: &HashMap<String, Vec<f32>>, name: &str, x: &[f32], cin: usize, hd: usize, hw: (usize, usize), state: &(Vec<f32>, Vec<f32>)) -> (Vec<f32>, Vec<f32>) {
+    let (h, w) = hw;
+    let combined: Vec<f32> = x.iter().chain(&state.0).copied().collect();
+    let g = conv_ref(&combined, cin + hd, h, w, param(p, &format!("{name}.conv.weight")), param(p, &format!("{name}.conv.bias")), 3);
+    gates_ref(&g, &state.1)
+}
+
+/// The gate update on `[4·hd, n]` pre-activations (i, f, o, g) and a cell `[hd, n]`.
+fn gates_ref(g: &[f32], c: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let n = c.len();
+    let (mut h_new, mut c_new) = (vec![0f32; n], vec![0f32; n]);
+    for j in 0..n {
+        let (i, f, o, gg) = (sigmoid(g[j]), sigmoid(g[n + j]), sigmoid(g[2 * n + j]), g[3 * n + j].tanh());
+        c_new[j] = f * c[j] + i * gg;
+        h_new[j] = o * c_new[j].tanh();
+    }
+    (h_new, c_new)
+}
+
+/// `n` constant planes of `hw` pixels holding `values`.
+fn planes_ref(values: &[f32], hw: usize) -> Vec<f32> {
+    values.iter().flat_map(|&v| std::iter::repeat_n(v, hw)).collect()
+}
+
+/// ACTVP on one window of `s`×`s` images, written from the study's PyTorch forward.
+fn actvp_ref(model: &HashMap<String, Vec<f32>>, frames: &[Vec<f32>], poses: &[Vec<f32>], c: usize, s: usize) -> Vec<Vec<f32>> {
+    let hw = s * s;
+    let mut s1 = (vec![0f32; 12 * hw], vec![0f32; 12 * hw]);
+    let mut s2 = (vec![0f32; 24 * hw], vec![0f32; 24 * hw]);
+    let (mut outs, mut prev) = (Vec::new(), Vec::new());
+    let p = poses[0].len();
+    for i in 0..frames.len() - 1 {
+        let x = if i < c { frames[i].clone() } else { prev.clone() };
+        s1 = convlstm_ref(model, "convlstm1", &x, 3, 12, (s, s), &s1);
+        let tile: Vec<f32> = poses[0].iter().chain(&poses[i + 1]).copied().collect();
+        let in2: Vec<f32> = planes_ref(&tile, hw).into_iter().chain(s1.0.iter().copied()).collect();
+        s2 = convlstm_ref(model, "convlstm2", &in2, 2 * p + 12, 24, (s, s), &s2);
+        let skip: Vec<f32> = s2.0.iter().chain(&x).copied().collect();
+        let y1 = conv_ref(&skip, 27, s, s, param(model, "conv1.weight"), param(model, "conv1.bias"), 5);
+        let y = conv_ref(&y1, 24, s, s, param(model, "conv2.weight"), param(model, "conv2.bias"), 5);
+        if i + 1 >= c {
+            outs.push(y.clone());
+        }
+        prev = y;
+    }
+    outs
+}
+
+/// Window `w` of a batch as flat frames and poses.
+fn window(batch: &Batch, w: usize) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    let frames = batch.frames.get(w).unwrap();
+    let t = frames.dims()[0];
+    let f = (0..t).map(|i| flat(&frames.get(i).unwrap())).collect();
+    let p = batch.poses.get(w).unwrap().to_vec2::<f32>().unwrap();
+    (f, p)
+}
+
+// ---- Building blocks ------------------------------------------------------------------------
+
+/// candle's `conv2d` plus the bias: the reference for [`conv2d_same`].
+fn candle_conv(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+    let k = w.dims()[2];
+    x.conv2d(w, k / 2, 1, 1, 1).unwrap().broadcast_add(&b.reshape((1, (), 1, 1)).unwrap()).unwrap()
+}
+
+#[test]
+fn conv_matches_candle_forward_and_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // (batch, cin, cout, h, w, k): both thread paths (batch 1 and several), row chunking
+    // (48 channels × 32 columns), 5×5 kernels, non-square images, one-channel output.
+    for (b, cin, cout, h, w, k) in [(1, 3, 8, 6, 7, 3), (3, 15, 48, 8, 8, 3), (2, 48, 8, 32, 32, 3), (2, 27, 24, 9, 5, 5), (3, 4, 1, 4, 4, 5)] {
+        let x = var(&mut rng, &[b, cin, h, w], -1.0, 1.0);
+        let bound = 1.0 / ((cin * k * k) as f32).sqrt();
+        let wt = var(&mut rng, &[cout, cin, k, k], -bound, bound);
+        let bias = var(&mut rng, &[cout], -bound, bound);
+        let probe = tensor(&mut rng, &[b, cout, h, w], -1.0, 1.0);
+        let ours = conv2d_same(x.as_tensor(), wt.as_tensor(), bias.as_tensor()).unwrap();
+        let theirs = candle_conv(x.as_tensor(), wt.as_tensor(), bias.as_tensor());
+        let what = format!("b{b} {cin}→{cout} {h}×{w} k{k}");
+        assert!(max_abs_diff(&ours, &theirs) < 1e-4, "{what}: forward");
+        let g_ours = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bias)] {
+            let (a, c) = (g_ours.get(v.as_tensor()).unwrap(), g_theirs.get(v.as_tensor()).unwrap());
+            assert!(max_abs_diff(a, c) < 1e-4 * (1.0 + flat(c).iter().fold(0f32, |m, x| m.max(x.abs()))), "{what}: d{name}");
+        }
+    }
+}
+
+#[test]
+fn conv_matches_direct_summation() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let (cin, cout, h, w, k) = (5, 6, 7, 9, 5);
+    let x = tensor(&mut rng, &[2, cin, h, w], -1.0, 1.0);
+    let wt = tensor(&mut rng, &[cout, cin, k, k], -0.2, 0.2);
+    let bias = tensor(&mut rng, &[cout], -0.2, 0.2);
+    let ours = conv2d_same(&x, &wt, &bias).unwrap();
+    for i in 0..2 {
+        let want = conv_ref(&flat(&x.get(i).unwrap()), cin, h, w, &flat(&wt), &flat(&bias), k);
+        assert_close(&flat(&ours.get(i).unwrap()), &want, 1e-5, "direct conv");
+    }
+}
+
+#[test]
+fn conv_rejects_bad_shapes() {
+    let x = Tensor::zeros((1, 3, 4, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let even = Tensor::zeros((2, 3, 2, 2), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let wrong_in = Tensor::zeros((2, 4, 3, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let bias = Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap();
+    assert!(conv2d_same(&x, &even, &bias).is_err());
+    assert!(conv2d_same(&x, &wrong_in, &bias).is_err());
+}
+
+/// The fused gates against the same update composed of candle ops, values and gradients.
+#[test]
+fn fused_gates_match_composed_candle_ops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let (b, hd, h, w) = (3, 5, 4, 6);
+    let g = var(&mut rng, &[b, 4 * hd, h, w], -4.0, 4.0);
+    let c = var(&mut rng, &[b, hd, h, w], -2.0, 2.0);
+    let (ph, pc) = (tensor(&mut rng, &[b, hd, h, w], -1.0, 1.0), tensor(&mut rng, &[b, hd, h, w], -1.0, 1.0));
+    let (h1, c1) = convlstm_gates(g.as_tensor(), c.as_tensor()).unwrap();
+    let part = |k: usize| g.as_tensor().narrow(1, k * hd, hd).unwrap();
+    let sig = |t: Tensor| candle_nn::ops::sigmoid(&t).unwrap();
+    let c2 = ((sig(part(1)) * c.as_tensor()).unwrap() + (sig(part(0)) * part(3).tanh().unwrap()).unwrap()).unwrap();
+    let h2 = (sig(part(2)) * c2.tanh().unwrap()).unwrap();
+    assert!(max_abs_diff(&h1, &h2) < 1e-6 && max_abs_diff(&c1, &c2) < 1e-6, "forward");
+    let loss = |h: &Tensor, c: &Tensor| ((h * &ph).unwrap().sum_all().unwrap() + (c * &pc).unwrap().sum_all().unwrap()).unwrap();
+    let ga = loss(&h1, &c1).backward().unwrap();
+    let gb = loss(&h2, &c2).backward().unwrap();
+    for (name, v) in [("gates", &g), ("cell", &c)] {
+        let d = max_abs_diff(ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
+        assert!(d < 1e-5, "d{name}: {d}");
+    }
+}
+
+/// Max-pooling and upsampling against candle's forward ops; gradients against the
+/// definition (candle's own max-pool gradient is scaled by the window's fraction of maxima,
+/// a quarter for a unique maximum, so it is not a reference).
+#[test]
+fn pooling_and_upsampling_match_candle_and_their_definitions() {
+    let mut rng = ChaCha8Rng::seed_from_u64(14);
+    let (b, c, h, w) = (2, 3, 6, 8);
+    let x = var(&mut rng, &[b, c, h, w], -1.0, 1.0);
+    let probe_pool = tensor(&mut rng, &[b, c, h / 2, w / 2], -1.0, 1.0);
+    let probe_up = tensor(&mut rng, &[b, c, 2 * h, 2 * w], -1.0, 1.0);
+    let pooled = max_pool2(x.as_tensor()).unwrap();
+    assert_eq!(max_abs_diff(&pooled, &x.as_tensor().max_pool2d(2).unwrap()), 0.0);
+    let grads = (pooled * &probe_pool).unwrap().sum_all().unwrap().backward().unwrap();
+    let (xs, pp) = (flat(x.as_tensor()), flat(&probe_pool));
+    let mut want = vec![0f32; xs.len()];
+    for plane in 0..b * c {
+        for oy in 0..h / 2 {
+            for ox in 0..w / 2 {
+                let cells = [(0, 0), (0, 1), (1, 0), (1, 1)].map(|(dy, dx)| (plane * h + 2 * oy + dy) * w + 2 * ox + dx);
+                let best = cells.into_iter().fold(cells[0], |m, i| if xs[i] > xs[m] { i } else { m });
+                want[best] = pp[(plane * (h / 2) + oy) * (w / 2) + ox];
+            }
+        }
+    }
+    assert_eq!(flat(grads.get(x.as_tensor()).unwrap()), want, "max-pool gradient");
+
+    let up = upsample_nearest2(x.as_tensor()).unwrap();
+    assert_eq!(max_abs_diff(&up, &x.as_tensor().upsample_nearest2d(2 * h, 2 * w).unwrap()), 0.0);
+    let grads = (up * &probe_up).unwrap().sum_all().unwrap().backward().unwrap();
+    let pu = flat(&probe_up);
+    let want: Vec<f32> = (0..xs.len())
+        .map(|i| {
+            let (plane, y, xx) = (i / (h * w), (i / w) % h, i % w);
+            [(0, 0), (0, 1), (1, 0), (1, 1)].iter().map(|(dy, dx)| pu[(plane * 2 * h + 2 * y + dy) * 2 * w + 2 * xx + dx]).sum()
+        })
+        .collect();
+    assert_close(&flat(grads.get(x.as_tensor()).unwrap()), &want, 1e-6, "upsampling gradient");
+}
+
+/// Two ConvLSTM steps (from the zero state, then from the state it produced) against the
+/// plain-f32 cell.
+#[test]
+fn convlstm_steps_match_a_plain_cell() {
+    let (cin, hd, h, w) = (4, 6, 5, 7);
+    let mut p = ParamStore::new(5, &Device::Cpu);
+    let cell = ConvLstm::new(&mut p, "cell", cin, hd, 3).unwrap();
+    assert_eq!(p.parameter_count(), 4 * hd * (cin + hd) * 9 + 4 * hd);
+    let weights = params(&p.into_varmap());
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    let bound = cell.bind(Mode::Eval).unwrap();
+    let mut state = ConvLstmState::zero();
+    let mut reference = vec![(vec![0f32; hd * h * w], vec![0f32; hd * h * w]); 2];
+    for step in 0..2 {
+        // The input as two channel groups, concatenated by the cell.
+        let x = tensor(&mut rng, &[2, cin, h, w], -1.0, 1.0);
+        let (a, b) = (x.narrow(1, 0, 1).unwrap(), x.narrow(1, 1, cin - 1).unwrap());
+        let (out, next) = bound.step(&[&a, &b], &state).unwrap();
+        state = next;
+        assert_eq!(out.dims(), &[2, hd, h, w]);
+        for (i, r) in reference.iter_mut().enumerate() {
+            *r = convlstm_ref(&weights, "cell", &flat(&x.get(i).unwrap()), cin, hd, (h, w), r);
+            assert_close(&flat(&out.get(i).unwrap()), &r.0, 1e-5, &format!("step {step} h"));
+            assert_close(&flat(&state.cell().unwrap().get(i).unwrap()), &r.1, 1e-5, &format!("step {step} c"));
+        }
+    }
+    assert!(bound.step(&[&tensor(&mut rng, &[2, cin + 1, h, w], 0.0, 1.0)], &state).is_err(), "wrong input channels");
+}
+
+// ---- Models ---------------------------------------------------------------------------------
+
+#[test]
+fn parameter_counts_names_and_flags() {
+    let cfg = ModelConfig::study();
+    let registry = Registry::builtin();
+    for (name, display, count) in IMAGE_MODELS {
+        assert!(registry.names().contains(&name), "{name} is registered (so the generic registry tests cover it)");
+        assert!(registry.planned_reason(name).is_none());
+        let model = build(name, &cfg);
+        let info = model.info();
+        assert_eq!(info.parameters, count, "{name}");
+        assert_eq!(weights(model.as_ref()).iter().map(|(_, w)| w.len()).sum::<usize>(), count, "{name} varmap");
+        assert_eq!(info.display_name, display);
+        assert_eq!(info.representation, Representation::Image { size: 32 });
+        assert!(info.extends_horizon && info.features.image && !info.features.linear && !info.features.stochastic);
+        assert!(!info.features.encoder_decoder);
+        assert_eq!((info.training.learning_rate, info.training.batch_size), (1e-3, 32));
+    }
+    let actvp = build("actvp", &cfg);
+    assert_eq!(actvp.info().training.loss, LossKind::WeightedL1);
+    assert_eq!(actvp.info().training.epochs, 50);
+    assert!(actvp.info().features.action_conditioned && !actvp.info().features.optical_flow);
+    let names: Vec<String> = weights(actvp.as_ref()).into_iter().map(|(k, _)| k).collect();
+    assert_eq!(names, ["conv1.bias", "conv1.weight", "conv2.bias", "conv2.weight", "convlstm1.conv.bias", "convlstm1.conv.weight", "convlstm2.conv.bias", "convlstm2.conv.weight"]);
+    // PyTorch's default bounds, 1/√(in·k·k).
+    let p = params(actvp.varmap().unwrap());
+    for (name, fan_in) in [("convlstm1.conv", 15 * 9), ("convlstm2.conv", 48 * 9), ("conv1", 27 * 25), ("conv2", 24 * 25)] {
+        let bound = 1.0 / (fan_in as f32).sqrt();
+        for part in ["weight", "bias"] {
+            let w = param(&p, &format!("{name}.{part}"));
+            let max = w.iter().fold(0f32, |m, x| m.max(x.abs()));
+            assert!(max <= bound && max > 0.5 * bound, "{name}.{part}: max |w| {max}, bound {bound}");
+        }
+    }
+}
+
+#[test]
+fn sizes_follow_the_pose_dimension_and_options_are_checked() {
+    let cfg = ModelConfig { pose_dim: 9, ..ModelConfig::study() };
+    // ConvLSTM2 sees 18 tile planes: (18 + 12 + 24)·96·9 + 96.
+    let convlstm2 = 54 * 96 * 9 + 96;
+    assert_eq!(build("actvp", &cfg).info().parameters, 6_528 + convlstm2 + 16_224 + 1_803);
+    let bad = ModelConfig { options: serde_yaml_ng::from_str("hidden: 3").unwrap(), ..ModelConfig::study() };
+    let err = Registry::builtin().build("actvp", &bad).err().unwrap().to_string();
+    assert!(err.contains("actvp") && err.contains("hidden"), "{err}");
+}
+
+#[test]
+fn outputs_have_the_horizon_shape() {
+    let cfg = ModelConfig { context: 3, horizon: 2, ..ModelConfig::study() };
+    for (name, _, _) in IMAGE_MODELS {
+        let model = build(name, &cfg);
+        let batch = image_batch(2, 32, &cfg, 1);
+        for mode in [Mode::Eval, Mode::Train] {
+            assert_eq!(model.forward(&batch, mode).unwrap().dims(), &[2, 2, 3, 32, 32], "{name}");
+        }
+    }
+}
+
+#[test]
+fn actvp_forward_matches_a_plain_implementation() {
+    let cfg = ModelConfig { context: 3, horizon: 3, ..ModelConfig::study() };
+    let model = build("actvp", &cfg);
+    let s = 6;
+    let batch = image_batch(2, s, &cfg, 3);
+    let eval = model.forward(&batch, Mode::Eval).unwrap();
+    let train = model.forward(&batch, Mode::Train).unwrap();
+    for w in 0..2 {
+        let (frames, poses) = window(&batch, w);
+        let want = actvp_ref(&params(model.varmap().unwrap()), &frames, &poses, cfg.context, s);
+        for (t, want_t) in want.iter().enumerate() {
+            assert_close(&flat(&eval.get(w).unwrap().get(t).unwrap()), want_t, 1e-4, "actvp eval");
+            assert_close(&flat(&train.get(w).unwrap().get(t).unwrap()), want_t, 1e-4, "actvp train");
+        }
+    }
+}
+
+/// Runs `steps` Adam updates of `name` on one fixed batch; returns the losses.
+fn train_losses(name: &str, cfg: &ModelConfig, batch: &Batch, steps: usize, lr: f64) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
+    let model = build(name, cfg);
+    let mut adam = Adam::new(model.varmap().unwrap(), lr);
+    let kind = model.info().training.loss;
+    let losses = (0..steps)
+        .map(|_| {
+            let loss = model.training_loss(batch, kind).unwrap();
+            adam.step(&loss.backward().unwrap()).unwrap();
+            loss.to_scalar::<f32>().unwrap()
+        })
+        .collect();
+    (losses, weights(model.as_ref()))
+}
+
+#[test]
+fn seeded_init_forward_and_training_are_deterministic() {
+    let cfg = ModelConfig { context: 2, horizon: 2, ..ModelConfig::study() };
+    let batch = image_batch(2, 8, &cfg, 4);
+    for (name, _, _) in IMAGE_MODELS {
+        let (a, b) = (build(name, &cfg), build(name, &cfg));
+        assert_eq!(weights(a.as_ref()), weights(b.as_ref()), "{name}: same seed, same weights");
+        let other = build(name, &ModelConfig { seed: 43, ..cfg.clone() });
+        assert_ne!(weights(a.as_ref()), weights(other.as_ref()), "{name}: another seed");
+        let (ya, yb) = (a.forward(&batch, Mode::Eval).unwrap(), b.forward(&batch, Mode::Eval).unwrap());
+        assert_eq!(flat(&ya), flat(&yb), "{name}: forward");
+        let (la, wa) = train_losses(name, &cfg, &batch, 2, 1e-3);
+        let (lb, wb) = train_losses(name, &cfg, &batch, 2, 1e-3);
+        assert_eq!(la, lb, "{name}: losses");
+        assert_eq!(wa, wb, "{name}: trained weights");
+    }
+}
+
+#[test]
+fn training_on_a_tiny_problem_lowers_the_loss() {
+    let cfg = ModelConfig { context: 2, horizon: 3, ..ModelConfig::study() };
+    let batch = image_batch(2, 8, &cfg, 5);
+    for (name, _, _) in IMAGE_MODELS {
+        let (losses, _) = train_losses(name, &cfg, &batch, 40, 3e-3);
+        let (first, last) = (losses[0], *losses.last().unwrap());
+        assert!(last < 0.5 * first, "{name}: loss {first} → {last}");
+    }
+}
