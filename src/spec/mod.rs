@@ -554,7 +554,7 @@ fn default_steps() -> Vec<usize> {
     vec![1, 5, 10]
 }
 fn default_eval_batch() -> usize {
-    256
+    32
 }
 
 impl Default for EvaluationSpec {
@@ -562,7 +562,7 @@ impl Default for EvaluationSpec {
         EvaluationSpec {
             ssim: true,
             table_steps: default_steps(),
-            batch_size: 256,
+            batch_size: 32,
             train_stride: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
