@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor, Var};
 use std::collections::HashMap;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tactile_bench::models::conv::{conv2d_same, convlstm_gates, max_pool2, upsample_nearest2, ConvLstm, ConvLstmState};
+use tactile_bench::models::conv::{conv2d_same, max_pool2, upsample_nearest2, Channels, Conv2d, ConvLstm, ConvLstmState};
 use tactile_bench::models::layers::ParamStore;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
 use tactile_bench::spec::LossKind;
@@ -225,27 +225,112 @@ fn conv_rejects_bad_shapes() {
     assert!(conv2d_same(&x, &wrong_in, &bias).is_err());
 }
 
-/// The fused gates against the same update composed of candle ops, values and gradients.
-#[test]
-fn fused_gates_match_composed_candle_ops() {
-    let mut rng = ChaCha8Rng::seed_from_u64(13);
-    let (b, hd, h, w) = (3, 5, 4, 6);
-    let g = var(&mut rng, &[b, 4 * hd, h, w], -4.0, 4.0);
-    let c = var(&mut rng, &[b, hd, h, w], -2.0, 2.0);
-    let (ph, pc) = (tensor(&mut rng, &[b, hd, h, w], -1.0, 1.0), tensor(&mut rng, &[b, hd, h, w], -1.0, 1.0));
-    let (h1, c1) = convlstm_gates(g.as_tensor(), c.as_tensor()).unwrap();
-    let part = |k: usize| g.as_tensor().narrow(1, k * hd, hd).unwrap();
-    let sig = |t: Tensor| candle_nn::ops::sigmoid(&t).unwrap();
-    let c2 = ((sig(part(1)) * c.as_tensor()).unwrap() + (sig(part(0)) * part(3).tanh().unwrap()).unwrap()).unwrap();
-    let h2 = (sig(part(2)) * c2.tanh().unwrap()).unwrap();
-    assert!(max_abs_diff(&h1, &h2) < 1e-6 && max_abs_diff(&c1, &c2) < 1e-6, "forward");
-    let loss = |h: &Tensor, c: &Tensor| ((h * &ph).unwrap().sum_all().unwrap() + (c * &pc).unwrap().sum_all().unwrap()).unwrap();
-    let ga = loss(&h1, &c1).backward().unwrap();
-    let gb = loss(&h2, &c2).backward().unwrap();
-    for (name, v) in [("gates", &g), ("cell", &c)] {
-        let d = max_abs_diff(ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
-        assert!(d < 1e-5, "d{name}: {d}");
+/// `n` constant `h`×`w` planes per image holding `values` (`[B, n]`), with candle ops.
+fn candle_planes(values: &Tensor, h: usize, w: usize) -> Tensor {
+    let (b, n) = values.dims2().unwrap();
+    values.reshape((b, n, 1, 1)).unwrap().broadcast_as((b, n, h, w)).unwrap().contiguous().unwrap()
+}
+
+/// The gradients of `Σ probe·out` with respect to `vars`.
+fn grads_of(out: &Tensor, probe: &Tensor, vars: &[&Tensor]) -> Vec<Tensor> {
+    let g = (out * probe).unwrap().sum_all().unwrap().backward().unwrap();
+    vars.iter().map(|v| g.get(v).cloned().unwrap_or_else(|| v.zeros_like().unwrap())).collect()
+}
+
+fn assert_grads_close(a: &[Tensor], b: &[Tensor], tol: f32, what: &str) {
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        let scale = 1.0 + flat(y).iter().fold(0f32, |m, v| m.max(v.abs()));
+        let d = max_abs_diff(x, y);
+        assert!(d <= tol * scale, "{what}: gradient {i} differs by {d} (scale {scale})");
     }
+}
+
+/// A layer over channel groups (constant planes first, then two tensors) with fused ReLU,
+/// against candle's conv2d of the materialised concatenation, values and gradients.
+#[test]
+fn multi_group_conv_with_relu_matches_candle() {
+    let mut rng = ChaCha8Rng::seed_from_u64(16);
+    let (b, h, w) = (3, 7, 6);
+    let mut p = ParamStore::new(9, &Device::Cpu);
+    let layer = Conv2d::new(&mut p, "layer", 4 + 2 + 5, 8, 3).unwrap();
+    let vm = p.into_varmap();
+    let (weight, bias) = {
+        let d = vm.data().lock().unwrap();
+        (d["layer.weight"].as_tensor().clone(), d["layer.bias"].as_tensor().clone())
+    };
+    let tile = tensor(&mut rng, &[b, 4], -1.0, 1.0);
+    let a = var(&mut rng, &[b, 2, h, w], -1.0, 1.0);
+    let c = var(&mut rng, &[b, 5, h, w], -1.0, 1.0);
+    let probe = tensor(&mut rng, &[b, 8, h, w], -1.0, 1.0);
+    let bound = layer.bind(Mode::Train).unwrap();
+    let ours = bound.forward_relu(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())]).unwrap();
+    let input = Tensor::cat(&[&candle_planes(&tile, h, w), a.as_tensor(), c.as_tensor()], 1).unwrap();
+    let theirs = candle_conv(&input, &weight, &bias).relu().unwrap();
+    assert!(max_abs_diff(&ours, &theirs) < 1e-5, "forward");
+    let vars = [a.as_tensor(), c.as_tensor(), &weight, &bias];
+    assert_grads_close(&grads_of(&ours, &probe, &vars), &grads_of(&theirs, &probe, &vars), 1e-5, "multi-group conv");
+    let plain = bound.forward(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())]).unwrap();
+    assert!(max_abs_diff(&plain, &candle_conv(&input, &weight, &bias)) < 1e-5, "without ReLU");
+    // Constant groups must come first, and the channels must add up.
+    assert!(bound.forward(&[Channels::All(a.as_tensor()), Channels::Constant(&tile), Channels::All(c.as_tensor())]).is_err());
+    assert!(bound.forward(&[Channels::Constant(&tile), Channels::All(c.as_tensor())]).is_err());
+}
+
+/// Two stacked ConvLSTM cells over three steps (the second fed constant planes and the
+/// first's h, as in ACTVP) against the same cells composed of candle ops (conv2d, cat,
+/// narrow, sigmoid, tanh): states, and gradients of the inputs and every weight.
+#[test]
+fn convlstm_steps_match_composed_candle_ops() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let (b, h, w, cin, h1, h2, nt) = (2, 5, 6, 3, 4, 5, 3);
+    let mut p = ParamStore::new(8, &Device::Cpu);
+    let cell1 = ConvLstm::new(&mut p, "a", cin, h1, 3).unwrap();
+    let cell2 = ConvLstm::new(&mut p, "b", nt + h1, h2, 3).unwrap();
+    let vm = p.into_varmap();
+    let get = |n: &str| vm.data().lock().unwrap()[n].as_tensor().clone();
+    let (wa, ba, wbk, bb) = (get("a.conv.weight"), get("a.conv.bias"), get("b.conv.weight"), get("b.conv.bias"));
+    let xs: Vec<Var> = (0..3).map(|_| var(&mut rng, &[b, cin, h, w], -1.0, 1.0)).collect();
+    let tiles: Vec<Tensor> = (0..3).map(|_| tensor(&mut rng, &[b, nt], -1.0, 1.0)).collect();
+    let probe_h = tensor(&mut rng, &[b, h2, h, w], -1.0, 1.0);
+    let probe_c = tensor(&mut rng, &[b, h2, h, w], -1.0, 1.0);
+
+    let (c1, c2) = (cell1.bind(Mode::Train).unwrap(), cell2.bind(Mode::Train).unwrap());
+    let (mut s1, mut s2) = (ConvLstmState::zero(), ConvLstmState::zero());
+    for (x, tile) in xs.iter().zip(&tiles) {
+        s1 = c1.step(&[Channels::All(x.as_tensor())], &s1).unwrap();
+        s2 = c2.step(&[Channels::Constant(tile), Channels::Hidden(&s1)], &s2).unwrap();
+    }
+    let (ours_h, ours_c) = (s2.h().unwrap().unwrap(), s2.c().unwrap().unwrap());
+
+    let cell = |x: &Tensor, state: Option<(Tensor, Tensor)>, wt: &Tensor, bias: &Tensor, hd: usize| -> (Tensor, Tensor) {
+        let (hh, cc) = state.unwrap_or_else(|| {
+            let z = Tensor::zeros((b, hd, h, w), candle_core::DType::F32, &Device::Cpu).unwrap();
+            (z.clone(), z)
+        });
+        let g = candle_conv(&Tensor::cat(&[x, &hh], 1).unwrap(), wt, bias);
+        let part = |k: usize| g.narrow(1, k * hd, hd).unwrap();
+        let sig = |t: Tensor| candle_nn::ops::sigmoid(&t).unwrap();
+        let c_new = ((sig(part(1)) * cc).unwrap() + (sig(part(0)) * part(3).tanh().unwrap()).unwrap()).unwrap();
+        let h_new = (sig(part(2)) * c_new.tanh().unwrap()).unwrap();
+        (h_new, c_new)
+    };
+    let (mut r1, mut r2): (Option<(Tensor, Tensor)>, Option<(Tensor, Tensor)>) = (None, None);
+    for (x, tile) in xs.iter().zip(&tiles) {
+        let n1 = cell(x.as_tensor(), r1.take(), &wa, &ba, h1);
+        let in2 = Tensor::cat(&[&candle_planes(tile, h, w), &n1.0], 1).unwrap();
+        r2 = Some(cell(&in2, r2.take(), &wbk, &bb, h2));
+        r1 = Some(n1);
+    }
+    let (ref_h, ref_c) = r2.unwrap();
+    assert!(max_abs_diff(&ours_h, &ref_h) < 1e-5 && max_abs_diff(&ours_c, &ref_c) < 1e-5, "states");
+
+    let mut vars: Vec<&Tensor> = xs.iter().map(|v| v.as_tensor()).collect();
+    vars.extend([&wa, &ba, &wbk, &bb]);
+    let loss = |hh: &Tensor, cc: &Tensor| ((hh * &probe_h).unwrap().sum_all().unwrap() + (cc * &probe_c).unwrap().sum_all().unwrap()).unwrap();
+    let ga = loss(&ours_h, &ours_c).backward().unwrap();
+    let gb = loss(&ref_h, &ref_c).backward().unwrap();
+    let pick = |g: &candle_core::backprop::GradStore| vars.iter().map(|v| g.get(v).unwrap().clone()).collect::<Vec<_>>();
+    assert_grads_close(&pick(&ga), &pick(&gb), 1e-5, "ConvLSTM");
 }
 
 /// Max-pooling and upsampling against candle's forward ops; gradients against the
@@ -301,19 +386,17 @@ fn convlstm_steps_match_a_plain_cell() {
     let mut state = ConvLstmState::zero();
     let mut reference = vec![(vec![0f32; hd * h * w], vec![0f32; hd * h * w]); 2];
     for step in 0..2 {
-        // The input as two channel groups, concatenated by the cell.
         let x = tensor(&mut rng, &[2, cin, h, w], -1.0, 1.0);
-        let (a, b) = (x.narrow(1, 0, 1).unwrap(), x.narrow(1, 1, cin - 1).unwrap());
-        let (out, next) = bound.step(&[&a, &b], &state).unwrap();
-        state = next;
+        state = bound.step(&[Channels::All(&x)], &state).unwrap();
+        let out = state.h().unwrap().unwrap();
         assert_eq!(out.dims(), &[2, hd, h, w]);
         for (i, r) in reference.iter_mut().enumerate() {
             *r = convlstm_ref(&weights, "cell", &flat(&x.get(i).unwrap()), cin, hd, (h, w), r);
             assert_close(&flat(&out.get(i).unwrap()), &r.0, 1e-5, &format!("step {step} h"));
-            assert_close(&flat(&state.cell().unwrap().get(i).unwrap()), &r.1, 1e-5, &format!("step {step} c"));
+            assert_close(&flat(&state.c().unwrap().unwrap().get(i).unwrap()), &r.1, 1e-5, &format!("step {step} c"));
         }
     }
-    assert!(bound.step(&[&tensor(&mut rng, &[2, cin + 1, h, w], 0.0, 1.0)], &state).is_err(), "wrong input channels");
+    assert!(bound.step(&[Channels::All(&tensor(&mut rng, &[2, cin + 1, h, w], 0.0, 1.0))], &state).is_err(), "wrong input channels");
 }
 
 // ---- Models ---------------------------------------------------------------------------------

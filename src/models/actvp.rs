@@ -4,7 +4,7 @@
 //! concat(tile, h1); concat(h2, input image) → conv 5×5 (24 + 3) → 24 → conv 5×5 24 → 3, no
 //! activations. Driven by the shared [`rollout`](super::rollout::rollout).
 
-use super::conv::{constant_planes, BoundConv2d, BoundConvLstm, Conv2d, ConvLstm, ConvLstmState};
+use super::conv::{BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState};
 use super::layers::{parse_options, ParamStore};
 use super::rollout::{rollout, RecurrentCell};
 use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
@@ -81,11 +81,11 @@ impl RecurrentCell for ActvpCell {
     }
 
     fn step(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
-        let (_, _, h, w) = x.dims4()?;
-        let (h1, s1) = self.convlstm1.step(&[x], &s.0)?;
-        let tile = constant_planes(&Tensor::cat(&[state_pose, action], 1)?, h, w)?;
-        let (h2, s2) = self.convlstm2.step(&[&tile, &h1], &s.1)?;
-        let y = self.conv2.forward(&self.conv1.forward(&Tensor::cat(&[&h2, x], 1)?)?)?;
+        let s1 = self.convlstm1.step(&[Channels::All(x)], &s.0)?;
+        let tile = Tensor::cat(&[state_pose, action], 1)?;
+        let s2 = self.convlstm2.step(&[Channels::Constant(&tile), Channels::Hidden(&s1)], &s.1)?;
+        let y1 = self.conv1.forward(&[Channels::Hidden(&s2), Channels::All(x)])?;
+        let y = self.conv2.forward(&[Channels::All(&y1)])?;
         Ok((y, (s1, s2)))
     }
 }
@@ -99,8 +99,8 @@ impl Model for Actvp {
         let cell = ActvpCell {
             convlstm1: self.convlstm1.bind(mode)?,
             convlstm2: self.convlstm2.bind(mode)?,
-            conv1: self.conv1.bind(mode),
-            conv2: self.conv2.bind(mode),
+            conv1: self.conv1.bind(mode)?,
+            conv2: self.conv2.bind(mode)?,
         };
         rollout(&cell, batch)
     }

@@ -1,36 +1,57 @@
 //! Convolutional building blocks of the image models (ACTVP and the PMN family, STUDY §4).
 //!
-//! Everything here works on `[B, C, H, W]` f32 tensors on the CPU and has its own backward
-//! pass, because candle's CPU convolution backward (a direct `conv_transpose2d` for the input
-//! gradient) is far too slow for a 19-step recurrent rollout:
+//! candle's CPU convolution is slow, its backward pass (a direct `conv_transpose2d` for the
+//! input gradient) far more so, and a 19-step recurrent rollout through candle's autograd
+//! also pays for every concatenation, split and elementwise gate op. So the layers here run
+//! as custom ops with their own backward passes:
 //!
-//! - [`conv2d_same`]: stride-1 convolution with "same" zero padding and a bias, as im2col +
-//!   one matrix multiply per image (the `gemm` crate candle itself uses). The backward pass is
-//!   the same kernel: the input gradient is the convolution of the output gradient with the
-//!   flipped, transposed kernel, and the weight gradient is `dY · im2col(x)ᵀ` per image,
-//!   summed over the images in order. The patches are built a few image rows at a time so
-//!   they stay in cache, and recomputed in the backward pass instead of being kept.
-//! - [`convlstm_gates`]: the ConvLSTM gate nonlinearities and state update fused into one
-//!   pass (forward and backward), with a vectorised exponential.
-//! - [`max_pool2`], [`upsample_nearest2`]: 2×2 max-pooling and nearest ×2 upsampling.
-//! - [`constant_planes`]: values tiled as constant planes (the [state, action] tile).
-//! - the layers [`Conv2d`] and [`ConvLstm`], with PyTorch's default initialisation drawn from
-//!   the seeded [`ParamStore`] and PyTorch's parameter names.
+//! - A convolution (stride 1, "same" zero padding, bias) is im2col + one matrix multiply per
+//!   image (the `gemm` crate candle itself uses, built with AVX-512). Its input is a list of
+//!   channel groups ([`Channels`]) read in place, so concatenations are never materialised;
+//!   constant planes (the tiled [state, action]) need no patch matrix at all, since their
+//!   response depends only on which kernel taps fall inside the image. The backward pass is
+//!   the same kernel: input gradient = convolution of the output gradient with the flipped,
+//!   transposed kernel; weight gradient = `dY · im2col(x)ᵀ` per image, summed over the
+//!   images in order. Patch matrices are built a few image rows at a time, so that they stay
+//!   in cache, and rebuilt in the backward pass rather than kept.
+//! - A ConvLSTM step ([`BoundConvLstm::step`]) is one op: the convolution over (inputs, h)
+//!   followed by the gate update, whose pre-activations it keeps for the backward pass. Its
+//!   state (h, c) is one `[B, 2·hidden, H, W]` tensor that the next step, and other layers
+//!   through [`Channels::Hidden`], read in place.
+//! - ReLU can be fused into a convolution ([`BoundConv2d::forward_relu`]).
+//! - 2×2 max-pooling and nearest ×2 upsampling ([`max_pool2`], [`upsample_nearest2`]).
 //!
-//! Work is split over the images of a batch with rayon (`RAYON_NUM_THREADS` threads); a batch
-//! with fewer images than threads lets the matrix multiply use the threads instead. Every
-//! reduction over images runs in image order, so results depend on the data, the seed and the
-//! thread count only.
+//! Weights use PyTorch's layout, default initialisation (drawn from the seeded
+//! [`ParamStore`]) and parameter names. Work is split over the images of a batch with rayon
+//! (`RAYON_NUM_THREADS` threads); with fewer images than threads the matrix multiplies use
+//! the threads instead. Every reduction over images runs in image order, so results depend
+//! on the data, the seed and the thread count only. f32 on the CPU only.
+
+/// Borrows the values of `$t` (made contiguous first) as `$name: &[f32]`.
+macro_rules! values {
+    ($name:ident = $t:expr) => {
+        let owned = $t.contiguous()?;
+        let (guard, layout) = owned.storage_and_layout();
+        let $name = storage_values(&guard, layout)?;
+    };
+}
+
+mod kernels;
+mod pool;
+
+pub use pool::{max_pool2, upsample_nearest2};
 
 use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use gemm::Parallelism;
+use kernels::{
+    constant_planes_weight_grad, gates_backward, gates_forward, gemm_into, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
+    with_scratch, Mat,
+};
 use rayon::prelude::*;
-use std::cell::RefCell;
-
-/// Patch-matrix size (f32 values) above which im2col works in chunks of image rows.
-const COLS_BUDGET: usize = 1 << 17;
+use std::mem::MaybeUninit;
+use std::sync::OnceLock;
 
 // ---- Raw data access ------------------------------------------------------------------------
 
@@ -50,611 +71,519 @@ fn storage_values<'a>(s: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
     }
 }
 
-/// Borrows the values of `$t` (made contiguous first) as `$name: &[f32]`.
-macro_rules! values {
-    ($name:ident = $t:expr) => {
-        let owned = $t.contiguous()?;
-        let (guard, layout) = owned.storage_and_layout();
-        let $name = storage_values(&guard, layout)?;
-    };
+
+/// How a matrix multiply over one image may use threads: all of them when there are fewer
+/// images than threads, none otherwise (the images are spread over the threads).
+fn inner_parallelism(batch: usize) -> Parallelism {
+    let threads = rayon::current_num_threads();
+    if batch < threads {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    }
 }
 
-/// A strided read-only matrix view: element (i, j) at `data[i·rs + j·cs]`.
+// ---- Channel groups -------------------------------------------------------------------------
+
+/// One group of input channels of a [`Conv2d`] or [`ConvLstm`]; a layer's input is its
+/// groups concatenated in order, as `torch.cat(groups, 1)` would be. A layer reads at most
+/// two tensors (a ConvLSTM's own state counts as one) and any number of constant groups.
 #[derive(Clone, Copy)]
-struct Mat<'a> {
-    data: &'a [f32],
-    rs: usize,
-    cs: usize,
+pub enum Channels<'a> {
+    /// Every channel of a `[B, C, H, W]` tensor.
+    All(&'a Tensor),
+    /// The hidden state h of a (non-zero) ConvLSTM state.
+    Hidden(&'a ConvLstmState),
+    /// One constant plane per value of a `[B, N]` tensor, which gets no gradient (the
+    /// study's tiled [state, action]). Constant groups must come first.
+    Constant(&'a Tensor),
 }
 
-/// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked.
-#[allow(clippy::too_many_arguments)]
-fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm: destination too small");
-    if k == 0 {
-        if !accumulate {
-            (0..m).for_each(|i| dst[i * dst_rs..i * dst_rs + n].fill(0.0));
+/// A group of input channels as the op sees it.
+#[derive(Debug, Clone)]
+enum Group {
+    /// Channels `first .. first + count` of tensor argument `arg`, which has `total`.
+    Planes { arg: usize, first: usize, count: usize, total: usize },
+    /// `count` constant planes; image b's values are `values[b·count ..][..count]`.
+    Constant { count: usize, values: Vec<f32> },
+}
+
+impl Group {
+    fn count(&self) -> usize {
+        match self {
+            Group::Planes { count, .. } | Group::Constant { count, .. } => *count,
         }
-        return;
-    }
-    assert!((m - 1) * lhs.rs + (k - 1) * lhs.cs < lhs.data.len(), "gemm: lhs too small");
-    assert!((k - 1) * rhs.rs + (n - 1) * rhs.cs < rhs.data.len(), "gemm: rhs too small");
-    // SAFETY: every index the multiply touches lies inside the slices (checked above), and
-    // `dst` is borrowed mutably, so nothing else reads or writes it meanwhile.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        )
     }
 }
 
-thread_local! {
-    /// Per-thread buffer for patch matrices.
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
-/// Runs `f` on this thread's scratch buffer, at least `len` values long.
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    SCRATCH.with(|s| {
-        let mut s = s.borrow_mut();
-        if s.len() < len {
-            s.resize(len, 0.0);
-        }
-        f(&mut s[..len])
-    })
-}
-
-// ---- Convolution ----------------------------------------------------------------------------
-
-/// The sizes of a stride-1, "same"-padded convolution.
+/// What the op computes after the convolution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct ConvShape {
-    batch: usize,
-    cin: usize,
+enum Kind {
+    /// The convolution, optionally followed by ReLU.
+    Conv { relu: bool },
+    /// A ConvLSTM step with `hidden` channels; `state` is the argument holding the old
+    /// state `[B, 2·hidden, H, W]`, `None` for the zero state.
+    Lstm { hidden: usize, state: Option<usize> },
+}
+
+/// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
+/// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
+/// (row o: the PyTorch kernel `[cin, k, k]` of output o flattened, then its bias).
+struct ConvOp {
+    groups: Vec<Group>,
+    kind: Kind,
+    k: usize,
     cout: usize,
+    batch: usize,
     h: usize,
     w: usize,
-    k: usize,
+    /// Kernel columns per output, K (ConvLSTM: including the hidden channels, even when the
+    /// state is zero and they are skipped).
+    k_full: usize,
+    /// The ConvLSTM gate pre-activations `[B, 4·hidden, H·W]`, kept for the backward pass.
+    gates: OnceLock<Vec<f32>>,
 }
 
-impl ConvShape {
-    /// Checks input `[B, Cin, H, W]`, weight `[Cout, Cin, k, k]` (k odd) and bias `[Cout]`.
-    fn new(x: &[usize], weight: &[usize], bias: &[usize]) -> Result<Self> {
-        let (&[batch, cin, h, w], &[cout, wcin, k, k2]) = (x, weight) else {
-            candle_core::bail!("conv2d_same: input {x:?} and weight {weight:?} must be 4-D");
-        };
-        if wcin != cin || k != k2 || k % 2 == 0 || bias != [cout] {
-            candle_core::bail!("conv2d_same: input {x:?}, weight {weight:?}, bias {bias:?} do not fit (odd square kernel, [out] bias)");
-        }
-        Ok(ConvShape { batch, cin, cout, h, w, k })
-    }
-
-    /// Values per patch: cin·k·k.
-    fn patch(&self) -> usize {
-        self.cin * self.k * self.k
-    }
-
-    /// Pixels per image.
+impl ConvOp {
     fn pixels(&self) -> usize {
         self.h * self.w
     }
 
-    /// The shape of the input-gradient convolution (channels swapped).
-    fn transposed(&self) -> Self {
-        ConvShape { cin: self.cout, cout: self.cin, ..*self }
+    fn kk(&self) -> usize {
+        self.k * self.k
     }
 
-    /// Image-row ranges whose patch matrices fit [`COLS_BUDGET`], of near-equal height.
-    fn row_chunks(&self) -> impl Iterator<Item = (usize, usize)> {
-        let rows = (COLS_BUDGET / (self.patch() * self.w).max(1)).clamp(1, self.h.max(1));
-        let chunks = self.h.div_ceil(rows).max(1);
-        let rows = self.h.div_ceil(chunks);
-        let h = self.h;
-        (0..chunks).map(move |i| (i * rows, ((i + 1) * rows).min(h)))
+    /// Kernel columns of the constant groups, which come first in a kernel row.
+    fn constant_columns(&self) -> usize {
+        self.groups.iter().filter(|g| matches!(g, Group::Constant { .. })).map(|g| g.count() * self.kk()).sum()
     }
 
-    /// How the matrix multiply of one image may use threads: all of them when there are
-    /// fewer images than threads, none otherwise (the images are spread over the threads).
-    fn inner_parallelism(&self) -> Parallelism {
-        let threads = rayon::current_num_threads();
-        if self.batch < threads {
-            Parallelism::Rayon(threads)
-        } else {
-            Parallelism::None
+    /// Planes channels per image (rows of the patch matrix / kk).
+    fn plane_channels(&self) -> usize {
+        self.groups.iter().filter(|g| matches!(g, Group::Planes { .. })).map(Group::count).sum()
+    }
+
+    /// The output shape and its values per image.
+    fn out_shape(&self) -> (Shape, usize) {
+        let (b, h, w) = (self.batch, self.h, self.w);
+        match self.kind {
+            Kind::Conv { .. } => (Shape::from((b, self.cout, h, w)), self.cout * h * w),
+            Kind::Lstm { hidden, .. } => (Shape::from((b, 2 * hidden, h, w)), 2 * hidden * h * w),
         }
     }
-}
 
-/// Writes the patches of output rows `y0..y1` of the image `x` (`[cin, h, w]`) into `cols`
-/// (`[cin·k·k, (y1−y0)·w]`, rows ordered (channel, ky, kx) like a PyTorch kernel), zero
-/// outside the image.
-fn im2col_rows(x: &[f32], s: &ConvShape, y0: usize, y1: usize, cols: &mut [f32]) {
-    let (h, w, k) = (s.h, s.w, s.k);
-    let pad = k / 2;
-    let n = (y1 - y0) * w;
-    for c in 0..s.cin {
-        let plane = &x[c * h * w..(c + 1) * h * w];
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &mut cols[((c * k + ky) * k + kx) * n..][..n];
-                // Output column x reads source column x + kx − pad.
-                let lo = pad.saturating_sub(kx).min(w);
-                let hi = (w + pad).saturating_sub(kx).min(w).max(lo);
-                for y in y0..y1 {
-                    let dst = &mut row[(y - y0) * w..][..w];
-                    let sy = y + ky;
-                    if sy < pad || sy - pad >= h {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    let src = &plane[(sy - pad) * w..][..w];
-                    dst[..lo].fill(0.0);
-                    dst[lo..hi].copy_from_slice(&src[lo + kx - pad..hi + kx - pad]);
-                    dst[hi..].fill(0.0);
+    /// Checks the arguments' sizes against the op.
+    fn check(&self, dims: &[&[usize]]) -> Result<()> {
+        let wb = dims.last().copied().unwrap_or(&[]);
+        if wb != [self.cout, self.k_full + 1] {
+            candle_core::bail!("conv op: kernel matrix {wb:?}, expected [{}, {}]", self.cout, self.k_full + 1);
+        }
+        for g in &self.groups {
+            if let Group::Planes { arg, total, .. } = g {
+                if dims[*arg] != [self.batch, *total, self.h, self.w] {
+                    candle_core::bail!("conv op: input {:?}, expected [{}, {total}, {}, {}]", dims[*arg], self.batch, self.h, self.w);
                 }
             }
         }
-    }
-}
-
-/// `out[b] = weight · im2col(x[b]) (+ bias)` for every image: `x` `[B, cin, h, w]`,
-/// `weight` `[cout, cin·k·k]`, `out` `[B, cout, h, w]`.
-fn conv_forward(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: &ConvShape, out: &mut [f32]) {
-    let (hw, patch) = (s.pixels(), s.patch());
-    let par = s.inner_parallelism();
-    out.par_chunks_mut(s.cout * hw).enumerate().for_each(|(b, out_b)| {
-        let x_b = &x[b * s.cin * hw..][..s.cin * hw];
-        if let Some(bias) = bias {
-            for (plane, &v) in out_b.chunks_mut(hw).zip(bias) {
-                plane.fill(v);
+        if let Kind::Lstm { hidden, state: Some(s) } = self.kind {
+            if dims[s] != [self.batch, 2 * hidden, self.h, self.w] {
+                candle_core::bail!("ConvLSTM: state {:?} does not fit", dims[s]);
             }
         }
-        for (y0, y1) in s.row_chunks() {
-            let n = (y1 - y0) * s.w;
-            with_scratch(patch * n, |cols| {
-                im2col_rows(x_b, s, y0, y1, cols);
-                let lhs = Mat { data: weight, rs: patch, cs: 1 };
-                let rhs = Mat { data: cols, rs: n, cs: 1 };
-                gemm_into(s.cout, n, patch, &mut out_b[y0 * s.w..], hw, bias.is_some(), lhs, rhs, par);
-            });
-        }
-    });
-}
-
-/// `Σ_b dy[b] · im2col(x[b])ᵀ`: the weight gradient `[cout, cin·k·k]`, images summed in order.
-fn conv_weight_grad(x: &[f32], dy: &[f32], s: &ConvShape) -> Vec<f32> {
-    let (hw, patch) = (s.pixels(), s.patch());
-    let len = s.cout * patch;
-    let par = s.inner_parallelism();
-    let mut partial = vec![0f32; s.batch * len];
-    partial.par_chunks_mut(len).enumerate().for_each(|(b, dw)| {
-        let x_b = &x[b * s.cin * hw..][..s.cin * hw];
-        let dy_b = &dy[b * s.cout * hw..][..s.cout * hw];
-        for (i, (y0, y1)) in s.row_chunks().enumerate() {
-            let n = (y1 - y0) * s.w;
-            with_scratch(patch * n, |cols| {
-                im2col_rows(x_b, s, y0, y1, cols);
-                let lhs = Mat { data: &dy_b[y0 * s.w..], rs: hw, cs: 1 };
-                let rhs = Mat { data: cols, rs: 1, cs: n };
-                gemm_into(s.cout, patch, n, dw, patch, i > 0, lhs, rhs, par);
-            });
-        }
-    });
-    sum_rows_in_order(partial, len)
-}
-
-/// Sums consecutive blocks of `len` values, first to last.
-fn sum_rows_in_order(mut blocks: Vec<f32>, len: usize) -> Vec<f32> {
-    let (first, rest) = blocks.split_at_mut(len);
-    for block in rest.chunks(len) {
-        first.iter_mut().zip(block).for_each(|(a, b)| *a += b);
+        Ok(())
     }
-    blocks.truncate(len);
-    blocks
-}
 
-/// The bias gradient: `dy` `[B, cout, hw]` summed over images (in order) and pixels.
-fn bias_grad(dy: &[f32], s: &ConvShape) -> Vec<f32> {
-    let hw = s.pixels();
-    let mut partial = vec![0f32; s.batch * s.cout];
-    partial.par_chunks_mut(s.cout).enumerate().for_each(|(b, db)| {
-        for (o, plane) in dy[b * s.cout * hw..][..s.cout * hw].chunks(hw).enumerate() {
-            db[o] = plane.iter().sum();
+    /// Image b's planes of every planes group, in order, with their channel counts.
+    fn image_planes<'a>(&self, args: &[&'a [f32]], b: usize) -> Vec<(&'a [f32], usize)> {
+        let hw = self.pixels();
+        self.groups
+            .iter()
+            .filter_map(|g| match g {
+                Group::Planes { arg, first, count, total } => Some((&args[*arg][(b * total + first) * hw..][..count * hw], *count)),
+                Group::Constant { .. } => None,
+            })
+            .collect()
+    }
+
+    /// Writes the patches of rows `y0..y1` of image b's planes groups into `cols`.
+    fn image_cols(&self, planes: &[(&[f32], usize)], y0: usize, y1: usize, cols: &mut [f32]) {
+        let n = (y1 - y0) * self.w * self.kk();
+        let mut offset = 0;
+        for &(x, count) in planes {
+            im2col_rows(x, count, self.h, self.w, self.k, y0, y1, &mut cols[offset..offset + count * n]);
+            offset += count * n;
         }
-    });
-    sum_rows_in_order(partial, s.cout)
-}
+    }
 
-/// The kernel of the input-gradient convolution: `[cin, cout, k, k]` with
-/// `out[c, o, ky, kx] = w[o, c, k−1−ky, k−1−kx]`.
-fn flip_transpose(w: &[f32], s: &ConvShape) -> Vec<f32> {
-    let kk = s.k * s.k;
-    let mut out = vec![0f32; w.len()];
-    for o in 0..s.cout {
-        for c in 0..s.cin {
-            let src = &w[(o * s.cin + c) * kk..][..kk];
-            let dst = &mut out[(c * s.cout + o) * kk..][..kk];
-            for (t, &v) in src.iter().enumerate() {
-                dst[kk - 1 - t] = v;
+    /// The convolution of image b into `out` (`[cout, h·w]`, uninitialised): bias and
+    /// constant planes, then the patch-matrix multiply. Returns `out`, initialised.
+    fn convolve_image<'o>(&self, args: &[&[f32]], wb: &[f32], b: usize, out: &'o mut [MaybeUninit<f32>]) -> &'o mut [f32] {
+        let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
+        let mut constants = Vec::new();
+        let mut col = 0;
+        for g in &self.groups {
+            if let Group::Constant { count, values } = g {
+                constants.push((&values[b * count..][..*count], col));
+                col += count * kk;
             }
         }
+        let out = init_planes(out, wb, rs, self.k_full, &constants, self.cout, self.h, self.w, self.k);
+        let planes = self.image_planes(args, b);
+        let patch = self.plane_channels() * kk;
+        if patch == 0 {
+            return out;
+        }
+        let par = inner_parallelism(self.batch);
+        for (y0, y1) in row_chunks(self.h, self.w, patch) {
+            let n = (y1 - y0) * self.w;
+            with_scratch(patch * n, |scratch| {
+                self.image_cols(&planes, y0, y1, scratch);
+                let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
+                let rhs = Mat { data: scratch, rs: n, cs: 1 };
+                gemm_into(self.cout, n, patch, &mut out[y0 * self.w..], hw, true, lhs, rhs, par);
+            });
+        }
+        out
     }
-    out
-}
 
-/// The custom op behind [`conv2d_same`]: (input, weight, bias) → output.
-struct SameConv2d;
-
-impl CustomOp3 for SameConv2d {
-    fn name(&self) -> &'static str {
-        "conv2d-same"
+    fn forward(&self, args: &[&[f32]]) -> Result<(CpuStorage, Shape)> {
+        let wb = args[args.len() - 1];
+        let (shape, per_image) = self.out_shape();
+        let total = self.batch * per_image;
+        let mut out: Vec<f32> = Vec::with_capacity(total);
+        let images = out.spare_capacity_mut()[..total].par_chunks_mut(per_image.max(1)).enumerate();
+        match self.kind {
+            Kind::Conv { relu } => images.for_each(|(b, out_b)| {
+                let out_b = self.convolve_image(args, wb, b, out_b);
+                if relu {
+                    out_b.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            }),
+            Kind::Lstm { hidden, state } => {
+                let n = hidden * self.pixels();
+                let mut gates: Vec<f32> = Vec::with_capacity(self.batch * 4 * n);
+                images.zip(gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut(4 * n.max(1))).for_each(|((b, out_b), g_b)| {
+                    let g_b = self.convolve_image(args, wb, b, g_b);
+                    let (h_new, c_new) = out_b.split_at_mut(n);
+                    match state {
+                        Some(s) => gates_forward(g_b, &args[s][(2 * b + 1) * n..][..n], h_new, c_new),
+                        None => with_scratch(n, |zeros| {
+                            zeros.fill(0.0);
+                            gates_forward(g_b, zeros, h_new, c_new)
+                        }),
+                    }
+                });
+                // SAFETY: every image's pre-activations were written by `convolve_image`.
+                unsafe { gates.set_len(self.batch * 4 * n) };
+                // An op instance runs forward once; the pre-activations serve its backward.
+                let _ = self.gates.set(gates);
+            }
+        }
+        // SAFETY: every image's output was written above (by `convolve_image`, or by
+        // `gates_forward` for both halves of a ConvLSTM state).
+        unsafe { out.set_len(total) };
+        Ok((CpuStorage::F32(out), shape))
     }
 
-    fn cpu_fwd(&self, xs: &CpuStorage, xl: &Layout, ws: &CpuStorage, wl: &Layout, bs: &CpuStorage, bl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let s = ConvShape::new(xl.dims(), wl.dims(), bl.dims())?;
-        let (x, w, b) = (cpu_values(xs, xl)?, cpu_values(ws, wl)?, cpu_values(bs, bl)?);
-        let mut out = vec![0f32; s.batch * s.cout * s.pixels()];
-        conv_forward(x, w, Some(b), &s, &mut out);
-        Ok((CpuStorage::F32(out), Shape::from((s.batch, s.cout, s.h, s.w))))
-    }
-
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let s = ConvShape::new(x.dims(), w.dims(), b.dims())?;
-        values!(xv = x);
-        values!(wv = w);
-        values!(dy = grad);
-        let dev = x.device();
-        let dx = if x.track_op() {
-            let mut dx = vec![0f32; xv.len()];
-            conv_forward(dy, &flip_transpose(wv, &s), None, &s.transposed(), &mut dx);
-            Some(Tensor::from_vec(dx, x.shape(), dev)?)
-        } else {
-            None
+    /// The gradients of every tensor argument (`None` for untracked inputs).
+    fn backward(&self, args: &[&Tensor], res: &Tensor, grad: &Tensor) -> Result<Vec<Option<Tensor>>> {
+        let owned: Vec<Tensor> = args.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
+        let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
+        let data: Vec<&[f32]> = guards.iter().map(|(g, l)| storage_values(g, l)).collect::<Result<_>>()?;
+        values!(out = res);
+        values!(dout = grad);
+        let wb = data[data.len() - 1];
+        let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
+        let (_, per_out) = self.out_shape();
+        let state_arg = match self.kind {
+            Kind::Lstm { state, .. } => state,
+            Kind::Conv { .. } => None,
         };
-        let dw = Tensor::from_vec(conv_weight_grad(xv, dy, &s), w.shape(), dev)?;
-        let db = Tensor::from_vec(bias_grad(dy, &s), b.shape(), dev)?;
-        Ok((dx, Some(dw), Some(db)))
+        let gates = match self.kind {
+            Kind::Lstm { .. } => Some(self.gates.get().ok_or_else(|| candle_core::Error::Msg("ConvLSTM backward before forward".into()))?),
+            Kind::Conv { .. } => None,
+        };
+
+        // Which arguments need an input gradient, and the flipped, transposed kernel of each
+        // planes group that does: [count, cout·k·k].
+        let tensor_args = args.len() - 1;
+        let wanted: Vec<bool> = (0..tensor_args).map(|a| args[a].track_op() || state_arg == Some(a)).collect();
+        let mut flipped: Vec<Option<Vec<f32>>> = Vec::new();
+        let mut col = self.constant_columns();
+        for g in &self.groups {
+            match g {
+                Group::Planes { arg, count, .. } => {
+                    flipped.push(wanted[*arg].then(|| {
+                        let mut f = vec![0f32; count * self.cout * kk];
+                        for c in 0..*count {
+                            for o in 0..self.cout {
+                                let src = &wb[o * rs + col + c * kk..][..kk];
+                                let dst = &mut f[(c * self.cout + o) * kk..][..kk];
+                                src.iter().enumerate().for_each(|(t, &v)| dst[kk - 1 - t] = v);
+                            }
+                        }
+                        f
+                    }));
+                    col += count * kk;
+                }
+                Group::Constant { .. } => flipped.push(None),
+            }
+        }
+
+        // Per-image outputs: kernel-matrix partials and input-gradient slices.
+        let mut partial = vec![0f32; self.batch * self.cout * rs];
+        let mut dx: Vec<Option<Vec<f32>>> = (0..tensor_args).map(|a| wanted[a].then(|| vec![0f32; args[a].elem_count()])).collect();
+        let mut images: Vec<Image> = partial.chunks_mut(self.cout * rs).map(|p| Image { partial: p, dx: Vec::new() }).collect();
+        for buf in dx.iter_mut() {
+            match buf {
+                Some(buf) => {
+                    let per = buf.len() / self.batch.max(1);
+                    images.iter_mut().zip(buf.chunks_mut(per.max(1))).for_each(|(im, chunk)| im.dx.push(Some(chunk)));
+                }
+                None => images.iter_mut().for_each(|im| im.dx.push(None)),
+            }
+        }
+
+        let par = inner_parallelism(self.batch);
+        let patch = self.plane_channels() * kk;
+        let flipped = &flipped;
+        images.into_par_iter().enumerate().try_for_each(|(b, mut im)| -> Result<()> {
+            let dy_len = self.cout * hw;
+            with_scratch(dy_len, |dy_buf| -> Result<()> {
+                // The gradient of the convolution output for this image.
+                let dy: &[f32] = match self.kind {
+                    Kind::Conv { relu: false } => &dout[b * per_out..][..dy_len],
+                    Kind::Conv { relu: true } => {
+                        let (o, d) = (&out[b * per_out..][..dy_len], &dout[b * per_out..][..dy_len]);
+                        dy_buf.iter_mut().zip(o.iter().zip(d)).for_each(|(g, (&o, &d))| *g = if o > 0.0 { d } else { 0.0 });
+                        dy_buf
+                    }
+                    Kind::Lstm { hidden, state } => {
+                        let n = hidden * hw;
+                        let g = &gates.expect("ConvLSTM pre-activations")[b * 4 * n..][..4 * n];
+                        let (d_h, d_c) = dout[b * 2 * n..][..2 * n].split_at(n);
+                        let c_new = &out[(2 * b + 1) * n..][..n];
+                        match state {
+                            Some(s) => {
+                                let c_old = &data[s][(2 * b + 1) * n..][..n];
+                                let dstate = im.dx[s].as_deref_mut().expect("state gradient");
+                                gates_backward(g, c_old, c_new, d_h, d_c, dy_buf, &mut dstate[n..2 * n]);
+                            }
+                            None => with_scratch(2 * n, |tmp| {
+                                let (zeros, dc) = tmp.split_at_mut(n);
+                                zeros.fill(0.0);
+                                gates_backward(g, zeros, c_new, d_h, d_c, dy_buf, dc);
+                            }),
+                        }
+                        dy_buf
+                    }
+                };
+                self.image_backward(&data, b, dy, &mut im, patch, flipped, par);
+                Ok(())
+            })
+        })?;
+
+        let dwb = sum_blocks_in_order(partial, self.cout * rs);
+        let mut grads: Vec<Option<Tensor>> = dx
+            .into_iter()
+            .enumerate()
+            .map(|(a, d)| d.map(|d| Tensor::from_vec(d, args[a].shape(), args[a].device())).transpose())
+            .collect::<Result<_>>()?;
+        grads.push(Some(Tensor::from_vec(dwb, (self.cout, rs), args[tensor_args].device())?));
+        Ok(grads)
     }
+}
+
+/// One image's share of the backward pass: kernel-matrix partial and input gradients.
+struct Image<'a> {
+    partial: &'a mut [f32],
+    dx: Vec<Option<&'a mut [f32]>>,
+}
+
+impl ConvOp {
+    /// Image b's backward pass from the gradient `dy` (`[cout, h·w]`) of its convolution
+    /// output: bias and kernel gradients into `im.partial`, input gradients into `im.dx`.
+    #[allow(clippy::too_many_arguments)]
+    fn image_backward(&self, data: &[&[f32]], b: usize, dy: &[f32], im: &mut Image, patch: usize, flipped: &[Option<Vec<f32>>], par: Parallelism) {
+        let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
+        for (o, plane) in dy.chunks(hw).enumerate() {
+            im.partial[o * rs + self.k_full] = plane.iter().sum();
+        }
+        let mut col = 0;
+        for g in &self.groups {
+            if let Group::Constant { count, values } = g {
+                let v = &values[b * count..][..*count];
+                constant_planes_weight_grad(&mut im.partial[col..], v, dy, rs, self.cout, self.h, w, self.k);
+                col += count * kk;
+            }
+        }
+        if patch > 0 {
+            let planes = self.image_planes(data, b);
+            for (y0, y1) in row_chunks(self.h, w, patch) {
+                let n = (y1 - y0) * w;
+                with_scratch(patch * n, |scratch| {
+                    self.image_cols(&planes, y0, y1, scratch);
+                    let lhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
+                    let rhs = Mat { data: scratch, rs: 1, cs: n };
+                    gemm_into(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs, par);
+                });
+            }
+        }
+        if flipped.iter().all(Option::is_none) {
+            return;
+        }
+        // Input gradient: the output gradient convolved with each group's flipped kernel.
+        let dpatch = self.cout * kk;
+        for (y0, y1) in row_chunks(self.h, w, dpatch) {
+            let n = (y1 - y0) * w;
+            with_scratch(dpatch * n, |scratch| {
+                im2col_rows(dy, self.cout, self.h, w, self.k, y0, y1, scratch);
+                for (g, f) in self.groups.iter().zip(flipped) {
+                    let (Group::Planes { arg, first, count, .. }, Some(f)) = (g, f) else { continue };
+                    let dst = im.dx[*arg].as_deref_mut().expect("input gradient buffer");
+                    let lhs = Mat { data: f, rs: dpatch, cs: 1 };
+                    let rhs = Mat { data: scratch, rs: n, cs: 1 };
+                    gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs, par);
+                }
+            });
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        match self.kind {
+            Kind::Conv { .. } => "conv2d-same",
+            Kind::Lstm { .. } => "convlstm-step",
+        }
+    }
+}
+
+impl CustomOp1 for ConvOp {
+    fn name(&self) -> &'static str {
+        ConvOp::name(self)
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.check(&[l.dims()])?;
+        self.forward(&[cpu_values(s, l)?])
+    }
+
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(self.backward(&[arg], res, grad)?.pop().flatten())
+    }
+}
+
+impl CustomOp2 for ConvOp {
+    fn name(&self) -> &'static str {
+        ConvOp::name(self)
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.check(&[l1.dims(), l2.dims()])?;
+        self.forward(&[cpu_values(s1, l1)?, cpu_values(s2, l2)?])
+    }
+
+    fn bwd(&self, a1: &Tensor, a2: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let mut g = self.backward(&[a1, a2], res, grad)?.into_iter();
+        Ok((g.next().flatten(), g.next().flatten()))
+    }
+}
+
+impl CustomOp3 for ConvOp {
+    fn name(&self) -> &'static str {
+        ConvOp::name(self)
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.check(&[l1.dims(), l2.dims(), l3.dims()])?;
+        self.forward(&[cpu_values(s1, l1)?, cpu_values(s2, l2)?, cpu_values(s3, l3)?])
+    }
+
+    fn bwd(&self, a1: &Tensor, a2: &Tensor, a3: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let mut g = self.backward(&[a1, a2, a3], res, grad)?.into_iter();
+        Ok((g.next().flatten(), g.next().flatten(), g.next().flatten()))
+    }
+}
+
+/// Runs a convolution (`lstm = None`) or a ConvLSTM step (`lstm = Some((hidden, state))`)
+/// over the channel groups `inputs` with the kernel matrix `wb` (`[cout, in·k·k + 1]`).
+fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(usize, &ConvLstmState)>, relu: bool) -> Result<Tensor> {
+    let mut args: Vec<Tensor> = Vec::new();
+    let mut groups = Vec::new();
+    let mut image: Option<(usize, usize, usize)> = None;
+    let mut push_planes = |t: &Tensor, count: usize, args: &mut Vec<Tensor>, groups: &mut Vec<Group>| -> Result<()> {
+        let (b, total, h, w) = t.dims4()?;
+        match image {
+            Some(i) if i != (b, h, w) => candle_core::bail!("conv inputs of different sizes: {:?} and {:?}", i, (b, h, w)),
+            _ => image = Some((b, h, w)),
+        }
+        groups.push(Group::Planes { arg: args.len(), first: 0, count, total });
+        args.push(t.contiguous()?);
+        Ok(())
+    };
+    let mut constants = Vec::new();
+    for input in inputs {
+        match input {
+            Channels::All(t) => push_planes(t, t.dims4()?.1, &mut args, &mut groups)?,
+            Channels::Hidden(s) => {
+                let t = s.0.as_ref().ok_or_else(|| candle_core::Error::Msg("Channels::Hidden of a zero ConvLSTM state".into()))?;
+                push_planes(t, t.dims4()?.1 / 2, &mut args, &mut groups)?
+            }
+            Channels::Constant(v) => {
+                if !groups.is_empty() {
+                    candle_core::bail!("constant channel groups must come before the others");
+                }
+                let (b, count) = v.dims2()?;
+                constants.push((b, count));
+                groups.push(Group::Constant { count, values: v.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()? });
+            }
+        }
+    }
+    let kind = match lstm {
+        None => Kind::Conv { relu },
+        Some((hidden, ConvLstmState(Some(state)))) => {
+            push_planes(state, hidden, &mut args, &mut groups)?;
+            Kind::Lstm { hidden, state: Some(args.len() - 1) }
+        }
+        Some((hidden, ConvLstmState(None))) => Kind::Lstm { hidden, state: None },
+    };
+    let Some((batch, h, w)) = image else { candle_core::bail!("a convolution needs an image input") };
+    if let Some(&(b, _)) = constants.iter().find(|(b, _)| *b != batch) {
+        candle_core::bail!("constant planes for {b} images, the batch has {batch}");
+    }
+    let skipped = match kind {
+        Kind::Lstm { hidden, state: None } => hidden,
+        _ => 0,
+    };
+    let channels = groups.iter().map(Group::count).sum::<usize>() + skipped;
+    if channels != in_ch {
+        candle_core::bail!("the inputs have {channels} channels, the layer takes {in_ch}");
+    }
+    let op = ConvOp { groups, kind, k, cout: wb.dims2()?.0, batch, h, w, k_full: in_ch * k * k, gates: OnceLock::new() };
+    let wb = wb.contiguous()?;
+    match args.as_slice() {
+        [] => wb.apply_op1(op),
+        [a] => a.apply_op2(&wb, op),
+        [a, b] => a.apply_op3(b, &wb, op),
+        _ => candle_core::bail!("a layer takes at most two tensor inputs besides its own state, got {}", args.len()),
+    }
+}
+
+/// The kernel matrix of a PyTorch kernel `[out, in, k, k]` and bias `[out]`: `[out, in·k·k + 1]`.
+fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let out = weight.dims()[0];
+    Tensor::cat(&[weight.reshape((out, ()))?, bias.reshape((out, 1))?], 1)
 }
 
 /// A stride-1 convolution with "same" zero padding (k/2) and a bias, PyTorch's
 /// `F.conv2d(x, weight, bias, padding=k//2)`: `x` `[B, Cin, H, W]`, `weight`
-/// `[Cout, Cin, k, k]` (k odd), `bias` `[Cout]` → `[B, Cout, H, W]`. f32 on the CPU; gradients
-/// flow to all three arguments.
+/// `[Cout, Cin, k, k]` (k odd), `bias` `[Cout]` → `[B, Cout, H, W]`. f32 on the CPU;
+/// gradients flow to all three arguments.
 pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, SameConv2d)
-}
-
-// ---- Vectorised elementwise math ------------------------------------------------------------
-
-/// Defines `$name` as `$kernel` compiled for the widest vector unit the CPU offers (AVX-512,
-/// else AVX2, else the build's baseline), chosen at run time. `$kernel` must be
-/// `#[inline(always)]` so that it is compiled anew inside each variant.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
-        $(#[$meta])*
-        #[allow(clippy::too_many_arguments)]
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                #[allow(clippy::too_many_arguments)]
-                fn wide($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                fn narrow($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F.
-                    return unsafe { wide($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA.
-                    return unsafe { narrow($($arg),*) };
-                }
-            }
-            $kernel($($arg),*)
-        }
-    };
-}
-
-/// eˣ in f32, branch-free so that loops over it vectorise: Cephes' `expf` (range reduction by
-/// ln 2, degree-5 polynomial; ≈1 ulp), inputs clamped to [−87, 88].
-#[inline(always)]
-fn exp(x: f32) -> f32 {
-    const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding and removing it rounds to an integer.
-    let x = x.max(-87.0).min(88.0);
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let mut p = 1.987_569_1e-4;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 0.166_666_65;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) << 23) as u32)
-}
-
-/// The logistic function 1 / (1 + e⁻ˣ).
-#[inline(always)]
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp(-x))
-}
-
-/// tanh x = 2·σ(2x) − 1 (absolute error ≈ 1e-7).
-#[inline(always)]
-fn tanh(x: f32) -> f32 {
-    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
-}
-
-// ---- ConvLSTM gates -------------------------------------------------------------------------
-
-/// One image's gate update: pre-activations `g` (`[4, n]`: i, f, o, g), cell `c` (`[n]`) →
-/// `h'`, `c'`.
-#[inline(always)]
-fn gates_forward_kernel(g: &[f32], c: &[f32], h_out: &mut [f32], c_out: &mut [f32]) {
-    let n = c.len();
-    let (gi, rest) = g.split_at(n);
-    let (gf, rest) = rest.split_at(n);
-    let (go, gg) = rest.split_at(n);
-    let (gg, h_out, c_out) = (&gg[..n], &mut h_out[..n], &mut c_out[..n]);
-    for j in 0..n {
-        let cn = sigmoid(gf[j]) * c[j] + sigmoid(gi[j]) * tanh(gg[j]);
-        c_out[j] = cn;
-        h_out[j] = sigmoid(go[j]) * tanh(cn);
+    let (cout, cin, k, k2) = weight.dims4()?;
+    if k != k2 || k % 2 == 0 || bias.dims() != [cout] {
+        candle_core::bail!("conv2d_same: weight {:?} and bias {:?} (odd square kernel, [out] bias)", weight.dims(), bias.dims());
     }
-}
-
-/// One image's gate backward pass: from the pre-activations `g`, the old and new cells and
-/// the gradients of `h'` and `c'` to the gradients of `g` (`[4, n]`) and of the old cell.
-#[inline(always)]
-fn gates_backward_kernel(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) {
-    let n = c.len();
-    let (gi, rest) = g.split_at(n);
-    let (gf, rest) = rest.split_at(n);
-    let (go, gg) = rest.split_at(n);
-    let (dgi, rest) = dg.split_at_mut(n);
-    let (dgf, rest) = rest.split_at_mut(n);
-    let (dgo, dgg) = rest.split_at_mut(n);
-    let (gg, c_new, dh, dc_new, dgg, dc) = (&gg[..n], &c_new[..n], &dh[..n], &dc_new[..n], &mut dgg[..n], &mut dc[..n]);
-    for j in 0..n {
-        let (i, f, o, u) = (sigmoid(gi[j]), sigmoid(gf[j]), sigmoid(go[j]), tanh(gg[j]));
-        let t = tanh(c_new[j]);
-        let dcn = dc_new[j] + dh[j] * o * (1.0 - t * t);
-        dgi[j] = dcn * u * i * (1.0 - i);
-        dgf[j] = dcn * c[j] * f * (1.0 - f);
-        dgo[j] = dh[j] * t * o * (1.0 - o);
-        dgg[j] = dcn * i * (1.0 - u * u);
-        dc[j] = dcn * f;
-    }
-}
-
-multiversion! {
-    /// [`gates_forward_kernel`], vectorised for this CPU.
-    fn gates_forward(g: &[f32], c: &[f32], h_out: &mut [f32], c_out: &mut [f32]) => gates_forward_kernel
-}
-
-multiversion! {
-    /// [`gates_backward_kernel`], vectorised for this CPU.
-    fn gates_backward(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) => gates_backward_kernel
-}
-
-/// The custom op behind [`convlstm_gates`]: (gates `[B, 4H, ..]`, cell `[B, H, ..]`) →
-/// `[2, B, H, ..]` holding h' then c'.
-struct LstmGates;
-
-impl LstmGates {
-    /// Images and values per image of the cell, checking the gates against it.
-    fn sizes(gates: &[usize], c: &[usize]) -> Result<(usize, usize)> {
-        if gates.len() < 2 || gates.len() != c.len() || gates[0] != c[0] || gates[1] != 4 * c[1] || gates[2..] != c[2..] {
-            candle_core::bail!("convlstm_gates: gates {gates:?} must be [B, 4H, ...] for a cell {c:?}");
-        }
-        Ok((c[0], c[1..].iter().product()))
-    }
-}
-
-impl CustomOp2 for LstmGates {
-    fn name(&self) -> &'static str {
-        "convlstm-gates"
-    }
-
-    fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (batch, n) = Self::sizes(gl.dims(), cl.dims())?;
-        let (g, c) = (cpu_values(gs, gl)?, cpu_values(cs, cl)?);
-        let mut out = vec![0f32; 2 * batch * n];
-        let (h_out, c_out) = out.split_at_mut(batch * n);
-        h_out.par_chunks_mut(n.max(1)).zip(c_out.par_chunks_mut(n.max(1))).enumerate().for_each(|(b, (h_b, c_b))| {
-            gates_forward(&g[4 * b * n..][..4 * n], &c[b * n..][..n], h_b, c_b);
-        });
-        let mut dims = vec![2];
-        dims.extend_from_slice(cl.dims());
-        Ok((CpuStorage::F32(out), Shape::from(dims)))
-    }
-
-    fn bwd(&self, gates: &Tensor, c: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (batch, n) = Self::sizes(gates.dims(), c.dims())?;
-        values!(g = gates);
-        values!(cv = c);
-        values!(out = res);
-        values!(d = grad);
-        let (c_new, (dh, dc_new)) = (&out[batch * n..], d.split_at(batch * n));
-        let mut dg = vec![0f32; 4 * batch * n];
-        let mut dc = vec![0f32; batch * n];
-        dg.par_chunks_mut(4 * n.max(1)).zip(dc.par_chunks_mut(n.max(1))).enumerate().for_each(|(b, (dg_b, dc_b))| {
-            let r = b * n..(b + 1) * n;
-            gates_backward(&g[4 * b * n..][..4 * n], &cv[r.clone()], &c_new[r.clone()], &dh[r.clone()], &dc_new[r], dg_b, dc_b);
-        });
-        let dg = Tensor::from_vec(dg, gates.shape(), gates.device())?;
-        let dc = if c.track_op() { Some(Tensor::from_vec(dc, c.shape(), c.device())?) } else { None };
-        Ok((Some(dg), dc))
-    }
-}
-
-/// The ConvLSTM state update (STUDY §4) on the convolution output `gates` (`[B, 4H, ...]`,
-/// gates in the order i, f, o, g as PyTorch's `torch.split`) and the cell `c` (`[B, H, ...]`):
-/// i, f, o = σ(·), g = tanh(·), c' = f·c + i·g, h' = o·tanh(c'). Returns (h', c'), both
-/// contiguous. One fused pass forward and one backward.
-pub fn convlstm_gates(gates: &Tensor, c: &Tensor) -> Result<(Tensor, Tensor)> {
-    let out = gates.contiguous()?.apply_op2(&c.contiguous()?, LstmGates)?;
-    Ok((out.get(0)?, out.get(1)?))
-}
-
-// ---- Pooling, upsampling, tiling ------------------------------------------------------------
-
-/// The planes `[B·C, H, W]` of a 4-D tensor's dims.
-fn planes(dims: &[usize], what: &str) -> Result<(usize, usize, usize)> {
-    match dims {
-        &[b, c, h, w] => Ok((b * c, h, w)),
-        _ => candle_core::bail!("{what}: expected [B, C, H, W], got {dims:?}"),
-    }
-}
-
-/// 2×2 max-pooling with stride 2 (PyTorch's `nn.MaxPool2d(2, stride=2)`, odd edges dropped);
-/// the gradient goes to the first maximum of each window, as in PyTorch.
-struct MaxPool2;
-
-impl MaxPool2 {
-    /// Index within `plane` (`h×w`) of the first maximum of output cell (oy, ox).
-    #[inline]
-    fn argmax(plane: &[f32], w: usize, oy: usize, ox: usize) -> usize {
-        let base = 2 * oy * w + 2 * ox;
-        let mut best = base;
-        for idx in [base + 1, base + w, base + w + 1] {
-            if plane[idx] > plane[best] || plane[idx].is_nan() {
-                best = idx;
-            }
-        }
-        best
-    }
-}
-
-impl CustomOp1 for MaxPool2 {
-    fn name(&self) -> &'static str {
-        "max-pool2"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, h, w) = planes(l.dims(), "max_pool2")?;
-        let (oh, ow) = (h / 2, w / 2);
-        let x = cpu_values(s, l)?;
-        let mut out = vec![0f32; n * oh * ow];
-        out.par_chunks_mut((oh * ow).max(1)).enumerate().for_each(|(p, out_p)| {
-            let plane = &x[p * h * w..][..h * w];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    out_p[oy * ow + ox] = plane[Self::argmax(plane, w, oy, ox)];
-                }
-            }
-        });
-        let d = l.dims();
-        Ok((CpuStorage::F32(out), Shape::from((d[0], d[1], oh, ow))))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (n, h, w) = planes(arg.dims(), "max_pool2")?;
-        let (oh, ow) = (h / 2, w / 2);
-        values!(x = arg);
-        values!(dy = grad);
-        let mut dx = vec![0f32; n * h * w];
-        dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dx_p)| {
-            let plane = &x[p * h * w..][..h * w];
-            let dy_p = &dy[p * oh * ow..][..oh * ow];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    dx_p[Self::argmax(plane, w, oy, ox)] = dy_p[oy * ow + ox];
-                }
-            }
-        });
-        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
-    }
-}
-
-/// 2×2 max-pooling with stride 2 of `[B, C, H, W]` → `[B, C, H/2, W/2]`, PyTorch's
-/// `nn.MaxPool2d(2, stride=2)`.
-pub fn max_pool2(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool2)
-}
-
-/// Nearest-neighbour ×2 upsampling (PyTorch's `nn.Upsample(scale_factor=2)`).
-struct UpsampleNearest2;
-
-impl CustomOp1 for UpsampleNearest2 {
-    fn name(&self) -> &'static str {
-        "upsample-nearest2"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, h, w) = planes(l.dims(), "upsample_nearest2")?;
-        let x = cpu_values(s, l)?;
-        let mut out = vec![0f32; n * 4 * h * w];
-        out.par_chunks_mut((4 * h * w).max(1)).enumerate().for_each(|(p, out_p)| {
-            let plane = &x[p * h * w..][..h * w];
-            for (y, row) in plane.chunks(w.max(1)).enumerate().take(h) {
-                let (top, bottom) = out_p[2 * y * 2 * w..][..4 * w].split_at_mut(2 * w);
-                for (x, &v) in row.iter().enumerate() {
-                    top[2 * x] = v;
-                    top[2 * x + 1] = v;
-                }
-                bottom.copy_from_slice(top);
-            }
-        });
-        let d = l.dims();
-        Ok((CpuStorage::F32(out), Shape::from((d[0], d[1], 2 * h, 2 * w))))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (n, h, w) = planes(arg.dims(), "upsample_nearest2")?;
-        values!(dy = grad);
-        let mut dx = vec![0f32; n * h * w];
-        dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dx_p)| {
-            let dy_p = &dy[p * 4 * h * w..][..4 * h * w];
-            for y in 0..h {
-                let (top, bottom) = (&dy_p[2 * y * 2 * w..][..2 * w], &dy_p[(2 * y + 1) * 2 * w..][..2 * w]);
-                for x in 0..w {
-                    dx_p[y * w + x] = top[2 * x] + top[2 * x + 1] + bottom[2 * x] + bottom[2 * x + 1];
-                }
-            }
-        });
-        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
-    }
-}
-
-/// Nearest-neighbour ×2 upsampling of `[B, C, H, W]` → `[B, C, 2H, 2W]`, PyTorch's
-/// `nn.Upsample(scale_factor=2)`.
-pub fn upsample_nearest2(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(UpsampleNearest2)
-}
-
-/// Tiles `values` (`[B, N]`) as N constant `h`×`w` planes: `[B, N, h, w]`, contiguous (the
-/// study's `torch.cat(h*[torch.cat(w*[v.unsqueeze(2)], 2).unsqueeze(3)], 3)`).
-pub fn constant_planes(values: &Tensor, h: usize, w: usize) -> Result<Tensor> {
-    let (b, n) = values.dims2()?;
-    values.reshape((b, n, 1, 1))?.broadcast_as((b, n, h, w))?.contiguous()
+    run(&kernel_matrix(weight, bias)?, k, cin, &[Channels::All(x)], None, false)
 }
 
 // ---- Layers ---------------------------------------------------------------------------------
@@ -664,6 +593,8 @@ pub fn constant_planes(values: &Tensor, h: usize, w: usize) -> Result<Tensor> {
 pub struct Conv2d {
     weight: Tensor,
     bias: Tensor,
+    in_ch: usize,
+    k: usize,
 }
 
 impl Conv2d {
@@ -676,34 +607,42 @@ impl Conv2d {
         let bound = 1.0 / ((in_ch * k * k) as f64).sqrt();
         let weight = p.uniform(&format!("{name}.weight"), &[out_ch, in_ch, k, k], bound)?;
         let bias = p.uniform(&format!("{name}.bias"), &[out_ch], bound)?;
-        Ok(Conv2d { weight, bias })
+        Ok(Conv2d { weight, bias, in_ch, k })
     }
 
-    /// The layer as used in one forward pass.
-    pub fn bind(&self, mode: Mode) -> BoundConv2d {
-        BoundConv2d { weight: weight_for(&self.weight, mode), bias: weight_for(&self.bias, mode) }
+    /// The layer as used in one forward pass (weight and bias packed into one matrix once).
+    pub fn bind(&self, mode: Mode) -> Result<BoundConv2d> {
+        let wb = kernel_matrix(&weight_for(&self.weight, mode), &weight_for(&self.bias, mode))?;
+        Ok(BoundConv2d { wb, in_ch: self.in_ch, k: self.k })
     }
 }
 
 /// A [`Conv2d`] bound for one forward pass.
 pub struct BoundConv2d {
-    weight: Tensor,
-    bias: Tensor,
+    wb: Tensor,
+    in_ch: usize,
+    k: usize,
 }
 
 impl BoundConv2d {
-    /// Applies the layer: `[B, in, H, W]` → `[B, out, H, W]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        conv2d_same(x, &self.weight, &self.bias)
+    /// Applies the layer to the concatenation of `inputs` (`[B, in, H, W]` in all) →
+    /// `[B, out, H, W]`.
+    pub fn forward(&self, inputs: &[Channels]) -> Result<Tensor> {
+        run(&self.wb, self.k, self.in_ch, inputs, None, false)
+    }
+
+    /// ReLU of [`BoundConv2d::forward`], fused.
+    pub fn forward_relu(&self, inputs: &[Channels]) -> Result<Tensor> {
+        run(&self.wb, self.k, self.in_ch, inputs, None, true)
     }
 }
 
 /// A ConvLSTM cell (STUDY §4): one convolution over concat(input, h) to 4·hidden channels,
-/// "same" padding, with bias, then [`convlstm_gates`]. Its convolution is named
-/// `<name>.conv` as in the study's PyTorch `ConvLSTMCell`.
+/// "same" padding, with bias; gates split i, f, o, g (PyTorch's `torch.split` order); σ on
+/// i, f, o, tanh on g; c' = f·c + i·g; h' = o·tanh(c'). Its convolution is `<name>.conv`, as
+/// in the study's PyTorch `ConvLSTMCell`.
 pub struct ConvLstm {
     conv: Conv2d,
-    input: usize,
     hidden: usize,
 }
 
@@ -711,22 +650,20 @@ impl ConvLstm {
     /// Registers `<name>.conv.weight` `[4·hidden, input + hidden, k, k]` and
     /// `<name>.conv.bias` `[4·hidden]` (PyTorch's default initialisation).
     pub fn new(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize) -> Result<Self> {
-        Ok(ConvLstm { conv: Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?, input, hidden })
+        Ok(ConvLstm { conv: Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?, hidden })
     }
 
-    /// The cell as used in one forward pass (also keeps the input-channel part of the kernel
-    /// for the first step, whose h is zero).
+    /// The cell as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundConvLstm> {
-        let conv = self.conv.bind(mode);
-        let input_weight = conv.weight.narrow(1, 0, self.input)?.contiguous()?;
-        Ok(BoundConvLstm { conv, input_weight, input: self.input, hidden: self.hidden })
+        Ok(BoundConvLstm { conv: self.conv.bind(mode)?, hidden: self.hidden })
     }
 }
 
-/// The hidden and cell state of a ConvLSTM; [`ConvLstmState::zero`] is the all-zero state,
-/// kept symbolic so that the first step convolves the input channels only.
+/// The state (h, c) of a ConvLSTM as one `[B, 2·hidden, H, W]` tensor (h's channels first);
+/// [`ConvLstmState::zero`] is the all-zero state, kept symbolic so that the first step
+/// convolves the input channels only.
 #[derive(Clone)]
-pub struct ConvLstmState(Option<(Tensor, Tensor)>);
+pub struct ConvLstmState(Option<Tensor>);
 
 impl ConvLstmState {
     /// The zero state, for any batch and image size.
@@ -734,81 +671,39 @@ impl ConvLstmState {
         ConvLstmState(None)
     }
 
-    /// The hidden state h, unless the state is zero.
-    pub fn hidden(&self) -> Option<&Tensor> {
-        self.0.as_ref().map(|(h, _)| h)
+    /// The hidden state h `[B, hidden, H, W]` (a view), unless the state is zero.
+    pub fn h(&self) -> Result<Option<Tensor>> {
+        self.half(0)
     }
 
-    /// The cell state c, unless the state is zero.
-    pub fn cell(&self) -> Option<&Tensor> {
-        self.0.as_ref().map(|(_, c)| c)
+    /// The cell state c `[B, hidden, H, W]` (a view), unless the state is zero.
+    pub fn c(&self) -> Result<Option<Tensor>> {
+        self.half(1)
+    }
+
+    fn half(&self, which: usize) -> Result<Option<Tensor>> {
+        self.0
+            .as_ref()
+            .map(|t| {
+                let hidden = t.dims4()?.1 / 2;
+                t.narrow(1, which * hidden, hidden)
+            })
+            .transpose()
     }
 }
 
 /// A [`ConvLstm`] bound for one forward pass.
 pub struct BoundConvLstm {
     conv: BoundConv2d,
-    input_weight: Tensor,
-    input: usize,
     hidden: usize,
 }
 
 impl BoundConvLstm {
-    /// One step on the input given as channel groups (`[B, Cᵢ, H, W]` each, concatenated in
-    /// order, ΣCᵢ = the cell's input channels): returns h' (`[B, hidden, H, W]`) and the new
-    /// state.
-    pub fn step(&self, inputs: &[&Tensor], state: &ConvLstmState) -> Result<(Tensor, ConvLstmState)> {
-        let channels: usize = inputs.iter().map(|t| t.dims().get(1).copied().unwrap_or(0)).sum();
-        if channels != self.input {
-            candle_core::bail!("ConvLSTM step: {channels} input channels, the cell takes {}", self.input);
-        }
-        let (gates, c) = match &state.0 {
-            None => {
-                let x = Tensor::cat(inputs, 1)?;
-                let gates = conv2d_same(&x, &self.input_weight, &self.conv.bias)?;
-                let (b, _, h, w) = x.dims4()?;
-                (gates, Tensor::zeros((b, self.hidden, h, w), x.dtype(), x.device())?)
-            }
-            Some((h, c)) => {
-                let mut parts = inputs.to_vec();
-                parts.push(h);
-                (self.conv.forward(&Tensor::cat(&parts, 1)?)?, c.clone())
-            }
-        };
-        let (h, c) = convlstm_gates(&gates, &c)?;
-        Ok((h.clone(), ConvLstmState(Some((h, c)))))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn vector_math_matches_std() {
-        let mut worst = (0f32, 0f32, 0f32);
-        for i in -20_000..=20_000 {
-            let x = i as f32 * 4.35e-3; // [−87, 87]: inside the clamp
-            let e = (exp(x) - x.exp()).abs() / x.exp();
-            let s = (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs();
-            let t = (tanh(x) - x.tanh()).abs();
-            worst = (worst.0.max(e), worst.1.max(s), worst.2.max(t));
-        }
-        assert!(worst.0 < 3e-7, "exp relative error {}", worst.0);
-        assert!(worst.1 < 2e-7 && worst.2 < 3e-7, "sigmoid {} tanh {}", worst.1, worst.2);
-        assert_eq!(exp(-1000.0), exp(-87.0));
-        assert!(exp(1000.0).is_finite());
-        assert!(sigmoid(-1000.0) >= 0.0 && sigmoid(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
-    }
-
-    #[test]
-    fn row_chunks_cover_the_image() {
-        let s = ConvShape { batch: 1, cin: 48, cout: 96, h: 32, w: 32, k: 3 };
-        let chunks: Vec<_> = s.row_chunks().collect();
-        assert!(chunks.len() > 1);
-        assert_eq!(chunks.first().unwrap().0, 0);
-        assert_eq!(chunks.last().unwrap().1, 32);
-        assert!(chunks.windows(2).all(|p| p[0].1 == p[1].0));
-        assert!(chunks.iter().all(|(a, b)| (b - a) * 32 * s.patch() <= COLS_BUDGET));
+    /// One step on the concatenation of `inputs` (the cell's input channels in all): returns
+    /// the new state; its h is the step's output. Besides constant groups, `inputs` may hold
+    /// one tensor group (two from the zero state).
+    pub fn step(&self, inputs: &[Channels], state: &ConvLstmState) -> Result<ConvLstmState> {
+        let conv = &self.conv;
+        Ok(ConvLstmState(Some(run(&conv.wb, conv.k, conv.in_ch, inputs, Some((self.hidden, state)), false)?)))
     }
 }

@@ -1,0 +1,410 @@
+//! The raw f32 kernels behind the convolution ops: patch matrices (im2col), the matrix
+//! multiply, constant planes, ConvLSTM gates and the vectorised exponential they use.
+
+use gemm::Parallelism;
+use std::cell::RefCell;
+use std::mem::MaybeUninit;
+
+/// Patch-matrix size (f32 values) above which im2col works in chunks of image rows.
+pub(super) const COLS_BUDGET: usize = 1 << 17;
+
+/// A strided read-only matrix view: element (i, j) at `data[i·rs + j·cs]`.
+#[derive(Clone, Copy)]
+pub(super) struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+/// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm: destination too small");
+    if k == 0 {
+        if !accumulate {
+            (0..m).for_each(|i| dst[i * dst_rs..i * dst_rs + n].fill(0.0));
+        }
+        return;
+    }
+    assert!((m - 1) * lhs.rs + (k - 1) * lhs.cs < lhs.data.len(), "gemm: lhs too small");
+    assert!((k - 1) * rhs.rs + (n - 1) * rhs.cs < rhs.data.len(), "gemm: rhs too small");
+    // SAFETY: every index the multiply touches lies inside the slices (checked above), and
+    // `dst` is borrowed mutably, so nothing else reads or writes it meanwhile.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+thread_local! {
+    /// Per-thread working buffers of the kernels, lent out by [`with_scratch`].
+    static SCRATCH: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a scratch buffer of `len` values (contents unspecified) lent by this thread's
+/// pool; calls may nest, and a thread may run other work meanwhile (rayon work stealing
+/// inside a parallel matrix multiply).
+pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buf = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+    let result = f(&mut buf[..len]);
+    SCRATCH.with(|s| s.borrow_mut().push(buf));
+    result
+}
+
+/// Image-row ranges `[y0, y1)` whose patch matrices (`patch` values per pixel, `w` pixels per
+/// row) fit [`COLS_BUDGET`], of near-equal height.
+pub(super) fn row_chunks(h: usize, w: usize, patch: usize) -> impl Iterator<Item = (usize, usize)> {
+    let rows = (COLS_BUDGET / (patch * w).max(1)).clamp(1, h.max(1));
+    let chunks = h.div_ceil(rows).max(1);
+    let rows = h.div_ceil(chunks);
+    (0..chunks).map(move |i| (i * rows, ((i + 1) * rows).min(h)))
+}
+
+/// The kernel taps `[lo, hi)` along one axis ("same" padding k/2) that land inside an image
+/// of `size` pixels from output position `pos`.
+#[inline]
+pub(super) fn valid_taps(pos: usize, size: usize, k: usize) -> (usize, usize) {
+    let pad = k / 2;
+    let lo = pad.saturating_sub(pos).min(k);
+    (lo, (size + pad).saturating_sub(pos).min(k).max(lo))
+}
+
+/// The output positions `[lo, hi)` along one axis at which kernel tap `tap` lands inside an
+/// image of `size` pixels.
+#[inline]
+pub(super) fn valid_outputs(tap: usize, size: usize, k: usize) -> (usize, usize) {
+    let pad = k / 2;
+    let lo = pad.saturating_sub(tap).min(size);
+    (lo, (size + pad).saturating_sub(tap).min(size).max(lo))
+}
+
+/// Writes the patches of output rows `y0..y1` of the `cin` planes `x` (`[cin, h, w]`) into
+/// `cols` (`[cin·k·k, (y1−y0)·w]`, rows ordered (channel, ky, kx) like a PyTorch kernel),
+/// zero outside the image.
+///
+/// A patch row is its source plane shifted by (ky − pad, kx − pad): it is copied as one
+/// block, and the few values that the shift wraps around a row edge are zeroed afterwards.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y0: usize, y1: usize, cols: &mut [f32]) {
+    let pad = k / 2;
+    let n = (y1 - y0) * w;
+    for c in 0..cin {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for ky in 0..k {
+            // Output rows whose source row lies inside the image.
+            let (ylo, yhi) = valid_outputs(ky, h, k);
+            let (ya, yb) = (ylo.clamp(y0, y1), yhi.clamp(y0, y1).max(ylo.clamp(y0, y1)));
+            for kx in 0..k {
+                let row = &mut cols[((c * k + ky) * k + kx) * n..][..n];
+                row[..(ya - y0) * w].fill(0.0);
+                row[(yb - y0) * w..].fill(0.0);
+                if ya == yb {
+                    continue;
+                }
+                // dst[(y − y0)·w + x] = src[(y + ky − pad)·w + x + kx − pad] for y in ya..yb.
+                let dst = &mut row[(ya - y0) * w..(yb - y0) * w];
+                let start = ((ya + ky - pad) * w + kx) as isize - pad as isize;
+                let len = dst.len() as isize;
+                let skip_front = (-start).max(0) as usize;
+                let skip_back = (start + len - plane.len() as isize).max(0) as usize;
+                let copy = dst.len() - skip_front - skip_back;
+                let src_start = (start + skip_front as isize) as usize;
+                dst[skip_front..skip_front + copy].copy_from_slice(&plane[src_start..src_start + copy]);
+                let (lo, hi) = valid_outputs(kx, w, k);
+                for r in dst.chunks_mut(w) {
+                    r[..lo].fill(0.0);
+                    r[hi..].fill(0.0);
+                }
+            }
+        }
+    }
+}
+
+/// Sums consecutive blocks of `len` values, first to last, into the first block.
+pub(super) fn sum_blocks_in_order(mut blocks: Vec<f32>, len: usize) -> Vec<f32> {
+    let (first, rest) = blocks.split_at_mut(len);
+    for block in rest.chunks(len) {
+        first.iter_mut().zip(block).for_each(|(a, b)| *a += b);
+    }
+    blocks.truncate(len);
+    blocks
+}
+
+/// Initialises every plane o of `out` (`[cout, h·w]`, uninitialised) with its bias
+/// `wb[o·rs + bias_col]` plus the response of the constant input planes `constants`
+/// ((values, first kernel column) pairs: plane c of a group holds `values[c]` everywhere and
+/// its taps are `wb[o·rs + col + c·k·k + t]`). A constant plane's response only depends on
+/// which kernel taps fall inside the image, so this is one write pass, no patch matrix.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn init_planes<'a>(out: &'a mut [MaybeUninit<f32>], wb: &[f32], rs: usize, bias_col: usize, constants: &[(&[f32], usize)], cout: usize, h: usize, w: usize, k: usize) -> &'a mut [f32] {
+    let (kk, hw, pad) = (k * k, h * w, k / 2);
+    assert_eq!(out.len(), cout * hw, "init_planes: output size");
+    let mut taps = vec![0f32; kk];
+    let mut per_kx = vec![0f32; k];
+    for (o, plane) in out.chunks_mut(hw.max(1)).enumerate() {
+        let bias = wb[o * rs + bias_col];
+        if constants.is_empty() {
+            plane.iter_mut().for_each(|v| {
+                v.write(bias);
+            });
+            continue;
+        }
+        // The taps of output channel o weighted by the plane values.
+        taps.fill(0.0);
+        for &(values, col) in constants {
+            for (c, &v) in values.iter().enumerate() {
+                let wc = &wb[o * rs + col + c * kk..][..kk];
+                taps.iter_mut().zip(wc).for_each(|(t, &x)| *t += v * x);
+            }
+        }
+        for (y, row) in plane.chunks_mut(w).enumerate() {
+            let (ky0, ky1) = valid_taps(y, h, k);
+            per_kx.fill(0.0);
+            for ky in ky0..ky1 {
+                per_kx.iter_mut().zip(&taps[ky * k..][..k]).for_each(|(a, &b)| *a += b);
+            }
+            let value = |x: usize| {
+                let (kx0, kx1) = valid_taps(x, w, k);
+                bias + per_kx[kx0..kx1].iter().sum::<f32>()
+            };
+            // Border columns see fewer taps; the interior sees them all.
+            let (left, right) = (pad.min(w), w.saturating_sub(pad).max(pad.min(w)));
+            for (x, v) in row.iter_mut().enumerate().take(left) {
+                v.write(value(x));
+            }
+            if left < right {
+                let inner = value(left);
+                row[left..right].iter_mut().for_each(|v| {
+                    v.write(inner);
+                });
+            }
+            for (x, v) in row.iter_mut().enumerate().skip(right) {
+                v.write(value(x));
+            }
+        }
+    }
+    // SAFETY: every element of `out` was written above (each plane entirely, row by row).
+    unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) }
+}
+
+/// The gradient of the constant-plane response of [`init_planes`] with respect to the kernel
+/// taps: adds
+/// `values[c] · Σ_{pixels where tap t lands inside} dy[o, pixel]` to `dw[o·rs + c·k·k + t]`.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn constant_planes_weight_grad(dw: &mut [f32], values: &[f32], dy: &[f32], rs: usize, cout: usize, h: usize, w: usize, k: usize) {
+    let kk = k * k;
+    let mut q = vec![0f32; kk];
+    let mut per_kx = vec![0f32; k];
+    for o in 0..cout {
+        // q[t] = Σ of dy[o] over the pixels where tap t lands inside the image.
+        q.fill(0.0);
+        let plane = &dy[o * h * w..][..h * w];
+        for y in 0..h {
+            let row = &plane[y * w..][..w];
+            for (kx, s) in per_kx.iter_mut().enumerate() {
+                let (lo, hi) = valid_outputs(kx, w, k);
+                *s = row[lo..hi].iter().sum();
+            }
+            let (ky0, ky1) = valid_taps(y, h, k);
+            for ky in ky0..ky1 {
+                q[ky * k..][..k].iter_mut().zip(&per_kx).for_each(|(a, &b)| *a += b);
+            }
+        }
+        for (c, &v) in values.iter().enumerate() {
+            dw[o * rs + c * kk..][..kk].iter_mut().zip(&q).for_each(|(d, &x)| *d += v * x);
+        }
+    }
+}
+
+// ---- Vectorised elementwise math ------------------------------------------------------------
+
+/// Defines `$name` as `$kernel` compiled for the widest vector unit the CPU offers (AVX-512,
+/// else AVX2, else the build's baseline), chosen at run time. `$kernel` must be
+/// `#[inline(always)]` so that it is compiled anew inside each variant.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
+        $(#[$meta])*
+        #[allow(clippy::too_many_arguments)]
+        pub(super) fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                #[allow(clippy::too_many_arguments)]
+                fn wide($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                fn narrow($($arg: $ty),*) {
+                    $kernel($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F.
+                    return unsafe { wide($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU has AVX2 and FMA.
+                    return unsafe { narrow($($arg),*) };
+                }
+            }
+            $kernel($($arg),*)
+        }
+    };
+}
+
+/// eˣ in f32, branch-free so that loops over it vectorise: Cephes' `expf` (range reduction by
+/// ln 2, degree-5 polynomial; ≈1 ulp), inputs clamped to [−87, 88].
+#[inline(always)]
+pub(super) fn exp(x: f32) -> f32 {
+    // 1.5·2²³: adding it rounds to an integer n, held in the low mantissa bits of the sum, so
+    // that 2ⁿ is built with integer operations only (a float → int cast does not vectorise).
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.max(-87.0).min(88.0);
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let pow2n = f32::from_bits(shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 0.166_666_65;
+    p = p * r + 0.5;
+    (p * r * r + r + 1.0) * pow2n
+}
+
+/// The logistic function 1 / (1 + e⁻ˣ).
+#[inline(always)]
+pub(super) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh x = 2·σ(2x) − 1 (absolute error ≈ 1e-7).
+#[inline(always)]
+pub(super) fn tanh(x: f32) -> f32 {
+    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
+}
+
+/// One image's gate update: pre-activations `g` (`[4, n]`: i, f, o, g), cell `c` (`[n]`) →
+/// `h'`, `c'` (every value written).
+#[inline(always)]
+fn gates_forward_kernel(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_out: &mut [MaybeUninit<f32>]) {
+    let n = c.len();
+    let (gi, rest) = g.split_at(n);
+    let (gf, rest) = rest.split_at(n);
+    let (go, gg) = rest.split_at(n);
+    let (gg, h_out, c_out) = (&gg[..n], &mut h_out[..n], &mut c_out[..n]);
+    for j in 0..n {
+        let cn = sigmoid(gf[j]) * c[j] + sigmoid(gi[j]) * tanh(gg[j]);
+        c_out[j] = MaybeUninit::new(cn);
+        h_out[j] = MaybeUninit::new(sigmoid(go[j]) * tanh(cn));
+    }
+}
+
+/// One image's gate backward pass: from the pre-activations `g`, the old and new cells and
+/// the gradients of `h'` and `c'` to the gradients of `g` (`[4, n]`) and of the old cell.
+#[inline(always)]
+fn gates_backward_kernel(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) {
+    let n = c.len();
+    let (gi, rest) = g.split_at(n);
+    let (gf, rest) = rest.split_at(n);
+    let (go, gg) = rest.split_at(n);
+    let (dgi, rest) = dg.split_at_mut(n);
+    let (dgf, rest) = rest.split_at_mut(n);
+    let (dgo, dgg) = rest.split_at_mut(n);
+    let (gg, c_new, dh, dc_new, dgg, dc) = (&gg[..n], &c_new[..n], &dh[..n], &dc_new[..n], &mut dgg[..n], &mut dc[..n]);
+    for j in 0..n {
+        let (i, f, o, u) = (sigmoid(gi[j]), sigmoid(gf[j]), sigmoid(go[j]), tanh(gg[j]));
+        let t = tanh(c_new[j]);
+        let dcn = dc_new[j] + dh[j] * o * (1.0 - t * t);
+        dgi[j] = dcn * u * i * (1.0 - i);
+        dgf[j] = dcn * c[j] * f * (1.0 - f);
+        dgo[j] = dh[j] * t * o * (1.0 - o);
+        dgg[j] = dcn * i * (1.0 - u * u);
+        dc[j] = dcn * f;
+    }
+}
+
+multiversion! {
+    /// The ConvLSTM update of one image (i, f, o = σ, g = tanh, c' = f·c + i·g,
+    /// h' = o·tanh c'), vectorised for this CPU.
+    fn gates_forward(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_out: &mut [MaybeUninit<f32>]) => gates_forward_kernel
+}
+
+multiversion! {
+    /// The backward pass of [`gates_forward`], vectorised for this CPU.
+    fn gates_backward(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) => gates_backward_kernel
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vector_math_matches_std() {
+        let mut worst = (0f32, 0f32, 0f32);
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 4.35e-3; // [−87, 87]: inside the clamp
+            let e = (exp(x) - x.exp()).abs() / x.exp();
+            let s = (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs();
+            let t = (tanh(x) - x.tanh()).abs();
+            worst = (worst.0.max(e), worst.1.max(s), worst.2.max(t));
+        }
+        assert!(worst.0 < 3e-7, "exp relative error {}", worst.0);
+        assert!(worst.1 < 2e-7 && worst.2 < 3e-7, "sigmoid {} tanh {}", worst.1, worst.2);
+        assert_eq!(exp(-1000.0), exp(-87.0));
+        assert!(exp(1000.0).is_finite());
+        assert!(sigmoid(-1000.0) >= 0.0 && sigmoid(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
+    }
+
+    #[test]
+    fn row_chunks_cover_the_image() {
+        let patch = 48 * 9;
+        let chunks: Vec<_> = row_chunks(32, 32, patch).collect();
+        assert!(chunks.len() > 1);
+        assert_eq!(chunks.first().unwrap().0, 0);
+        assert_eq!(chunks.last().unwrap().1, 32);
+        assert!(chunks.windows(2).all(|p| p[0].1 == p[1].0));
+        assert!(chunks.iter().all(|(a, b)| (b - a) * 32 * patch <= COLS_BUDGET));
+    }
+
+    #[test]
+    fn taps_and_outputs_agree() {
+        for (size, k) in [(1, 3), (2, 5), (7, 3), (6, 5)] {
+            for pos in 0..size {
+                let (lo, hi) = valid_taps(pos, size, k);
+                for tap in 0..k {
+                    let inside = (pos + tap).checked_sub(k / 2).is_some_and(|s| s < size);
+                    assert_eq!(inside, (lo..hi).contains(&tap), "size {size} k {k} pos {pos} tap {tap}");
+                    let (olo, ohi) = valid_outputs(tap, size, k);
+                    assert_eq!(inside, (olo..ohi).contains(&pos));
+                }
+            }
+        }
+    }
+}
