@@ -216,9 +216,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     let mut test_samples: Vec<(usize, crate::record::Role, usize, Vec<Samples>)> = Vec::new();
     let mut scores = Vec::new();
     let mut trace = None;
-    for (index, role) in c.fold.scored() {
+    let jobs = c.fold.scored();
+    let scored = eval::score_trials(model.as_ref(), trials, &jobs, &settings, spec.evaluation.threads)?;
+    for (&(index, role), s) in jobs.iter().zip(scored) {
         let t = &ds.trials[index];
-        let s = eval::score_trial(model.as_ref(), trials, index, role, &settings)?;
         if index == traced {
             trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
         }

@@ -188,3 +188,31 @@ pub fn score_trial(
         image: image_acc.map(|a| a.finish(windows, false)),
     })
 }
+
+/// Scores every `(trial, role)` of `jobs` on up to `threads` threads (0: all cores), trials
+/// taken in turn from a shared queue; results come back in the order of `jobs`, equal to a
+/// sequential run (each trial is scored independently).
+pub fn score_trials(
+    model: &dyn Model,
+    trials: &[ScaledTrial],
+    jobs: &[(usize, Role)],
+    s: &EvalSettings,
+    threads: usize,
+) -> anyhow::Result<Vec<Scored>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Mutex;
+    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<Scored>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.min(jobs.len()).max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(&(index, role)) = jobs.get(i) else { break };
+                let scored = score_trial(model, trials, index, role, s);
+                results.lock().expect("no thread panicked holding the lock")[i] = Some(scored);
+            });
+        }
+    });
+    results.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every job ran")).collect()
+}

@@ -173,7 +173,7 @@ impl ModelConfig {
 }
 
 /// A tactile predictor: from a window's context frames and all its poses to the horizon.
-pub trait Model {
+pub trait Model: Send + Sync {
     /// What the model is.
     fn info(&self) -> &ModelInfo;
 

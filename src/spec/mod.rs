@@ -495,6 +495,10 @@ pub struct EvaluationSpec {
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
+    /// Threads scoring trials in parallel (0: all cores); each runs the model's kernels at
+    /// `training.threads`.
+    #[serde(default)]
+    pub threads: usize,
     /// Step between the scored windows of train trials (table 2's train columns and the slip
     /// forests' samples); test trials always score every window.
     #[serde(default = "default_one")]
@@ -563,6 +567,7 @@ impl Default for EvaluationSpec {
             ssim: true,
             table_steps: default_steps(),
             batch_size: 32,
+            threads: 0,
             train_stride: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
