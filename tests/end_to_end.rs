@@ -12,7 +12,7 @@ use tactile_bench::runner::{run, RunOptions};
 fn spec_yaml(root: &Path, models: &[&str]) -> String {
     let models: String = models.iter().map(|m| format!("  - name: {m}\n")).collect();
     format!(
-        "name: e2e\n{}preprocess: {{ scaler_fit: train }}\nmodels:\n{models}training: {{ epochs: 2, threads: 1 }}\noutput: {{ dir: {} }}\n",
+        "name: e2e\n{}preprocess: {{ scaler_fit: train, stride: 4 }}\nmodels:\n{models}training: {{ epochs: 2, threads: 1 }}\noutput: {{ dir: {} }}\n",
         common::synthetic_data_yaml(root),
         root.join("results").display()
     )

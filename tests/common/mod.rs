@@ -18,7 +18,7 @@ pub fn real_data() -> Option<PathBuf> {
 /// The `data:` block of a spec on the synthetic dataset, with its cache in `root`.
 pub fn synthetic_data_yaml(root: &std::path::Path) -> String {
     format!(
-        "data:\n  source: synthetic\n  cache_dir: {}\n  synthetic: {{ train_trials: 6, test_trials: 4, frames: 160, seed: 3 }}\n",
+        "data:\n  source: synthetic\n  cache_dir: {}\n  synthetic: {{ train_trials: 4, test_trials: 4, frames: 60, seed: 3 }}\n",
         root.join("cache").display()
     )
 }
