@@ -1,8 +1,9 @@
-# The CI study: every registered model on the real data, reduced so that it runs in a few
-# minutes on a 2-core machine, checked against results/ci-baseline.json by .ci/run.
-# Reduced: training sees every 8th train window (stride 8; image models every 64th) for at
-# most 2 epochs (image models 1), train trials are scored on every 8th window, and the slip
-# forests have 20 trees. Test trials are scored on every window, as in the full study.
+# The CI study: persistence and the linear models on the real data, reduced so that it runs
+# in a few minutes on a 2-core machine, checked against results/ci-baseline.json by .ci/run.
+# Reduced: training sees every 8th train window (stride 8) for at most 2 epochs, train trials
+# are scored on every 8th window, and the slip forests have 20 trees. Test trials are scored
+# on every window, as in the full study. (The image models are not in CI yet: scoring one on
+# the whole test split takes minutes on this machine.)
 name: ci
 description: CI protocol (reduced training; full evaluation of the test split).
 data:
