@@ -10,7 +10,11 @@ use tactile_bench::record::{Manifest, ResultRecord, Role};
 use tactile_bench::runner::{run, RunOptions};
 
 fn spec_yaml(root: &Path, models: &[&str]) -> String {
-    let models: String = models.iter().map(|m| format!("  - name: {m}\n")).collect();
+    spec_yaml_with(root, &models.iter().map(|m| format!("  - name: {m}\n")).collect::<String>())
+}
+
+/// A synthetic-data spec whose `models:` list is `models` (YAML list items).
+fn spec_yaml_with(root: &Path, models: &str) -> String {
     format!(
         "name: e2e\n{}preprocess: {{ scaler_fit: train, stride: 4 }}\nmodels:\n{models}training: {{ epochs: 2, threads: 1 }}\noutput: {{ dir: {} }}\n",
         common::synthetic_data_yaml(root),
@@ -186,4 +190,21 @@ fn leave_one_object_out_folds_run_one_cell_per_held_out_object() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("splits.folds.holdout[0]: object 42 does not exist"), "{err}");
+}
+
+#[test]
+fn a_pytorch_checkpoint_is_evaluated_without_training() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/actp_h8.pt");
+    let yaml = spec_yaml_with(
+        tmp.path(),
+        &format!("  - name: actp\n    options: {{ hidden: 8 }}\n    checkpoint: {}\n", fixture.display()),
+    );
+    let spec = common::write_spec(tmp.path(), &yaml);
+    let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
+    let rec = ResultRecord::read(&out.dir.join("records/actp-seed42.json")).unwrap();
+    let training = rec.training.expect("a checkpoint is recorded");
+    assert!(training["checkpoint"].as_str().unwrap().ends_with("actp_h8.pt"), "{training}");
+    assert!(training.get("epochs_run").is_none(), "no training may run");
+    assert!(!out.dir.join("checkpoints").exists());
 }
