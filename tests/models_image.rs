@@ -75,7 +75,8 @@ fn param<'a>(p: &'a HashMap<String, Vec<f32>>, name: &str) -> &'a [f32] {
     p.get(name).unwrap_or_else(|| panic!("no parameter {name}"))
 }
 
-const IMAGE_MODELS: [(&str, &str, usize); 1] = [("actvp", "ACTVP", 66_123)];
+const IMAGE_MODELS: [(&str, &str, usize); 4] =
+    [("actvp", "ACTVP", 66_123), ("pmn", "PMN", 232_547), ("pmn_ac", "PMN-AC", 246_371), ("pmn_ac_na", "PMN-AC-NA", 246_371)];
 
 // ---- Plain-f32 reference implementations ----------------------------------------------------
 
@@ -152,6 +153,75 @@ fn actvp_ref(model: &HashMap<String, Vec<f32>>, frames: &[Vec<f32>], poses: &[Ve
         let skip: Vec<f32> = s2.0.iter().chain(&x).copied().collect();
         let y1 = conv_ref(&skip, 27, s, s, param(model, "conv1.weight"), param(model, "conv1.bias"), 5);
         let y = conv_ref(&y1, 24, s, s, param(model, "conv2.weight"), param(model, "conv2.bias"), 5);
+        if i + 1 >= c {
+            outs.push(y.clone());
+        }
+        prev = y;
+    }
+    outs
+}
+
+/// ReLU of a plain vector.
+fn relu(v: Vec<f32>) -> Vec<f32> {
+    v.into_iter().map(|x| x.max(0.0)).collect()
+}
+
+/// 2×2 max-pooling of `c` planes `h`×`w`.
+fn pool_ref(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    for p in 0..c {
+        for y in 0..h / 2 {
+            for xx in 0..w / 2 {
+                let at = |dy: usize, dx: usize| x[(p * h + 2 * y + dy) * w + 2 * xx + dx];
+                out.push(at(0, 0).max(at(0, 1)).max(at(1, 0)).max(at(1, 1)));
+            }
+        }
+    }
+    out
+}
+
+/// Nearest ×2 upsampling of `c` planes `h`×`w`.
+fn up_ref(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    for p in 0..c {
+        for y in 0..2 * h {
+            for xx in 0..2 * w {
+                out.push(x[(p * h + y / 2) * w + xx / 2]);
+            }
+        }
+    }
+    out
+}
+
+/// A PMN-family model on one window of `s`×`s` images, written from the study's PyTorch
+/// forward (`AC_PMN.py`): `ac` feeds the [state, action] planes to ConvLSTM2, `add` adds the
+/// motion map to the input frame.
+fn pmn_ref(p: &HashMap<String, Vec<f32>>, frames: &[Vec<f32>], poses: &[Vec<f32>], c: usize, s: usize, ac: bool, add: bool) -> Vec<Vec<f32>> {
+    let conv = |name: &str, x: &[f32], cin: usize, side: usize| {
+        conv_ref(x, cin, side, side, param(p, &format!("{name}.weight")), param(p, &format!("{name}.bias")), 3)
+    };
+    let q = s / 4;
+    let mut s1 = (vec![0f32; 32 * q * q], vec![0f32; 32 * q * q]);
+    let mut s2 = (vec![0f32; 32 * q * q], vec![0f32; 32 * q * q]);
+    let (mut outs, mut prev) = (Vec::new(), Vec::new());
+    let np = poses[0].len();
+    for i in 0..frames.len() - 1 {
+        let x = if i < c { frames[i].clone() } else { prev.clone() };
+        let out1 = pool_ref(&relu(conv("conv1", &x, 3, s)), 32, s, s);
+        let out2 = pool_ref(&relu(conv("conv2", &out1, 32, s / 2)), 64, s / 2, s / 2);
+        s1 = convlstm_ref(p, "convlstm1", &out2, 64, 32, (q, q), &s1);
+        let in2: Vec<f32> = if ac {
+            let tile: Vec<f32> = poses[0].iter().chain(&poses[i + 1]).copied().collect();
+            planes_ref(&tile, q * q).into_iter().chain(s1.0.iter().copied()).collect()
+        } else {
+            s1.0.clone()
+        };
+        s2 = convlstm_ref(p, "convlstm2", &in2, if ac { 2 * np + 32 } else { 32 }, 32, (q, q), &s2);
+        let out3 = up_ref(&relu(conv("upconv1", &s2.0, 32, q)), 32, q, q);
+        let skip: Vec<f32> = out1.iter().chain(&out3).copied().collect();
+        let out4 = up_ref(&relu(conv("upconv2", &skip, 64, s / 2)), 32, s / 2, s / 2);
+        let motion: Vec<f32> = conv("outconv", &out4, 32, s).into_iter().map(f32::tanh).collect();
+        let y: Vec<f32> = if add { motion.iter().zip(&x).map(|(m, v)| m + v).collect() } else { motion };
         if i + 1 >= c {
             outs.push(y.clone());
         }
@@ -477,6 +547,50 @@ fn actvp_forward_matches_a_plain_implementation() {
     }
 }
 
+#[test]
+fn pmn_family_flags_and_defaults() {
+    let cfg = ModelConfig::study();
+    for (name, ac, of) in [("pmn", false, true), ("pmn_ac", true, true), ("pmn_ac_na", true, false)] {
+        let info = build(name, &cfg).info().clone();
+        assert_eq!((info.features.action_conditioned, info.features.optical_flow), (ac, of), "{name}");
+        assert_eq!((info.training.loss, info.training.epochs), (LossKind::L1, 25), "{name}");
+        let names: Vec<String> = weights(build(name, &cfg).as_ref()).into_iter().map(|(k, _)| k).collect();
+        for layer in ["conv1", "conv2", "convlstm1.conv", "convlstm2.conv", "upconv1", "upconv2", "outconv"] {
+            for part in ["weight", "bias"] {
+                assert!(names.contains(&format!("{layer}.{part}")), "{name}: {layer}.{part}");
+            }
+        }
+        assert_eq!(names.len(), 14, "{name}");
+    }
+    // PMN-AC's ConvLSTM2 sees 2·P tile planes: 9-D poses add 6·(4·32·9) weights.
+    let sincos = ModelConfig { pose_dim: 9, ..ModelConfig::study() };
+    assert_eq!(build("pmn_ac", &sincos).info().parameters, 246_371 + 6 * 4 * 32 * 9);
+    assert_eq!(build("pmn", &sincos).info().parameters, 232_547);
+    let odd = image_batch(1, 6, &ModelConfig { context: 1, horizon: 1, ..cfg.clone() }, 2);
+    assert!(build("pmn", &cfg).forward(&odd, Mode::Eval).is_err(), "6×6 images cannot be pooled twice");
+}
+
+#[test]
+fn pmn_family_forward_matches_a_plain_implementation() {
+    let cfg = ModelConfig { context: 2, horizon: 2, ..ModelConfig::study() };
+    let s = 8;
+    let batch = image_batch(2, s, &cfg, 6);
+    for (name, ac, add) in [("pmn", false, true), ("pmn_ac", true, true), ("pmn_ac_na", true, false)] {
+        let model = build(name, &cfg);
+        let eval = model.forward(&batch, Mode::Eval).unwrap();
+        let train = model.forward(&batch, Mode::Train).unwrap();
+        let p = params(model.varmap().unwrap());
+        for w in 0..2 {
+            let (frames, poses) = window(&batch, w);
+            let want = pmn_ref(&p, &frames, &poses, cfg.context, s, ac, add);
+            for (t, want_t) in want.iter().enumerate() {
+                assert_close(&flat(&eval.get(w).unwrap().get(t).unwrap()), want_t, 1e-4, &format!("{name} eval"));
+                assert_close(&flat(&train.get(w).unwrap().get(t).unwrap()), want_t, 1e-4, &format!("{name} train"));
+            }
+        }
+    }
+}
+
 /// Runs `steps` Adam updates of `name` on one fixed batch; returns the losses.
 fn train_losses(name: &str, cfg: &ModelConfig, batch: &Batch, steps: usize, lr: f64) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
     let model = build(name, cfg);
@@ -510,10 +624,15 @@ fn seeded_init_forward_and_training_are_deterministic() {
     }
 }
 
+/// A learnable tiny problem: every window shows one still image (the next frame is the
+/// current one).
 #[test]
 fn training_on_a_tiny_problem_lowers_the_loss() {
     let cfg = ModelConfig { context: 2, horizon: 3, ..ModelConfig::study() };
-    let batch = image_batch(2, 8, &cfg, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (b, s, t) = (2, 8, 5);
+    let still = tensor(&mut rng, &[b, 1, 3, s, s], 0.2, 0.8).broadcast_as((b, t, 3, s, s)).unwrap().contiguous().unwrap();
+    let batch = Batch { frames: still, poses: tensor(&mut rng, &[b, t, cfg.pose_dim], 0.0, 1.0), context: 2, horizon: 3 };
     for (name, _, _) in IMAGE_MODELS {
         let (losses, _) = train_losses(name, &cfg, &batch, 40, 3e-3);
         let (first, last) = (losses[0], *losses.last().unwrap());

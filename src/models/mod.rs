@@ -9,6 +9,7 @@ pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;
 mod persistence;
+pub mod pmn;
 pub mod registry;
 pub mod rollout;
 pub mod torch_import;
