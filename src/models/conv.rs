@@ -46,8 +46,8 @@ use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use gemm::Parallelism;
 use kernels::{
-    constant_planes_weight_grad, gates_backward, gates_forward, gemm_into, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
-    with_scratch, Mat,
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_into, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
+    with_scratch, zeroed, Mat,
 };
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -304,41 +304,52 @@ impl ConvOp {
             Kind::Conv { .. } => None,
         };
 
-        // Which arguments need an input gradient, and the flipped, transposed kernel of each
-        // planes group that does: [count, cout·k·k].
+        // Which arguments need an input gradient, and how to compute it.
         let tensor_args = args.len() - 1;
         let wanted: Vec<bool> = (0..tensor_args).map(|a| args[a].track_op() || state_arg == Some(a)).collect();
-        let mut flipped: Vec<Option<Vec<f32>>> = Vec::new();
+        let mut groups = Vec::new();
         let mut col = self.constant_columns();
         for g in &self.groups {
-            match g {
-                Group::Planes { arg, count, .. } => {
-                    flipped.push(wanted[*arg].then(|| {
-                        let mut f = vec![0f32; count * self.cout * kk];
-                        for c in 0..*count {
-                            for o in 0..self.cout {
-                                let src = &wb[o * rs + col + c * kk..][..kk];
-                                let dst = &mut f[(c * self.cout + o) * kk..][..kk];
-                                src.iter().enumerate().for_each(|(t, &v)| dst[kk - 1 - t] = v);
-                            }
-                        }
-                        f
-                    }));
-                    col += count * kk;
+            if let Group::Planes { arg, first, count, .. } = g {
+                if wanted[*arg] {
+                    groups.push((*arg, *first, *count, col));
                 }
-                Group::Constant { .. } => flipped.push(None),
+                col += count * kk;
             }
         }
+        let wanted_channels: usize = groups.iter().map(|g| g.2).sum();
+        let input_grad = if groups.is_empty() {
+            InputGrad::None
+        } else if wanted_channels < self.cout {
+            InputGrad::Scatter(groups)
+        } else {
+            let flip = |count: usize, col: usize| {
+                let mut f = vec![0f32; count * self.cout * kk];
+                for c in 0..count {
+                    for o in 0..self.cout {
+                        let src = &wb[o * rs + col + c * kk..][..kk];
+                        let dst = &mut f[(c * self.cout + o) * kk..][..kk];
+                        src.iter().enumerate().for_each(|(t, &v)| dst[kk - 1 - t] = v);
+                    }
+                }
+                f
+            };
+            InputGrad::Flipped(groups.into_iter().map(|(arg, first, count, col)| (arg, first, count, flip(count, col))).collect())
+        };
 
         // Per-image outputs: kernel-matrix partials and input-gradient slices.
-        let mut partial = vec![0f32; self.batch * self.cout * rs];
-        let mut dx: Vec<Option<Vec<f32>>> = (0..tensor_args).map(|a| wanted[a].then(|| vec![0f32; args[a].elem_count()])).collect();
-        let mut images: Vec<Image> = partial.chunks_mut(self.cout * rs).map(|p| Image { partial: p, dx: Vec::new() }).collect();
-        for buf in dx.iter_mut() {
+        // Zeroed by each image in the parallel loop below.
+        let partial_len = self.batch * self.cout * rs;
+        let mut partial: Vec<f32> = Vec::with_capacity(partial_len);
+        let mut dx: Vec<Option<Vec<f32>>> = (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
+        let mut images: Vec<Uninit> =
+            partial.spare_capacity_mut()[..partial_len].chunks_mut((self.cout * rs).max(1)).map(|p| Uninit { partial: p, dx: Vec::new() }).collect();
+        for (a, buf) in dx.iter_mut().enumerate() {
             match buf {
                 Some(buf) => {
-                    let per = buf.len() / self.batch.max(1);
-                    images.iter_mut().zip(buf.chunks_mut(per.max(1))).for_each(|(im, chunk)| im.dx.push(Some(chunk)));
+                    let len = args[a].elem_count();
+                    let per = (len / self.batch.max(1)).max(1);
+                    images.iter_mut().zip(buf.spare_capacity_mut()[..len].chunks_mut(per)).for_each(|(im, chunk)| im.dx.push(Some(chunk)));
                 }
                 None => images.iter_mut().for_each(|im| im.dx.push(None)),
             }
@@ -346,8 +357,9 @@ impl ConvOp {
 
         let par = inner_parallelism(self.batch);
         let patch = self.plane_channels() * kk;
-        let flipped = &flipped;
-        images.into_par_iter().enumerate().try_for_each(|(b, mut im)| -> Result<()> {
+        let input_grad = &input_grad;
+        images.into_par_iter().enumerate().try_for_each(|(b, im)| -> Result<()> {
+            let mut im = Image { partial: zeroed(im.partial), dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect() };
             let dy_len = self.cout * hw;
             with_scratch(dy_len, |dy_buf| -> Result<()> {
                 // The gradient of the convolution output for this image.
@@ -378,12 +390,22 @@ impl ConvOp {
                         dy_buf
                     }
                 };
-                self.image_backward(&data, b, dy, &mut im, patch, flipped, par);
+                self.image_backward(&data, wb, b, dy, &mut im, patch, input_grad, par);
                 Ok(())
             })
         })?;
 
-        let dwb = sum_blocks_in_order(partial, self.cout * rs);
+        // SAFETY: every image zeroed its chunks of `partial` and of each `dx` buffer (the
+        // chunks cover the buffers) before writing gradients into them.
+        unsafe {
+            partial.set_len(partial_len);
+            for (a, d) in dx.iter_mut().enumerate() {
+                if let Some(d) = d {
+                    d.set_len(args[a].elem_count());
+                }
+            }
+        }
+        let dwb = sum_blocks_in_order(&partial, self.cout * rs);
         let mut grads: Vec<Option<Tensor>> = dx
             .into_iter()
             .enumerate()
@@ -392,6 +414,25 @@ impl ConvOp {
         grads.push(Some(Tensor::from_vec(dwb, (self.cout, rs), args[tensor_args].device())?));
         Ok(grads)
     }
+}
+
+/// How the input gradients of a convolution are computed; each entry is one wanted planes
+/// group: (argument, first channel, channels, ...).
+enum InputGrad {
+    /// No input needs a gradient.
+    None,
+    /// Patch gradients W_gᵀ·dY scattered back onto the input (col2im), with the group's first
+    /// kernel column: the cheaper way when the wanted input channels are fewer than the output
+    /// channels.
+    Scatter(Vec<(usize, usize, usize, usize)>),
+    /// dY convolved with the group's flipped, transposed kernel (`[channels, cout·k·k]`).
+    Flipped(Vec<(usize, usize, usize, Vec<f32>)>),
+}
+
+/// One image's share of the backward pass before it is zeroed.
+struct Uninit<'a> {
+    partial: &'a mut [MaybeUninit<f32>],
+    dx: Vec<Option<&'a mut [MaybeUninit<f32>]>>,
 }
 
 /// One image's share of the backward pass: kernel-matrix partial and input gradients.
@@ -404,7 +445,7 @@ impl ConvOp {
     /// Image b's backward pass from the gradient `dy` (`[cout, h·w]`) of its convolution
     /// output: bias and kernel gradients into `im.partial`, input gradients into `im.dx`.
     #[allow(clippy::too_many_arguments)]
-    fn image_backward(&self, data: &[&[f32]], b: usize, dy: &[f32], im: &mut Image, patch: usize, flipped: &[Option<Vec<f32>>], par: Parallelism) {
+    fn image_backward(&self, data: &[&[f32]], wb: &[f32], b: usize, dy: &[f32], im: &mut Image, patch: usize, input_grad: &InputGrad, par: Parallelism) {
         let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
         for (o, plane) in dy.chunks(hw).enumerate() {
             im.partial[o * rs + self.k_full] = plane.iter().sum();
@@ -429,23 +470,40 @@ impl ConvOp {
                 });
             }
         }
-        if flipped.iter().all(Option::is_none) {
-            return;
-        }
-        // Input gradient: the output gradient convolved with each group's flipped kernel.
-        let dpatch = self.cout * kk;
-        for (y0, y1) in row_chunks(self.h, w, dpatch) {
-            let n = (y1 - y0) * w;
-            with_scratch(dpatch * n, |scratch| {
-                im2col_rows(dy, self.cout, self.h, w, self.k, y0, y1, scratch);
-                for (g, f) in self.groups.iter().zip(flipped) {
-                    let (Group::Planes { arg, first, count, .. }, Some(f)) = (g, f) else { continue };
-                    let dst = im.dx[*arg].as_deref_mut().expect("input gradient buffer");
-                    let lhs = Mat { data: f, rs: dpatch, cs: 1 };
-                    let rhs = Mat { data: scratch, rs: n, cs: 1 };
-                    gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs, par);
+        match input_grad {
+            InputGrad::None => {}
+            InputGrad::Scatter(groups) => {
+                // Per group: the patch gradients W_gᵀ·dY, scattered back onto the input planes.
+                let dpatch = groups.iter().map(|g| g.2).max().unwrap_or(0) * kk;
+                for (y0, y1) in row_chunks(self.h, w, dpatch) {
+                    let n = (y1 - y0) * w;
+                    with_scratch(dpatch * n, |scratch| {
+                        for &(arg, first, count, col) in groups {
+                            let lhs = Mat { data: &wb[col..], rs: 1, cs: rs };
+                            let rhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
+                            gemm_into(count * kk, n, self.cout, scratch, n, false, lhs, rhs, par);
+                            let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
+                            col2im_rows(scratch, count, self.h, w, self.k, y0, y1, &mut dst[first * hw..(first + count) * hw]);
+                        }
+                    });
                 }
-            });
+            }
+            InputGrad::Flipped(groups) => {
+                // dY convolved with each group's flipped, transposed kernel.
+                let dpatch = self.cout * kk;
+                for (y0, y1) in row_chunks(self.h, w, dpatch) {
+                    let n = (y1 - y0) * w;
+                    with_scratch(dpatch * n, |scratch| {
+                        im2col_rows(dy, self.cout, self.h, w, self.k, y0, y1, scratch);
+                        for (arg, first, count, f) in groups {
+                            let dst = im.dx[*arg].as_deref_mut().expect("input gradient buffer");
+                            let lhs = Mat { data: f, rs: dpatch, cs: 1 };
+                            let rhs = Mat { data: scratch, rs: n, cs: 1 };
+                            gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs, par);
+                        }
+                    });
+                }
+            }
         }
     }
 

@@ -2,6 +2,7 @@
 //! multiply, constant planes, ConvLSTM gates and the vectorised exponential they use.
 
 use gemm::Parallelism;
+use rayon::prelude::*;
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
 
@@ -145,14 +146,54 @@ pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y
     }
 }
 
-/// Sums consecutive blocks of `len` values, first to last, into the first block.
-pub(super) fn sum_blocks_in_order(mut blocks: Vec<f32>, len: usize) -> Vec<f32> {
-    let (first, rest) = blocks.split_at_mut(len);
-    for block in rest.chunks(len) {
-        first.iter_mut().zip(block).for_each(|(a, b)| *a += b);
+/// The adjoint of [`im2col_rows`]: adds the patch gradients `cols` (`[cin·k·k, (y1−y0)·w]`)
+/// of output rows `y0..y1` back onto the input planes `x` (`[cin, h, w]`), skipping the
+/// kernel taps that fall outside the image.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn col2im_rows(cols: &[f32], cin: usize, h: usize, w: usize, k: usize, y0: usize, y1: usize, x: &mut [f32]) {
+    let pad = k / 2;
+    let n = (y1 - y0) * w;
+    for c in 0..cin {
+        let plane = &mut x[c * h * w..(c + 1) * h * w];
+        for ky in 0..k {
+            let (ylo, yhi) = valid_outputs(ky, h, k);
+            for kx in 0..k {
+                let row = &cols[((c * k + ky) * k + kx) * n..][..n];
+                let (lo, hi) = valid_outputs(kx, w, k);
+                for y in ylo.max(y0)..yhi.min(y1) {
+                    let src = &row[(y - y0) * w + lo..(y - y0) * w + hi];
+                    let dst = &mut plane[(y + ky - pad) * w + lo + kx - pad..][..hi - lo];
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
+                }
+            }
+        }
     }
-    blocks.truncate(len);
-    blocks
+}
+
+/// The element-wise sum of the consecutive blocks of `len` values in `blocks`, each element
+/// summed first block to last (so the result does not depend on the thread count).
+pub(super) fn sum_blocks_in_order(blocks: &[f32], len: usize) -> Vec<f32> {
+    const SPAN: usize = 4096;
+    let count = blocks.len() / len.max(1);
+    let mut out = vec![0f32; len];
+    out.par_chunks_mut(SPAN).enumerate().for_each(|(i, span)| {
+        let start = i * SPAN;
+        span.copy_from_slice(&blocks[start..start + span.len()]);
+        for block in 1..count {
+            let src = &blocks[block * len + start..][..span.len()];
+            span.iter_mut().zip(src).for_each(|(a, &b)| *a += b);
+        }
+    });
+    out
+}
+
+/// Zeroes an uninitialised slice and returns it initialised.
+pub(super) fn zeroed(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
+    s.iter_mut().for_each(|v| {
+        v.write(0.0);
+    });
+    // SAFETY: every element was written just above.
+    unsafe { &mut *(s as *mut [MaybeUninit<f32>] as *mut [f32]) }
 }
 
 /// Initialises every plane o of `out` (`[cout, h·w]`, uninitialised) with its bias
