@@ -2,7 +2,7 @@
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
-use crate::spec::{DataSpec, Format, PreprocessSpec};
+use crate::spec::{Axis, DataSpec, Format, PreprocessSpec};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -29,6 +29,9 @@ pub enum Command {
         /// List the cells and which are cached; compute nothing.
         #[arg(long)]
         dry_run: bool,
+        /// Write results under this folder instead of the spec's `output.dir`.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Re-render the tables of a results folder from its saved records.
     Report {
@@ -37,6 +40,31 @@ pub enum Command {
         /// Formats to write (default: every format).
         #[arg(long, value_enum, value_delimiter = ',')]
         format: Vec<FormatArg>,
+        /// Taxel (1..=16) drawn in the prediction figures (default: the spec's).
+        #[arg(long, value_parser = clap::value_parser!(u8).range(1..=16))]
+        taxel: Option<u8>,
+        /// Force axis drawn in the prediction figures (default: the spec's).
+        #[arg(long, value_enum)]
+        axis: Option<AxisArg>,
+    },
+    /// Compare a run's metrics with a baseline; exits non-zero on a regression.
+    Check {
+        /// A results folder written by `run`.
+        dir: PathBuf,
+        /// The baseline file (e.g. results/ci/baseline.json).
+        #[arg(long)]
+        baseline: PathBuf,
+    },
+    /// Make a run's metrics the new baseline, saying why.
+    Baseline {
+        /// A results folder written by `run`.
+        dir: PathBuf,
+        /// Where the baseline goes (default: <dir>/baseline.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Why the baseline changes (recorded in the file).
+        #[arg(long)]
+        reason: String,
     },
     /// List the registered models with their features and parameter counts.
     List,
@@ -57,12 +85,33 @@ pub enum DataCommand {
         #[arg(long)]
         spec: Option<PathBuf>,
     },
+    /// Slip labels (STUDY §3): slip fraction overall, per split, object and trial, and a plot
+    /// per trial of marker z, the CUSUM statistic and the labels.
+    Labels {
+        /// Take the dataset, preprocessing and slip options from this spec.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Folder for the per-trial plots.
+        #[arg(long, default_value = "results/labels")]
+        out: PathBuf,
+    },
     /// Clone the public dataset into the configured folder.
     Fetch {
         /// Take the dataset folder from this spec.
         #[arg(long)]
         spec: Option<PathBuf>,
     },
+}
+
+/// Force axes on the command line.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum AxisArg {
+    /// Shear x.
+    X,
+    /// Shear y.
+    Y,
+    /// Normal force.
+    Z,
 }
 
 /// Output formats on the command line.
@@ -107,20 +156,42 @@ pub fn main_with(registry: Registry) -> ExitCode {
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { spec, force, dry_run } => {
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run })?;
+        Command::Run { spec, force, dry_run, out } => {
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());
             }
         }
-        Command::Report { dir, format } => {
+        Command::Report { dir, format, taxel, axis } => {
             let formats: Vec<Format> = if format.is_empty() {
                 crate::spec::OutputSpec::default().formats
             } else {
                 format.into_iter().map(Format::from).collect()
             };
-            print!("{}", crate::report::report(&dir, &formats)?);
+            let figure = (taxel.is_some() || axis.is_some()).then(|| {
+                let default = crate::spec::FigureSpec::default();
+                crate::spec::FigureSpec {
+                    taxel: taxel.map_or(default.taxel, usize::from),
+                    axis: match axis {
+                        Some(AxisArg::X) => Axis::X,
+                        Some(AxisArg::Y) => Axis::Y,
+                        Some(AxisArg::Z) | None => default.axis,
+                    },
+                }
+            });
+            print!("{}", crate::report::report(&dir, &formats, figure.as_ref())?);
+        }
+        Command::Check { dir, baseline } => {
+            let (report, passed) = crate::check::check(&dir, &baseline)?;
+            print!("{report}");
+            anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
+            println!("check passed against {}", baseline.display());
+        }
+        Command::Baseline { dir, out, reason } => {
+            let path = out.unwrap_or_else(|| dir.join("baseline.json"));
+            let b = crate::check::update_baseline(&dir, &path, &reason)?;
+            println!("wrote {} ({} models) for spec {}: {reason}", path.display(), b.metrics.len(), b.spec_name);
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {
@@ -134,6 +205,29 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                     println!("note: {note}");
                 }
                 print!("{}", inspection.render());
+            }
+            DataCommand::Labels { spec, out } => {
+                let (data, pre, slip) = match spec {
+                    Some(path) => {
+                        let (spec, _) = runner::load_validated(&path, registry)?;
+                        (spec.data, spec.preprocess, spec.slip)
+                    }
+                    None => (DataSpec::default(), PreprocessSpec::default(), crate::slip::SlipSpec::default()),
+                };
+                let ds = crate::data::source::load_dataset(&data, &pre)?;
+                let labels: Vec<_> = ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &slip)).collect();
+                for (t, l) in ds.trials.iter().zip(&labels) {
+                    let path = out.join(format!("{}-{}.png", t.folder, t.name));
+                    crate::slip::plots::plot_labels(&path, &format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id), &l.z_filled, &l.statistic, &l.labels)?;
+                }
+                let info: Vec<_> = ds
+                    .trials
+                    .iter()
+                    .zip(&labels)
+                    .map(|(t, l)| crate::slip::TrialLabelInfo { name: &t.name, split: &t.folder, object: t.meta.object_id, dropped: t.meta.dropped, labels: l })
+                    .collect();
+                print!("{}", crate::slip::summarize(&info).render());
+                println!("study: 10.5 % of frames labelled slip; plots per trial in {}", out.display());
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;

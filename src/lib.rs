@@ -6,6 +6,7 @@
 //! (metrics per trial and horizon step) → [`report`] (the study's tables), tied together by
 //! [`runner`] and driven from [`cli`].
 
+pub mod check;
 pub mod cli;
 pub mod data;
 pub mod eval;
@@ -13,5 +14,6 @@ pub mod models;
 pub mod record;
 pub mod report;
 pub mod runner;
+pub mod slip;
 pub mod spec;
 pub mod train;

@@ -8,7 +8,8 @@ use crate::data::windows::{build_batch, window_starts};
 use crate::data::{Dataset, ScaledTrial, WindowRef};
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
-use crate::record::{self, CellId, Machine, Manifest, Provenance, ResultRecord, Timings, TrialScore};
+use crate::record::{self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
+use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -23,6 +24,8 @@ pub struct RunOptions {
     pub force: bool,
     /// Print the cells and which are cached; compute nothing.
     pub dry_run: bool,
+    /// Results root instead of the spec's `output.dir`.
+    pub out: Option<PathBuf>,
 }
 
 /// What a finished run leaves behind.
@@ -56,7 +59,10 @@ struct Cell<'a> {
 
 /// Runs every cell of the spec at `path` and writes results and tables.
 pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
-    let (spec, warnings) = load_validated(path, registry)?;
+    let (mut spec, warnings) = load_validated(path, registry)?;
+    if let Some(out) = &opts.out {
+        spec.output.dir = out.clone();
+    }
     train::set_threads(spec.training.threads);
     for w in &warnings {
         eprintln!("warning: {w}");
@@ -92,7 +98,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         return Ok(RunOutcome { dir, tables: out });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone() };
+    let labels = if spec.slip.enabled {
+        ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &spec.slip).labels).collect()
+    } else {
+        Vec::new()
+    };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels };
+    let mut ground_truth = Vec::new();
+    if spec.slip.enabled {
+        for (fold, (_, trials)) in folds.iter().zip(&scaled) {
+            ground_truth.push(ground_truth_slip(&study, fold, trials, opts.force)?);
+        }
+    }
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
         if cached(c, key) {
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
@@ -117,10 +134,11 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
             .filter_map(|m| registry.planned_reason(&m.name).map(|r| (m.name.clone(), r.to_string())))
             .collect(),
         records: cells.iter().map(|c| format!("records/{}.json", c.id.stem())).collect(),
+        ground_truth,
         table_steps: spec.evaluation.table_steps.clone(),
     };
     record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
-    let tables = report::report(&dir, &spec.output.formats)?;
+    let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
 }
 
@@ -162,6 +180,8 @@ struct Study<'a> {
     ds: &'a Dataset,
     registry: &'a Registry,
     dir: PathBuf,
+    /// Slip labels of every trial (empty when slip prediction is off).
+    labels: Vec<Vec<bool>>,
 }
 
 fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
@@ -185,13 +205,32 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         horizon,
         starts: spec.preprocess.window_starts,
         batch_size: spec.evaluation.batch_size,
+        train_stride: spec.evaluation.train_stride,
         ssim: spec.evaluation.ssim,
         device: cfg.device.clone(),
     };
+    let traced = trace_trial(spec, ds, c.fold)?;
+    let steps = slip_steps(spec, horizon);
+    let kind = spec.slip.features;
+    let mut train_samples: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
+    let mut test_samples: Vec<(usize, crate::record::Role, usize, Vec<Samples>)> = Vec::new();
     let mut scores = Vec::new();
-    for (index, role) in c.fold.scored() {
+    let mut trace = None;
+    let jobs = c.fold.scored();
+    let scored = eval::score_trials(model.as_ref(), trials, &jobs, &settings, spec.evaluation.threads)?;
+    for (&(index, role), s) in jobs.iter().zip(scored) {
         let t = &ds.trials[index];
-        let s = eval::score_trial(model.as_ref(), trials, index, role, &settings)?;
+        if index == traced {
+            trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
+        }
+        if !steps.is_empty() {
+            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, horizon, &steps, kind);
+            if role.is_test() {
+                test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
+            } else {
+                train_samples.iter_mut().zip(per_step).for_each(|(all, one)| all.append(one));
+            }
+        }
         scores.push(TrialScore {
             trial: t.name.clone(),
             folder: t.folder.clone(),
@@ -202,8 +241,13 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             image: s.image,
         });
     }
+    let mut slip = Vec::new();
+    for (j, &k) in steps.iter().enumerate() {
+        let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
+        slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
+    }
     let eval_s = t_eval.elapsed().as_secs_f64();
-    eprintln!("  trained {train_s:.1} s, evaluated {} trials in {eval_s:.1} s", scores.len());
+    eprintln!("  trained {train_s:.1} s, evaluated {} trials and slip in {eval_s:.1} s", scores.len());
     Ok(ResultRecord {
         schema: record::RECORD_SCHEMA,
         spec_name: spec.name.clone(),
@@ -228,7 +272,160 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         scaler: serde_json::to_value(scaler)?,
         training,
         trials: scores,
+        trace,
+        slip,
     })
+}
+
+/// Test trials for a forest from (trial index, role, first test time, samples).
+fn test_trials<'a>(
+    study: &'a Study,
+    rows: impl Iterator<Item = (usize, crate::record::Role, usize, &'a Samples)>,
+) -> Vec<TestTrial<'a>> {
+    rows.map(|(index, role, first_t, samples)| TestTrial {
+        index,
+        name: &study.ds.trials[index].name,
+        object: study.ds.trials[index].meta.object_id,
+        role,
+        first_t,
+        samples,
+        labels: &study.labels[index],
+    })
+    .collect()
+}
+
+/// The slip horizons scored for a model of horizon `horizon`.
+fn slip_steps(spec: &Spec, horizon: usize) -> Vec<usize> {
+    if spec.slip.enabled {
+        spec.slip.horizons.iter().copied().filter(|&k| k <= horizon).collect()
+    } else {
+        Vec::new()
+    }
+}
+
+/// Forest samples of one trial from a model's predictions: per slip horizon k, one row per
+/// window (the predicted frame t+k and its predecessor), labelled with the slip of t+k.
+fn predicted_samples(
+    labels: &[bool],
+    trial: &ScaledTrial,
+    s: &eval::Scored,
+    context: usize,
+    horizon: usize,
+    steps: &[usize],
+    kind: crate::slip::SlipFeatures,
+) -> Vec<Samples> {
+    let mut per_step: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
+    for (w, &start) in s.starts.iter().enumerate() {
+        let t = start + context - 1;
+        for (samples, &k) in per_step.iter_mut().zip(steps) {
+            let (predicted, previous) = predicted_pair(&s.predictions, w, horizon, k, frame(&trial.tactile, t));
+            samples.push(predicted, Some(previous), labels[t + k]);
+        }
+    }
+    per_step
+}
+
+/// The forest on ground-truth frames for one fold (the reference row of table 5): fitted on
+/// every frame of the train trials, scored at the same test times as the models. Reused
+/// from its record when its inputs are unchanged.
+fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<String> {
+    let spec = study.spec;
+    let (c, h) = (spec.preprocess.context, spec.preprocess.horizon);
+    let file = match fold.holdout {
+        Some(o) => format!("records/ground-truth-fold{o}.json"),
+        None => "records/ground-truth.json".to_string(),
+    };
+    let key = record::sha256_hex(
+        serde_json::json!({
+            "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
+            "splits": spec.splits, "slip": spec.slip, "fold": fold.holdout,
+            "code": env!("CARGO_PKG_VERSION"), "schema": record::RECORD_SCHEMA,
+        })
+        .to_string()
+        .as_bytes(),
+    );
+    let path = study.dir.join(&file);
+    if !force && GroundTruthRecord::read(&path).is_ok_and(|r| r.key == key) {
+        eprintln!("ground-truth slip forest: cached");
+        return Ok(file);
+    }
+    let kind = spec.slip.features;
+    let mut train = Samples::new(kind);
+    for &i in &fold.train {
+        let tactile = &trials[i].tactile;
+        for f in 0..trials[i].len() {
+            train.push(frame(tactile, f), (f > 0).then(|| frame(tactile, f - 1)), study.labels[i][f]);
+        }
+    }
+    let traced = trace_trial(spec, study.ds, fold)?;
+    let steps = slip_steps(spec, h);
+    let mut slip = Vec::new();
+    for &k in &steps {
+        let per_trial: Vec<(usize, crate::record::Role, usize, Samples)> = fold
+            .test
+            .iter()
+            .map(|&(i, role)| {
+                let tactile = &trials[i].tactile;
+                let mut samples = Samples::new(kind);
+                let starts = window_starts(trials[i].len(), c, h, 1, spec.preprocess.window_starts);
+                for &start in &starts {
+                    let f = start + c - 1 + k;
+                    samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);
+                }
+                (i, role, starts.first().map_or(0, |s0| s0 + c - 1), samples)
+            })
+            .collect();
+        let tests = test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
+        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?);
+    }
+    let rec = GroundTruthRecord {
+        schema: record::RECORD_SCHEMA,
+        key,
+        fold: fold.holdout,
+        context: c,
+        slip,
+        train_slip_fraction: train.slip_rows() as f64 / train.len().max(1) as f64,
+    };
+    record::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
+    eprintln!("ground-truth slip forest: {} train frames, {:.1} % slip", train.len(), 100.0 * rec.train_slip_fraction);
+    Ok(file)
+}
+
+/// The test trial whose predictions the figures show: the spec's, else the first novel one.
+fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> {
+    match &spec.evaluation.trace_trial {
+        Some(name) => fold
+            .test
+            .iter()
+            .map(|&(i, _)| i)
+            .find(|&i| ds.trials[i].name == *name || format!("{}/{}", ds.trials[i].folder, ds.trials[i].name) == *name)
+            .ok_or_else(|| anyhow::anyhow!("evaluation.trace_trial: {name:?} is not a test trial of this study")),
+        None => Ok(fold
+            .test
+            .iter()
+            .find(|(_, r)| *r == crate::record::Role::TestNovel)
+            .or(fold.test.first())
+            .map(|&(i, _)| i)
+            .expect("a fold has test trials")),
+    }
+}
+
+/// Keeps a trial's predictions at the table steps (consecutive windows, stride 1).
+fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: usize, steps: &[usize]) -> Trace {
+    let d = crate::data::TACTILE_DIM;
+    let first = s.starts.first().copied().unwrap_or(0);
+    Trace {
+        trial: name.to_string(),
+        truth: trial.tactile.clone(),
+        steps: steps
+            .iter()
+            .map(|&k| TraceStep {
+                step: k,
+                first_frame: first + c + k - 1,
+                values: (0..s.windows).flat_map(|w| s.predictions[(w * h + k - 1) * d..(w * h + k) * d].iter().copied()).collect(),
+            })
+            .collect(),
+    }
 }
 
 /// Trains a model that has parameters on the fold's train windows (or loads the spec's
@@ -249,12 +446,13 @@ fn train_model(
     }
     let spec = study.spec;
     let (context, horizon) = c.model.window(&spec.preprocess);
+    let stride = c.model.training.stride.unwrap_or(spec.preprocess.stride);
     let windows: Vec<WindowRef> = c
         .fold
         .train
         .iter()
         .flat_map(|&trial| {
-            window_starts(trials[trial].len(), context, horizon, spec.preprocess.stride, spec.preprocess.window_starts)
+            window_starts(trials[trial].len(), context, horizon, stride, spec.preprocess.window_starts)
                 .into_iter()
                 .map(move |start| WindowRef { trial, start })
         })

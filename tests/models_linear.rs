@@ -33,8 +33,10 @@ fn build(name: &str, cfg: &ModelConfig) -> Box<dyn Model> {
 
 fn weights(model: &dyn Model) -> Vec<(String, Vec<f32>)> {
     let data = model.varmap().unwrap().data().lock().unwrap();
-    let mut v: Vec<_> =
-        data.iter().map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+    let mut v: Vec<_> = data
+        .iter()
+        .map(|(k, var)| (k.clone(), var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
@@ -135,7 +137,15 @@ fn init_is_determined_by_the_seed() {
         assert!(max <= bound && max > 0.9 * bound, "{name}: max |w| {max}, bound {bound}");
     }
     let names: Vec<String> = weights(actp.as_ref()).into_iter().map(|(k, _)| k).collect();
-    for n in ["lstm1.weight_ih_l0", "lstm1.weight_hh_l0", "lstm1.bias_ih_l0", "lstm1.bias_hh_l0", "lstm2.weight_ih_l0", "fc1.weight", "fc2.bias"] {
+    for n in [
+        "lstm1.weight_ih_l0",
+        "lstm1.weight_hh_l0",
+        "lstm1.bias_ih_l0",
+        "lstm1.bias_hh_l0",
+        "lstm2.weight_ih_l0",
+        "fc1.weight",
+        "fc2.bias",
+    ] {
         assert!(names.iter().any(|k| k == n), "missing {n}");
     }
 }
@@ -178,7 +188,7 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// One PyTorch LSTM step (gates i, f, g, o) on one window.
-fn lstm_step(model: &dyn Model, layer: &str, x: &[f32], h: &mut Vec<f32>, c: &mut Vec<f32>) {
+fn lstm_step(model: &dyn Model, layer: &str, x: &[f32], h: &mut [f32], c: &mut [f32]) {
     let hd = h.len();
     let gi = affine(&param(model, &format!("{layer}.weight_ih_l0")), &param(model, &format!("{layer}.bias_ih_l0")), x);
     let gh = affine(&param(model, &format!("{layer}.weight_hh_l0")), &param(model, &format!("{layer}.bias_hh_l0")), h);
@@ -206,8 +216,10 @@ fn actp_reference(model: &dyn Model, frames: &[Vec<f32>], poses: &[Vec<f32>], c:
         let in2: Vec<f32> = h1.iter().chain(&tile).copied().collect();
         lstm_step(model, "lstm2", &in2, &mut h2, &mut c2);
         let skip: Vec<f32> = h2.iter().chain(&x).copied().collect();
-        let f1: Vec<f32> = affine(&param(model, "fc1.weight"), &param(model, "fc1.bias"), &skip).iter().map(|v| v.tanh()).collect();
-        let y: Vec<f32> = affine(&param(model, "fc2.weight"), &param(model, "fc2.bias"), &f1).iter().map(|v| v.tanh()).collect();
+        let f1: Vec<f32> =
+            affine(&param(model, "fc1.weight"), &param(model, "fc1.bias"), &skip).iter().map(|v| v.tanh()).collect();
+        let y: Vec<f32> =
+            affine(&param(model, "fc2.weight"), &param(model, "fc2.bias"), &f1).iter().map(|v| v.tanh()).collect();
         if i + 1 >= c {
             outs.push(y.clone());
         }
@@ -266,5 +278,41 @@ fn mlp_ac_forward_matches_a_plain_implementation() {
             let want: Vec<Vec<f32>> = y.chunks(48).map(|c| c.to_vec()).collect();
             assert_close(&pred.get(w).unwrap().to_vec2::<f32>().unwrap(), &want, 1e-5, name);
         }
+    }
+}
+
+/// The fused CPU gate operations agree with the composed tensor operations, values and
+/// gradients.
+#[test]
+fn fused_lstm_gates_match_composed_operations() {
+    use candle_core::Var;
+    use tactile_bench::models::layers::{lstm_activations, lstm_cell_state, lstm_gates_composed, lstm_hidden};
+    let (b, hd) = (3, 5);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut draw = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-scale..scale)).collect() };
+    let pre = Var::from_vec(draw(b * 4 * hd, 3.0), (b, 4 * hd), &Device::Cpu).unwrap();
+    let bias = Var::from_vec(draw(4 * hd, 1.0), 4 * hd, &Device::Cpu).unwrap();
+    let c0 = Var::from_vec(draw(b * hd, 2.0), (b, hd), &Device::Cpu).unwrap();
+    let wh = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
+    let wc = Tensor::from_vec(draw(b * hd, 1.0), (b, hd), &Device::Cpu).unwrap();
+    let objective = |h: &Tensor, c: &Tensor| {
+        ((h * &wh).unwrap().sum_all().unwrap() + (c * &wc).unwrap().sum_all().unwrap()).unwrap()
+    };
+
+    let act = lstm_activations(pre.as_tensor(), bias.as_tensor()).unwrap();
+    let c_f = lstm_cell_state(&act, c0.as_tensor()).unwrap();
+    let h_f = lstm_hidden(&act, &c_f).unwrap();
+    let gates = pre.as_tensor().broadcast_add(bias.as_tensor()).unwrap();
+    let (h_c, c_c) = lstm_gates_composed(&gates, Some(c0.as_tensor()), hd).unwrap();
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{what}: max difference {d}");
+    };
+    close(&h_f, &h_c, "h");
+    close(&c_f, &c_c, "c");
+    let g_f = objective(&h_f, &c_f).backward().unwrap();
+    let g_c = objective(&h_c, &c_c).backward().unwrap();
+    for (v, what) in [(&pre, "d pre"), (&bias, "d bias"), (&c0, "d c")] {
+        close(g_f.get(v.as_tensor()).unwrap(), g_c.get(v.as_tensor()).unwrap(), what);
     }
 }

@@ -30,6 +30,8 @@ pub struct EvalSettings {
     pub starts: WindowStarts,
     /// Windows per forward pass.
     pub batch_size: usize,
+    /// Step between the scored windows of train trials (test trials: every window).
+    pub train_stride: usize,
     /// Whether SSIM is computed.
     pub ssim: bool,
     /// Device of the model.
@@ -103,11 +105,17 @@ fn ssim_pair(size: usize) -> (Ssim, Ssim) {
     (Ssim::new(SsimConvention::Study, size), Ssim::new(SsimConvention::Standard, size))
 }
 
-/// Scores of one trial: taxel-space scores for every model, image-space for image models.
+/// Scores of one trial: taxel-space scores for every model, image-space for image models,
+/// and the predicted taxels themselves (for slip prediction and figures).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scored {
     /// Windows scored.
     pub windows: usize,
+    /// First frame of each window, in order.
+    pub starts: Vec<usize>,
+    /// Predicted taxels (normalised), `[windows, h, 48]` row-major; image models' predictions
+    /// downsampled to 4×4.
+    pub predictions: Vec<f32>,
     /// On the 48 taxels.
     pub taxels: StepScores,
     /// On the model's images.
@@ -126,7 +134,7 @@ pub fn score_trial(
     let trial = &trials[index];
     let (c, h) = (s.context, s.horizon);
     let refs: Vec<WindowRef> =
-        window_starts(trial.len(), c, h, 1, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
+        window_starts(trial.len(), c, h, if role.is_test() { 1 } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
     let full = role.is_test();
     let repr = model.info().representation;
     let mut taxel_acc = Accumulator::new(h, full, (full && s.ssim).then(|| ssim_pair(TAXEL_SSIM_SIZE)));
@@ -137,6 +145,7 @@ pub fn score_trial(
     let up = TAXEL_SSIM_SIZE * TAXEL_SSIM_SIZE * 3;
     let (mut pred_img, mut gt_img) = (vec![0f32; up], vec![0f32; up]);
     let mut pred_taxels = vec![0f32; TACTILE_DIM];
+    let mut predictions = Vec::with_capacity(refs.len() * h * TACTILE_DIM);
     for chunk in refs.chunks(s.batch_size.max(1)) {
         let batch = build_batch(trials, chunk, c, h, repr, &s.device)?;
         let pred = model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
@@ -166,13 +175,44 @@ pub fn score_trial(
                     None
                 };
                 taxel_acc.add(t, &pred_taxels, gt, true, images);
+                predictions.extend_from_slice(&pred_taxels);
             }
         }
     }
     let windows = refs.len();
     Ok(Scored {
         windows,
+        starts: refs.iter().map(|r| r.start).collect(),
+        predictions,
         taxels: taxel_acc.finish(windows, true),
         image: image_acc.map(|a| a.finish(windows, false)),
     })
+}
+
+/// Scores every `(trial, role)` of `jobs` on up to `threads` threads (0: all cores), trials
+/// taken in turn from a shared queue; results come back in the order of `jobs`, equal to a
+/// sequential run (each trial is scored independently).
+pub fn score_trials(
+    model: &dyn Model,
+    trials: &[ScaledTrial],
+    jobs: &[(usize, Role)],
+    s: &EvalSettings,
+    threads: usize,
+) -> anyhow::Result<Vec<Scored>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Mutex;
+    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<Scored>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.min(jobs.len()).max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(&(index, role)) = jobs.get(i) else { break };
+                let scored = score_trial(model, trials, index, role, s);
+                results.lock().expect("no thread panicked holding the lock")[i] = Some(scored);
+            });
+        }
+    });
+    results.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every job ran")).collect()
 }

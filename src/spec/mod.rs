@@ -45,6 +45,56 @@ pub struct Spec {
     /// Where and how results are written.
     #[serde(default)]
     pub output: OutputSpec,
+    /// Tolerances of the metric-regression check (`check`).
+    #[serde(default)]
+    pub check: CheckSpec,
+    /// Slip labels, forests and the slip score (STUDY §3, §7).
+    #[serde(default)]
+    pub slip: crate::slip::SlipSpec,
+}
+
+/// How far a metric may move against a baseline before `check` calls it a regression.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Tolerance {
+    /// Allowed change in the worse direction, in the metric's units.
+    #[serde(default)]
+    pub abs: f64,
+    /// Allowed change in the worse direction, as a fraction of the baseline value.
+    #[serde(default)]
+    pub rel: f64,
+}
+
+/// Tolerances per metric family; a metric takes the family its name starts with
+/// (`mae` covers `mae`, `mae_seen`, `mae_t10`, ...).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CheckSpec {
+    /// MAE (lower is better).
+    #[serde(default = "default_mae_tol")]
+    pub mae: Tolerance,
+    /// PSNR in dB (higher is better).
+    #[serde(default = "default_psnr_tol")]
+    pub psnr: Tolerance,
+    /// SSIM (higher is better).
+    #[serde(default = "default_ssim_tol")]
+    pub ssim: Tolerance,
+}
+
+fn default_mae_tol() -> Tolerance {
+    Tolerance { abs: 1e-5, rel: 0.01 }
+}
+fn default_psnr_tol() -> Tolerance {
+    Tolerance { abs: 0.05, rel: 0.0 }
+}
+fn default_ssim_tol() -> Tolerance {
+    Tolerance { abs: 0.002, rel: 0.0 }
+}
+
+impl Default for CheckSpec {
+    fn default() -> Self {
+        CheckSpec { mae: default_mae_tol(), psnr: default_psnr_tol(), ssim: default_ssim_tol() }
+    }
 }
 
 fn default_seeds() -> Vec<u64> {
@@ -415,6 +465,9 @@ pub struct TrainingOverrides {
     /// Loss function.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub loss: Option<LossKind>,
+    /// Step between training windows for this model (else `preprocess.stride`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stride: Option<usize>,
 }
 
 /// Training losses of STUDY §5.
@@ -442,18 +495,83 @@ pub struct EvaluationSpec {
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
+    /// Threads scoring trials in parallel (0: all cores); each runs the model's kernels at
+    /// `training.threads`.
+    #[serde(default)]
+    pub threads: usize,
+    /// Step between the scored windows of train trials (table 2's train columns and the slip
+    /// forests' samples); test trials always score every window.
+    #[serde(default = "default_one")]
+    pub train_stride: usize,
+    /// Test trial whose predictions are kept for the figures (default: the first test trial
+    /// of a novel object, else the first test trial).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace_trial: Option<String>,
+    /// Which taxel signal the prediction figure draws.
+    #[serde(default)]
+    pub figure: FigureSpec,
+}
+
+/// The taxel signal drawn in the prediction figure.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FigureSpec {
+    /// Taxel number, 1..=16.
+    #[serde(default = "default_taxel")]
+    pub taxel: usize,
+    /// Force axis: x, y (shear) or z (normal).
+    #[serde(default)]
+    pub axis: Axis,
+}
+
+fn default_taxel() -> usize {
+    1
+}
+
+impl Default for FigureSpec {
+    fn default() -> Self {
+        FigureSpec { taxel: 1, axis: Axis::Z }
+    }
+}
+
+/// A force axis of a taxel.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Axis {
+    /// Shear x.
+    X,
+    /// Shear y.
+    Y,
+    /// Normal force.
+    #[default]
+    Z,
+}
+
+impl Axis {
+    /// 0, 1, 2 for x, y, z: the block of the axis-major 48-vector.
+    pub fn index(self) -> usize {
+        self as usize
+    }
 }
 
 fn default_steps() -> Vec<usize> {
     vec![1, 5, 10]
 }
 fn default_eval_batch() -> usize {
-    256
+    32
 }
 
 impl Default for EvaluationSpec {
     fn default() -> Self {
-        EvaluationSpec { ssim: true, table_steps: default_steps(), batch_size: 256 }
+        EvaluationSpec {
+            ssim: true,
+            table_steps: default_steps(),
+            batch_size: 32,
+            threads: 0,
+            train_stride: 1,
+            trace_trial: None,
+            figure: FigureSpec::default(),
+        }
     }
 }
 

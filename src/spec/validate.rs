@@ -95,8 +95,26 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={shortest} (the shortest model horizon), got {s}"));
         }
     }
+    if spec.evaluation.train_stride < 1 {
+        err("evaluation.train_stride", "must be >= 1, got 0".into());
+    }
     if spec.evaluation.batch_size < 1 {
         err("evaluation.batch_size", "must be >= 1, got 0".into());
+    }
+    let taxel = spec.evaluation.figure.taxel;
+    if !(1..=16).contains(&taxel) {
+        err("evaluation.figure.taxel", format!("must be in 1..=16, got {taxel}"));
+    }
+    for message in spec.slip.validate("slip") {
+        let (path, message) = message.split_once(": ").unwrap_or(("slip", &message));
+        err(path, message.to_string());
+    }
+    if spec.slip.enabled {
+        for (i, &k) in spec.slip.horizons.iter().enumerate() {
+            if k > shortest {
+                err(&format!("slip.horizons[{i}]"), format!("must be <= {shortest} (the shortest model horizon), got {k}"));
+            }
+        }
     }
     if spec.output.formats.is_empty() {
         err("output.formats", "must list at least one format".into());
@@ -113,6 +131,9 @@ fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::Tr
         if e < 1 {
             err(&format!("{path}.epochs"), format!("must be >= 1, got {e}"));
         }
+    }
+    if let Some(s) = o.stride.filter(|s| *s < 1) {
+        err(&format!("{path}.stride"), format!("must be >= 1, got {s}"));
     }
     if let Some(b) = o.batch_size {
         if b < 1 {
