@@ -153,7 +153,7 @@ fn real_data_persistence_scores_every_test_window() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let yaml = format!(
-        "name: real\n{}models: [{{name: persistence}}]\noutput: {{ dir: {} }}\n",
+        "name: real\n{}models: [{{name: persistence}}]\nslip: {{ forest: {{ trees: 10 }} }}\noutput: {{ dir: {} }}\n",
         common::flat_data_yaml(&dir, tmp.path()),
         tmp.path().join("results").display()
     );
