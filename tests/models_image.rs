@@ -639,3 +639,55 @@ fn training_on_a_tiny_problem_lowers_the_loss() {
         assert!(last < 0.5 * first, "{name}: loss {first} → {last}");
     }
 }
+
+// ---- Against PyTorch ------------------------------------------------------------------------
+
+/// The configuration and window of the PyTorch fixture.
+fn fixture_case() -> (ModelConfig, Batch) {
+    let cfg = ModelConfig { context: 3, horizon: 2, ..ModelConfig::study() };
+    let batch = image_batch(1, 32, &cfg, 2024);
+    (cfg, batch)
+}
+
+fn fixture_dir() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/image_models_torch")
+}
+
+/// Writes the seeded weights of every image model and the fixture window, as little-endian
+/// f32 files, to `$TACTILE_FIXTURE_DIR` for `tests/fixtures/make_image_fixture.py`.
+#[test]
+#[ignore = "tooling: writes the inputs of the PyTorch fixture"]
+fn dump_inputs_for_the_pytorch_fixture() {
+    let dir = std::path::PathBuf::from(std::env::var("TACTILE_FIXTURE_DIR").expect("set TACTILE_FIXTURE_DIR"));
+    let write = |name: &str, t: &Tensor| {
+        let bytes: Vec<u8> = flat(t).iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(dir.join(name), bytes).unwrap();
+    };
+    let (cfg, batch) = fixture_case();
+    write("frames", &batch.frames);
+    write("poses", &batch.poses);
+    for (name, _, _) in IMAGE_MODELS {
+        let model = build(name, &cfg);
+        let data = model.varmap().unwrap().data().lock().unwrap();
+        let mut names = Vec::new();
+        for (key, var) in data.iter() {
+            write(&format!("{name}.{key}"), var.as_tensor());
+            names.push(format!("{key} {}", var.dims().iter().map(|d| d.to_string()).collect::<Vec<_>>().join(" ")));
+        }
+        std::fs::write(dir.join(format!("{name}.names")), names.join("\n")).unwrap();
+    }
+}
+
+/// Every image model, with its seeded weights, predicts what the study's architecture in
+/// PyTorch predicts from the same weights (loaded by name with `strict=True`) on a fixed
+/// window (`tests/fixtures/make_image_fixture.py`).
+#[test]
+fn image_models_match_pytorch() {
+    let (cfg, batch) = fixture_case();
+    for (name, _, _) in IMAGE_MODELS {
+        let bytes = std::fs::read(fixture_dir().join(format!("{name}.f32"))).unwrap();
+        let want: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let got = flat(&build(name, &cfg).forward(&batch, Mode::Eval).unwrap());
+        assert_close(&got, &want, 1e-5, &format!("{name} against PyTorch"));
+    }
+}
