@@ -236,29 +236,11 @@ pub fn lstm_hidden(act: &Tensor, c: &Tensor) -> Result<Tensor> {
     act.contiguous()?.apply_op2(&c.contiguous()?, Hidden)
 }
 
-/// e^x in f32 (Cephes' `expf`: x = n·ln 2 + r, a degree-6 polynomial in r, 2^n from the
-/// exponent bits), within 2 ulp of `f32::exp` on [-87, 88] and clamped there; branch-free, so
-/// loops over slices vectorise.
-#[inline(always)]
-fn exp_fast(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    // Round to nearest through the 1.5·2^23 trick (no rounding instruction needed).
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let mut p = 1.987_569_1e-4f32;
-    p = p * r + 1.398_199_9e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 0.166_666_65;
-    p = p * r + 0.5;
-    let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
 
 /// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
 fn sigmoid_in_place(v: &mut [f32]) {
     for x in v {
-        *x = 1.0 / (1.0 + exp_fast(-*x));
+        *x = 1.0 / (1.0 + super::fastmath::exp(-*x));
     }
 }
 
@@ -266,7 +248,7 @@ fn sigmoid_in_place(v: &mut [f32]) {
 /// 1e-7 near 0, exact ±1 in the tails).
 fn tanh_in_place(v: &mut [f32]) {
     for x in v {
-        *x = 1.0 - 2.0 / (1.0 + exp_fast(2.0 * *x));
+        *x = 1.0 - 2.0 / (1.0 + super::fastmath::exp(2.0 * *x));
     }
 }
 
@@ -455,23 +437,5 @@ impl HorizonHead {
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         let b = x.dims()[0];
         self.fc.bind(mode)?.forward(x)?.tanh()?.reshape((b, self.horizon, self.frame))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::exp_fast;
-
-    #[test]
-    fn exp_fast_is_within_two_ulp() {
-        let mut x = -87.0f32;
-        while x < 88.0 {
-            let (got, want) = (exp_fast(x), x.exp());
-            let ulp = (want.to_bits() as i64 - got.to_bits() as i64).abs();
-            assert!(ulp <= 2, "exp({x}) = {got}, want {want} ({ulp} ulp)");
-            x += 0.0137;
-        }
-        assert!(exp_fast(f32::NAN).is_nan());
-        assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
     }
 }

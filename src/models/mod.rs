@@ -5,6 +5,7 @@
 pub mod actp;
 pub mod actvp;
 pub mod conv;
+pub mod fastmath;
 pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;
