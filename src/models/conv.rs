@@ -23,9 +23,10 @@
 //!
 //! Weights use PyTorch's layout, default initialisation (drawn from the seeded
 //! [`ParamStore`]) and parameter names. Work is split over the images of a batch with rayon
-//! (`RAYON_NUM_THREADS` threads); with fewer images than threads the matrix multiplies use
-//! the threads instead. Every reduction over images runs in image order, so results depend
-//! on the data, the seed and the thread count only. f32 on the CPU only.
+//! (`RAYON_NUM_THREADS` threads), each image's matrix multiplies on one thread (gemm's own
+//! threading measured slower for these small products, so a batch of one image uses one
+//! thread). Every reduction over images runs in image order, so results do not depend on the
+//! thread count. f32 on the CPU only.
 
 /// Borrows the values of `$t` (made contiguous first) as `$name: &[f32]`.
 macro_rules! values {
@@ -44,7 +45,6 @@ pub use pool::{max_pool2, upsample_nearest2};
 use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
-use gemm::Parallelism;
 use kernels::{
     col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_into, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
     with_scratch, zeroed, Mat,
@@ -72,17 +72,6 @@ fn storage_values<'a>(s: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
 }
 
 
-/// How a matrix multiply over one image may use threads: all of them when there are fewer
-/// images than threads, none otherwise (the images are spread over the threads).
-fn inner_parallelism(batch: usize) -> Parallelism {
-    let threads = rayon::current_num_threads();
-    if batch < threads {
-        Parallelism::Rayon(threads)
-    } else {
-        Parallelism::None
-    }
-}
-
 // ---- Channel groups -------------------------------------------------------------------------
 
 /// One group of input channels of a [`Conv2d`] or [`ConvLstm`]; a layer's input is its
@@ -109,6 +98,7 @@ enum Group {
 }
 
 impl Group {
+    /// Channels in the group.
     fn count(&self) -> usize {
         match self {
             Group::Planes { count, .. } | Group::Constant { count, .. } => *count,
@@ -145,10 +135,12 @@ struct ConvOp {
 }
 
 impl ConvOp {
+    /// Pixels per image plane.
     fn pixels(&self) -> usize {
         self.h * self.w
     }
 
+    /// Taps per kernel plane.
     fn kk(&self) -> usize {
         self.k * self.k
     }
@@ -233,14 +225,13 @@ impl ConvOp {
         if patch == 0 {
             return out;
         }
-        let par = inner_parallelism(self.batch);
         for (y0, y1) in row_chunks(self.h, self.w, patch) {
             let n = (y1 - y0) * self.w;
             with_scratch(patch * n, |scratch| {
                 self.image_cols(&planes, y0, y1, scratch);
                 let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
                 let rhs = Mat { data: scratch, rs: n, cs: 1 };
-                gemm_into(self.cout, n, patch, &mut out[y0 * self.w..], hw, true, lhs, rhs, par);
+                gemm_into(self.cout, n, patch, &mut out[y0 * self.w..], hw, true, lhs, rhs);
             });
         }
         out
@@ -355,7 +346,6 @@ impl ConvOp {
             }
         }
 
-        let par = inner_parallelism(self.batch);
         let patch = self.plane_channels() * kk;
         let input_grad = &input_grad;
         images.into_par_iter().enumerate().try_for_each(|(b, im)| -> Result<()> {
@@ -390,7 +380,7 @@ impl ConvOp {
                         dy_buf
                     }
                 };
-                self.image_backward(&data, wb, b, dy, &mut im, patch, input_grad, par);
+                self.image_backward(&data, wb, b, dy, &mut im, patch, input_grad);
                 Ok(())
             })
         })?;
@@ -445,7 +435,7 @@ impl ConvOp {
     /// Image b's backward pass from the gradient `dy` (`[cout, h·w]`) of its convolution
     /// output: bias and kernel gradients into `im.partial`, input gradients into `im.dx`.
     #[allow(clippy::too_many_arguments)]
-    fn image_backward(&self, data: &[&[f32]], wb: &[f32], b: usize, dy: &[f32], im: &mut Image, patch: usize, input_grad: &InputGrad, par: Parallelism) {
+    fn image_backward(&self, data: &[&[f32]], wb: &[f32], b: usize, dy: &[f32], im: &mut Image, patch: usize, input_grad: &InputGrad) {
         let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
         for (o, plane) in dy.chunks(hw).enumerate() {
             im.partial[o * rs + self.k_full] = plane.iter().sum();
@@ -466,7 +456,7 @@ impl ConvOp {
                     self.image_cols(&planes, y0, y1, scratch);
                     let lhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
                     let rhs = Mat { data: scratch, rs: 1, cs: n };
-                    gemm_into(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs, par);
+                    gemm_into(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs);
                 });
             }
         }
@@ -481,7 +471,7 @@ impl ConvOp {
                         for &(arg, first, count, col) in groups {
                             let lhs = Mat { data: &wb[col..], rs: 1, cs: rs };
                             let rhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
-                            gemm_into(count * kk, n, self.cout, scratch, n, false, lhs, rhs, par);
+                            gemm_into(count * kk, n, self.cout, scratch, n, false, lhs, rhs);
                             let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
                             col2im_rows(scratch, count, self.h, w, self.k, y0, y1, &mut dst[first * hw..(first + count) * hw]);
                         }
@@ -499,7 +489,7 @@ impl ConvOp {
                             let dst = im.dx[*arg].as_deref_mut().expect("input gradient buffer");
                             let lhs = Mat { data: f, rs: dpatch, cs: 1 };
                             let rhs = Mat { data: scratch, rs: n, cs: 1 };
-                            gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs, par);
+                            gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs);
                         }
                     });
                 }

@@ -17,9 +17,10 @@ pub(super) struct Mat<'a> {
     pub cs: usize,
 }
 
-/// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked.
+/// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked, on the
+/// calling thread.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat, par: Parallelism) {
+pub(super) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat) {
     if m == 0 || n == 0 {
         return;
     }
@@ -54,7 +55,7 @@ pub(super) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: u
             false,
             false,
             false,
-            par,
+            Parallelism::None,
         )
     }
 }
