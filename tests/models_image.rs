@@ -591,6 +591,32 @@ fn pmn_family_forward_matches_a_plain_implementation() {
     }
 }
 
+/// The conv ops give bit-identical values and gradients whatever the number of threads
+/// (each image on one thread, reductions over images in image order).
+#[test]
+fn conv_ops_do_not_depend_on_the_thread_count() {
+    let cfg = ModelConfig { context: 2, horizon: 2, ..ModelConfig::study() };
+    let batch = image_batch(5, 8, &cfg, 8);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            IMAGE_MODELS
+                .iter()
+                .map(|(name, _, _)| {
+                    let model = build(name, &cfg);
+                    let loss = model.training_loss(&batch, LossKind::L1).unwrap();
+                    let grads = loss.backward().unwrap();
+                    let data = model.varmap().unwrap().data().lock().unwrap();
+                    let mut g: Vec<(String, Vec<f32>)> = data.iter().map(|(k, v)| (k.clone(), flat(grads.get(v.as_tensor()).unwrap()))).collect();
+                    g.sort_by(|a, b| a.0.cmp(&b.0));
+                    (flat(&model.forward(&batch, Mode::Eval).unwrap()), g)
+                })
+                .collect::<Vec<_>>()
+        })
+    };
+    assert!(run(1) == run(3), "results differ between 1 and 3 threads");
+}
+
 /// Runs `steps` Adam updates of `name` on one fixed batch; returns the losses.
 fn train_losses(name: &str, cfg: &ModelConfig, batch: &Batch, steps: usize, lr: f64) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
     let model = build(name, cfg);
