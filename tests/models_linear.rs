@@ -4,6 +4,7 @@
 use candle_core::{Device, Tensor};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use tactile_bench::models::layers::is_buffer;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
 use tactile_bench::spec::LossKind;
 
@@ -150,8 +151,8 @@ fn init_is_determined_by_the_seed() {
     }
 }
 
-/// Every parameter of every registered trainable model gets a non-zero gradient from its
-/// training loss. Catches ops that silently drop gradients.
+/// Every parameter (buffers such as batch-norm statistics aside) of every registered trainable
+/// model gets a non-zero gradient from its training loss. Catches ops that silently drop gradients.
 #[test]
 fn every_parameter_receives_a_gradient() {
     let cfg = ModelConfig { context: 3, horizon: 3, ..ModelConfig::study() };
@@ -164,7 +165,7 @@ fn every_parameter_receives_a_gradient() {
         for kind in [model.info().training.loss, LossKind::Mse] {
             let loss = model.training_loss(&batch, kind).unwrap();
             let grads = loss.backward().unwrap();
-            for (pname, var) in varmap.data().lock().unwrap().iter() {
+            for (pname, var) in varmap.data().lock().unwrap().iter().filter(|(n, _)| !is_buffer(n)) {
                 let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: {pname} has no gradient"));
                 let max = g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
                 assert!(max > 0.0, "{name}: gradient of {pname} is zero ({kind:?})");

@@ -43,15 +43,62 @@ impl ParamStore {
         let n: usize = shape.iter().product();
         let bound = bound as f32;
         let values: Vec<f32> = (0..n).map(|_| self.rng.random_range(-bound..bound)).collect();
+        self.parameter(name, shape, values)
+    }
+
+    /// Registers `name` drawn from N(mean, std²) (Box-Muller on the seeded generator), as
+    /// `torch.nn.init.normal_` would initialise it.
+    pub fn normal(&mut self, name: &str, shape: &[usize], mean: f64, std: f64) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = (0..n).map(|_| (mean + std * self.standard_normal()) as f32).collect();
+        self.parameter(name, shape, values)
+    }
+
+    /// Registers `name` with every value `value` (a zero bias, a unit scale).
+    pub fn constant(&mut self, name: &str, shape: &[usize], value: f64) -> Result<Tensor> {
+        let n: usize = shape.iter().product();
+        self.parameter(name, shape, vec![value as f32; n])
+    }
+
+    /// Registers a non-trainable buffer (batch-norm running statistics) filled with `value`:
+    /// saved in checkpoints with the parameters, never given a gradient, not counted in
+    /// [`ParamStore::parameter_count`]. Its name must satisfy [`is_buffer`].
+    pub fn buffer(&mut self, name: &str, shape: &[usize], value: f64) -> Result<Var> {
+        if !is_buffer(name) {
+            candle_core::bail!("buffer {name}: buffer names end in one of {BUFFER_SUFFIXES:?}");
+        }
+        let n: usize = shape.iter().product();
+        let var = self.insert(name, shape, vec![value as f32; n])?;
+        Ok(var)
+    }
+
+    /// A standard normal draw: Box-Muller on two uniform draws (the cosine branch).
+    fn standard_normal(&mut self) -> f64 {
+        let u1: f64 = 1.0 - self.rng.random::<f64>(); // (0, 1]: ln is finite
+        let u2: f64 = self.rng.random::<f64>();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
+    /// Registers a trainable variable with `values` and counts it.
+    fn parameter(&mut self, name: &str, shape: &[usize], values: Vec<f32>) -> Result<Tensor> {
+        if is_buffer(name) {
+            candle_core::bail!("parameter {name}: the name is reserved for buffers");
+        }
+        let n = values.len();
+        let var = self.insert(name, shape, values)?;
+        self.count += n;
+        Ok(var.as_tensor().clone())
+    }
+
+    /// Adds `name` to the variables; a name may be registered once.
+    fn insert(&mut self, name: &str, shape: &[usize], values: Vec<f32>) -> Result<Var> {
         let var = Var::from_vec(values, shape, &self.device)?;
         let mut data = self.varmap.data().lock().expect("varmap lock");
         if data.contains_key(name) {
             candle_core::bail!("parameter {name} registered twice");
         }
-        let tensor = var.as_tensor().clone();
-        data.insert(name.to_string(), var);
-        self.count += n;
-        Ok(tensor)
+        data.insert(name.to_string(), var.clone());
+        Ok(var)
     }
 
     /// Trainable scalars registered so far.
@@ -67,6 +114,41 @@ impl ParamStore {
     /// The variables, by name.
     pub fn into_varmap(self) -> VarMap {
         self.varmap
+    }
+}
+
+/// Name endings of non-trainable buffers (PyTorch's names for batch-norm statistics).
+pub const BUFFER_SUFFIXES: [&str; 2] = [".running_mean", ".running_var"];
+
+/// Whether the variable `name` is a buffer (see [`ParamStore::buffer`]), not a parameter.
+pub fn is_buffer(name: &str) -> bool {
+    BUFFER_SUFFIXES.iter().any(|s| name.ends_with(s))
+}
+
+/// How a layer's weights are initialised.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// PyTorch's default: weight and bias U(-1/√fan_in, 1/√fan_in).
+    PyTorch,
+    /// Weight N(0, std²), bias zero (DCGAN-style initialisation, e.g. SVG's N(0, 0.02)).
+    Normal {
+        /// Standard deviation of the weights.
+        std: f64,
+    },
+}
+
+impl Init {
+    /// Registers `<name>.weight` of `shape` and `<name>.bias` `[shape[0]]` (or `[bias_len]`)
+    /// under this initialisation, with `fan_in` for the PyTorch bound.
+    pub fn weight_and_bias(self, p: &mut ParamStore, name: &str, shape: &[usize], bias_len: usize, fan_in: usize) -> Result<(Tensor, Tensor)> {
+        let (w, b) = (format!("{name}.weight"), format!("{name}.bias"));
+        match self {
+            Init::PyTorch => {
+                let bound = 1.0 / (fan_in as f64).sqrt();
+                Ok((p.uniform(&w, shape, bound)?, p.uniform(&b, &[bias_len], bound)?))
+            }
+            Init::Normal { std } => Ok((p.normal(&w, shape, 0.0, std)?, p.constant(&b, &[bias_len], 0.0)?)),
+        }
     }
 }
 
@@ -95,9 +177,12 @@ impl Linear {
     /// Registers `<name>.weight` `[out, in]` and `<name>.bias` `[out]`, both
     /// U(-1/√in, 1/√in) (PyTorch's default).
     pub fn new(p: &mut ParamStore, name: &str, in_dim: usize, out_dim: usize) -> Result<Self> {
-        let bound = 1.0 / (in_dim as f64).sqrt();
-        let weight = p.uniform(&format!("{name}.weight"), &[out_dim, in_dim], bound)?;
-        let bias = p.uniform(&format!("{name}.bias"), &[out_dim], bound)?;
+        Linear::with_init(p, name, in_dim, out_dim, Init::PyTorch)
+    }
+
+    /// [`Linear::new`] with the weights drawn under `init`.
+    pub fn with_init(p: &mut ParamStore, name: &str, in_dim: usize, out_dim: usize, init: Init) -> Result<Self> {
+        let (weight, bias) = init.weight_and_bias(p, name, &[out_dim, in_dim], out_dim, in_dim)?;
         Ok(Linear { weight, bias })
     }
 

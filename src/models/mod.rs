@@ -9,6 +9,7 @@ pub mod fastmath;
 pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;
+pub mod norm;
 mod persistence;
 pub mod pmn;
 pub mod registry;

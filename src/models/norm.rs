@@ -1,0 +1,143 @@
+//! Normalisation layers built from primitive candle ops, so that every parameter gets a
+//! gradient (candle_nn's `LayerNorm` returns none, a trap measured in candle 0.11).
+//!
+//! - [`BatchNorm`]: PyTorch's `nn.BatchNorm2d` / `BatchNorm1d` (statistics over every dimension
+//!   but the channels, dim 1), with running statistics kept as buffers
+//!   (`<name>.running_mean`, `<name>.running_var`) that checkpoints save.
+//! - [`LayerNorm`]: normalisation over every dimension but the batch (dim 0), with a
+//!   per-channel scale and shift, as TensorFlow's `layer_norm` on NHWC images (CDNA's).
+
+use super::layers::{weight_for, Init, ParamStore};
+use super::Mode;
+use candle_core::{Result, Tensor, Var};
+
+/// How a [`BatchNorm`] normalises in a forward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchStats {
+    /// With the batch's own statistics, updating the running ones (PyTorch's `train()`).
+    Batch,
+    /// With the running statistics (PyTorch's `eval()`).
+    Running,
+}
+
+impl BatchStats {
+    /// PyTorch's behaviour in `mode`: batch statistics while training, running ones in
+    /// evaluation.
+    pub fn for_mode(mode: Mode) -> Self {
+        match mode {
+            Mode::Train => BatchStats::Batch,
+            Mode::Eval => BatchStats::Running,
+        }
+    }
+}
+
+/// Batch normalisation over dim 1 of `[B, C, ...]` inputs: y = γ·(x − μ)/√(σ² + ε) + β, with
+/// PyTorch's defaults (ε = 1e-5, momentum 0.1, the running variance unbiased).
+pub struct BatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+    channels: usize,
+    eps: f64,
+    momentum: f64,
+}
+
+impl BatchNorm {
+    /// Registers `<name>.weight` (γ) and `<name>.bias` (β) `[channels]` and the buffers
+    /// `<name>.running_mean` (0) and `<name>.running_var` (1). `init` [`Init::PyTorch`] gives
+    /// γ = 1, β = 0 (PyTorch's default); [`Init::Normal`] gives γ ~ N(1, std²), β = 0 (DCGAN).
+    pub fn new(p: &mut ParamStore, name: &str, channels: usize, init: Init) -> Result<Self> {
+        let weight = match init {
+            Init::PyTorch => p.constant(&format!("{name}.weight"), &[channels], 1.0)?,
+            Init::Normal { std } => p.normal(&format!("{name}.weight"), &[channels], 1.0, std)?,
+        };
+        let bias = p.constant(&format!("{name}.bias"), &[channels], 0.0)?;
+        let running_mean = p.buffer(&format!("{name}.running_mean"), &[channels], 0.0)?;
+        let running_var = p.buffer(&format!("{name}.running_var"), &[channels], 1.0)?;
+        Ok(BatchNorm { weight, bias, running_mean, running_var, channels, eps: 1e-5, momentum: 0.1 })
+    }
+
+    /// Normalises `x` `[B, C, ...]`. With [`BatchStats::Batch`] it uses the batch's mean and
+    /// biased variance and moves the running statistics towards them (unbiased variance);
+    /// with [`BatchStats::Running`] it uses the running statistics. Gradients flow to γ, β
+    /// and `x` when `mode` is [`Mode::Train`].
+    pub fn forward(&self, x: &Tensor, stats: BatchStats, mode: Mode) -> Result<Tensor> {
+        let dims = x.dims();
+        if dims.len() < 2 || dims[1] != self.channels {
+            candle_core::bail!("batch norm over {} channels got an input of shape {dims:?}", self.channels);
+        }
+        // [1, C, 1, ...]: broadcasts the per-channel values over every other dimension.
+        let mut channel_shape = vec![1; dims.len()];
+        channel_shape[1] = self.channels;
+        let per_channel = |t: &Tensor| t.reshape(channel_shape.as_slice());
+        let (mean, var) = match stats {
+            BatchStats::Batch => {
+                let n = x.elem_count() / self.channels;
+                if n < 2 {
+                    candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
+                }
+                let xc = x.transpose(0, 1)?.flatten_from(1)?; // [C, n]
+                let mean = xc.mean_keepdim(1)?;
+                let var = xc.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
+                self.update_running(&mean.flatten_all()?.detach(), &var.flatten_all()?.detach(), n)?;
+                (per_channel(&mean)?, per_channel(&var)?)
+            }
+            BatchStats::Running => {
+                (per_channel(&self.running_mean.as_tensor().detach())?, per_channel(&self.running_var.as_tensor().detach())?)
+            }
+        };
+        let gamma = per_channel(&weight_for(&self.weight, mode))?;
+        let beta = per_channel(&weight_for(&self.bias, mode))?;
+        let scale = (var + self.eps)?.sqrt()?.recip()?.broadcast_mul(&gamma)?;
+        x.broadcast_sub(&mean)?.broadcast_mul(&scale)?.broadcast_add(&beta)
+    }
+
+    /// running ← (1 − momentum)·running + momentum·batch, the variance made unbiased (n/(n−1)).
+    fn update_running(&self, mean: &Tensor, var: &Tensor, n: usize) -> Result<()> {
+        let m = self.momentum;
+        let unbiased = (var * (n as f64 / (n as f64 - 1.0)))?;
+        self.running_mean.set(&((self.running_mean.as_tensor() * (1.0 - m))? + (mean * m)?)?)?;
+        self.running_var.set(&((self.running_var.as_tensor() * (1.0 - m))? + (unbiased * m)?)?)?;
+        Ok(())
+    }
+}
+
+/// Layer normalisation of `[B, C, ...]` inputs over every dimension but the batch, with a
+/// per-channel scale γ (init 1) and shift β (init 0): TensorFlow's `layers.layer_norm` on an
+/// NHWC image (normalised over H, W, C; parameters per C), here in NCHW.
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    channels: usize,
+    eps: f64,
+}
+
+impl LayerNorm {
+    /// Registers `<name>.weight` (γ = 1) and `<name>.bias` (β = 0), `[channels]`; `eps` is
+    /// added to the variance (TensorFlow's `layer_norm` uses 1e-12, PyTorch's 1e-5).
+    pub fn new(p: &mut ParamStore, name: &str, channels: usize, eps: f64) -> Result<Self> {
+        let weight = p.constant(&format!("{name}.weight"), &[channels], 1.0)?;
+        let bias = p.constant(&format!("{name}.bias"), &[channels], 0.0)?;
+        Ok(LayerNorm { weight, bias, channels, eps })
+    }
+
+    /// Normalises each item of `x` `[B, C, ...]` to zero mean and unit (biased) variance over
+    /// all its values, then applies γ and β per channel.
+    pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        let dims = x.dims();
+        if dims.len() < 2 || dims[1] != self.channels {
+            candle_core::bail!("layer norm over {} channels got an input of shape {dims:?}", self.channels);
+        }
+        let flat = x.flatten_from(1)?; // [B, n]
+        let mean = flat.mean_keepdim(1)?;
+        let centred = flat.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(1)?;
+        let normed = centred.broadcast_mul(&(var + self.eps)?.sqrt()?.recip()?)?.reshape(dims)?;
+        let mut channel_shape = vec![1; dims.len()];
+        channel_shape[1] = self.channels;
+        let gamma = weight_for(&self.weight, mode).reshape(channel_shape.as_slice())?;
+        let beta = weight_for(&self.bias, mode).reshape(channel_shape.as_slice())?;
+        normed.broadcast_mul(&gamma)?.broadcast_add(&beta)
+    }
+}
