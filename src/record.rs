@@ -118,7 +118,10 @@ pub struct TraceStep {
     pub step: usize,
     /// Frame predicted by the first window.
     pub first_frame: usize,
-    /// Predicted taxels of consecutive frames from `first_frame`, `n × 48`.
+    /// Frames between the predicted frames (`evaluation.test_stride`; 1 is left out).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub stride: usize,
+    /// Predicted taxels of the frames `first_frame`, `first_frame + stride`, ..., `n × 48`.
     pub values: Vec<f32>,
 }
 
@@ -149,7 +152,7 @@ pub struct SlipResult {
     pub fit_s: f64,
     /// Per test trial counts.
     pub trials: Vec<SlipTrial>,
-    /// The traced trial's alarms A(t) for t = first_t, first_t + 1, ...
+    /// The traced trial's alarms A(t) for its test times.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trace: Option<SlipTrace>,
 }
@@ -161,7 +164,10 @@ pub struct SlipTrace {
     pub trial: String,
     /// Frame of the first test time.
     pub first_t: usize,
-    /// A(t) from `first_t` on.
+    /// Frames between test times (1 is left out).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub stride: usize,
+    /// A(t) for t = first_t, first_t + stride, ...
     pub alarms: Vec<bool>,
     /// The trial's slip labels, every frame.
     pub labels: Vec<bool>,
@@ -410,4 +416,12 @@ impl Manifest {
         })?;
         serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid manifest: {e}", path.display()))
     }
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }

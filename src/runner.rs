@@ -164,7 +164,14 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "splits": spec.splits,
         "model": c.model,
         "training": spec.training,
-        "evaluation": { "ssim": spec.evaluation.ssim },
+        "evaluation": {
+            "ssim": spec.evaluation.ssim,
+            "train_stride": spec.evaluation.train_stride,
+            "test_stride": spec.evaluation.test_stride,
+            "table_steps": spec.evaluation.table_steps,
+            "trace_trial": spec.evaluation.trace_trial,
+        },
+        "slip": spec.slip,
         "seed": c.id.seed,
         "fold": c.id.fold,
         "code": env!("CARGO_PKG_VERSION"),
@@ -206,6 +213,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         starts: spec.preprocess.window_starts,
         batch_size: spec.evaluation.batch_size,
         train_stride: spec.evaluation.train_stride,
+        test_stride: spec.evaluation.test_stride,
         ssim: spec.evaluation.ssim,
         device: cfg.device.clone(),
     };
@@ -221,7 +229,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     for (&(index, role), s) in jobs.iter().zip(scored) {
         let t = &ds.trials[index];
         if index == traced {
-            trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
+            trace = Some(make_trace(&t.name, &trials[index], &s, (context, horizon), spec.evaluation.test_stride, &spec.evaluation.table_steps));
         }
         if !steps.is_empty() {
             let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, horizon, &steps, kind);
@@ -288,6 +296,7 @@ fn test_trials<'a>(
         object: study.ds.trials[index].meta.object_id,
         role,
         first_t,
+        stride: study.spec.evaluation.test_stride,
         samples,
         labels: &study.labels[index],
     })
@@ -339,6 +348,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
         serde_json::json!({
             "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
             "splits": spec.splits, "slip": spec.slip, "fold": fold.holdout,
+            "test_stride": spec.evaluation.test_stride,
             "code": env!("CARGO_PKG_VERSION"), "schema": record::RECORD_SCHEMA,
         })
         .to_string()
@@ -367,7 +377,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
             .map(|&(i, role)| {
                 let tactile = &trials[i].tactile;
                 let mut samples = Samples::new(kind);
-                let starts = window_starts(trials[i].len(), c, h, 1, spec.preprocess.window_starts);
+                let starts = window_starts(trials[i].len(), c, h, spec.evaluation.test_stride, spec.preprocess.window_starts);
                 for &start in &starts {
                     let f = start + c - 1 + k;
                     samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);
@@ -410,8 +420,8 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
     }
 }
 
-/// Keeps a trial's predictions at the table steps (consecutive windows, stride 1).
-fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: usize, steps: &[usize]) -> Trace {
+/// Keeps a trial's predictions at the table steps (windows `stride` frames apart).
+fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize, usize), stride: usize, steps: &[usize]) -> Trace {
     let d = crate::data::TACTILE_DIM;
     let first = s.starts.first().copied().unwrap_or(0);
     Trace {
@@ -422,6 +432,7 @@ fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: us
             .map(|&k| TraceStep {
                 step: k,
                 first_frame: first + c + k - 1,
+                stride,
                 values: (0..s.windows).flat_map(|w| s.predictions[(w * h + k - 1) * d..(w * h + k) * d].iter().copied()).collect(),
             })
             .collect(),

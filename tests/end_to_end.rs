@@ -145,6 +145,36 @@ fn cli_exits_non_zero_with_the_error_on_stderr() {
     assert!(stderr.contains("preprocess.horizon: must be >= 1, got 0"), "{stderr}");
 }
 
+/// `evaluation.test_stride: 3` scores test windows 0, 3, 6, ... (every model and the slip test
+/// times alike), and the tables say so.
+#[test]
+fn test_stride_thins_the_scored_test_windows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = format!(
+        "name: p\n{}preprocess: {{ scaler_fit: train }}\nmodels: [{{name: persistence}}]\nevaluation: {{ ssim: false, test_stride: 3 }}\nslip: {{ forest: {{ trees: 5 }} }}\noutput: {{ dir: {} }}\n",
+        common::synthetic_data_yaml(tmp.path()),
+        tmp.path().join("results").display()
+    );
+    let spec_path = common::write_spec(tmp.path(), &yaml);
+    let out = run(&spec_path, &Registry::builtin(), &RunOptions::default()).unwrap();
+    let rec = ResultRecord::read(&out.dir.join("records/persistence-seed42.json")).unwrap();
+    let spec = tactile_bench::spec::load_spec(&spec_path).unwrap();
+    let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
+    let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();
+    let scaler = tactile_bench::data::scaler::Scaler::fit(&train);
+    let score = rec.trials.iter().find(|t| t.role.is_test()).unwrap();
+    let scaled = scaler.apply(ds.trials.iter().find(|t| t.name == score.trial).unwrap());
+    let frame = |i: usize| &scaled.tactile[i * 48..(i + 1) * 48];
+    let starts: Vec<usize> = (0..scaled.len() - 20 + 1).step_by(3).collect();
+    assert_eq!(score.windows, starts.len());
+    let sum: f64 = starts.iter().map(|&s| frame(s + 9).iter().zip(frame(s + 19)).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / 48.0).sum();
+    assert!((score.taxels.mae[9] - sum / starts.len() as f64).abs() < 1e-9);
+    let trace = rec.slip.iter().find_map(|s| s.trace.as_ref()).expect("a slip trace");
+    assert_eq!(trace.stride, 3);
+    assert!(rec.trace.as_ref().unwrap().steps.iter().all(|s| s.stride == 3));
+    assert!(out.tables.contains("one window in 3 (evaluation.test_stride = 3"), "{}", out.tables);
+}
+
 #[test]
 fn real_data_persistence_scores_every_test_window() {
     let Some(dir) = common::real_data() else {

@@ -163,9 +163,9 @@ fn score_and_classification_plots_are_written_as_png_and_svg() {
     let labels = flags("0000000000111111100000000000001111111111000000000000");
     let gt: Vec<bool> = labels.iter().enumerate().map(|(i, &l)| l != (i % 17 == 0)).collect();
     let h = 5;
-    let pred: Vec<bool> = (9..labels.len() - h).map(|t| labels[t + h - 1]).collect();
+    let pred: Vec<bool> = (0..labels.len()).map(|f| f >= 9 + h && labels[f - 1]).collect();
     let stem2 = dir.path().join("nested").join("trial");
-    tactile_bench::slip::plots::plot_trial_classification(&stem2, "test trial, t+5", &labels, &gt, &pred, 9, h).unwrap();
+    tactile_bench::slip::plots::plot_trial_classification(&stem2, "test trial, t+5", &labels, &gt, &pred, h).unwrap();
     for stem in [&stem, &stem2] {
         let png = std::fs::read(stem.with_extension("png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
@@ -181,4 +181,24 @@ fn score_and_classification_plots_are_written_as_png_and_svg() {
             std::fs::copy(dir.path().join(f), std::path::Path::new(&keep).join(f.replace('/', "_"))).unwrap();
         }
     }
+}
+
+#[test]
+fn strided_test_times_count_only_the_scored_times() {
+    // h = 4, onset at frame 10; test times t = 1, 3, 5, ..., 15 (stride 2). A(7) is scored and
+    // predicts the onset 3 frames early; A(6) would be earlier but is not a test time.
+    let labels = flags("00000000001111000000");
+    let times: Vec<usize> = (1..=15).step_by(2).collect();
+    let alarms: Vec<bool> = times.iter().map(|&t| t == 7).collect();
+    let mut c = SlipCounts::default();
+    c.add_trial_strided(&alarms, &labels, 1, 2, 4);
+    assert_eq!((c.instances, c.predicted, c.distance_sum), (1, 1, 3));
+    // Targets t+4 = 5, 7, ..., 19: slip frames 11 and 13 are scored; A(7) hits 11, 13 is missed.
+    assert_eq!((c.tp, c.fp, c.fn_, c.tn), (1, 0, 1, 6));
+    // Stride 1 through the strided entry point equals add_trial.
+    let dense: Vec<bool> = (0..16).map(|t| t == 7 || t == 9).collect();
+    let (mut a, mut b) = (SlipCounts::default(), SlipCounts::default());
+    a.add_trial(&dense, &labels, 0, 4);
+    b.add_trial_strided(&dense, &labels, 0, 1, 4);
+    assert_eq!(a, b);
 }

@@ -148,7 +148,7 @@ fn settings_resolve_by_precedence() {
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size, s.patience), (LossKind::Mse, 7, 1e-3, 8, 3));
     assert_eq!((s.seed, s.time_budget_s, s.tag.as_str()), (5, 60.0, "t"));
     let own =
-        TrainingOverrides { epochs: Some(2), learning_rate: Some(0.1), batch_size: Some(4), loss: Some(LossKind::L1), stride: None };
+        TrainingOverrides { epochs: Some(2), learning_rate: Some(0.1), batch_size: Some(4), loss: Some(LossKind::L1), stride: None, time_budget_s: None };
     let s = TrainSettings::resolve(&defaults, &spec, &own, 5, "ck".into(), "t".into());
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size), (LossKind::L1, 2, 0.1, 4));
     let s = TrainSettings::resolve(&defaults, &TrainingSpec::default(), &none, 5, "ck".into(), "t".into());

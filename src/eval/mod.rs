@@ -30,8 +30,10 @@ pub struct EvalSettings {
     pub starts: WindowStarts,
     /// Windows per forward pass.
     pub batch_size: usize,
-    /// Step between the scored windows of train trials (test trials: every window).
+    /// Step between the scored windows of train trials.
     pub train_stride: usize,
+    /// Step between the scored windows of test trials.
+    pub test_stride: usize,
     /// Whether SSIM is computed.
     pub ssim: bool,
     /// Device of the model.
@@ -134,7 +136,7 @@ pub fn score_trial(
     let trial = &trials[index];
     let (c, h) = (s.context, s.horizon);
     let refs: Vec<WindowRef> =
-        window_starts(trial.len(), c, h, if role.is_test() { 1 } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
+        window_starts(trial.len(), c, h, if role.is_test() { s.test_stride } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
     let full = role.is_test();
     let repr = model.info().representation;
     let mut taxel_acc = Accumulator::new(h, full, (full && s.ssim).then(|| ssim_pair(TAXEL_SSIM_SIZE)));

@@ -30,7 +30,7 @@ pub fn prediction_figures(dir: &Path, manifest: &Manifest, records: &[ResultReco
             let n = step.values.len() / TACTILE_DIM;
             series.push(Series {
                 name: format!("t+{}", step.step),
-                points: (0..n).map(|j| ((step.first_frame + j) as f64, step.values[j * TACTILE_DIM + channel] as f64)).collect(),
+                points: (0..n).map(|j| ((step.first_frame + j * step.stride) as f64, step.values[j * TACTILE_DIM + channel] as f64)).collect(),
                 color: PALETTE[1 + i % (PALETTE.len() - 1)],
             });
         }

@@ -107,7 +107,8 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
              alarm A(t). f1: A(t) against the label of frame t+h. s1: predicted slip instances / instances, an instance \
              (a maximal run of slip frames with onset o, whose window o−h..o−1 lies inside the test times) being \
              predicted when some A(t) = 1 with o−h ≤ t < o. s2: 0.1 × mean of o − t for the earliest such t. Counts \
-             pool over an object's trials; an undefined s1 or s2 adds 0. The last row's forest sees the true frame t+h.{fraction}"
+             pool over an object's trials; an undefined s1 or s2 adds 0. The last row's forest sees the true frame t+h.{fraction}{}",
+            super::tables::test_stride_note(manifest)
         ),
     })
 }
@@ -139,8 +140,7 @@ pub fn figures(dir: &Path, manifest: &Manifest, records: &[ResultRecord], truth:
                 &title,
                 &trace.labels,
                 &gt_by_frame,
-                &trace.alarms,
-                trace.first_t,
+                &by_frame(trace, k),
                 k,
             )?;
         }
@@ -148,11 +148,13 @@ pub fn figures(dir: &Path, manifest: &Manifest, records: &[ResultRecord], truth:
     Ok(())
 }
 
-/// A trace's alarms placed at the frame they are about (A(t) at frame t+k).
+/// A trace's alarms placed at the frame they are about (A(t) at frame t+k), each held for
+/// the `stride` frames until the next test time.
 fn by_frame(trace: &SlipTrace, k: usize) -> Vec<bool> {
     let mut frames = vec![false; trace.labels.len()];
     for (i, &a) in trace.alarms.iter().enumerate() {
-        if let Some(f) = frames.get_mut(trace.first_t + i + k) {
+        let first = trace.first_t + i * trace.stride + k;
+        for f in frames.iter_mut().skip(first).take(trace.stride) {
             *f = a;
         }
     }

@@ -23,12 +23,21 @@ fn is_test(t: &TrialScore) -> bool {
 
 /// Every table, in order; tables with nothing to show are left out.
 pub fn all(manifest: &Manifest, s: &Summary) -> Vec<Table> {
-    let mut tables = vec![features(manifest, s), per_object(s), whole_horizon(s, Space::Taxels)];
+    let mut tables = vec![features(manifest, s), per_object(s), whole_horizon(manifest, s, Space::Taxels)];
     if s.models.iter().any(|r| r.model.features.image) {
-        tables.push(whole_horizon(s, Space::Image));
+        tables.push(whole_horizon(manifest, s, Space::Image));
     }
     tables.push(per_step(manifest, s));
     tables
+}
+
+/// The caption sentence for a run whose test windows were thinned (`evaluation.test_stride`),
+/// else nothing.
+pub fn test_stride_note(manifest: &Manifest) -> String {
+    match manifest.spec["evaluation"]["test_stride"].as_u64().unwrap_or(1) {
+        1 => String::new(),
+        s => format!(" Test trials are scored on one window in {s} (evaluation.test_stride = {s}; the study scores every window)."),
+    }
 }
 
 fn seeds_note(s: &Summary) -> String {
@@ -115,7 +124,7 @@ fn per_object(s: &Summary) -> Table {
     }
 }
 
-fn whole_horizon(s: &Summary, space: Space) -> Table {
+fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
     let (id, title, what) = match space {
         Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
         Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
@@ -152,8 +161,9 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
             "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
              ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
              SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
-             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region). {}",
-            seeds_note(s)
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region). {}{}",
+            seeds_note(s),
+            test_stride_note(manifest)
         ),
     }
 }
@@ -202,8 +212,9 @@ fn per_step(manifest: &Manifest, s: &Summary) -> Table {
         rows,
         caption: format!(
             "Test trials (seen and novel), scores as in table 3 at single horizon steps; ΔMAE is the growth \
-             of the mean MAE from the first to the last listed step. ‡ study conventions. {}",
-            seeds_note(s)
+             of the mean MAE from the first to the last listed step. ‡ study conventions. {}{}",
+            seeds_note(s),
+            test_stride_note(manifest)
         ),
     }
 }

@@ -73,11 +73,11 @@ pub fn frame(tactile: &[f32], i: usize) -> &[f32] {
     &tactile[i * TACTILE_DIM..(i + 1) * TACTILE_DIM]
 }
 
-/// Adds one trial's alarms to `counts`: `alarms[i]` is A(first_t + i) for a slip expected
-/// `step` frames later.
-pub fn count_trial(alarms: &[bool], labels: &[bool], first_t: usize, step: usize) -> SlipCounts {
+/// One trial's counts: `alarms[i]` is A(first_t + i·stride) for a slip expected `step`
+/// frames later.
+pub fn count_trial(alarms: &[bool], labels: &[bool], first_t: usize, stride: usize, step: usize) -> SlipCounts {
     let mut counts = SlipCounts::default();
-    counts.add_trial(alarms, labels, first_t, step);
+    counts.add_trial_strided(alarms, labels, first_t, stride, step);
     counts
 }
 
@@ -94,7 +94,8 @@ impl Samples {
     }
 }
 
-/// One test trial's samples for a forest: row i is the frame expected at `first_t + i + step`.
+/// One test trial's samples for a forest: row i is the frame expected at
+/// `first_t + i·stride + step`.
 pub struct TestTrial<'a> {
     /// Index of the trial in the dataset.
     pub index: usize,
@@ -106,6 +107,8 @@ pub struct TestTrial<'a> {
     pub role: Role,
     /// Frame of the first test time.
     pub first_t: usize,
+    /// Frames between consecutive test times (`evaluation.test_stride`).
+    pub stride: usize,
     /// One row per test time.
     pub samples: &'a Samples,
     /// The trial's slip labels, every frame.
@@ -126,10 +129,10 @@ pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &F
             trial: t.name.to_string(),
             object: t.object,
             role: t.role,
-            counts: count_trial(&alarms, t.labels, t.first_t, step),
+            counts: count_trial(&alarms, t.labels, t.first_t, t.stride, step),
         });
         if t.index == traced {
-            trace = Some(SlipTrace { trial: t.name.to_string(), first_t: t.first_t, alarms, labels: t.labels.to_vec() });
+            trace = Some(SlipTrace { trial: t.name.to_string(), first_t: t.first_t, stride: t.stride, alarms, labels: t.labels.to_vec() });
         }
     }
     Ok(SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace })

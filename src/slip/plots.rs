@@ -142,17 +142,15 @@ where
     Ok(())
 }
 
-/// One trial over frames: its slip labels, the ground-truth forest's classification of each
-/// frame (`gt_alarm[f]` for frame f) and the alarms from predicted frames, `pred_alarm[i]` =
-/// A(first_t + i), drawn at the frame it is about, first_t + i + horizon. Writes
-/// `path_stem.png` and `path_stem.svg`.
-pub fn plot_trial_classification(path_stem: &Path, title: &str, labels: &[bool], gt_alarm: &[bool], pred_alarm: &[bool], first_t: usize, horizon: usize) -> Result<()> {
-    let mut shifted = vec![false; first_t + horizon];
-    shifted.extend_from_slice(pred_alarm);
+/// One trial over frames: its slip labels, the ground-truth forest's classification and the
+/// forest's classification of the frames predicted `horizon` steps ahead, each placed at the
+/// frame it is about (`gt_alarm[f]`, `pred_alarm[f]` for frame f). Writes `path_stem.png`
+/// and `path_stem.svg`.
+pub fn plot_trial_classification(path_stem: &Path, title: &str, labels: &[bool], gt_alarm: &[bool], pred_alarm: &[bool], horizon: usize) -> Result<()> {
     let lanes = vec![
         ("slip label".to_string(), labels.to_vec(), RGBColor(200, 40, 40)),
         ("forest on ground truth".to_string(), gt_alarm.to_vec(), RGBColor(40, 110, 200)),
-        (format!("forest on predicted t+{horizon}"), shifted, RGBColor(240, 150, 30)),
+        (format!("forest on predicted t+{horizon}"), pred_alarm.to_vec(), RGBColor(240, 150, 30)),
     ];
     let size = (1200, 360);
     write_png(&with_ext(path_stem, "png"), size, |root| classification_chart(root, title, &lanes))?;

@@ -54,18 +54,29 @@ impl SlipCounts {
     /// # Panics
     /// When `horizon` is 0 or a test time's target frame t+h lies past the labels.
     pub fn add_trial(&mut self, alarms: &[bool], labels: &[bool], first_t: usize, horizon: usize) {
-        assert!(horizon >= 1, "slip score: horizon must be >= 1");
+        self.add_trial_strided(alarms, labels, first_t, 1, horizon);
+    }
+
+    /// [`SlipCounts::add_trial`] for test times `stride` frames apart: `alarms[i]` is
+    /// A(first_t + i·stride). F1 counts the scored times only; an instance (onset o, with
+    /// o-h ..= o-1 inside the scored span) is predicted by the earliest scored alarm in
+    /// o-h ..= o-1, so a stride above the horizon leaves some instances without a chance.
+    ///
+    /// # Panics
+    /// When `horizon` or `stride` is 0 or a test time's target frame lies past the labels.
+    pub fn add_trial_strided(&mut self, alarms: &[bool], labels: &[bool], first_t: usize, stride: usize, horizon: usize) {
+        assert!(horizon >= 1 && stride >= 1, "slip score: horizon and stride must be >= 1");
         if alarms.is_empty() {
             return;
         }
-        let last_t = first_t + alarms.len() - 1;
+        let last_t = first_t + (alarms.len() - 1) * stride;
         assert!(
             last_t + horizon < labels.len(),
             "slip score: test time {last_t} + horizon {horizon} is past the trial's {} frames",
             labels.len()
         );
         for (i, &a) in alarms.iter().enumerate() {
-            match (a, labels[first_t + i + horizon]) {
+            match (a, labels[first_t + i * stride + horizon]) {
                 (true, true) => self.tp += 1,
                 (true, false) => self.fp += 1,
                 (false, true) => self.fn_ += 1,
@@ -76,7 +87,8 @@ impl SlipCounts {
         let onsets = (first_t + horizon..=last_t + 1).filter(|&o| labels[o] && !labels[o - 1]);
         for o in onsets {
             self.instances += 1;
-            if let Some(t) = (o - horizon..o).find(|&t| alarms[t - first_t]) {
+            let scored = |t: &usize| (t - first_t) % stride == 0;
+            if let Some(t) = (o - horizon..o).filter(scored).find(|&t| alarms[(t - first_t) / stride]) {
                 self.predicted += 1;
                 self.distance_sum += o - t;
             }

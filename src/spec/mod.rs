@@ -468,6 +468,9 @@ pub struct TrainingOverrides {
     /// Step between training windows for this model (else `preprocess.stride`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stride: Option<usize>,
+    /// Training wall-clock budget for this model, seconds (else `training.time_budget_s`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_budget_s: Option<f64>,
 }
 
 /// Training losses of STUDY §5.
@@ -500,9 +503,13 @@ pub struct EvaluationSpec {
     #[serde(default)]
     pub threads: usize,
     /// Step between the scored windows of train trials (table 2's train columns and the slip
-    /// forests' samples); test trials always score every window.
+    /// forests' samples).
     #[serde(default = "default_one")]
     pub train_stride: usize,
+    /// Step between the scored windows of test trials, and so between slip test times (1, the
+    /// study's protocol: every window). Every model of a run is scored on the same windows.
+    #[serde(default = "default_one")]
+    pub test_stride: usize,
     /// Test trial whose predictions are kept for the figures (default: the first test trial
     /// of a novel object, else the first test trial).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -569,6 +576,7 @@ impl Default for EvaluationSpec {
             batch_size: 32,
             threads: 0,
             train_stride: 1,
+            test_stride: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
         }

@@ -98,6 +98,9 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.evaluation.train_stride < 1 {
         err("evaluation.train_stride", "must be >= 1, got 0".into());
     }
+    if spec.evaluation.test_stride < 1 {
+        err("evaluation.test_stride", "must be >= 1, got 0".into());
+    }
     if spec.evaluation.batch_size < 1 {
         err("evaluation.batch_size", "must be >= 1, got 0".into());
     }
@@ -134,6 +137,9 @@ fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::Tr
     }
     if let Some(s) = o.stride.filter(|s| *s < 1) {
         err(&format!("{path}.stride"), format!("must be >= 1, got {s}"));
+    }
+    if let Some(t) = o.time_budget_s.filter(|t| !(*t >= 0.0 && t.is_finite())) {
+        err(&format!("{path}.time_budget_s"), format!("must be a number of seconds >= 0, got {t}"));
     }
     if let Some(b) = o.batch_size {
         if b < 1 {

@@ -65,7 +65,7 @@ pub struct TrainSettings {
 impl TrainSettings {
     /// The settings of one cell: the model's own spec overrides, else the spec-wide
     /// `training.epochs` / `training.batch_size`, else the model's study defaults; patience
-    /// and time budget from the spec.
+    /// from the spec; the time budget from the model's overrides, else the spec.
     pub fn resolve(
         defaults: &TrainingDefaults,
         spec: &TrainingSpec,
@@ -81,7 +81,7 @@ impl TrainSettings {
             batch_size: model_overrides.batch_size.or(spec.batch_size).unwrap_or(defaults.batch_size),
             patience: spec.patience,
             seed,
-            time_budget_s: spec.time_budget_s,
+            time_budget_s: model_overrides.time_budget_s.unwrap_or(spec.time_budget_s),
             checkpoint_dir,
             tag,
         }
