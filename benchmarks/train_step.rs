@@ -26,6 +26,7 @@ fn batch(b: usize) -> Batch {
 }
 
 fn actp(c: &mut Criterion) {
+    tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     let model = Registry::builtin().build("actp", &ModelConfig::study()).unwrap();
     let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);

@@ -144,6 +144,7 @@ impl From<FormatArg> for Format {
 /// Runs the CLI with `registry`: the binary passes the built-in one; a library user passes
 /// their own, extended with [`Registry::register`].
 pub fn main_with(registry: Registry) -> ExitCode {
+    crate::allocator::keep_freed_memory();
     match execute(Cli::parse(), &registry) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

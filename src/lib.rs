@@ -6,6 +6,7 @@
 //! (metrics per trial and horizon step) → [`report`] (the study's tables), tied together by
 //! [`runner`] and driven from [`cli`].
 
+pub mod allocator;
 pub mod check;
 pub mod cli;
 pub mod data;

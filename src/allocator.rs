@@ -1,0 +1,48 @@
+//! Allocator settings for training and evaluation runs.
+//!
+//! A training step of the image models allocates and frees gigabytes in buffers of a few
+//! megabytes (activations, patch matrices, gradients). glibc's defaults serve such buffers
+//! with `mmap` and return freed heap memory to the kernel, so every batch faults the same
+//! memory back in page by page (about 6 % of an ACTVP step in `perf`). [`keep_freed_memory`]
+//! raises both thresholds once per process, which made an ACTVP training step 6–10 % and an
+//! ACTP step about 10 % faster here (results/conv_performance.md, results/performance.md).
+//! The numbers computed do not change. `TACTILE_MALLOC=default` leaves glibc's defaults.
+
+/// Buffers up to this size come from the heap, not `mmap` (glibc's upper limit for the
+/// threshold on 64-bit systems).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const MMAP_THRESHOLD: libc::c_int = 32 * 1024 * 1024;
+
+/// Freed heap memory is returned to the kernel only above this much at the top of the heap.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const TRIM_THRESHOLD: libc::c_int = 1 << 30;
+
+/// Tells glibc's allocator to keep freed memory for reuse (see the module doc); returns
+/// whether the settings were applied. A no-op on other platforms or with
+/// `TACTILE_MALLOC=default`.
+pub fn keep_freed_memory() -> bool {
+    if std::env::var("TACTILE_MALLOC").is_ok_and(|v| v == "default") {
+        return false;
+    }
+    apply()
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn apply() -> bool {
+    // SAFETY: mallopt only changes allocator parameters; it is safe to call at any time.
+    unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1 && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1 }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn apply() -> bool {
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn glibc_accepts_the_settings() {
+        assert!(super::apply(), "mallopt rejected the thresholds");
+    }
+}
