@@ -1,16 +1,19 @@
-# A CPU-friendly reduced protocol: runs on a 2-core laptop in under 30 minutes. What it
-# reduces: training sees every 4th train window (stride 4), at most 10 epochs and a 4-minute
-# training budget per model; train trials (used for table 2's train columns and the slip
-# forests' samples) are scored on every 4th window. Test trials are scored on every window,
-# with every metric, as in the full study. The honest scaler fit (train only) is used.
-# The image models are left out here: scoring them on the whole test split takes about
-# 7 minutes each on this machine (see README, "Measured").
+# A CPU-friendly reduced protocol for every registered model: meant to finish within 30
+# minutes on a 2-core machine (measured: results/quick/README.md). What it reduces:
+# - training: the linear models see every 4th train window, at most 10 epochs and 4 minutes
+#   each; the image models see every 32nd train window for at most 2 minutes each (one or two
+#   epochs: far from converged, and the tables say nothing about what they reach when trained
+#   as in the study — configs/all.yaml does that);
+# - scoring: test trials are scored on one window in 4 (evaluation.test_stride), the same
+#   windows for every model, and train trials (table 2's train columns, the slip forests'
+#   samples) on one window in 16. Every metric is computed, as in the full study.
+# The honest scaler fit (train only) is used.
 #
 #   cargo run --release -- run configs/quick.yaml
 name: quick
 description: >-
-  Reduced training (stride-4 train windows, <= 10 epochs, 4 min per model), full evaluation
-  of the test split.
+  Reduced training (linear models: stride-4 train windows, <= 10 epochs, 4 min; image models:
+  stride-32 train windows, 2 min), test trials scored on one window in 4.
 data:
   source: flat
 preprocess:
@@ -21,11 +24,20 @@ models:
   - name: mlp
   - name: mlp_ac
   - name: actp
+  - name: actvp
+    training: { stride: 32, time_budget_s: 120 }
+  - name: pmn
+    training: { stride: 32, time_budget_s: 120 }
+  - name: pmn_ac
+    training: { stride: 32, time_budget_s: 120 }
+  - name: pmn_ac_na
+    training: { stride: 32, time_budget_s: 120 }
 training:
   epochs: 10
   time_budget_s: 240
   threads: 1
 evaluation:
   ssim: true
-  train_stride: 4
+  train_stride: 16
+  test_stride: 4
 seeds: [42]
