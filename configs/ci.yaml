@@ -1,11 +1,11 @@
-# The CI study: persistence and the linear models on the real data, reduced so that it runs
-# in a few minutes on a 2-core machine, checked against results/ci-baseline.json by .ci/run.
-# Reduced: training sees every 8th train window (stride 8) for at most 2 epochs, train trials
-# are scored on every 8th window, and the slip forests have 20 trees. Test trials are scored
-# on every window, as in the full study. (The image models are not in CI yet: scoring one on
-# the whole test split takes minutes on this machine.)
+# The CI study: every registered model on the real data, reduced so that it runs in a few
+# minutes on a 2-core machine, checked against results/ci-baseline.json by .ci/run.
+# Reduced: the linear models train on every 8th train window for at most 2 epochs; the image
+# models on every 512th train window (a few batches) for 1 epoch; test trials are scored on
+# one window in 16 and train trials on one in 64; the slip forests have 20 trees. What CI
+# guards is that the numbers do not move, not that they are good.
 name: ci
-description: CI protocol (reduced training; full evaluation of the test split).
+description: CI protocol (minimal training; test trials scored on one window in 16).
 data:
   source: flat
 preprocess:
@@ -16,12 +16,21 @@ models:
   - name: mlp
   - name: mlp_ac
   - name: actp
+  - name: actvp
+    training: { stride: 512, epochs: 1 }
+  - name: pmn
+    training: { stride: 512, epochs: 1 }
+  - name: pmn_ac
+    training: { stride: 512, epochs: 1 }
+  - name: pmn_ac_na
+    training: { stride: 512, epochs: 1 }
 training:
   epochs: 2
   threads: 1
 evaluation:
   ssim: true
-  train_stride: 8
+  train_stride: 64
+  test_stride: 16
 slip:
   forest: { trees: 20 }
 seeds: [42]
