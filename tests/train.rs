@@ -93,6 +93,7 @@ fn settings(dir: &Path, loss: LossKind, epochs: usize, lr: f64) -> TrainSettings
         patience: 4,
         seed: 42,
         time_budget_s: 0.0,
+        checkpoint_every_s: 0.0,
         checkpoint_dir: dir.to_path_buf(),
         tag: "test".into(),
     }
@@ -250,6 +251,45 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
         fit(model("actp", "hidden: 8").as_ref(), &other, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
     assert_eq!((fresh.resumed_from, fresh.epochs_run), (None, 1));
     assert_eq!(fresh.train_loss[0], whole.train_loss[0]);
+}
+
+/// With mid-epoch checkpoints (here after every batch), a run killed inside an epoch resumes
+/// from the batch it reached and ends bit-identical to an uninterrupted run.
+#[test]
+fn a_run_interrupted_mid_epoch_resumes_from_its_last_batch() {
+    let toy = Toy::new(2, 50, 3, false);
+    let windows = toy.windows();
+    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
+    let mut s = settings(tempfile::tempdir().unwrap().path(), LossKind::Mse, 4, 2e-3);
+    let batches = train.len().div_ceil(s.batch_size);
+    assert!(batches >= 4, "the toy needs a few batches per epoch, has {batches}");
+    let whole_dir = tempfile::tempdir().unwrap();
+    s.checkpoint_dir = whole_dir.path().to_path_buf();
+    let whole_model = model("actp", "hidden: 8");
+    let whole = fit(whole_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    s.checkpoint_dir = dir.path().to_path_buf();
+    s.checkpoint_every_s = 1e-9;
+    let per_epoch = batches + val.len().div_ceil(s.batch_size);
+    let calls = std::cell::Cell::new(0usize);
+    let failing = |w: &[WindowRef]| {
+        calls.set(calls.get() + 1);
+        if calls.get() > 2 * per_epoch + 2 {
+            candle_core::bail!("killed")
+        }
+        toy.batch(w)
+    };
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing, &Progress::quiet()).is_err());
+    let state = tactile_bench::train::checkpoint::read_state(dir.path()).unwrap().unwrap();
+    assert_eq!((state.epochs_done, state.partial.map(|p| p.batches_done)), (2, Some(2)));
+
+    let resumed_model = model("actp", "hidden: 8");
+    let resumed = fit(resumed_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    assert_eq!(resumed.resumed_from, Some(2));
+    assert_eq!(resumed.train_loss, whole.train_loss);
+    assert_eq!(resumed.val_loss, whole.val_loss);
+    assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
 }
 
 #[test]

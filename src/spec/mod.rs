@@ -419,6 +419,18 @@ pub struct TrainingSpec {
     /// Windows per batch for every model (else each model's study setting).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batch_size: Option<usize>,
+    /// Seconds between mid-epoch checkpoints (0: at epoch ends only). It does not change any
+    /// result, so it is left out of the normalised spec (and the cell keys) at its default.
+    #[serde(default = "default_checkpoint_every_s", skip_serializing_if = "is_default_checkpoint_every")]
+    pub checkpoint_every_s: f64,
+}
+
+fn default_checkpoint_every_s() -> f64 {
+    300.0
+}
+
+fn is_default_checkpoint_every(s: &f64) -> bool {
+    *s == default_checkpoint_every_s()
 }
 
 impl TrainingSpec {
@@ -445,6 +457,7 @@ impl Default for TrainingSpec {
             time_budget_s: 0.0,
             epochs: None,
             batch_size: None,
+            checkpoint_every_s: default_checkpoint_every_s(),
         }
     }
 }

@@ -43,6 +43,21 @@ pub struct TrainState {
     pub wall_s: f64,
     /// Why training ended, once it has.
     pub stop_reason: Option<String>,
+    /// How far the unfinished epoch `epochs_done + 1` got at the last mid-epoch checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partial: Option<PartialEpoch>,
+}
+
+/// An epoch interrupted after `batches_done` batches: enough to finish it exactly as an
+/// uninterrupted run would (the epoch's shuffle follows from the seed and the epoch).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PartialEpoch {
+    /// Batches of the epoch trained.
+    pub batches_done: usize,
+    /// Sum of the batch losses weighted by their windows.
+    pub loss_sum: f64,
+    /// Windows trained in the epoch.
+    pub windows: usize,
 }
 
 /// Writes `bytes` to `path` atomically ([`crate::record::write_atomic`]), naming the file in

@@ -17,7 +17,7 @@ use crate::models::{Batch, Mode, Model, TrainingDefaults};
 use crate::spec::{LossKind, TrainingOverrides, TrainingSpec, Validation};
 use adam::Adam;
 use anyhow::Context;
-use checkpoint::{TrainState, BEST, LAST, STATE};
+use checkpoint::{PartialEpoch, TrainState, BEST, LAST, STATE};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -55,6 +55,9 @@ pub struct TrainSettings {
     /// Wall-clock budget in seconds, all sessions of the run together (0: none); training
     /// stops after the epoch that crosses it.
     pub time_budget_s: f64,
+    /// Seconds between mid-epoch checkpoints (0: only at epoch ends), so that an interrupted
+    /// long epoch resumes where it was.
+    pub checkpoint_every_s: f64,
     /// Folder of the checkpoints (`best.safetensors`, `last.safetensors`, `state.json`).
     pub checkpoint_dir: PathBuf,
     /// Identifies the run (spec hash + cell key); stored in the checkpoint, a resume requires
@@ -82,6 +85,7 @@ impl TrainSettings {
             patience: spec.patience,
             seed,
             time_budget_s: model_overrides.time_budget_s.unwrap_or(spec.time_budget_s),
+            checkpoint_every_s: spec.checkpoint_every_s,
             checkpoint_dir,
             tag,
         }
@@ -161,6 +165,7 @@ pub fn fit(
         adam_steps: 0,
         wall_s: 0.0,
         stop_reason: None,
+        partial: None,
     };
     let mut resumed_from = None;
     match checkpoint::read_state(dir)? {
@@ -173,21 +178,27 @@ pub fn fit(
                 load_best(varmap, &prev, dir, &device)?;
                 return Ok(report(&prev, Some(prev.epochs_done), 0.0));
             }
-            if prev.epochs_done > 0 {
+            if prev.epochs_done > 0 || prev.partial.is_some() {
                 let path = dir.join(LAST);
                 let (tensors, meta) = checkpoint::load_tensors(&path, &device)?;
-                let epoch = meta.get("epochs_done").and_then(|e| e.parse::<usize>().ok());
+                let at = |key: &str| meta.get(key).and_then(|e| e.parse::<usize>().ok()).unwrap_or(0);
+                let batches_done = prev.partial.map_or(0, |p| p.batches_done);
                 anyhow::ensure!(
-                    epoch == Some(prev.epochs_done),
-                    "{} is from epoch {epoch:?} but {} says {}",
+                    (at("epochs_done"), at("batches_done")) == (prev.epochs_done, batches_done),
+                    "{} is from epoch {} batch {} but {} says epoch {} batch {batches_done}",
                     path.display(),
+                    at("epochs_done"),
+                    at("batches_done"),
                     STATE,
                     prev.epochs_done
                 );
                 checkpoint::set_weights(varmap, &tensors, &path)?;
                 adam.load_state(&tensors, prev.adam_steps)?;
                 resumed_from = Some(prev.epochs_done);
-                progress.note(&format!("resuming after epoch {}", prev.epochs_done));
+                progress.note(&match batches_done {
+                    0 => format!("resuming after epoch {}", prev.epochs_done),
+                    b => format!("resuming epoch {} after batch {b}", prev.epochs_done + 1),
+                });
             }
             state = prev;
         }
@@ -221,21 +232,30 @@ pub fn fit(
         rng.set_stream(epoch as u64);
         order.shuffle(&mut rng);
 
-        let bar = progress.epoch(epoch + 1, settings.epochs, batches);
+        let resumed = state.partial.take().unwrap_or(PartialEpoch { batches_done: 0, loss_sum: 0.0, windows: 0 });
+        let bar = progress.epoch(epoch + 1, settings.epochs, batches, resumed.batches_done);
         let t0 = Instant::now();
-        let (mut sum, mut n) = (0.0f64, 0usize);
-        for chunk in order.chunks(settings.batch_size) {
+        let mut last_save = Instant::now();
+        let (mut sum, mut n) = (resumed.loss_sum, resumed.windows);
+        for (b, chunk) in order.chunks(settings.batch_size).enumerate().skip(resumed.batches_done) {
             let batch = make_batch(chunk)?;
             let loss = model.training_loss(&batch, settings.loss)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
             sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
             n += chunk.len();
-            bar.batch(sum / n as f64, n as f64 / t0.elapsed().as_secs_f64());
+            bar.batch(sum / n as f64, (n - resumed.windows) as f64 / t0.elapsed().as_secs_f64());
+            let every = settings.checkpoint_every_s;
+            if every > 0.0 && b + 1 < batches && last_save.elapsed().as_secs_f64() >= every {
+                let partial = PartialEpoch { batches_done: b + 1, loss_sum: sum, windows: n };
+                state.wall_s = wall_before + started.elapsed().as_secs_f64();
+                save_last(varmap, &adam, settings, &mut state, Some(partial))?;
+                last_save = Instant::now();
+            }
         }
         let secs = t0.elapsed().as_secs_f64();
         train_secs += secs;
-        trained_windows += n;
+        trained_windows += n - resumed.windows;
         let train_loss = sum / n as f64;
         let val_loss = if val.is_empty() {
             None
@@ -277,14 +297,7 @@ pub fn fit(
             state.stop_reason = Some(format!("time budget of {} s spent", settings.time_budget_s));
         }
 
-        let mut tensors = checkpoint::named_weights(varmap);
-        tensors.extend(adam.state_tensors()?);
-        let meta = HashMap::from([
-            ("tag".to_string(), settings.tag.clone()),
-            ("epochs_done".to_string(), state.epochs_done.to_string()),
-        ]);
-        checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
-        checkpoint::write_state(dir, &state)?;
+        save_last(varmap, &adam, settings, &mut state, None)?;
 
         let remaining = settings.epochs - state.epochs_done;
         let eta = if state.stop_reason.is_some() {
@@ -309,6 +322,31 @@ pub fn fit(
     load_best(varmap, &state, dir, &device)?;
     let windows_per_s = if train_secs > 0.0 { trained_windows as f64 / train_secs } else { 0.0 };
     Ok(report(&state, resumed_from, windows_per_s))
+}
+
+/// Saves the weights and Adam's state as `last.safetensors`, then `state` (with `partial`, the
+/// progress of an unfinished epoch) as `state.json`: each file atomically, the weights first,
+/// so that a kill between the two leaves a state that still matches its weights' metadata
+/// check on resume or is refused with a clear error.
+fn save_last(
+    varmap: &candle_nn::VarMap,
+    adam: &Adam,
+    settings: &TrainSettings,
+    state: &mut TrainState,
+    partial: Option<PartialEpoch>,
+) -> anyhow::Result<()> {
+    state.partial = partial;
+    state.adam_steps = adam.steps();
+    let mut tensors = checkpoint::named_weights(varmap);
+    tensors.extend(adam.state_tensors()?);
+    let meta = HashMap::from([
+        ("tag".to_string(), settings.tag.clone()),
+        ("epochs_done".to_string(), state.epochs_done.to_string()),
+        ("batches_done".to_string(), partial.map_or(0, |p| p.batches_done).to_string()),
+    ]);
+    let dir = &settings.checkpoint_dir;
+    checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
+    checkpoint::write_state(dir, state)
 }
 
 /// Loads `best.safetensors` into `varmap` when an epoch has been selected.

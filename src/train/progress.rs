@@ -1,8 +1,11 @@
 //! Training progress on stderr: an `indicatif` bar (epoch, batch, loss, windows/s, ETA) when
-//! stderr is a terminal, else one plain line per epoch with the same numbers.
+//! stderr is a terminal, else one plain line per epoch with the same numbers (and one a minute
+//! within long epochs).
 
 use indicatif::{ProgressBar, ProgressStyle};
+use std::cell::Cell;
 use std::io::IsTerminal;
+use std::time::{Duration, Instant};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Style {
@@ -42,8 +45,9 @@ impl Progress {
         }
     }
 
-    /// Starts epoch `epoch` (1-based) of `epochs`, `batches` batches long.
-    pub(crate) fn epoch(&self, epoch: usize, epochs: usize, batches: usize) -> EpochProgress {
+    /// Starts epoch `epoch` (1-based) of `epochs`, `batches` batches long, `done` of them
+    /// already trained (a resumed epoch).
+    pub(crate) fn epoch(&self, epoch: usize, epochs: usize, batches: usize, done: usize) -> EpochProgress {
         let bar = (self.style == Style::Bar).then(|| {
             let bar = ProgressBar::new(batches as u64);
             bar.set_style(
@@ -52,25 +56,53 @@ impl Progress {
                     .progress_chars("=> "),
             );
             bar.set_prefix(format!("{} epoch {epoch}/{epochs}", self.label));
+            bar.set_position(done as u64);
             bar
         });
-        EpochProgress { bar, style: self.style, label: self.label.clone() }
+        EpochProgress {
+            bar,
+            style: self.style,
+            label: self.label.clone(),
+            epoch,
+            batches,
+            done: Cell::new(done),
+            last_line: Cell::new(Instant::now()),
+        }
     }
 }
+
+/// Seconds between the progress lines of a long epoch in [`Progress::lines`] style.
+const LINE_EVERY_S: u64 = 60;
 
 /// Progress within one epoch.
 pub(crate) struct EpochProgress {
     bar: Option<ProgressBar>,
     style: Style,
     label: String,
+    epoch: usize,
+    batches: usize,
+    done: Cell<usize>,
+    last_line: Cell<Instant>,
 }
 
 impl EpochProgress {
-    /// A batch is done; `loss` is the running mean train loss of the epoch.
+    /// A batch is done; `loss` is the running mean train loss of the epoch. Without a bar
+    /// (logs, batch jobs) a line is printed at most once a minute, so that long epochs of the
+    /// image models show progress too.
     pub(crate) fn batch(&self, loss: f64, windows_per_s: f64) {
+        self.done.set(self.done.get() + 1);
         if let Some(bar) = &self.bar {
             bar.set_message(format!("loss {loss:.5} | {windows_per_s:.0} windows/s"));
             bar.inc(1);
+        } else if self.style == Style::Lines && self.last_line.get().elapsed() >= Duration::from_secs(LINE_EVERY_S) {
+            self.last_line.set(Instant::now());
+            eprintln!(
+                "{}: epoch {}: batch {}/{}, loss {loss:.5}, {windows_per_s:.1} windows/s",
+                self.label,
+                self.epoch,
+                self.done.get(),
+                self.batches
+            );
         }
     }
 
