@@ -72,11 +72,9 @@ impl ParamStore {
         Ok(var)
     }
 
-    /// A standard normal draw: Box-Muller on two uniform draws (the cosine branch).
+    /// A standard normal draw from the store's generator ([`standard_normal`]).
     fn standard_normal(&mut self) -> f64 {
-        let u1: f64 = 1.0 - self.rng.random::<f64>(); // (0, 1]: ln is finite
-        let u2: f64 = self.rng.random::<f64>();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        standard_normal(&mut self.rng)
     }
 
     /// Registers a trainable variable with `values` and counts it.
@@ -115,6 +113,14 @@ impl ParamStore {
     pub fn into_varmap(self) -> VarMap {
         self.varmap
     }
+}
+
+/// A standard normal draw from `rng`: Box-Muller on two uniform draws (the cosine branch).
+/// Shared by weight initialisation and the latent noise of stochastic models.
+pub fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]: ln is finite
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// Name endings of non-trainable buffers (PyTorch's names for batch-norm statistics).
@@ -220,12 +226,23 @@ impl Lstm {
     /// Registers `<name>.weight_ih_l0` `[4H, in]`, `<name>.weight_hh_l0` `[4H, H]`,
     /// `<name>.bias_ih_l0` and `<name>.bias_hh_l0` `[4H]`, all U(-1/√H, 1/√H) (PyTorch's default).
     pub fn new(p: &mut ParamStore, name: &str, in_dim: usize, hidden: usize) -> Result<Self> {
+        Lstm::with_suffix(p, name, "_l0", in_dim, hidden)
+    }
+
+    /// The same layer under `nn.LSTMCell`'s parameter names (`<name>.weight_ih`,
+    /// `<name>.weight_hh`, `<name>.bias_ih`, `<name>.bias_hh`), with the same initialisation.
+    pub fn cell(p: &mut ParamStore, name: &str, in_dim: usize, hidden: usize) -> Result<Self> {
+        Lstm::with_suffix(p, name, "", in_dim, hidden)
+    }
+
+    /// Registers the four tensors as `<name>.<tensor><suffix>`.
+    fn with_suffix(p: &mut ParamStore, name: &str, suffix: &str, in_dim: usize, hidden: usize) -> Result<Self> {
         let bound = 1.0 / (hidden as f64).sqrt();
         Ok(Lstm {
-            weight_ih: p.uniform(&format!("{name}.weight_ih_l0"), &[4 * hidden, in_dim], bound)?,
-            weight_hh: p.uniform(&format!("{name}.weight_hh_l0"), &[4 * hidden, hidden], bound)?,
-            bias_ih: p.uniform(&format!("{name}.bias_ih_l0"), &[4 * hidden], bound)?,
-            bias_hh: p.uniform(&format!("{name}.bias_hh_l0"), &[4 * hidden], bound)?,
+            weight_ih: p.uniform(&format!("{name}.weight_ih{suffix}"), &[4 * hidden, in_dim], bound)?,
+            weight_hh: p.uniform(&format!("{name}.weight_hh{suffix}"), &[4 * hidden, hidden], bound)?,
+            bias_ih: p.uniform(&format!("{name}.bias_ih{suffix}"), &[4 * hidden], bound)?,
+            bias_hh: p.uniform(&format!("{name}.bias_hh{suffix}"), &[4 * hidden], bound)?,
             hidden,
         })
     }

@@ -14,6 +14,7 @@ mod persistence;
 pub mod pmn;
 pub mod registry;
 pub mod rollout;
+pub mod svg;
 pub mod torch_import;
 
 pub use registry::{Constructor, Registry};
@@ -183,6 +184,14 @@ pub trait Model: Send + Sync {
     /// Predicts the `h` horizon frames of every window: `[B, h, ...]` in the model's
     /// representation. In [`Mode::Eval`] it must not read the horizon frames of `batch`.
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor>;
+
+    /// Sample `sample` (0, 1, ...) of a stochastic model's predictions, shaped as
+    /// [`Model::forward`]'s; the same `sample` of the same window always gives the same
+    /// values. Deterministic models ignore `sample` (the default calls `forward`).
+    fn forward_sample(&self, batch: &Batch, mode: Mode, sample: u64) -> Result<Tensor> {
+        let _ = sample;
+        self.forward(batch, mode)
+    }
 
     /// The trainable variables, or `None` for a model that needs no training.
     fn varmap(&self) -> Option<&candle_nn::VarMap> {

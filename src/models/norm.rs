@@ -18,6 +18,11 @@ pub enum BatchStats {
     Batch,
     /// With the running statistics (PyTorch's `eval()`).
     Running,
+    /// With the batch's own statistics, leaving the running ones as they are: evaluating a
+    /// model the way PyTorch's `train()` mode normalises, without a forward pass changing the
+    /// model (so evaluation stays read-only and parallel). A single value per channel is
+    /// allowed here (its variance is 0), where PyTorch's training mode refuses it.
+    BatchFrozen,
 }
 
 impl BatchStats {
@@ -72,15 +77,17 @@ impl BatchNorm {
         channel_shape[1] = self.channels;
         let per_channel = |t: &Tensor| t.reshape(channel_shape.as_slice());
         let (mean, var) = match stats {
-            BatchStats::Batch => {
+            BatchStats::Batch | BatchStats::BatchFrozen => {
                 let n = x.elem_count() / self.channels;
-                if n < 2 {
+                if n < 2 && stats == BatchStats::Batch {
                     candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
                 }
                 let xc = x.transpose(0, 1)?.flatten_from(1)?; // [C, n]
                 let mean = xc.mean_keepdim(1)?;
                 let var = xc.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
-                self.update_running(&mean.flatten_all()?.detach(), &var.flatten_all()?.detach(), n)?;
+                if stats == BatchStats::Batch {
+                    self.update_running(&mean.flatten_all()?.detach(), &var.flatten_all()?.detach(), n)?;
+                }
                 (per_channel(&mean)?, per_channel(&var)?)
             }
             BatchStats::Running => {

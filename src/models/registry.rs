@@ -28,6 +28,7 @@ impl Registry {
         for variant in [super::pmn::PmnVariant::Pmn, super::pmn::PmnVariant::PmnAc, super::pmn::PmnVariant::PmnAcNa] {
             r.register(variant.name(), move |cfg| Ok(Box::new(super::pmn::Pmn::new(cfg, variant)?)));
         }
+        r.register("svg", |cfg| Ok(Box::new(super::svg::Svg::new(cfg)?)));
         for name in ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"] {
             r.plan(name, "a model of the study not yet implemented in tactile-bench");
         }
