@@ -98,6 +98,24 @@ pub struct TrialScore {
     /// Scores on the model's own images (image models only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image: Option<StepScores>,
+    /// Stochastic models scored on several samples per window: `taxels` and `image` are then
+    /// the mean over the samples, and this the best of them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub best_of: Option<BestOf>,
+}
+
+/// Best-of-N scores of a stochastic model, as video-prediction papers report them: per window
+/// and space, the sample with the lowest whole-horizon MAE (against the ground truth, so an
+/// oracle choice), scored with every metric.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct BestOf {
+    /// Samples drawn per window (N > 1).
+    pub samples: usize,
+    /// On the 48 taxels, the best sample chosen by taxel MAE.
+    pub taxels: StepScores,
+    /// On the model's images, the best sample chosen by image MAE.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<StepScores>,
 }
 
 /// Predictions at a few horizon steps over one whole test trial, for the figures.

@@ -164,13 +164,23 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "splits": spec.splits,
         "model": c.model,
         "training": spec.training,
-        "evaluation": { "ssim": spec.evaluation.ssim },
+        "evaluation": evaluation_key(spec),
         "seed": c.id.seed,
         "fold": c.id.fold,
         "code": env!("CARGO_PKG_VERSION"),
         "schema": record::RECORD_SCHEMA,
     });
     record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// The evaluation settings in a cell's key (`samples` only when not 1, so that keys of
+/// single-sample runs are those of earlier versions).
+fn evaluation_key(spec: &Spec) -> serde_json::Value {
+    let mut key = serde_json::json!({ "ssim": spec.evaluation.ssim });
+    if spec.evaluation.samples != 1 {
+        key["samples"] = spec.evaluation.samples.into();
+    }
+    key
 }
 
 /// What every cell of one run shares.
@@ -207,6 +217,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         batch_size: spec.evaluation.batch_size,
         train_stride: spec.evaluation.train_stride,
         ssim: spec.evaluation.ssim,
+        samples: spec.evaluation.samples,
         device: cfg.device.clone(),
     };
     let traced = trace_trial(spec, ds, c.fold)?;
@@ -239,6 +250,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             windows: s.windows,
             taxels: s.taxels,
             image: s.image,
+            best_of: s.best_of,
         });
     }
     let mut slip = Vec::new();

@@ -267,3 +267,43 @@ fn action_option_picks_the_pose() {
     assert_eq!(max_diff(&last(&current, &b), &last(&current, &moved)), 0.0);
     assert!(max_diff(&last(&next, &b), &last(&current, &b)) > 0.0);
 }
+
+mod common;
+
+/// A tiny synthetic study of SVG alone (4 + 3 frames, one epoch, 3 samples per window).
+fn svg_spec(root: &std::path::Path) -> std::path::PathBuf {
+    let yaml = format!(
+        "name: svg\n{}preprocess: {{ scaler_fit: train, stride: 8 }}\nmodels:\n  - name: svg\n    context: 4\n    horizon: 3\n    training: {{ epochs: 1 }}\ntraining: {{ threads: 1 }}\nevaluation: {{ samples: 3, table_steps: [1, 3], train_stride: 8, threads: 2 }}\nslip: {{ enabled: false }}\noutput: {{ dir: {} }}\n",
+        common::synthetic_data_yaml(root),
+        root.join("results").display()
+    );
+    common::write_spec(root, &yaml)
+}
+
+#[test]
+fn a_seeded_svg_run_is_reproducible_and_reports_the_best_of_n() {
+    use tactile_bench::record::ResultRecord;
+    use tactile_bench::runner::{run, RunOptions};
+    let registry = Registry::builtin();
+    let runs: Vec<(ResultRecord, String)> = (0..2)
+        .map(|_| {
+            let tmp = tempfile::tempdir().unwrap();
+            let out = run(&svg_spec(tmp.path()), &registry, &RunOptions::default()).unwrap();
+            (ResultRecord::read(&out.dir.join("records/svg-seed42.json")).unwrap(), out.tables)
+        })
+        .collect();
+    let (a, b) = (&runs[0].0, &runs[1].0);
+    assert_eq!(a.trials, b.trials, "two seeded runs must score identically");
+    assert_eq!(a.training.as_ref().map(|t| &t["train_loss"]), b.training.as_ref().map(|t| &t["train_loss"]));
+    assert_eq!(runs[0].1, runs[1].1, "same tables");
+    assert!(runs[0].1.contains("SVG (best of 3)"), "{}", runs[0].1);
+    for t in a.trials.iter().filter(|t| t.role.is_test()) {
+        let best = t.best_of.as_ref().expect("best of N on every trial");
+        assert_eq!(best.samples, 3);
+        let mean: f64 = t.taxels.mae.iter().sum();
+        let top: f64 = best.taxels.mae.iter().sum();
+        assert!(top <= mean + 1e-12, "{}: best of 3 ({top}) must not be worse than the mean ({mean})", t.trial);
+        assert!(top < mean, "{}: samples should differ", t.trial);
+        assert!(best.image.is_some() && best.taxels.ssim_study.is_some());
+    }
+}

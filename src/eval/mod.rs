@@ -9,7 +9,7 @@ use crate::data::image::{image_to_taxels, taxels_to_image};
 use crate::data::windows::{build_batch, window_starts};
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM, TAXELS};
 use crate::models::{Mode, Model, Representation};
-use crate::record::{Role, StepScores};
+use crate::record::{BestOf, Role, StepScores};
 use crate::spec::WindowStarts;
 use candle_core::Device;
 use metrics::PsnrConvention;
@@ -34,6 +34,9 @@ pub struct EvalSettings {
     pub train_stride: usize,
     /// Whether SSIM is computed.
     pub ssim: bool,
+    /// Samples per window for stochastic models (`info.features.stochastic`); deterministic
+    /// models are always scored once.
+    pub samples: usize,
     /// Device of the model.
     pub device: Device,
 }
@@ -114,16 +117,102 @@ pub struct Scored {
     /// First frame of each window, in order.
     pub starts: Vec<usize>,
     /// Predicted taxels (normalised), `[windows, h, 48]` row-major; image models' predictions
-    /// downsampled to 4×4.
+    /// downsampled to 4×4. A stochastic model's sample 0.
     pub predictions: Vec<f32>,
-    /// On the 48 taxels.
+    /// On the 48 taxels (several samples: the mean over them).
     pub taxels: StepScores,
     /// On the model's images.
     pub image: Option<StepScores>,
+    /// With several samples per window: the best sample's scores.
+    pub best_of: Option<BestOf>,
+}
+
+/// One trial's accumulators in both spaces.
+struct Spaces {
+    taxels: Accumulator,
+    image: Option<Accumulator>,
+}
+
+impl Spaces {
+    fn new(h: usize, full: bool, ssim: bool, repr: Representation) -> Self {
+        let taxels = Accumulator::new(h, full, (full && ssim).then(|| ssim_pair(TAXEL_SSIM_SIZE)));
+        let image = match repr {
+            Representation::Image { size } => Some(Accumulator::new(h, full, (full && ssim).then(|| ssim_pair(size)))),
+            Representation::Taxels => None,
+        };
+        Spaces { taxels, image }
+    }
+
+    /// Adds one window's h predicted taxel frames `[h, 48]` against the ground truth.
+    fn add_taxels(&mut self, taxels: &[f32], gt: &[f32]) {
+        let up = TAXEL_SSIM_SIZE * TAXEL_SSIM_SIZE * 3;
+        let (mut pred_img, mut gt_img) = (vec![0f32; up], vec![0f32; up]);
+        for (t, (p, g)) in taxels.chunks_exact(TACTILE_DIM).zip(gt.chunks_exact(TACTILE_DIM)).enumerate() {
+            let images = if self.taxels.ssim.is_some() {
+                taxels_to_image(p, TAXEL_SSIM_SIZE, &mut pred_img);
+                taxels_to_image(g, TAXEL_SSIM_SIZE, &mut gt_img);
+                Some((pred_img.as_slice(), gt_img.as_slice()))
+            } else {
+                None
+            };
+            self.taxels.add(t, p, g, true, images);
+        }
+    }
+
+    /// Adds one window's h predicted images `[h, 3·S·S]` against the ground truth (image
+    /// models; a no-op for the others).
+    fn add_image(&mut self, image: &[f32], gt: &[f32]) {
+        if let Some(acc) = self.image.as_mut() {
+            let n = image.len() / acc.abs.len();
+            for (t, (p, g)) in image.chunks_exact(n).zip(gt.chunks_exact(n)).enumerate() {
+                acc.add(t, p, g, false, Some((p, g)));
+            }
+        }
+    }
+
+    fn finish(self, n: usize) -> (StepScores, Option<StepScores>) {
+        (self.taxels.finish(n, true), self.image.map(|a| a.finish(n, false)))
+    }
+}
+
+/// One sample's predictions for a batch of windows.
+struct Drawn {
+    /// `[B, h, 48]` taxels.
+    taxels: Vec<f32>,
+    /// `[B, h, 3, S, S]` images (image models).
+    image: Option<Vec<f32>>,
+}
+
+impl Drawn {
+    /// Window `b`'s taxels (`n` values per window).
+    fn window_taxels(&self, b: usize, n: usize) -> &[f32] {
+        &self.taxels[b * n..(b + 1) * n]
+    }
+
+    /// Window `b`'s images (`n` values per window), for image models.
+    fn window_image(&self, b: usize, n: usize) -> Option<&[f32]> {
+        self.image.as_ref().map(|img| &img[b * n..(b + 1) * n])
+    }
+}
+
+/// Index of the smallest mean absolute error between each candidate and `gt` (the first on
+/// ties).
+fn best_sample<'a>(candidates: impl Iterator<Item = &'a [f32]>, gt: &[f32]) -> usize {
+    let mut best = (0, f64::INFINITY);
+    for (i, c) in candidates.enumerate() {
+        let e = metrics::mae(c, gt);
+        if e < best.1 {
+            best = (i, e);
+        }
+    }
+    best.0
 }
 
 /// Predicts every window of trial `index` and scores it. Train trials (`role`) get MAE only;
-/// test trials get every metric.
+/// test trials get every metric. A stochastic model is run `s.samples` times per window
+/// ([`Model::forward_sample`] with samples 0 .. N−1): the scores are the mean over samples,
+/// and with N > 1 also the best of N (per window and space, the sample with the lowest
+/// whole-horizon MAE); the kept predictions are sample 0's.
 pub fn score_trial(
     model: &dyn Model,
     trials: &[ScaledTrial],
@@ -136,57 +225,64 @@ pub fn score_trial(
     let refs: Vec<WindowRef> =
         window_starts(trial.len(), c, h, if role.is_test() { 1 } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
     let full = role.is_test();
-    let repr = model.info().representation;
-    let mut taxel_acc = Accumulator::new(h, full, (full && s.ssim).then(|| ssim_pair(TAXEL_SSIM_SIZE)));
-    let mut image_acc = match repr {
-        Representation::Image { size } => Some(Accumulator::new(h, full, (full && s.ssim).then(|| ssim_pair(size)))),
-        Representation::Taxels => None,
-    };
-    let up = TAXEL_SSIM_SIZE * TAXEL_SSIM_SIZE * 3;
-    let (mut pred_img, mut gt_img) = (vec![0f32; up], vec![0f32; up]);
-    let mut pred_taxels = vec![0f32; TACTILE_DIM];
+    let info = model.info();
+    let repr = info.representation;
+    let samples = if info.features.stochastic { s.samples.max(1) } else { 1 };
+    let mut mean = Spaces::new(h, full, s.ssim, repr);
+    let mut best = (samples > 1).then(|| Spaces::new(h, full, s.ssim, repr));
     let mut predictions = Vec::with_capacity(refs.len() * h * TACTILE_DIM);
+    let window_taxels = h * TACTILE_DIM;
     for chunk in refs.chunks(s.batch_size.max(1)) {
         let batch = build_batch(trials, chunk, c, h, repr, &s.device)?;
-        let pred = model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
         let target = match repr {
             Representation::Image { .. } => batch.target()?.flatten_all()?.to_vec1::<f32>()?,
             Representation::Taxels => Vec::new(),
         };
-        let per_frame = pred.len() / (chunk.len() * h);
-        for (b, r) in chunk.iter().enumerate() {
-            for t in 0..h {
-                let frame = r.start + c + t;
-                let gt = &trial.tactile[frame * TACTILE_DIM..(frame + 1) * TACTILE_DIM];
-                let offset = (b * h + t) * per_frame;
-                let p = &pred[offset..offset + per_frame];
-                if let (Some(acc), Representation::Image { size }) = (image_acc.as_mut(), repr) {
-                    let g = &target[offset..offset + per_frame];
-                    acc.add(t, p, g, false, Some((p, g)));
-                    image_to_taxels(p, size, &mut pred_taxels);
-                } else {
-                    pred_taxels.copy_from_slice(p);
+        // Per sample: the chunk's predicted taxels [B, h, 48] and (image models) images.
+        let mut drawn: Vec<Drawn> = Vec::with_capacity(samples);
+        for sample in 0..samples {
+            let pred = model.forward_sample(&batch, Mode::Eval, sample as u64)?.flatten_all()?.to_vec1::<f32>()?;
+            drawn.push(match repr {
+                Representation::Image { size } => {
+                    let per_frame = pred.len() / (chunk.len() * h);
+                    let mut taxels = vec![0f32; chunk.len() * window_taxels];
+                    for (frame, out) in pred.chunks_exact(per_frame).zip(taxels.chunks_exact_mut(TACTILE_DIM)) {
+                        image_to_taxels(frame, size, out);
+                    }
+                    Drawn { taxels, image: Some(pred) }
                 }
-                let images = if taxel_acc.ssim.is_some() {
-                    taxels_to_image(&pred_taxels, TAXEL_SSIM_SIZE, &mut pred_img);
-                    taxels_to_image(gt, TAXEL_SSIM_SIZE, &mut gt_img);
-                    Some((pred_img.as_slice(), gt_img.as_slice()))
-                } else {
-                    None
-                };
-                taxel_acc.add(t, &pred_taxels, gt, true, images);
-                predictions.extend_from_slice(&pred_taxels);
+                Representation::Taxels => Drawn { taxels: pred, image: None },
+            });
+        }
+        predictions.extend_from_slice(&drawn[0].taxels);
+        let window_image = target.len() / chunk.len().max(1);
+        for (b, r) in chunk.iter().enumerate() {
+            let first = r.start + c;
+            let gt = &trial.tactile[first * TACTILE_DIM..(first + h) * TACTILE_DIM];
+            let gt_image = &target[b * window_image..(b + 1) * window_image];
+            for d in &drawn {
+                mean.add_taxels(d.window_taxels(b, window_taxels), gt);
+                if let Some(img) = d.window_image(b, window_image) {
+                    mean.add_image(img, gt_image);
+                }
+            }
+            if let Some(best) = best.as_mut() {
+                let by_taxels = best_sample(drawn.iter().map(|d| d.window_taxels(b, window_taxels)), gt);
+                best.add_taxels(drawn[by_taxels].window_taxels(b, window_taxels), gt);
+                if repr != Representation::Taxels {
+                    let by_image = best_sample(drawn.iter().filter_map(|d| d.window_image(b, window_image)), gt_image);
+                    best.add_image(drawn[by_image].window_image(b, window_image).expect("image models draw images"), gt_image);
+                }
             }
         }
     }
     let windows = refs.len();
-    Ok(Scored {
-        windows,
-        starts: refs.iter().map(|r| r.start).collect(),
-        predictions,
-        taxels: taxel_acc.finish(windows, true),
-        image: image_acc.map(|a| a.finish(windows, false)),
-    })
+    let (taxels, image) = mean.finish(windows * samples);
+    let best_of = best.map(|b| {
+        let (taxels, image) = b.finish(windows);
+        BestOf { samples, taxels, image }
+    });
+    Ok(Scored { windows, starts: refs.iter().map(|r| r.start).collect(), predictions, taxels, image, best_of })
 }
 
 /// Scores every `(trial, role)` of `jobs` on up to `threads` threads (0: all cores), trials

@@ -44,6 +44,15 @@ pub enum Space {
     Image,
 }
 
+/// Which scores of a stochastic model scored on several samples per window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Draw {
+    /// The mean over samples (a deterministic model's only scores).
+    Mean,
+    /// The best of N samples per window.
+    Best,
+}
+
 /// Which horizon steps: all of them averaged, or one (0-based).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Steps {
@@ -95,6 +104,20 @@ impl<'a> Summary<'a> {
         steps: Steps,
         keep: impl Fn(&TrialScore) -> bool,
     ) -> Option<Stat> {
+        self.stat_of(model, Draw::Mean, space, metric, steps, keep)
+    }
+
+    /// [`Summary::stat`] of a stochastic model's `draw` (the mean over samples, or the
+    /// best of N where the records hold it).
+    pub fn stat_of(
+        &self,
+        model: &str,
+        draw: Draw,
+        space: Space,
+        metric: Metric,
+        steps: Steps,
+        keep: impl Fn(&TrialScore) -> bool,
+    ) -> Option<Stat> {
         let seeds = self.by_model.get(model)?;
         let per_seed: Vec<f64> = seeds
             .values()
@@ -103,9 +126,11 @@ impl<'a> Summary<'a> {
                     .iter()
                     .filter(|t| keep(t))
                     .filter_map(|t| {
-                        let scores = match space {
-                            Space::Taxels => Some(&t.taxels),
-                            Space::Image => t.image.as_ref(),
+                        let scores = match (draw, space) {
+                            (Draw::Mean, Space::Taxels) => Some(&t.taxels),
+                            (Draw::Mean, Space::Image) => t.image.as_ref(),
+                            (Draw::Best, Space::Taxels) => t.best_of.as_ref().map(|b| &b.taxels),
+                            (Draw::Best, Space::Image) => t.best_of.as_ref().and_then(|b| b.image.as_ref()),
                         }?;
                         let v = metric.steps(scores)?;
                         match steps {
@@ -142,6 +167,18 @@ impl<'a> Summary<'a> {
         objects.sort_unstable();
         objects.dedup();
         objects
+    }
+
+    /// The most samples per window any of `model`'s trials was scored on (1 without best-of
+    /// scores).
+    pub fn samples(&self, model: &str) -> usize {
+        self.by_model
+            .get(model)
+            .into_iter()
+            .flat_map(|s| s.values().flatten())
+            .filter_map(|t| t.best_of.as_ref().map(|b| b.samples))
+            .max()
+            .unwrap_or(1)
     }
 
     /// The most seeds any model has.

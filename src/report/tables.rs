@@ -1,6 +1,6 @@
 //! Tables 1–4 of STUDY §8 from a [`Summary`].
 
-use super::aggregate::{Metric, Space, Stat, Steps, Summary};
+use super::aggregate::{Draw, Metric, Space, Stat, Steps, Summary};
 use super::Table;
 use crate::record::{Manifest, Role, TrialScore};
 
@@ -120,24 +120,39 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
         Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
         Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
     };
-    let rows = s
-        .models
-        .iter()
-        .filter(|r| space == Space::Taxels || r.model.features.image)
-        .map(|r| {
-            let name = &r.cell.model;
-            let st = |m| s.stat(name, space, m, Steps::Whole, is_test);
-            let mut row = vec![r.model.display_name.clone(), cell(st(Metric::Mae), 100.0, 3)];
-            if space == Space::Taxels {
-                row.extend((0..3).map(|a| cell(st(Metric::MaeAxis(a)), 100.0, 3)));
-            }
-            row.push(cell(st(Metric::PsnrStudy), 1.0, 2));
-            row.push(cell(st(Metric::PsnrStandard), 1.0, 2));
-            row.push(cell(st(Metric::SsimStudy), 1.0, 4));
-            row.push(cell(st(Metric::SsimStandard), 1.0, 4));
-            row
-        })
-        .collect();
+    let row = |name: &str, label: String, draw: Draw| {
+        let st = |m| s.stat_of(name, draw, space, m, Steps::Whole, is_test);
+        let mut row = vec![label, cell(st(Metric::Mae), 100.0, 3)];
+        if space == Space::Taxels {
+            row.extend((0..3).map(|a| cell(st(Metric::MaeAxis(a)), 100.0, 3)));
+        }
+        row.push(cell(st(Metric::PsnrStudy), 1.0, 2));
+        row.push(cell(st(Metric::PsnrStandard), 1.0, 2));
+        row.push(cell(st(Metric::SsimStudy), 1.0, 4));
+        row.push(cell(st(Metric::SsimStandard), 1.0, 4));
+        row
+    };
+    let mut rows = Vec::new();
+    let mut sampled = Vec::new();
+    for r in s.models.iter().filter(|r| space == Space::Taxels || r.model.features.image) {
+        let name = &r.cell.model;
+        rows.push(row(name, r.model.display_name.clone(), Draw::Mean));
+        let n = s.samples(name);
+        if n > 1 {
+            rows.push(row(name, format!("{} (best of {n})", r.model.display_name), Draw::Best));
+            sampled.push(format!("{} ({n} samples)", r.model.display_name));
+        }
+    }
+    let sampling_note = if sampled.is_empty() {
+        String::new()
+    } else {
+        format!(
+            " Stochastic models ({}): the model's row is the mean over the samples drawn per window; \
+             \"best of N\" scores, per window, the sample with the lowest whole-horizon MAE (chosen \
+             against the ground truth, as video-prediction papers report it).",
+            sampled.join(", ")
+        )
+    };
     let mut header = vec!["Model".to_string(), "MAE×100".to_string()];
     if space == Space::Taxels {
         header.extend(["MAE×100 x", "MAE×100 y", "MAE×100 z"].map(String::from));
@@ -152,7 +167,7 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
             "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
              ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
              SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
-             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region). {}",
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{sampling_note} {}",
             seeds_note(s)
         ),
     }

@@ -272,6 +272,10 @@ fn default_smoothing_window() -> usize {
 fn default_ten() -> usize {
     10
 }
+fn is_one(n: &usize) -> bool {
+    *n == 1
+}
+
 fn default_one() -> usize {
     1
 }
@@ -503,6 +507,10 @@ pub struct EvaluationSpec {
     /// forests' samples); test trials always score every window.
     #[serde(default = "default_one")]
     pub train_stride: usize,
+    /// Samples per window for stochastic models (SVG): scores are the mean over the samples,
+    /// and with more than one, table 3 adds each stochastic model's best of N.
+    #[serde(default = "default_one", skip_serializing_if = "is_one")]
+    pub samples: usize,
     /// Test trial whose predictions are kept for the figures (default: the first test trial
     /// of a novel object, else the first test trial).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -569,6 +577,7 @@ impl Default for EvaluationSpec {
             batch_size: 32,
             threads: 0,
             train_stride: 1,
+            samples: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
         }

@@ -98,6 +98,9 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.evaluation.train_stride < 1 {
         err("evaluation.train_stride", "must be >= 1, got 0".into());
     }
+    if spec.evaluation.samples < 1 {
+        err("evaluation.samples", "must be >= 1 (samples per window for stochastic models), got 0".into());
+    }
     if spec.evaluation.batch_size < 1 {
         err("evaluation.batch_size", "must be >= 1, got 0".into());
     }
