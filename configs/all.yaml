@@ -36,7 +36,9 @@ models:
   - name: mlp
   - name: mlp_ac
   - name: cdna
-  - name: svg
+  - name: svg           # SVG-LP; its study defaults, written out (STUDY §5)
+    training: { epochs: 100, learning_rate: 0.0001, batch_size: 16, loss: l1 }
+    # options: { batch_norm_at_test: batch, action: current }   # the study's code exactly
 training:
   validation: tail      # the last 10 % of train windows in trial order, as the study
   validation_fraction: 0.1
