@@ -164,13 +164,7 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "splits": spec.splits,
         "model": c.model,
         "training": spec.training,
-        "evaluation": {
-            "ssim": spec.evaluation.ssim,
-            "train_stride": spec.evaluation.train_stride,
-            "test_stride": spec.evaluation.test_stride,
-            "table_steps": spec.evaluation.table_steps,
-            "trace_trial": spec.evaluation.trace_trial,
-        },
+        "evaluation": evaluation_key(spec),
         "slip": spec.slip,
         "seed": c.id.seed,
         "fold": c.id.fold,
@@ -178,6 +172,23 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "schema": record::RECORD_SCHEMA,
     });
     record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// The evaluation settings that change a cell's numbers, for its key (`samples` only when
+/// not 1, so that keys of single-sample runs are those of earlier versions).
+fn evaluation_key(spec: &Spec) -> serde_json::Value {
+    let e = &spec.evaluation;
+    let mut key = serde_json::json!({
+        "ssim": e.ssim,
+        "train_stride": e.train_stride,
+        "test_stride": e.test_stride,
+        "table_steps": e.table_steps,
+        "trace_trial": e.trace_trial,
+    });
+    if e.samples != 1 {
+        key["samples"] = spec.evaluation.samples.into();
+    }
+    key
 }
 
 /// What every cell of one run shares.
@@ -215,6 +226,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         train_stride: spec.evaluation.train_stride,
         test_stride: spec.evaluation.test_stride,
         ssim: spec.evaluation.ssim,
+        samples: spec.evaluation.samples,
         device: cfg.device.clone(),
     };
     let traced = trace_trial(spec, ds, c.fold)?;
@@ -247,6 +259,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             windows: s.windows,
             taxels: s.taxels,
             image: s.image,
+            best_of: s.best_of,
         });
     }
     let mut slip = Vec::new();

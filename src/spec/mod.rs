@@ -272,6 +272,10 @@ fn default_smoothing_window() -> usize {
 fn default_ten() -> usize {
     10
 }
+fn is_one(n: &usize) -> bool {
+    *n == 1
+}
+
 fn default_one() -> usize {
     1
 }
@@ -521,8 +525,12 @@ pub struct EvaluationSpec {
     pub train_stride: usize,
     /// Step between the scored windows of test trials, and so between slip test times (1, the
     /// study's protocol: every window). Every model of a run is scored on the same windows.
-    #[serde(default = "default_one")]
+    #[serde(default = "default_one", skip_serializing_if = "is_one")]
     pub test_stride: usize,
+    /// Samples per window for stochastic models (SVG): scores are the mean over the samples,
+    /// and with more than one, table 3 adds each stochastic model's best of N.
+    #[serde(default = "default_one", skip_serializing_if = "is_one")]
+    pub samples: usize,
     /// Test trial whose predictions are kept for the figures (default: the first test trial
     /// of a novel object, else the first test trial).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -590,6 +598,7 @@ impl Default for EvaluationSpec {
             threads: 0,
             train_stride: 1,
             test_stride: 1,
+            samples: 1,
             trace_trial: None,
             figure: FigureSpec::default(),
         }
