@@ -1,4 +1,5 @@
-//! The command line: `run`, `report`, `list`, `data inspect`, `data fetch`.
+//! The command line: `run`, `report`, `check`, `baseline`, `compare`, `list`, `data inspect`,
+//! `data labels`, `data fetch`.
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
@@ -66,6 +67,39 @@ pub enum Command {
         #[arg(long)]
         reason: String,
     },
+    /// Does model A beat model B? Paired bootstrap and Wilcoxon signed-rank test over
+    /// (seed, fold, test trial) pairs.
+    Compare {
+        /// A results folder written by `run`.
+        dir: PathBuf,
+        /// Model A (registered name).
+        #[arg(long)]
+        a: String,
+        /// Model B (registered name).
+        #[arg(long)]
+        b: String,
+        /// mae, mae_x, mae_y, mae_z, psnr, psnr_study, ssim or ssim_study.
+        #[arg(long, default_value = "mae")]
+        metric: String,
+        /// Scores on the taxels (every model) or on the models' own images.
+        #[arg(long, value_enum, default_value = "taxels")]
+        space: SpaceArg,
+        /// Which test trials are paired.
+        #[arg(long, value_enum, default_value = "test")]
+        split: SplitArg,
+        /// One horizon step (1-based) instead of the mean over the trained horizon.
+        #[arg(long)]
+        step: Option<usize>,
+        /// Bootstrap resamples.
+        #[arg(long, default_value_t = 10_000)]
+        resamples: usize,
+        /// Bootstrap seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output: text or json.
+        #[arg(long, value_enum, default_value = "text")]
+        format: CompareFormat,
+    },
     /// List the registered models with their features and parameter counts.
     List,
     /// Inspect or fetch the dataset.
@@ -112,6 +146,35 @@ pub enum AxisArg {
     Y,
     /// Normal force.
     Z,
+}
+
+/// Score spaces of `compare`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SpaceArg {
+    /// The 48 taxels.
+    Taxels,
+    /// The models' own images.
+    Image,
+}
+
+/// Trial sets of `compare`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SplitArg {
+    /// Every test trial.
+    Test,
+    /// Test trials of seen objects.
+    Seen,
+    /// Test trials of novel objects.
+    Novel,
+}
+
+/// Output of `compare`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum CompareFormat {
+    /// Lines of text.
+    Text,
+    /// One JSON object.
+    Json,
 }
 
 /// Output formats on the command line.
@@ -192,6 +255,31 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             let path = out.unwrap_or_else(|| dir.join("baseline.json"));
             let b = crate::check::update_baseline(&dir, &path, &reason)?;
             println!("wrote {} ({} models) for spec {}: {reason}", path.display(), b.metrics.len(), b.spec_name);
+        }
+        Command::Compare { dir, a, b, metric, space, split, step, resamples, seed, format } => {
+            use crate::report::compare;
+            let opts = compare::CompareOptions {
+                a,
+                b,
+                metric: compare::parse_metric(&metric)?,
+                space: match space {
+                    SpaceArg::Taxels => crate::report::Space::Taxels,
+                    SpaceArg::Image => crate::report::Space::Image,
+                },
+                split: match split {
+                    SplitArg::Test => compare::Split::Test,
+                    SplitArg::Seen => compare::Split::Seen,
+                    SplitArg::Novel => compare::Split::Novel,
+                },
+                step,
+                resamples,
+                seed,
+            };
+            let c = compare::compare_dir(&dir, &opts)?;
+            match format {
+                CompareFormat::Text => print!("{}", compare::render(&c)),
+                CompareFormat::Json => println!("{}", serde_json::to_string_pretty(&c)?),
+            }
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {

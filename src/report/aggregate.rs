@@ -23,7 +23,7 @@ pub enum Metric {
 
 impl Metric {
     /// The per-step values of this metric, if computed.
-    fn steps(self, s: &StepScores) -> Option<Vec<f64>> {
+    pub(crate) fn steps(self, s: &StepScores) -> Option<Vec<f64>> {
         match self {
             Metric::Mae => Some(s.mae.clone()),
             Metric::MaeAxis(a) => (!s.mae_axis.is_empty()).then(|| s.mae_axis.iter().map(|v| v[a]).collect()),

@@ -2,6 +2,7 @@
 //! produce the same bytes from the same records.
 
 mod aggregate;
+pub mod compare;
 mod figures;
 pub mod plot;
 mod render;
