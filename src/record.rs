@@ -294,8 +294,12 @@ pub struct ResultRecord {
     pub model: ModelInfo,
     /// Context frames.
     pub context: usize,
-    /// Predicted frames.
+    /// Predicted frames (the trained horizon).
     pub horizon: usize,
+    /// Horizon steps scored when the model was rolled out past `horizon` at evaluation
+    /// (`evaluation.horizon`); absent: scored at `horizon`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evaluated_horizon: Option<usize>,
     /// Where the numbers came from.
     pub provenance: Provenance,
     /// Wall times.
@@ -316,6 +320,11 @@ pub struct ResultRecord {
 }
 
 impl ResultRecord {
+    /// Horizon steps the record's scores cover.
+    pub fn scored_horizon(&self) -> usize {
+        self.evaluated_horizon.unwrap_or(self.horizon)
+    }
+
     /// Reads a record, naming the file in errors.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)

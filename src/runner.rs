@@ -157,7 +157,7 @@ fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
 
 /// Hash of everything that affects a cell's numbers.
 fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
-    let inputs = serde_json::json!({
+    let mut inputs = serde_json::json!({
         "data_hash": ds.hash,
         "sensor": spec.data.sensor,
         "preprocess": spec.preprocess,
@@ -170,6 +170,9 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "code": env!("CARGO_PKG_VERSION"),
         "schema": record::RECORD_SCHEMA,
     });
+    if let Some(n) = spec.evaluation.horizon {
+        inputs["evaluation"]["horizon"] = n.into();
+    }
     record::sha256_hex(inputs.to_string().as_bytes())
 }
 
@@ -200,9 +203,14 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     let training = train_model(study, c, key, model.as_ref(), trials)?;
     let train_s = t_train.elapsed().as_secs_f64();
     let t_eval = Instant::now();
+    // Recurrent models may be rolled out past their trained horizon (on longer windows).
+    let eval_h = match spec.evaluation.horizon {
+        Some(n) if model.info().extends_horizon => n.max(horizon),
+        _ => horizon,
+    };
     let settings = EvalSettings {
         context,
-        horizon,
+        horizon: eval_h,
         starts: spec.preprocess.window_starts,
         batch_size: spec.evaluation.batch_size,
         train_stride: spec.evaluation.train_stride,
@@ -221,10 +229,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     for (&(index, role), s) in jobs.iter().zip(scored) {
         let t = &ds.trials[index];
         if index == traced {
-            trace = Some(make_trace(&t.name, &trials[index], &s, context, horizon, &spec.evaluation.table_steps));
+            trace = Some(make_trace(&t.name, &trials[index], &s, context, eval_h, &spec.evaluation.table_steps));
         }
         if !steps.is_empty() {
-            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, horizon, &steps, kind);
+            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, eval_h, &steps, kind);
             if role.is_test() {
                 test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
             } else {
@@ -255,6 +263,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         model: model.info().clone(),
         context,
         horizon,
+        evaluated_horizon: (eval_h != horizon).then_some(eval_h),
         provenance: Provenance {
             spec_hash: study.spec_hash.clone(),
             cell_key: key.to_string(),
@@ -410,7 +419,8 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
     }
 }
 
-/// Keeps a trial's predictions at the table steps (consecutive windows, stride 1).
+/// Keeps a trial's predictions at the table steps within the scored horizon `h`
+/// (consecutive windows, stride 1).
 fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: usize, steps: &[usize]) -> Trace {
     let d = crate::data::TACTILE_DIM;
     let first = s.starts.first().copied().unwrap_or(0);
@@ -419,6 +429,7 @@ fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, c: usize, h: us
         truth: trial.tactile.clone(),
         steps: steps
             .iter()
+            .filter(|&&k| k <= h)
             .map(|&k| TraceStep {
                 step: k,
                 first_frame: first + c + k - 1,

@@ -44,11 +44,15 @@ pub enum Space {
     Image,
 }
 
-/// Which horizon steps: all of them averaged, or one (0-based).
+/// Which horizon steps: the trained horizon averaged, every scored step averaged, or one
+/// (0-based).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Steps {
-    /// Mean over every step of the horizon.
+    /// Mean over the steps of the model's trained horizon.
     Whole,
+    /// Mean over every scored step (past the trained horizon for a model rolled out further
+    /// at evaluation, `evaluation.horizon`).
+    Extended,
     /// One step, 0-based (t+1 is 0).
     At(usize),
 }
@@ -67,6 +71,8 @@ pub struct Stat {
 /// Every record's trial scores, grouped by model then seed (folds merged).
 pub struct Summary<'a> {
     by_model: BTreeMap<String, BTreeMap<u64, Vec<&'a TrialScore>>>,
+    /// Trained horizon per model.
+    horizon: BTreeMap<String, usize>,
     /// One record per model (for its info), in manifest order.
     pub models: Vec<&'a ResultRecord>,
 }
@@ -75,7 +81,9 @@ impl<'a> Summary<'a> {
     /// Groups `records` by model and seed.
     pub fn new(manifest: &Manifest, records: &'a [ResultRecord]) -> Self {
         let mut by_model: BTreeMap<String, BTreeMap<u64, Vec<&TrialScore>>> = BTreeMap::new();
+        let mut horizon = BTreeMap::new();
         for r in records {
+            horizon.insert(r.cell.model.clone(), r.horizon);
             by_model.entry(r.cell.model.clone()).or_default().entry(r.cell.seed).or_default().extend(r.trials.iter());
         }
         let models = manifest
@@ -83,7 +91,7 @@ impl<'a> Summary<'a> {
             .iter()
             .filter_map(|m| records.iter().find(|r| &r.cell.model == m))
             .collect();
-        Summary { by_model, models }
+        Summary { by_model, horizon, models }
     }
 
     /// The metric over the trials that `keep` selects, per seed, then over seeds.
@@ -96,6 +104,7 @@ impl<'a> Summary<'a> {
         keep: impl Fn(&TrialScore) -> bool,
     ) -> Option<Stat> {
         let seeds = self.by_model.get(model)?;
+        let trained = self.horizon.get(model).copied().unwrap_or(usize::MAX);
         let per_seed: Vec<f64> = seeds
             .values()
             .filter_map(|trials| {
@@ -109,7 +118,11 @@ impl<'a> Summary<'a> {
                         }?;
                         let v = metric.steps(scores)?;
                         match steps {
-                            Steps::Whole => Some(v.iter().sum::<f64>() / v.len() as f64),
+                            Steps::Whole => {
+                                let h = trained.min(v.len());
+                                Some(v[..h].iter().sum::<f64>() / h as f64)
+                            }
+                            Steps::Extended => Some(v.iter().sum::<f64>() / v.len() as f64),
                             Steps::At(i) => v.get(i).copied(),
                         }
                     })

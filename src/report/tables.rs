@@ -13,6 +13,28 @@ fn cell(stat: Option<Stat>, scale: f64, decimals: usize) -> String {
     }
 }
 
+/// The cell of a model at a step it was not scored at.
+fn fixed(horizon: usize) -> String {
+    format!("n/a (fixed horizon {horizon})")
+}
+
+/// The longest scored horizon when some model was rolled out past its trained horizon.
+fn extended_horizon(s: &Summary) -> Option<usize> {
+    s.models.iter().filter(|r| r.evaluated_horizon.is_some()).map(|r| r.scored_horizon()).max()
+}
+
+/// Caption sentence for extended rollouts.
+fn extended_note(s: &Summary) -> String {
+    match extended_horizon(s) {
+        Some(n) => format!(
+            " Models that can extend were rolled out to t+{n} at evaluation (evaluation.horizon), on windows of \
+             context + {n} frames (fewer windows per trial than at the trained horizon); n/a: the model predicts \
+             a fixed horizon."
+        ),
+        None => String::new(),
+    }
+}
+
 fn mark(b: bool) -> String {
     if b { "✓" } else { "×" }.into()
 }
@@ -120,6 +142,7 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
         Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
         Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
     };
+    let extended = extended_horizon(s);
     let rows = s
         .models
         .iter()
@@ -128,6 +151,13 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
             let name = &r.cell.model;
             let st = |m| s.stat(name, space, m, Steps::Whole, is_test);
             let mut row = vec![r.model.display_name.clone(), cell(st(Metric::Mae), 100.0, 3)];
+            if let Some(n) = extended {
+                row.push(if r.scored_horizon() >= n {
+                    cell(s.stat(name, space, Metric::Mae, Steps::Extended, is_test), 100.0, 3)
+                } else {
+                    fixed(r.horizon)
+                });
+            }
             if space == Space::Taxels {
                 row.extend((0..3).map(|a| cell(st(Metric::MaeAxis(a)), 100.0, 3)));
             }
@@ -139,6 +169,9 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
         })
         .collect();
     let mut header = vec!["Model".to_string(), "MAE×100".to_string()];
+    if let Some(n) = extended {
+        header.push(format!("MAE×100 t+1..t+{n}"));
+    }
     if space == Space::Taxels {
         header.extend(["MAE×100 x", "MAE×100 y", "MAE×100 z"].map(String::from));
     }
@@ -152,7 +185,8 @@ fn whole_horizon(s: &Summary, space: Space) -> Table {
             "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
              ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
              SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
-             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region). {}",
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{} {}",
+            extended_note(s),
             seeds_note(s)
         ),
     }
@@ -181,10 +215,15 @@ fn per_step(manifest: &Manifest, s: &Summary) -> Table {
         .map(|r| {
             let name = &r.cell.model;
             let mut row = vec![r.model.display_name.clone()];
+            let scored = r.scored_horizon();
             for (i, &(metric, _, scale, dec)) in groups.iter().enumerate() {
                 let at = |k: usize| s.stat(name, Space::Taxels, metric, Steps::At(k - 1), is_test);
-                row.extend(steps.iter().map(|&k| cell(at(k), scale, dec)));
+                row.extend(steps.iter().map(|&k| if k > scored { fixed(r.horizon) } else { cell(at(k), scale, dec) }));
                 if i == 0 {
+                    if last > scored {
+                        row.push(fixed(r.horizon));
+                        continue;
+                    }
                     let growth = match (at(first), at(last)) {
                         (Some(a), Some(b)) => Some(Stat { mean: b.mean - a.mean, std: 0.0, n: 1 }),
                         _ => None,
@@ -202,7 +241,8 @@ fn per_step(manifest: &Manifest, s: &Summary) -> Table {
         rows,
         caption: format!(
             "Test trials (seen and novel), scores as in table 3 at single horizon steps; ΔMAE is the growth \
-             of the mean MAE from the first to the last listed step. ‡ study conventions. {}",
+             of the mean MAE from the first to the last listed step. ‡ study conventions.{} {}",
+            extended_note(s),
             seeds_note(s)
         ),
     }

@@ -489,9 +489,15 @@ pub struct EvaluationSpec {
     /// Compute SSIM (the costliest metric).
     #[serde(default = "yes")]
     pub ssim: bool,
-    /// Horizon steps shown in table 4 (1-based).
+    /// Horizon steps shown in table 4 (1-based); up to `horizon` when that is set.
     #[serde(default = "default_steps")]
     pub table_steps: Vec<usize>,
+    /// Roll models that can extend ([`crate::models::ModelInfo::extends_horizon`]) out this
+    /// many steps at evaluation (>= every model's trained horizon); their evaluation windows
+    /// then span c + horizon frames. Models that cannot extend are scored at their trained
+    /// horizon. Absent: every model is scored at its trained horizon.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<usize>,
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
@@ -566,6 +572,7 @@ impl Default for EvaluationSpec {
         EvaluationSpec {
             ssim: true,
             table_steps: default_steps(),
+            horizon: None,
             batch_size: 32,
             threads: 0,
             train_stride: 1,

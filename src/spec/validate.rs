@@ -31,7 +31,8 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     }
     if spec.data.source == DataSource::Synthetic {
         let s = &spec.data.synthetic;
-        let longest = spec.models.iter().map(|m| { let (c, h) = m.window(p); c + h }).max().unwrap_or(0);
+        let eval_h = spec.evaluation.horizon.unwrap_or(0);
+        let longest = spec.models.iter().map(|m| { let (c, h) = m.window(p); c + h.max(eval_h) }).max().unwrap_or(0);
         let need = longest + if p.smoothing { p.smoothing_window } else { 0 };
         if s.frames < need {
             err("data.synthetic.frames", format!("must be >= {need} (one window after smoothing), got {}", s.frames));
@@ -90,9 +91,21 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
         err("seeds", "must list at least one seed".into());
     }
     let shortest = spec.models.iter().map(|m| m.window(p).1).min().unwrap_or(p.horizon);
+    if let Some(n) = spec.evaluation.horizon {
+        for (i, m) in spec.models.iter().enumerate() {
+            let h = m.window(p).1;
+            if n < h {
+                err("evaluation.horizon", format!("must be >= every model's trained horizon; models[{i}] ({}) has horizon {h}, got {n}", m.name));
+            }
+        }
+    }
+    let (max_step, what) = match spec.evaluation.horizon {
+        Some(n) => (n, "evaluation.horizon"),
+        None => (shortest, "the shortest model horizon"),
+    };
     for (i, s) in spec.evaluation.table_steps.iter().enumerate() {
-        if *s < 1 || *s > shortest {
-            err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={shortest} (the shortest model horizon), got {s}"));
+        if *s < 1 || *s > max_step {
+            err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={max_step} ({what}), got {s}"));
         }
     }
     if spec.evaluation.train_stride < 1 {
