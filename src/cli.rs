@@ -33,12 +33,32 @@ pub enum Command {
         /// Write results under this folder instead of the spec's `output.dir`.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Compute only this cell (0-based, as `plan` numbers them): records, no tables.
+        #[arg(long, conflicts_with = "shard")]
+        cell: Option<usize>,
+        /// Compute only the cells whose index is k modulo n (`k/n`): records, no tables.
+        #[arg(long)]
+        shard: Option<String>,
+    },
+    /// List a spec's cells with their indices, or write a Slurm job array for them.
+    Plan {
+        /// The experiment spec (YAML).
+        spec: PathBuf,
+        /// Write an sbatch script: one array task per cell and a merge job.
+        #[arg(long)]
+        slurm: bool,
+        /// Where the script goes (default: stdout).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Shared results root the tasks write to (default: the spec's `output.dir`).
+        #[arg(long)]
+        results: Option<PathBuf>,
     },
     /// Re-render the tables of a results folder from its saved records.
     Report {
         /// A results folder written by `run` (e.g. results/quick).
         dir: PathBuf,
-        /// Formats to write (default: every format).
+        /// Formats to write (default: the spec's `output.formats`).
         #[arg(long, value_enum, value_delimiter = ',')]
         format: Vec<FormatArg>,
         /// Taxel (1..=16) drawn in the prediction figures (default: the spec's).
@@ -219,8 +239,13 @@ pub fn main_with(registry: Registry) -> ExitCode {
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { spec, force, dry_run, out } => {
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out })?;
+        Command::Run { spec, force, dry_run, out, cell, shard } => {
+            let select = match (cell, shard) {
+                (Some(i), _) => runner::Selection::Cell(i),
+                (None, Some(s)) => runner::Selection::parse_shard(&s)?,
+                (None, None) => runner::Selection::All,
+            };
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());
@@ -228,7 +253,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
         }
         Command::Report { dir, format, taxel, axis } => {
             let formats: Vec<Format> = if format.is_empty() {
-                crate::spec::OutputSpec::default().formats
+                crate::report::spec_formats(&dir)?
             } else {
                 format.into_iter().map(Format::from).collect()
             };
@@ -244,6 +269,31 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 }
             });
             print!("{}", crate::report::report(&dir, &formats, figure.as_ref())?);
+        }
+        Command::Plan { spec: path, slurm, out, results } => {
+            let (spec, _) = runner::load_validated(&path, registry)?;
+            if !slurm {
+                let cells = runner::cell_ids(&spec, registry);
+                println!("{} cells for spec {} ({}):", cells.len(), spec.name, path.display());
+                for (i, c) in cells.iter().enumerate() {
+                    println!("  {i:>4}  {}", c.stem());
+                }
+                return Ok(());
+            }
+            let cwd = std::env::current_dir()?;
+            let absolute = |p: &std::path::Path| if p.is_absolute() { p.to_path_buf() } else { cwd.join(p) };
+            let root = absolute(&results.unwrap_or_else(|| spec.output.dir.clone()));
+            let exe = std::env::current_exe()?;
+            let script = crate::slurm::sbatch_script(&absolute(&path), &spec, registry, &root, &exe, &cwd)?;
+            // Slurm opens the tasks' log files before they start: the folder must exist.
+            std::fs::create_dir_all(root.join(&spec.name).join("slurm"))?;
+            match out {
+                Some(file) => {
+                    crate::record::write_atomic(&file, script.as_bytes()).map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
+                    eprintln!("wrote {}: `sbatch {0}` (array only) or `bash {0}` (array and merge)", file.display());
+                }
+                None => print!("{script}"),
+            }
         }
         Command::Check { dir, baseline } => {
             let (report, passed) = crate::check::check(&dir, &baseline)?;

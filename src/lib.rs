@@ -15,5 +15,6 @@ pub mod record;
 pub mod report;
 pub mod runner;
 pub mod slip;
+pub mod slurm;
 pub mod spec;
 pub mod train;

@@ -26,6 +26,71 @@ pub struct RunOptions {
     pub dry_run: bool,
     /// Results root instead of the spec's `output.dir`.
     pub out: Option<PathBuf>,
+    /// Which cells to compute (the others are left to other processes).
+    pub select: Selection,
+}
+
+/// Which cells of a study one `run` computes. A partial run writes its cells' records and
+/// the manifest but no tables: `report` renders them once every cell has finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Selection {
+    /// Every cell.
+    #[default]
+    All,
+    /// One cell by its 0-based index (`--cell I`, a Slurm array task).
+    Cell(usize),
+    /// Every cell whose index is `index` modulo `count` (`--shard k/n`).
+    Shard {
+        /// k, 0-based.
+        index: usize,
+        /// n.
+        count: usize,
+    },
+}
+
+impl Selection {
+    /// Parses `k/n` (`0 <= k < n`).
+    pub fn parse_shard(text: &str) -> anyhow::Result<Self> {
+        let bad = || anyhow::anyhow!("--shard: expected k/n with 0 <= k < n (e.g. 0/4), got {text:?}");
+        let (k, n) = text.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        anyhow::ensure!(index < count, bad());
+        Ok(Selection::Shard { index, count })
+    }
+
+    /// Whether cell `i` is computed.
+    pub fn includes(self, i: usize) -> bool {
+        match self {
+            Selection::All => true,
+            Selection::Cell(c) => c == i,
+            Selection::Shard { index, count } => i % count == index,
+        }
+    }
+
+    fn check(self, cells: usize) -> anyhow::Result<()> {
+        if let Selection::Cell(c) = self {
+            anyhow::ensure!(c < cells, "--cell {c}: the spec has {cells} cells (indices 0..={})", cells.saturating_sub(1));
+        }
+        Ok(())
+    }
+}
+
+/// The cells of a spec in run order (fold, then model, then seed), from the spec alone:
+/// `plan` numbers Slurm array tasks with it and `run --cell` resolves the same index.
+pub fn cell_ids(spec: &Spec, registry: &Registry) -> Vec<CellId> {
+    let folds: Vec<Option<u32>> = match &spec.splits.folds {
+        Some(f) => f.holdout.iter().copied().map(Some).collect(),
+        None => vec![None],
+    };
+    let mut ids = Vec::new();
+    for fold in folds {
+        for m in spec.models.iter().filter(|m| registry.contains(&m.name)) {
+            for &seed in &spec.seeds {
+                ids.push(CellId { model: m.name.clone(), seed, fold });
+            }
+        }
+    }
+    ids
 }
 
 /// What a finished run leaves behind.
@@ -76,14 +141,15 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let folds = splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let dir = spec.results_dir();
     let models: Vec<&ModelSpec> = spec.models.iter().filter(|m| registry.contains(&m.name)).collect();
-    let mut cells = Vec::new();
-    for fold in &folds {
-        for m in &models {
-            for &seed in &spec.seeds {
-                cells.push(Cell { id: CellId { model: m.name.clone(), seed, fold: fold.holdout }, model: m, fold });
-            }
-        }
-    }
+    let cells: Vec<Cell> = cell_ids(&spec, registry)
+        .into_iter()
+        .map(|id| Cell {
+            model: models.iter().find(|m| m.name == id.model).expect("a registered model of the spec"),
+            fold: folds.iter().find(|f| f.holdout == id.fold).expect("a resolved fold"),
+            id,
+        })
+        .collect();
+    opts.select.check(cells.len())?;
     let keys: Vec<String> = cells.iter().map(|c| cell_key(&spec, &ds, c)).collect();
     let record_path = |c: &Cell| dir.join("records").join(format!("{}.json", c.id.stem()));
     let cached = |c: &Cell, key: &str| {
@@ -91,9 +157,10 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     };
     if opts.dry_run {
         let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, path.display());
-        for (c, key) in cells.iter().zip(&keys) {
+        for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
             let state = if cached(c, key) { "cached" } else { "to run" };
-            out += &format!("  {:<32} {state}\n", c.id.stem());
+            let mark = if opts.select != Selection::All && opts.select.includes(i) { "  (selected)" } else { "" };
+            out += &format!("  {i:>4}  {:<32} {state}{mark}\n", c.id.stem());
         }
         return Ok(RunOutcome { dir, tables: out });
     }
@@ -104,13 +171,22 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         Vec::new()
     };
     let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels };
+    // A fold's ground-truth forest is computed by the run that computes the fold's first
+    // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
     if spec.slip.enabled {
         for (fold, (_, trials)) in folds.iter().zip(&scaled) {
-            ground_truth.push(ground_truth_slip(&study, fold, trials, opts.force)?);
+            let first = cells.iter().position(|c| std::ptr::eq(c.fold, fold));
+            if first.is_some_and(|i| opts.select.includes(i)) {
+                ground_truth_slip(&study, fold, trials, opts.force)?;
+            }
+            ground_truth.push(ground_truth_file(fold));
         }
     }
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
+        if !opts.select.includes(i) {
+            continue;
+        }
         if cached(c, key) {
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
             continue;
@@ -137,7 +213,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         ground_truth,
         table_steps: spec.evaluation.table_steps.clone(),
     };
+    // The manifest depends on the spec and the build only: every partial run writes the same
+    // bytes (atomically), so concurrent cells cannot lose each other's writes.
     record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    if opts.select != Selection::All {
+        let ran = (0..cells.len()).filter(|&i| opts.select.includes(i)).count();
+        let tables = format!(
+            "ran {ran} of {} cells; once every cell has finished, merge with: tactile-bench report {}\n",
+            cells.len(),
+            dir.display()
+        );
+        return Ok(RunOutcome { dir, tables });
+    }
     let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
 }
@@ -337,13 +424,10 @@ fn predicted_samples(
 /// The forest on ground-truth frames for one fold (the reference row of table 5): fitted on
 /// every frame of the train trials, scored at the same test times as the models. Reused
 /// from its record when its inputs are unchanged.
-fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<String> {
+fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<()> {
     let spec = study.spec;
     let (c, h) = (spec.preprocess.context, spec.preprocess.horizon);
-    let file = match fold.holdout {
-        Some(o) => format!("records/ground-truth-fold{o}.json"),
-        None => "records/ground-truth.json".to_string(),
-    };
+    let file = ground_truth_file(fold);
     let key = record::sha256_hex(
         serde_json::json!({
             "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
@@ -356,7 +440,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     let path = study.dir.join(&file);
     if !force && GroundTruthRecord::read(&path).is_ok_and(|r| r.key == key) {
         eprintln!("ground-truth slip forest: cached");
-        return Ok(file);
+        return Ok(());
     }
     let kind = spec.slip.features;
     let mut train = Samples::new(kind);
@@ -397,7 +481,15 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     };
     record::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
     eprintln!("ground-truth slip forest: {} train frames, {:.1} % slip", train.len(), 100.0 * rec.train_slip_fraction);
-    Ok(file)
+    Ok(())
+}
+
+/// The ground-truth slip record of a fold, relative to the results folder.
+fn ground_truth_file(fold: &Fold) -> String {
+    match fold.holdout {
+        Some(o) => format!("records/ground-truth-fold{o}.json"),
+        None => "records/ground-truth.json".to_string(),
+    }
 }
 
 /// The test trial whose predictions the figures show: the spec's, else the first novel one.

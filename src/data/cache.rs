@@ -53,7 +53,7 @@ pub fn write_cache(path: &Path, key: &str, trials: &[Trial], notes: &[String]) -
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("cache");
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = crate::record::temp_path(dir, name);
     let result = write_synced(&tmp, &encode_file(key, trials, notes))
         .and_then(|()| std::fs::rename(&tmp, path).map_err(anyhow::Error::from));
     if result.is_err() {

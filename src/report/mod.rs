@@ -86,6 +86,14 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
     render(tables, Format::Terminal)
 }
 
+/// The table formats the spec of a results folder asks for (`output.formats`), else every
+/// format.
+pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
+    let manifest = Manifest::read(dir)?;
+    Ok(serde_json::from_value(manifest.spec["output"]["formats"].clone())
+        .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
+}
+
 /// Re-renders the tables and figures of a results folder from its saved records (no
 /// recomputation). `figure` overrides the spec's choice of taxel signal.
 pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> anyhow::Result<String> {

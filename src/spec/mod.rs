@@ -51,6 +51,47 @@ pub struct Spec {
     /// Slip labels, forests and the slip score (STUDY §3, §7).
     #[serde(default)]
     pub slip: crate::slip::SlipSpec,
+    /// Resources of the Slurm job array that `plan --slurm` writes (not part of the spec
+    /// hash: they do not change any number).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slurm: Option<SlurmSpec>,
+}
+
+/// Resources of each Slurm array task (one cell) and of the merge job.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmSpec {
+    /// `--partition` (default: the cluster's default partition).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partition: Option<String>,
+    /// `--cpus-per-task` (default: 2).
+    #[serde(default = "default_cpus")]
+    pub cpus_per_task: usize,
+    /// `--mem`, e.g. `8G` (default).
+    #[serde(default = "default_mem")]
+    pub mem: String,
+    /// `--time` limit per task, e.g. `04:00:00` (default).
+    #[serde(default = "default_time")]
+    pub time: String,
+    /// Further `#SBATCH` lines, written as given (e.g. `--gres=gpu:1`, `--account=lab`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extra: Vec<String>,
+}
+
+fn default_cpus() -> usize {
+    2
+}
+fn default_mem() -> String {
+    "8G".into()
+}
+fn default_time() -> String {
+    "04:00:00".into()
+}
+
+impl Default for SlurmSpec {
+    fn default() -> Self {
+        SlurmSpec { partition: None, cpus_per_task: default_cpus(), mem: default_mem(), time: default_time(), extra: Vec::new() }
+    }
 }
 
 /// How far a metric may move against a baseline before `check` calls it a regression.
@@ -631,10 +672,13 @@ impl ModelSpec {
 }
 
 impl Spec {
-    /// SHA-256 of the normalised spec (defaults filled in, canonical JSON), hex.
+    /// SHA-256 of the normalised spec (defaults filled in, canonical JSON, without `slurm`), hex.
     pub fn hash(&self) -> String {
-        let json = serde_json::to_vec(&canonical(serde_json::to_value(self).expect("spec serialises")))
-            .expect("json");
+        let mut value = serde_json::to_value(self).expect("spec serialises");
+        if let Some(m) = value.as_object_mut() {
+            m.remove("slurm");
+        }
+        let json = serde_json::to_vec(&canonical(value)).expect("json");
         crate::record::sha256_hex(&json)
     }
 

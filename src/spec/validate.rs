@@ -129,6 +129,21 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             }
         }
     }
+    if let Some(slurm) = &spec.slurm {
+        if slurm.cpus_per_task < 1 {
+            err("slurm.cpus_per_task", "must be >= 1, got 0".into());
+        }
+        for (key, v) in [("mem", &slurm.mem), ("time", &slurm.time)] {
+            if v.trim().is_empty() || v.contains(char::is_whitespace) {
+                err(&format!("slurm.{key}"), format!("must be one word (e.g. 8G, 04:00:00), got {v:?}"));
+            }
+        }
+        for (i, line) in slurm.extra.iter().enumerate() {
+            if !line.starts_with("--") || line.contains('\n') {
+                err(&format!("slurm.extra[{i}]"), format!("must be one sbatch option starting with --, got {line:?}"));
+            }
+        }
+    }
     if spec.output.formats.is_empty() {
         err("output.formats", "must list at least one format".into());
     }
