@@ -352,3 +352,44 @@ fn without_validation_windows_the_train_loss_selects() {
     .unwrap();
     assert_eq!(untrained.epochs_run, 0);
 }
+
+#[test]
+fn a_run_killed_between_the_weights_and_the_state_resumes_exactly() {
+    // `last.safetensors` is written before `state.json`: a kill between the two leaves the
+    // weights one epoch ahead of the state. Simulated: state.json of epoch 2 put back beside
+    // the weights of epoch 3.
+    let toy = Toy::new(2, 50, 3, false);
+    let windows = toy.windows();
+    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
+    let whole_dir = tempfile::tempdir().unwrap();
+    let whole_model = model("actp", "hidden: 8");
+    let s = settings(whole_dir.path(), LossKind::Mse, 5, 2e-3);
+    let whole = fit(whole_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let s = settings(dir.path(), LossKind::Mse, 5, 2e-3);
+    let per_epoch = train.len().div_ceil(s.batch_size) + val.len().div_ceil(s.batch_size);
+    let toy = &toy;
+    let failing_after = |epochs: usize| {
+        let calls = std::cell::Cell::new(0usize);
+        move |w: &[WindowRef]| {
+            calls.set(calls.get() + 1);
+            if calls.get() > epochs * per_epoch + 2 {
+                candle_core::bail!("interrupted")
+            }
+            toy.batch(w)
+        }
+    };
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_after(2), &Progress::quiet()).is_err());
+    let state2 = std::fs::read(dir.path().join("state.json")).unwrap();
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_after(1), &Progress::quiet()).is_err());
+    std::fs::write(dir.path().join("state.json"), state2).unwrap();
+
+    let resumed_model = model("actp", "hidden: 8");
+    let resumed = fit(resumed_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    assert_eq!(resumed.resumed_from, Some(3));
+    assert_eq!(resumed.train_loss, whole.train_loss);
+    assert_eq!(resumed.val_loss, whole.val_loss);
+    assert_eq!((resumed.best_epoch, resumed.epochs_run), (whole.best_epoch, whole.epochs_run));
+    assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
+}

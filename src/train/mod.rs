@@ -163,7 +163,7 @@ pub fn fit(
         stop_reason: None,
     };
     let mut resumed_from = None;
-    match checkpoint::read_state(dir)? {
+    match checkpoint::read_state(dir)?.map(|prev| newer_state_in_last(dir, prev, &device)).transpose()? {
         Some(prev) if prev.tag == settings.tag => {
             if prev.stop_reason.is_some() {
                 progress.note(&format!(
@@ -279,9 +279,12 @@ pub fn fit(
 
         let mut tensors = checkpoint::named_weights(varmap);
         tensors.extend(adam.state_tensors()?);
+        // The state rides along in `last.safetensors`: a run killed between writing it and
+        // `state.json` resumes from it (see `newer_state_in_last`).
         let meta = HashMap::from([
             ("tag".to_string(), settings.tag.clone()),
             ("epochs_done".to_string(), state.epochs_done.to_string()),
+            ("state".to_string(), serde_json::to_string(&state)?),
         ]);
         checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
         checkpoint::write_state(dir, &state)?;
@@ -309,6 +312,26 @@ pub fn fit(
     load_best(varmap, &state, dir, &device)?;
     let windows_per_s = if train_secs > 0.0 { trained_windows as f64 / train_secs } else { 0.0 };
     Ok(report(&state, resumed_from, windows_per_s))
+}
+
+/// `state.json` is written after `last.safetensors`; a run killed between the two leaves
+/// the weights of epoch k+1 beside the state of epoch k. The state of epoch k+1 is in the
+/// weights' metadata: it is taken (and `state.json` repaired) when it is exactly one epoch
+/// ahead with the same tag. Otherwise `prev` is returned unchanged.
+fn newer_state_in_last(dir: &std::path::Path, prev: TrainState, device: &candle_core::Device) -> anyhow::Result<TrainState> {
+    let path = dir.join(LAST);
+    if prev.stop_reason.is_some() || !path.exists() {
+        return Ok(prev);
+    }
+    let (_, meta) = checkpoint::load_tensors(&path, device)?;
+    let newer = meta.get("state").and_then(|s| serde_json::from_str::<TrainState>(s).ok());
+    match newer {
+        Some(n) if n.tag == prev.tag && n.epochs_done == prev.epochs_done + 1 => {
+            checkpoint::write_state(dir, &n)?;
+            Ok(n)
+        }
+        _ => Ok(prev),
+    }
 }
 
 /// Loads `best.safetensors` into `varmap` when an epoch has been selected.

@@ -1,0 +1,84 @@
+//! Kill and restart: a `run` (the spawned binary, on a small synthetic study) is killed with
+//! SIGKILL at three seeded random points and restarted each time; the final tables must equal
+//! those of an uninterrupted run byte for byte (finished cells are reused, the running cell
+//! resumes after its last finished epoch).
+
+mod common;
+
+use rand::{RngExt, SeedableRng};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
+
+fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
+
+fn start(spec: &Path, out: &Path) -> std::process::Child {
+    Command::new(BIN).arg("run").arg(spec).arg("--out").arg(out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+}
+
+/// Cells whose training checkpoint says "not finished": (cell, epochs done).
+fn unfinished_training(dir: &Path) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let Ok(text) = std::fs::read_to_string(e.path().join("state.json")) else { continue };
+        let state: serde_json::Value = serde_json::from_str(&text).unwrap();
+        if state["stop_reason"].is_null() {
+            out.push((e.file_name().to_string_lossy().into_owned(), state["epochs_done"].as_u64().unwrap()));
+        }
+    }
+    out
+}
+
+#[test]
+fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let yaml = format!(
+        "name: resume\n{}preprocess: {{ stride: 2 }}\nmodels: [{{name: persistence}}, {{name: mlp}}, {{name: actp, options: {{hidden: 24}}}}]\ntraining: {{ epochs: 8, patience: 0 }}\nevaluation: {{ ssim: false }}\nslip: {{ forest: {{ trees: 5 }} }}\nseeds: [1, 2]\n",
+        common::synthetic_data_yaml(tmp.path())
+    );
+    let spec = common::write_spec(tmp.path(), &yaml);
+
+    let whole = tmp.path().join("whole");
+    let t0 = Instant::now();
+    assert!(start(&spec, &whole).wait().unwrap().success());
+    let took = t0.elapsed();
+    let reference = tables(&whole.join("resume"));
+    assert!(reference.contains_key("tables.txt"));
+
+    // Three kills, each after a seeded fraction (15–30 %) of the uninterrupted wall time, so
+    // that together they land before the end.
+    let out = tmp.path().join("killed");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut killed_running = 0;
+    let mut mid_training = false;
+    for _ in 0..3 {
+        let fraction: f64 = rng.random_range(0.15..0.30);
+        let mut child = start(&spec, &out);
+        std::thread::sleep(Duration::from_secs_f64(took.as_secs_f64() * fraction));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL
+            killed_running += 1;
+        }
+        child.wait().unwrap();
+        let unfinished = unfinished_training(&out.join("resume/checkpoints"));
+        eprintln!("killed after {:.0} % of {took:?}; unfinished training: {unfinished:?}", fraction * 100.0);
+        mid_training |= !unfinished.is_empty();
+    }
+    assert!(mid_training, "no kill interrupted a training run, so no epoch resume was exercised");
+    assert!(killed_running >= 2, "only {killed_running} of the kills hit a running process (uninterrupted run: {took:?})");
+    let records = std::fs::read_dir(out.join("resume/records"))
+        .map_or(0, |d| d.flatten().filter(|e| !e.file_name().to_string_lossy().starts_with('.')).count());
+    assert!(records < 7, "the kills left {records} of 6 records and the ground truth: nothing was interrupted");
+    assert!(start(&spec, &out).wait().unwrap().success());
+    assert_eq!(tables(&out.join("resume")), reference, "tables after 3 kills and restarts");
+}
