@@ -170,7 +170,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device: spec.device()? };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
@@ -260,6 +260,9 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
     if let Some(n) = spec.evaluation.horizon {
         inputs["evaluation"]["horizon"] = n.into();
     }
+    if let Some(device) = spec.device.as_deref().filter(|d| *d != "cpu") {
+        inputs["device"] = device.into();
+    }
     record::sha256_hex(inputs.to_string().as_bytes())
 }
 
@@ -272,6 +275,8 @@ struct Study<'a> {
     dir: PathBuf,
     /// Slip labels of every trial (empty when slip prediction is off).
     labels: Vec<Vec<bool>>,
+    /// Where models train and predict (`device:`).
+    device: Device,
 }
 
 fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
@@ -282,7 +287,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         horizon,
         pose_dim: trials.first().map_or(6, |t| t.pose_dim),
         seed: c.id.seed,
-        device: Device::Cpu,
+        device: study.device.clone(),
         options: c.model.options.clone(),
     };
     let model = study.registry.build(&c.model.name, &cfg)?;
@@ -571,7 +576,7 @@ fn train_model(
         key.to_string(),
     );
     let repr = model.info().representation;
-    let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &Device::Cpu);
+    let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &study.device);
     eprintln!(
         "  training on {} windows ({} validation), at most {} epochs, batch {}, lr {}",
         train.len(),

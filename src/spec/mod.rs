@@ -51,6 +51,10 @@ pub struct Spec {
     /// Slip labels, forests and the slip score (STUDY §3, §7).
     #[serde(default)]
     pub slip: crate::slip::SlipSpec,
+    /// Where models train and predict: `cpu` (default) or `cuda:N` (GPU N; needs a build
+    /// with the `cuda` feature).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
     /// Resources of the Slurm job array that `plan --slurm` writes (not part of the spec
     /// hash: they do not change any number).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -682,6 +686,15 @@ impl Spec {
         crate::record::sha256_hex(&json)
     }
 
+    /// The device of `device:` (validated by [`validate`]): CPU, or the CUDA GPU it names.
+    pub fn device(&self) -> anyhow::Result<candle_core::Device> {
+        match parse_device(self.device.as_deref().unwrap_or("cpu")) {
+            Ok(None) => Ok(candle_core::Device::Cpu),
+            Ok(Some(n)) => candle_core::Device::new_cuda(n).map_err(|e| anyhow::anyhow!("device: cuda:{n}: {e}")),
+            Err(e) => anyhow::bail!("device: {e}"),
+        }
+    }
+
     /// The folder this study's results go to.
     pub fn results_dir(&self) -> PathBuf {
         self.output.dir.join(&self.name)
@@ -699,5 +712,17 @@ fn canonical(v: serde_json::Value) -> serde_json::Value {
         }
         Value::Array(a) => Value::Array(a.into_iter().map(canonical).collect()),
         other => other,
+    }
+}
+
+/// Parses `cpu` (`None`) or `cuda:N` (`Some(N)`).
+pub fn parse_device(text: &str) -> Result<Option<usize>, String> {
+    match text {
+        "cpu" => Ok(None),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(Some)
+            .ok_or_else(|| format!("must be cpu or cuda:N (e.g. cuda:0), got {other:?}")),
     }
 }

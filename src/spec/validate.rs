@@ -129,6 +129,16 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             }
         }
     }
+    if let Some(device) = &spec.device {
+        match super::parse_device(device) {
+            Err(message) => err("device", message),
+            Ok(Some(n)) if !cfg!(feature = "cuda") => err(
+                "device",
+                format!("cuda:{n} needs a build with the `cuda` feature (cargo build --release --features cuda); this build runs on the CPU only"),
+            ),
+            Ok(_) => {}
+        }
+    }
     if let Some(slurm) = &spec.slurm {
         if slurm.cpus_per_task < 1 {
             err("slurm.cpus_per_task", "must be >= 1, got 0".into());
