@@ -314,10 +314,11 @@ pub fn fit(
     Ok(report(&state, resumed_from, windows_per_s))
 }
 
-/// `state.json` is written after `last.safetensors`; a run killed between the two leaves
-/// the weights of epoch k+1 beside the state of epoch k. The state of epoch k+1 is in the
-/// weights' metadata: it is taken (and `state.json` repaired) when it is exactly one epoch
-/// ahead with the same tag. Otherwise `prev` is returned unchanged.
+/// `state.json` is written right after `last.safetensors`, from the same state, which the
+/// weights also carry in their metadata; a run killed between the two writes leaves the
+/// weights of epoch k+1 beside the state of epoch k. An unfinished `prev` that differs from
+/// the state in the weights (same tag) is therefore that case: the weights' state is taken
+/// and `state.json` repaired. Otherwise `prev` is returned unchanged.
 fn newer_state_in_last(dir: &std::path::Path, prev: TrainState, device: &candle_core::Device) -> anyhow::Result<TrainState> {
     let path = dir.join(LAST);
     if prev.stop_reason.is_some() || !path.exists() {
@@ -326,7 +327,7 @@ fn newer_state_in_last(dir: &std::path::Path, prev: TrainState, device: &candle_
     let (_, meta) = checkpoint::load_tensors(&path, device)?;
     let newer = meta.get("state").and_then(|s| serde_json::from_str::<TrainState>(s).ok());
     match newer {
-        Some(n) if n.tag == prev.tag && n.epochs_done == prev.epochs_done + 1 => {
+        Some(n) if n.tag == prev.tag && n != prev => {
             checkpoint::write_state(dir, &n)?;
             Ok(n)
         }
