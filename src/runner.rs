@@ -26,6 +26,71 @@ pub struct RunOptions {
     pub dry_run: bool,
     /// Results root instead of the spec's `output.dir`.
     pub out: Option<PathBuf>,
+    /// Which cells to compute (the others are left to other processes).
+    pub select: Selection,
+}
+
+/// Which cells of a study one `run` computes. A partial run writes its cells' records and
+/// the manifest but no tables: `report` renders them once every cell has finished.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Selection {
+    /// Every cell.
+    #[default]
+    All,
+    /// One cell by its 0-based index (`--cell I`, a Slurm array task).
+    Cell(usize),
+    /// Every cell whose index is `index` modulo `count` (`--shard k/n`).
+    Shard {
+        /// k, 0-based.
+        index: usize,
+        /// n.
+        count: usize,
+    },
+}
+
+impl Selection {
+    /// Parses `k/n` (`0 <= k < n`).
+    pub fn parse_shard(text: &str) -> anyhow::Result<Self> {
+        let bad = || anyhow::anyhow!("--shard: expected k/n with 0 <= k < n (e.g. 0/4), got {text:?}");
+        let (k, n) = text.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        anyhow::ensure!(index < count, bad());
+        Ok(Selection::Shard { index, count })
+    }
+
+    /// Whether cell `i` is computed.
+    pub fn includes(self, i: usize) -> bool {
+        match self {
+            Selection::All => true,
+            Selection::Cell(c) => c == i,
+            Selection::Shard { index, count } => i % count == index,
+        }
+    }
+
+    fn check(self, cells: usize) -> anyhow::Result<()> {
+        if let Selection::Cell(c) = self {
+            anyhow::ensure!(c < cells, "--cell {c}: the spec has {cells} cells (indices 0..={})", cells.saturating_sub(1));
+        }
+        Ok(())
+    }
+}
+
+/// The cells of a spec in run order (fold, then model, then seed), from the spec alone:
+/// `plan` numbers Slurm array tasks with it and `run --cell` resolves the same index.
+pub fn cell_ids(spec: &Spec, registry: &Registry) -> Vec<CellId> {
+    let folds: Vec<Option<u32>> = match &spec.splits.folds {
+        Some(f) => f.holdout.iter().copied().map(Some).collect(),
+        None => vec![None],
+    };
+    let mut ids = Vec::new();
+    for fold in folds {
+        for m in spec.models.iter().filter(|m| registry.contains(&m.name)) {
+            for &seed in &spec.seeds {
+                ids.push(CellId { model: m.name.clone(), seed, fold });
+            }
+        }
+    }
+    ids
 }
 
 /// What a finished run leaves behind.
@@ -76,14 +141,15 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let folds = splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let dir = spec.results_dir();
     let models: Vec<&ModelSpec> = spec.models.iter().filter(|m| registry.contains(&m.name)).collect();
-    let mut cells = Vec::new();
-    for fold in &folds {
-        for m in &models {
-            for &seed in &spec.seeds {
-                cells.push(Cell { id: CellId { model: m.name.clone(), seed, fold: fold.holdout }, model: m, fold });
-            }
-        }
-    }
+    let cells: Vec<Cell> = cell_ids(&spec, registry)
+        .into_iter()
+        .map(|id| Cell {
+            model: models.iter().find(|m| m.name == id.model).expect("a registered model of the spec"),
+            fold: folds.iter().find(|f| f.holdout == id.fold).expect("a resolved fold"),
+            id,
+        })
+        .collect();
+    opts.select.check(cells.len())?;
     let keys: Vec<String> = cells.iter().map(|c| cell_key(&spec, &ds, c)).collect();
     let record_path = |c: &Cell| dir.join("records").join(format!("{}.json", c.id.stem()));
     let cached = |c: &Cell, key: &str| {
@@ -91,9 +157,10 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     };
     if opts.dry_run {
         let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, path.display());
-        for (c, key) in cells.iter().zip(&keys) {
+        for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
             let state = if cached(c, key) { "cached" } else { "to run" };
-            out += &format!("  {:<32} {state}\n", c.id.stem());
+            let mark = if opts.select != Selection::All && opts.select.includes(i) { "  (selected)" } else { "" };
+            out += &format!("  {i:>4}  {:<32} {state}{mark}\n", c.id.stem());
         }
         return Ok(RunOutcome { dir, tables: out });
     }
@@ -103,14 +170,23 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device: spec.device()? };
+    // A fold's ground-truth forest is computed by the run that computes the fold's first
+    // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
     if spec.slip.enabled {
         for (fold, (_, trials)) in folds.iter().zip(&scaled) {
-            ground_truth.push(ground_truth_slip(&study, fold, trials, opts.force)?);
+            let first = cells.iter().position(|c| std::ptr::eq(c.fold, fold));
+            if first.is_some_and(|i| opts.select.includes(i)) {
+                ground_truth_slip(&study, fold, trials, opts.force)?;
+            }
+            ground_truth.push(ground_truth_file(fold));
         }
     }
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
+        if !opts.select.includes(i) {
+            continue;
+        }
         if cached(c, key) {
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
             continue;
@@ -137,7 +213,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         ground_truth,
         table_steps: spec.evaluation.table_steps.clone(),
     };
+    // The manifest depends on the spec and the build only: every partial run writes the same
+    // bytes (atomically), so concurrent cells cannot lose each other's writes.
     record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    if opts.select != Selection::All {
+        let ran = (0..cells.len()).filter(|&i| opts.select.includes(i)).count();
+        let tables = format!(
+            "ran {ran} of {} cells; once every cell has finished, merge with: tactile-bench report {}\n",
+            cells.len(),
+            dir.display()
+        );
+        return Ok(RunOutcome { dir, tables });
+    }
     let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
 }
@@ -157,7 +244,7 @@ fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
 
 /// Hash of everything that affects a cell's numbers.
 fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
-    let inputs = serde_json::json!({
+    let mut inputs = serde_json::json!({
         "data_hash": ds.hash,
         "sensor": spec.data.sensor,
         "preprocess": spec.preprocess,
@@ -171,11 +258,14 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "code": env!("CARGO_PKG_VERSION"),
         "schema": record::RECORD_SCHEMA,
     });
+    if let Some(device) = spec.device.as_deref().filter(|d| *d != "cpu") {
+        inputs["device"] = device.into();
+    }
     record::sha256_hex(inputs.to_string().as_bytes())
 }
 
 /// The evaluation settings that change a cell's numbers, for its key (`samples` only when
-/// not 1, so that keys of single-sample runs are those of earlier versions).
+/// not 1 and `horizon` only when set, so that the keys of runs without them stay as they were).
 fn evaluation_key(spec: &Spec) -> serde_json::Value {
     let e = &spec.evaluation;
     let mut key = serde_json::json!({
@@ -187,6 +277,9 @@ fn evaluation_key(spec: &Spec) -> serde_json::Value {
     });
     if e.samples != 1 {
         key["samples"] = spec.evaluation.samples.into();
+    }
+    if let Some(n) = e.horizon {
+        key["horizon"] = n.into();
     }
     key
 }
@@ -200,6 +293,8 @@ struct Study<'a> {
     dir: PathBuf,
     /// Slip labels of every trial (empty when slip prediction is off).
     labels: Vec<Vec<bool>>,
+    /// Where models train and predict (`device:`).
+    device: Device,
 }
 
 fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
@@ -210,7 +305,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         horizon,
         pose_dim: trials.first().map_or(6, |t| t.pose_dim),
         seed: c.id.seed,
-        device: Device::Cpu,
+        device: study.device.clone(),
         options: c.model.options.clone(),
     };
     let model = study.registry.build(&c.model.name, &cfg)?;
@@ -218,9 +313,14 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     let training = train_model(study, c, key, model.as_ref(), trials)?;
     let train_s = t_train.elapsed().as_secs_f64();
     let t_eval = Instant::now();
+    // Recurrent models may be rolled out past their trained horizon (on longer windows).
+    let eval_h = match spec.evaluation.horizon {
+        Some(n) if model.info().extends_horizon => n.max(horizon),
+        _ => horizon,
+    };
     let settings = EvalSettings {
         context,
-        horizon,
+        horizon: eval_h,
         starts: spec.preprocess.window_starts,
         batch_size: spec.evaluation.batch_size,
         train_stride: spec.evaluation.train_stride,
@@ -241,10 +341,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     for (&(index, role), s) in jobs.iter().zip(scored) {
         let t = &ds.trials[index];
         if index == traced {
-            trace = Some(make_trace(&t.name, &trials[index], &s, (context, horizon), spec.evaluation.test_stride, &spec.evaluation.table_steps));
+            trace = Some(make_trace(&t.name, &trials[index], &s, (context, eval_h), spec.evaluation.test_stride, &spec.evaluation.table_steps));
         }
         if !steps.is_empty() {
-            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, horizon, &steps, kind);
+            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, eval_h, &steps, kind);
             if role.is_test() {
                 test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
             } else {
@@ -276,6 +376,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         model: model.info().clone(),
         context,
         horizon,
+        evaluated_horizon: (eval_h != horizon).then_some(eval_h),
         provenance: Provenance {
             spec_hash: study.spec_hash.clone(),
             cell_key: key.to_string(),
@@ -350,13 +451,10 @@ fn predicted_samples(
 /// The forest on ground-truth frames for one fold (the reference row of table 5): fitted on
 /// every frame of the train trials, scored at the same test times as the models. Reused
 /// from its record when its inputs are unchanged.
-fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<String> {
+fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: bool) -> anyhow::Result<()> {
     let spec = study.spec;
     let (c, h) = (spec.preprocess.context, spec.preprocess.horizon);
-    let file = match fold.holdout {
-        Some(o) => format!("records/ground-truth-fold{o}.json"),
-        None => "records/ground-truth.json".to_string(),
-    };
+    let file = ground_truth_file(fold);
     let key = record::sha256_hex(
         serde_json::json!({
             "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
@@ -370,7 +468,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     let path = study.dir.join(&file);
     if !force && GroundTruthRecord::read(&path).is_ok_and(|r| r.key == key) {
         eprintln!("ground-truth slip forest: cached");
-        return Ok(file);
+        return Ok(());
     }
     let kind = spec.slip.features;
     let mut train = Samples::new(kind);
@@ -411,7 +509,15 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     };
     record::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
     eprintln!("ground-truth slip forest: {} train frames, {:.1} % slip", train.len(), 100.0 * rec.train_slip_fraction);
-    Ok(file)
+    Ok(())
+}
+
+/// The ground-truth slip record of a fold, relative to the results folder.
+fn ground_truth_file(fold: &Fold) -> String {
+    match fold.holdout {
+        Some(o) => format!("records/ground-truth-fold{o}.json"),
+        None => "records/ground-truth.json".to_string(),
+    }
 }
 
 /// The test trial whose predictions the figures show: the spec's, else the first novel one.
@@ -433,7 +539,8 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
     }
 }
 
-/// Keeps a trial's predictions at the table steps (windows `stride` frames apart).
+/// Keeps a trial's predictions at the table steps within the scored horizon `h` (windows
+/// `stride` frames apart).
 fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize, usize), stride: usize, steps: &[usize]) -> Trace {
     let d = crate::data::TACTILE_DIM;
     let first = s.starts.first().copied().unwrap_or(0);
@@ -442,6 +549,7 @@ fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize,
         truth: trial.tactile.clone(),
         steps: steps
             .iter()
+            .filter(|&&k| k <= h)
             .map(|&k| TraceStep {
                 step: k,
                 first_frame: first + c + k - 1,
@@ -492,7 +600,7 @@ fn train_model(
         key.to_string(),
     );
     let repr = model.info().representation;
-    let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &Device::Cpu);
+    let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &study.device);
     eprintln!(
         "  training on {} windows ({} validation), at most {} epochs, batch {}, lr {}",
         train.len(),

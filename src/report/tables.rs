@@ -2,7 +2,7 @@
 
 use super::aggregate::{Draw, Metric, Space, Stat, Steps, Summary};
 use super::Table;
-use crate::record::{Manifest, Role, TrialScore};
+use crate::record::{Manifest, ResultRecord, Role, TrialScore};
 
 /// Formats a statistic: `mean` for one seed, `mean ± std` for several; `—` when absent.
 fn cell(stat: Option<Stat>, scale: f64, decimals: usize) -> String {
@@ -10,6 +10,28 @@ fn cell(stat: Option<Stat>, scale: f64, decimals: usize) -> String {
         None => "—".into(),
         Some(s) if s.n > 1 => format!("{:.*} ± {:.*}", decimals, s.mean * scale, decimals, s.std * scale),
         Some(s) => format!("{:.*}", decimals, s.mean * scale),
+    }
+}
+
+/// The cell of a model at a step it was not scored at.
+fn fixed(horizon: usize) -> String {
+    format!("n/a (fixed horizon {horizon})")
+}
+
+/// The longest scored horizon when some model was rolled out past its trained horizon.
+fn extended_horizon(s: &Summary) -> Option<usize> {
+    s.models.iter().filter(|r| r.evaluated_horizon.is_some()).map(|r| r.scored_horizon()).max()
+}
+
+/// Caption sentence for extended rollouts.
+fn extended_note(s: &Summary) -> String {
+    match extended_horizon(s) {
+        Some(n) => format!(
+            " Models that can extend were rolled out to t+{n} at evaluation (evaluation.horizon), on windows of \
+             context + {n} frames (fewer windows per trial than at the trained horizon); n/a: the model predicts \
+             a fixed horizon."
+        ),
+        None => String::new(),
     }
 }
 
@@ -129,9 +151,18 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
         Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
         Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
     };
-    let row = |name: &str, label: String, draw: Draw| {
+    let extended = extended_horizon(s);
+    let row = |r: &ResultRecord, label: String, draw: Draw| {
+        let name = &r.cell.model;
         let st = |m| s.stat_of(name, draw, space, m, Steps::Whole, is_test);
         let mut row = vec![label, cell(st(Metric::Mae), 100.0, 3)];
+        if let Some(n) = extended {
+            row.push(if r.scored_horizon() >= n {
+                cell(s.stat_of(name, draw, space, Metric::Mae, Steps::Extended, is_test), 100.0, 3)
+            } else {
+                fixed(r.horizon)
+            });
+        }
         if space == Space::Taxels {
             row.extend((0..3).map(|a| cell(st(Metric::MaeAxis(a)), 100.0, 3)));
         }
@@ -144,11 +175,10 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
     let mut rows = Vec::new();
     let mut sampled = Vec::new();
     for r in s.models.iter().filter(|r| space == Space::Taxels || r.model.features.image) {
-        let name = &r.cell.model;
-        rows.push(row(name, r.model.display_name.clone(), Draw::Mean));
-        let n = s.samples(name);
+        rows.push(row(r, r.model.display_name.clone(), Draw::Mean));
+        let n = s.samples(&r.cell.model);
         if n > 1 {
-            rows.push(row(name, format!("{} (best of {n})", r.model.display_name), Draw::Best));
+            rows.push(row(r, format!("{} (best of {n})", r.model.display_name), Draw::Best));
             sampled.push(format!("{} ({n} samples)", r.model.display_name));
         }
     }
@@ -163,6 +193,9 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
         )
     };
     let mut header = vec!["Model".to_string(), "MAE×100".to_string()];
+    if let Some(n) = extended {
+        header.push(format!("MAE×100 t+1..t+{n}"));
+    }
     if space == Space::Taxels {
         header.extend(["MAE×100 x", "MAE×100 y", "MAE×100 z"].map(String::from));
     }
@@ -176,7 +209,8 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
             "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
              ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
              SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
-             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{sampling_note} {}{}",
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{sampling_note}{} {}{}",
+            extended_note(s),
             seeds_note(s),
             test_stride_note(manifest)
         ),
@@ -206,10 +240,15 @@ fn per_step(manifest: &Manifest, s: &Summary) -> Table {
         .map(|r| {
             let name = &r.cell.model;
             let mut row = vec![r.model.display_name.clone()];
+            let scored = r.scored_horizon();
             for (i, &(metric, _, scale, dec)) in groups.iter().enumerate() {
                 let at = |k: usize| s.stat(name, Space::Taxels, metric, Steps::At(k - 1), is_test);
-                row.extend(steps.iter().map(|&k| cell(at(k), scale, dec)));
+                row.extend(steps.iter().map(|&k| if k > scored { fixed(r.horizon) } else { cell(at(k), scale, dec) }));
                 if i == 0 {
+                    if last > scored {
+                        row.push(fixed(r.horizon));
+                        continue;
+                    }
                     let growth = match (at(first), at(last)) {
                         (Some(a), Some(b)) => Some(Stat { mean: b.mean - a.mean, std: 0.0, n: 1 }),
                         _ => None,
@@ -227,7 +266,8 @@ fn per_step(manifest: &Manifest, s: &Summary) -> Table {
         rows,
         caption: format!(
             "Test trials (seen and novel), scores as in table 3 at single horizon steps; ΔMAE is the growth \
-             of the mean MAE from the first to the last listed step. ‡ study conventions. {}{}",
+             of the mean MAE from the first to the last listed step. ‡ study conventions.{} {}{}",
+            extended_note(s),
             seeds_note(s),
             test_stride_note(manifest)
         ),

@@ -51,6 +51,51 @@ pub struct Spec {
     /// Slip labels, forests and the slip score (STUDY §3, §7).
     #[serde(default)]
     pub slip: crate::slip::SlipSpec,
+    /// Where models train and predict: `cpu` (default) or `cuda:N` (GPU N; needs a build
+    /// with the `cuda` feature).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
+    /// Resources of the Slurm job array that `plan --slurm` writes (not part of the spec
+    /// hash: they do not change any number).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slurm: Option<SlurmSpec>,
+}
+
+/// Resources of each Slurm array task (one cell) and of the merge job.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmSpec {
+    /// `--partition` (default: the cluster's default partition).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partition: Option<String>,
+    /// `--cpus-per-task` (default: 2).
+    #[serde(default = "default_cpus")]
+    pub cpus_per_task: usize,
+    /// `--mem`, e.g. `8G` (default).
+    #[serde(default = "default_mem")]
+    pub mem: String,
+    /// `--time` limit per task, e.g. `04:00:00` (default).
+    #[serde(default = "default_time")]
+    pub time: String,
+    /// Further `#SBATCH` lines, written as given (e.g. `--gres=gpu:1`, `--account=lab`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extra: Vec<String>,
+}
+
+fn default_cpus() -> usize {
+    2
+}
+fn default_mem() -> String {
+    "8G".into()
+}
+fn default_time() -> String {
+    "04:00:00".into()
+}
+
+impl Default for SlurmSpec {
+    fn default() -> Self {
+        SlurmSpec { partition: None, cpus_per_task: default_cpus(), mem: default_mem(), time: default_time(), extra: Vec::new() }
+    }
 }
 
 /// How far a metric may move against a baseline before `check` calls it a regression.
@@ -509,9 +554,15 @@ pub struct EvaluationSpec {
     /// Compute SSIM (the costliest metric).
     #[serde(default = "yes")]
     pub ssim: bool,
-    /// Horizon steps shown in table 4 (1-based).
+    /// Horizon steps shown in table 4 (1-based); up to `horizon` when that is set.
     #[serde(default = "default_steps")]
     pub table_steps: Vec<usize>,
+    /// Roll models that can extend ([`crate::models::ModelInfo::extends_horizon`]) out this
+    /// many steps at evaluation (>= every model's trained horizon); their evaluation windows
+    /// then span c + horizon frames. Models that cannot extend are scored at their trained
+    /// horizon. Absent: every model is scored at its trained horizon.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<usize>,
     /// Windows per evaluation batch.
     #[serde(default = "default_eval_batch")]
     pub batch_size: usize,
@@ -594,6 +645,7 @@ impl Default for EvaluationSpec {
         EvaluationSpec {
             ssim: true,
             table_steps: default_steps(),
+            horizon: None,
             batch_size: 32,
             threads: 0,
             train_stride: 1,
@@ -654,11 +706,23 @@ impl ModelSpec {
 }
 
 impl Spec {
-    /// SHA-256 of the normalised spec (defaults filled in, canonical JSON), hex.
+    /// SHA-256 of the normalised spec (defaults filled in, canonical JSON, without `slurm`), hex.
     pub fn hash(&self) -> String {
-        let json = serde_json::to_vec(&canonical(serde_json::to_value(self).expect("spec serialises")))
-            .expect("json");
+        let mut value = serde_json::to_value(self).expect("spec serialises");
+        if let Some(m) = value.as_object_mut() {
+            m.remove("slurm");
+        }
+        let json = serde_json::to_vec(&canonical(value)).expect("json");
         crate::record::sha256_hex(&json)
+    }
+
+    /// The device of `device:` (validated by [`validate`]): CPU, or the CUDA GPU it names.
+    pub fn device(&self) -> anyhow::Result<candle_core::Device> {
+        match parse_device(self.device.as_deref().unwrap_or("cpu")) {
+            Ok(None) => Ok(candle_core::Device::Cpu),
+            Ok(Some(n)) => candle_core::Device::new_cuda(n).map_err(|e| anyhow::anyhow!("device: cuda:{n}: {e}")),
+            Err(e) => anyhow::bail!("device: {e}"),
+        }
     }
 
     /// The folder this study's results go to.
@@ -678,5 +742,17 @@ fn canonical(v: serde_json::Value) -> serde_json::Value {
         }
         Value::Array(a) => Value::Array(a.into_iter().map(canonical).collect()),
         other => other,
+    }
+}
+
+/// Parses `cpu` (`None`) or `cuda:N` (`Some(N)`).
+pub fn parse_device(text: &str) -> Result<Option<usize>, String> {
+    match text {
+        "cpu" => Ok(None),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(Some)
+            .ok_or_else(|| format!("must be cpu or cuda:N (e.g. cuda:0), got {other:?}")),
     }
 }

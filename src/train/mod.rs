@@ -168,7 +168,7 @@ pub fn fit(
         partial: None,
     };
     let mut resumed_from = None;
-    match checkpoint::read_state(dir)? {
+    match checkpoint::read_state(dir)?.map(|prev| newer_state_in_last(dir, prev, &device)).transpose()? {
         Some(prev) if prev.tag == settings.tag => {
             if prev.stop_reason.is_some() {
                 progress.note(&format!(
@@ -326,8 +326,7 @@ pub fn fit(
 
 /// Saves the weights and Adam's state as `last.safetensors`, then `state` (with `partial`, the
 /// progress of an unfinished epoch) as `state.json`: each file atomically, the weights first,
-/// so that a kill between the two leaves a state that still matches its weights' metadata
-/// check on resume or is refused with a clear error.
+/// carrying the same state in their metadata.
 fn save_last(
     varmap: &candle_nn::VarMap,
     adam: &Adam,
@@ -343,10 +342,34 @@ fn save_last(
         ("tag".to_string(), settings.tag.clone()),
         ("epochs_done".to_string(), state.epochs_done.to_string()),
         ("batches_done".to_string(), partial.map_or(0, |p| p.batches_done).to_string()),
+        // The state rides along: a run killed between this write and `state.json`'s resumes
+        // from it (see `newer_state_in_last`).
+        ("state".to_string(), serde_json::to_string(state)?),
     ]);
     let dir = &settings.checkpoint_dir;
     checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
     checkpoint::write_state(dir, state)
+}
+
+/// `state.json` is written right after `last.safetensors`, from the same state, which the
+/// weights also carry in their metadata; a run killed between the two writes leaves the
+/// weights of epoch k+1 beside the state of epoch k. An unfinished `prev` that differs from
+/// the state in the weights (same tag) is therefore that case: the weights' state is taken
+/// and `state.json` repaired. Otherwise `prev` is returned unchanged.
+fn newer_state_in_last(dir: &std::path::Path, prev: TrainState, device: &candle_core::Device) -> anyhow::Result<TrainState> {
+    let path = dir.join(LAST);
+    if prev.stop_reason.is_some() || !path.exists() {
+        return Ok(prev);
+    }
+    let (_, meta) = checkpoint::load_tensors(&path, device)?;
+    let newer = meta.get("state").and_then(|s| serde_json::from_str::<TrainState>(s).ok());
+    match newer {
+        Some(n) if n.tag == prev.tag && n != prev => {
+            checkpoint::write_state(dir, &n)?;
+            Ok(n)
+        }
+        _ => Ok(prev),
+    }
 }
 
 /// Loads `best.safetensors` into `varmap` when an epoch has been selected.
