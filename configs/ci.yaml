@@ -24,6 +24,8 @@ models:
     training: { stride: 512, epochs: 1 }
   - name: pmn_ac_na
     training: { stride: 512, epochs: 1 }
+  - name: svg
+    training: { stride: 2048, epochs: 1 }
 training:
   epochs: 2
   threads: 1

@@ -3,17 +3,19 @@
 # - training: the linear models see every 4th train window, at most 10 epochs and 4 minutes
 #   each; the image models see every 32nd train window for at most 2 minutes each (one or two
 #   epochs: far from converged, and the tables say nothing about what they reach when trained
-#   as in the study — configs/all.yaml does that);
-# - scoring: test trials are scored on one window in 4 (evaluation.test_stride), the same
-#   windows for every model, and train trials (table 2's train columns, the slip forests'
-#   samples) on one window in 16. Every metric is computed, as in the full study.
+#   as in the study — configs/all.yaml does that); SVG, about 8× costlier per window than
+#   ACTVP, sees every 160th train window;
+# - scoring: test trials are scored on one window in 8 (evaluation.test_stride: 1,371 of the
+#   10,969 test windows), the same windows for every model, and train trials (table 2's train
+#   columns, the slip forests' samples) on one window in 32. Every metric is computed, as in
+#   the full study.
 # The honest scaler fit (train only) is used.
 #
 #   cargo run --release -- run configs/quick.yaml
 name: quick
 description: >-
   Reduced training (linear models: stride-4 train windows, <= 10 epochs, 4 min; image models:
-  stride-32 train windows, 2 min), test trials scored on one window in 4.
+  stride-32 train windows, 2 min; SVG stride 160), test trials scored on one window in 8.
 data:
   source: flat
 preprocess:
@@ -32,12 +34,14 @@ models:
     training: { stride: 32, time_budget_s: 120 }
   - name: pmn_ac_na
     training: { stride: 32, time_budget_s: 120 }
+  - name: svg
+    training: { stride: 160, time_budget_s: 120 }
 training:
   epochs: 10
   time_budget_s: 240
   threads: 1
 evaluation:
   ssim: true
-  train_stride: 16
-  test_stride: 4
+  train_stride: 32
+  test_stride: 8
 seeds: [42]
