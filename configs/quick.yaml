@@ -5,8 +5,8 @@
 #   epochs: far from converged, and the tables say nothing about what they reach when trained
 #   as in the study — configs/all.yaml does that); SVG, about 8× costlier per window than
 #   ACTVP, sees every 160th train window;
-# - scoring: test trials are scored on one window in 8 (evaluation.test_stride: 1,371 of the
-#   10,969 test windows), the same windows for every model, and train trials (table 2's train
+# - scoring: test trials are scored on one window in 8 (evaluation.test_stride; the
+#   study scores all 10,969), the same windows for every model, and train trials (table 2's train
 #   columns, the slip forests' samples) on one window in 32. Every metric is computed, as in
 #   the full study.
 # The honest scaler fit (train only) is used.
