@@ -352,3 +352,50 @@ fn without_validation_windows_the_train_loss_selects() {
     .unwrap();
     assert_eq!(untrained.epochs_run, 0);
 }
+
+/// A model that records the training steps the trainer announces (ACTP inside).
+struct StepRecorder {
+    inner: Box<dyn Model>,
+    steps: std::sync::Mutex<Vec<u64>>,
+}
+
+impl Model for StepRecorder {
+    fn info(&self) -> &tactile_bench::models::ModelInfo {
+        self.inner.info()
+    }
+    fn forward(&self, batch: &Batch, mode: tactile_bench::models::Mode) -> candle_core::Result<Tensor> {
+        self.inner.forward(batch, mode)
+    }
+    fn varmap(&self) -> Option<&candle_nn::VarMap> {
+        self.inner.varmap()
+    }
+    fn set_training_step(&self, step: u64) {
+        self.steps.lock().unwrap().push(step);
+    }
+}
+
+#[test]
+fn the_trainer_announces_the_step_before_every_batch_and_resumes_the_count() {
+    let toy = Toy::new(2, 40, 3, false);
+    let windows = toy.windows();
+    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
+    let dir = tempfile::tempdir().unwrap();
+    let mut s = settings(dir.path(), LossKind::Mse, 2, 1e-3);
+    let per_epoch = train.len().div_ceil(s.batch_size) as u64;
+    assert!(per_epoch >= 2);
+    let recorder = || StepRecorder { inner: model("actp", "hidden: 8"), steps: Default::default() };
+    let first = recorder();
+    fit(&first, &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    assert_eq!(*first.steps.lock().unwrap(), (0..2 * per_epoch).collect::<Vec<_>>());
+    // Resumed for a third epoch in a fresh process: the count continues.
+    s.epochs = 3;
+    let path = dir.path().join("state.json");
+    let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    state["stop_reason"] = serde_json::Value::Null;
+    let unfinished = state.to_string();
+    std::fs::write(&path, &unfinished).unwrap();
+    let second = recorder();
+    let r = fit(&second, &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    assert_eq!(r.resumed_from, Some(2), "{unfinished}");
+    assert_eq!(*second.steps.lock().unwrap(), (2 * per_epoch..3 * per_epoch).collect::<Vec<_>>());
+}

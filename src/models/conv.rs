@@ -22,6 +22,8 @@
 //! - 2×2 max-pooling and nearest ×2 upsampling ([`max_pool2`], [`upsample_nearest2`]).
 //! - Strided and transposed convolutions ([`StridedConv2d`], [`ConvTranspose2d`]) for the
 //!   encoder-decoder baselines, on candle's own ops (see `conv/strided.rs`).
+//! - Depthwise kernel application ([`apply_kernels`]): each image convolved with its own
+//!   kernels (CDNA's transformations), on candle's ops (see `conv/depthwise.rs`).
 //!
 //! Weights use PyTorch's layout, default initialisation (drawn from the seeded
 //! [`ParamStore`]) and parameter names. Work is split over the images of a batch with rayon
@@ -39,10 +41,12 @@ macro_rules! values {
     };
 }
 
+mod depthwise;
 mod kernels;
 mod pool;
 mod strided;
 
+pub use depthwise::apply_kernels;
 pub use pool::{max_pool2, upsample_nearest2};
 pub use strided::{ConvShape, ConvTranspose2d, StridedConv2d};
 
@@ -703,6 +707,16 @@ impl ConvLstm {
     /// `<name>.conv.bias` `[4·hidden]` (PyTorch's default initialisation).
     pub fn new(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize) -> Result<Self> {
         Ok(ConvLstm { conv: Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?, hidden })
+    }
+
+    /// [`ConvLstm::new`] with `forget_bias` added to the initial bias of the forget gate
+    /// (output channels `hidden .. 2·hidden`): TensorFlow's `BasicConvLSTMCell` adds a
+    /// constant forget bias (1.0) to f at every step, which with a trainable bias is the same
+    /// function and the same Adam trajectory as starting that bias slice `forget_bias` higher.
+    pub fn with_forget_bias(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize, forget_bias: f64) -> Result<Self> {
+        let cell = ConvLstm::new(p, name, input, hidden, k)?;
+        p.shift(&format!("{name}.conv.bias"), hidden..2 * hidden, forget_bias)?;
+        Ok(cell)
     }
 
     /// The cell as used in one forward pass.

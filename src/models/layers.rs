@@ -101,6 +101,19 @@ impl ParamStore {
         Ok(var)
     }
 
+    /// Adds `delta` to the values `range` (row-major) of the registered variable `name`:
+    /// an initialisation offset such as a forget-gate bias of +1.
+    pub fn shift(&mut self, name: &str, range: std::ops::Range<usize>, delta: f64) -> Result<()> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("shift: no parameter {name}")))?;
+        let mut values = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        if range.end > values.len() {
+            candle_core::bail!("shift: {name} has {} values, not {}", values.len(), range.end);
+        }
+        values[range].iter_mut().for_each(|v| *v += delta as f32);
+        var.set(&Tensor::from_vec(values, var.shape(), &self.device)?)
+    }
+
     /// Trainable scalars registered so far.
     pub fn parameter_count(&self) -> usize {
         self.count

@@ -195,4 +195,9 @@ pub trait Model: Send + Sync {
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
         crate::train::loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
     }
+
+    /// Tells the model how many optimiser steps training has taken before the next batch
+    /// (the trainer calls it before every batch, counting across resumed sessions). Models
+    /// whose training depends on it (CDNA's scheduled sampling) keep it; others ignore it.
+    fn set_training_step(&self, _step: u64) {}
 }

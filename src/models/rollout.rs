@@ -5,6 +5,10 @@
 //! "state" p_0 (the pose at the window's first frame); its output at step i predicts frame
 //! i+1, and the outputs of steps c-1 ..= c+h-2 are the h predictions. The recurrent state
 //! starts at zero in every window. Frames may have any shape (`[B, 48]`, `[B, 3, S, S]`).
+//!
+//! [`rollout_scheduled`] is the training-time variant with scheduled sampling (Bengio et al.
+//! 2015; CDNA's training): at steps i ≥ c some windows see their ground-truth frame x_i
+//! instead of their own prediction.
 
 use super::Batch;
 use candle_core::{Result, Tensor};
@@ -28,6 +32,22 @@ pub trait RecurrentCell {
 /// Reads only the context frames and the first c+h poses of `batch`, so it is safe in
 /// evaluation (the horizon frames are never seen).
 pub fn rollout<C: RecurrentCell>(cell: &C, batch: &Batch) -> Result<Tensor> {
+    run(cell, batch, None)
+}
+
+/// [`rollout`] with scheduled sampling: `truth[j]` (`[B]`, values 0 or 1) says which windows
+/// see their ground-truth frame x_{c+j} at step c+j (1) instead of their own prediction (0),
+/// for j = 0 .. h-1 (h − 1 masks; step c+h-1 does not exist). Reads the horizon frames:
+/// training only.
+pub fn rollout_scheduled<C: RecurrentCell>(cell: &C, batch: &Batch, truth: &[Tensor]) -> Result<Tensor> {
+    if truth.len() + 1 != batch.horizon {
+        candle_core::bail!("scheduled sampling needs h - 1 = {} masks, got {}", batch.horizon.saturating_sub(1), truth.len());
+    }
+    run(cell, batch, Some(truth))
+}
+
+/// The rollout, with ground truth mixed into the inputs of steps ≥ c where `truth` says.
+fn run<C: RecurrentCell>(cell: &C, batch: &Batch, truth: Option<&[Tensor]>) -> Result<Tensor> {
     let (c, h) = (batch.context, batch.horizon);
     if c == 0 || h == 0 {
         candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
@@ -36,16 +56,19 @@ pub fn rollout<C: RecurrentCell>(cell: &C, batch: &Batch) -> Result<Tensor> {
     if pose_frames < c + h {
         candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
     }
-    // Time-major copies so that every step takes a contiguous [B, ...] slice.
-    let frames = batch.context_frames()?.transpose(0, 1)?.contiguous()?;
+    // Time-major copies so that every step takes a contiguous [B, ...] slice; the horizon
+    // frames only when scheduled sampling reads them.
+    let seen = if truth.is_some() { c + h - 1 } else { c };
+    let frames = batch.frames.narrow(1, 0, seen)?.transpose(0, 1)?.contiguous()?;
     let poses = batch.poses.narrow(1, 0, c + h)?.transpose(0, 1)?.contiguous()?;
     let state_pose = poses.get(0)?;
     let mut state = cell.zero_state(batch.len())?;
     let mut outputs = Vec::with_capacity(h);
     let mut previous: Option<Tensor> = None;
     for i in 0..c + h - 1 {
-        let x = match previous.take() {
-            Some(y) if i >= c => y,
+        let x = match (previous.take(), truth) {
+            (Some(y), None) if i >= c => y,
+            (Some(y), Some(masks)) if i >= c => mix(&y, &frames.get(i)?, &masks[i - c])?,
             _ => frames.get(i)?,
         };
         let (y, next) = cell.step(&x, &poses.get(i + 1)?, &state_pose, state)?;
@@ -56,4 +79,12 @@ pub fn rollout<C: RecurrentCell>(cell: &C, batch: &Batch) -> Result<Tensor> {
         previous = Some(y);
     }
     Tensor::stack(&outputs, 1)
+}
+
+/// own·(1 − m) + truth·m per window, `m` `[B]` broadcast over the frame.
+fn mix(own: &Tensor, truth: &Tensor, m: &Tensor) -> Result<Tensor> {
+    let mut shape = vec![1; own.rank()];
+    shape[0] = own.dims()[0];
+    let m = m.to_dtype(own.dtype())?.reshape(shape)?;
+    own.broadcast_mul(&(1.0 - &m)?)?.broadcast_add(&truth.broadcast_mul(&m)?)
 }

@@ -121,7 +121,10 @@ pub struct TrainReport {
 /// loaded back into the model at the end. A run whose `state.json` carries the same tag
 /// resumes after its last finished epoch (a finished run returns at once with its best
 /// weights loaded); a checkpoint of another tag is discarded. A model without variables is
-/// not trained. Training also stops when a loss is not finite.
+/// not trained. Training also stops when a loss is not finite. Before every batch the model
+/// is told how many Adam steps have been taken ([`Model::set_training_step`]); that count is
+/// saved in `state.json` and restored on resume, so step-dependent training (scheduled
+/// sampling) continues where it stopped.
 pub fn fit(
     model: &dyn Model,
     settings: &TrainSettings,
@@ -226,6 +229,7 @@ pub fn fit(
         let (mut sum, mut n) = (0.0f64, 0usize);
         for chunk in order.chunks(settings.batch_size) {
             let batch = make_batch(chunk)?;
+            model.set_training_step(adam.steps());
             let loss = model.training_loss(&batch, settings.loss)?;
             let grads = loss.backward()?;
             adam.step(&grads)?;
