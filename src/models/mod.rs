@@ -4,6 +4,7 @@
 
 pub mod actp;
 pub mod actvp;
+pub mod cdna;
 pub mod conv;
 pub mod fastmath;
 pub mod layers;

@@ -25,6 +25,7 @@ impl Registry {
         r.register("mlp_ac", |cfg| Ok(Box::new(super::mlp_ac::MlpAc::new(cfg)?)));
         r.register("actp", |cfg| Ok(Box::new(super::actp::Actp::new(cfg)?)));
         r.register("actvp", |cfg| Ok(Box::new(super::actvp::Actvp::new(cfg)?)));
+        r.register("cdna", |cfg| Ok(Box::new(super::cdna::Cdna::new(cfg)?)));
         for variant in [super::pmn::PmnVariant::Pmn, super::pmn::PmnVariant::PmnAc, super::pmn::PmnVariant::PmnAcNa] {
             r.register(variant.name(), move |cfg| Ok(Box::new(super::pmn::Pmn::new(cfg, variant)?)));
         }

@@ -1,0 +1,474 @@
+//! CDNA (Finn, Goodfellow & Levine 2016, "Unsupervised learning for physical interaction
+//! through video prediction"), as the study configured it (STUDY §4), on 64×64×3 tactile
+//! images. Layer by layer it follows Finn's `prediction_model.py` (tensorflow/models,
+//! research/video_prediction), one step per input frame:
+//!
+//! | layer | Finn's scope | output (64×64 input) |
+//! |---|---|---|
+//! | conv 5×5 stride 2 → 32, layer norm, ReLU | `scale1_conv1`, `layer_norm1` | enc0 32×32×32 |
+//! | ConvLSTM 5×5 32 + layer norm | `state1`, `layer_norm2` | 32×32×32 |
+//! | ConvLSTM 5×5 32 + layer norm | `state2`, `layer_norm3` | 32×32×32 |
+//! | conv 3×3 stride 2 → 32, ReLU | `conv2` | enc1 16×16×32 |
+//! | ConvLSTM 5×5 64 + layer norm (×2) | `state3`/`state4`, `layer_norm4`/`5` | 16×16×64 |
+//! | conv 3×3 stride 2 → 64, ReLU | `conv3` | enc2 8×8×64 |
+//! | [action, state] (12 values) smeared as 8×8 planes, conv 1×1 → 64, ReLU | `conv4` | enc3 8×8×64 |
+//! | ConvLSTM 5×5 128 + layer norm | `state5`, `layer_norm6` | hidden5 8×8×128 |
+//! | transposed conv 3×3 stride 2 → 128, ReLU | `convt1` | enc4 16×16×128 |
+//! | ConvLSTM 5×5 64 + layer norm, concat enc1 | `state6`, `layer_norm7` | 16×16×96 |
+//! | transposed conv 3×3 stride 2 → 96, ReLU | `convt2` | enc5 32×32×96 |
+//! | ConvLSTM 5×5 32 + layer norm, concat enc0 | `state7`, `layer_norm8` | 32×32×64 |
+//! | transposed conv 3×3 stride 2 → 64, layer norm, ReLU | `convt3`, `layer_norm9` | enc6 64×64×64 |
+//! | 1×1 → 3, ReLU, sigmoid: the generated image | `convt4` | 64×64×3 |
+//! | Linear(flattened hidden5 8192 → 10·k·k): 10 CDNA kernels k×k | `cdna_params` | |
+//! | 1×1 → 11, ReLU, softmax over channels: the masks | `convt7` | 64×64×11 |
+//! | Linear(12 → 6): the next state | `state_pred` | |
+//!
+//! The ReLUs after `convt4` and `convt7` (so the generated image is σ of a non-negative value)
+//! are slim's default activation, which Finn's code does not switch off; we keep them. The
+//! kernels are `relu(x − 1e-12) + 1e-12`, normalised to sum 1 each, and applied depthwise to
+//! the previous image (each window its own kernels, the same kernel on every colour channel:
+//! [`apply_kernels`]). The output is `mask₀·previous + mask₁·generated + Σ maskₙ₊₁·transformedₙ`.
+//! Finn's code zips 11 masks with the 11 layers [generated, 10 transformed] after the previous
+//! image, so its 10th transformed image is dropped; option `compositing: finn` (default)
+//! reproduces that (the 10th kernel is predicted but never used), `compositing: all` uses
+//! one more mask so that every transformed image is composited.
+//!
+//! The state fed to the network starts at the window's first pose p_0 and is always the
+//! model's own prediction afterwards: s_{i+1} = state_pred([p_{i+1}, s_i]) (Finn's
+//! `current_state = fc(state_action)`); it depends on the poses only, so the whole chain is
+//! computed before the image rollout. The action at step i is p_{i+1}, as for every recurrent
+//! model here, and the image rollout is the shared [`rollout`] (closed loop in evaluation).
+//!
+//! **ConvLSTM.** Finn's cell is TensorFlow's basic conv LSTM: one 5×5 convolution over
+//! concat(input, h) to gates i, j, f, o, c' = c·σ(f + 1) + σ(i)·tanh(j), h' = tanh(c')·σ(o).
+//! Ours ([`ConvLstm`]) splits the same convolution's outputs as i, f, o, g (g = Finn's j): a
+//! permutation of output channels, the same function. The constant forget bias +1 is an
+//! initialisation offset of the f slice of the bias ([`ConvLstm::with_forget_bias`]), which
+//! with a trainable bias gives the same function and the same Adam updates.
+//!
+//! **Padding.** TensorFlow's "SAME" padding is asymmetric for the strided layers (5×5 stride
+//! 2 on 64: one row above, two below; 3×3 stride 2: none above, one below), and a "SAME"
+//! transposed 3×3 stride-2 convolution is the unpadded one (2H + 1) with its last row and
+//! column dropped; both are reproduced exactly.
+//!
+//! **Initialisation** is PyTorch's default (uniform ±1/√fan_in, layer norm γ = 1, β = 0), not
+//! slim's Xavier; the layer norm is TensorFlow's (over C, H, W per image, γ and β per channel,
+//! ε = 1e-12).
+//!
+//! **Parameters: 7,001,334** with the default 3×3 kernels (7,001,399 with `compositing: all`;
+//! 8,312,214 with Finn's 5×5). We count every weight and bias above: the seven ConvLSTM
+//! convolutions (5,940,864), the three strided and one 1×1 convolutions with biases (53,536,
+//! enc0 included), the three transposed convolutions with biases (267,552), the two 1×1 output
+//! layers (910), the nine layer norms (γ and β per channel: 1,024), `cdna_params` (737,370) and
+//! `state_pred` (78). Finn's slim layers drop the bias of the two convolutions followed by a
+//! layer norm (96 fewer: 7,001,238). The study's "≈ 7.9 M" is reproduced exactly (7,901,430)
+//! by a PyTorch port that uses `nn.LayerNorm([C, H, W])`, whose γ and β are per element
+//! rather than per channel (900,192 more); we follow Finn's per-channel layer norm.
+//!
+//! **Training** (STUDY §5): MSE over the h predicted frames + 1e-4 · MSE of the predicted
+//! states s_{c} .. s_{c+h-1} against the true poses (Finn's loss), batch 8, lr 1e-3, and
+//! scheduled sampling with k = 900: at training step t (Adam steps so far, from
+//! [`Model::set_training_step`]) round(B · k/(k + exp(t/k))) windows of the batch, drawn anew
+//! at every horizon input step, see their ground-truth frame instead of their own prediction.
+//! The draws come from a ChaCha8 generator seeded by the model seed, on stream t. "By
+//! iterations" (STUDY): Finn trained 100,000 iterations; our default of 5 epochs is about
+//! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
+//! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
+
+use super::conv::{apply_kernels, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d};
+use super::layers::{parse_options, BoundLinear, Init, Linear, ParamStore};
+use super::norm::LayerNorm;
+use super::rollout::{rollout, rollout_scheduled, RecurrentCell};
+use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use crate::data::image::CHANNELS;
+use crate::spec::LossKind;
+use candle_core::{DType, Result, Tensor, D};
+use candle_nn::VarMap;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Channels of the seven ConvLSTMs (Finn's `lstm_size`).
+const LSTM_SIZE: [usize; 7] = [32, 32, 64, 64, 128, 64, 32];
+/// Kernel side of the ConvLSTMs (TensorFlow's `basic_conv_lstm_cell` default).
+const LSTM_KERNEL: usize = 5;
+/// TensorFlow's `layer_norm` ε.
+const LN_EPS: f64 = 1e-12;
+/// Lower bound of the kernel values before normalisation (Finn's `RELU_SHIFT`).
+const RELU_SHIFT: f64 = 1e-12;
+/// Weight of the state MSE in the training loss.
+pub const STATE_LOSS_WEIGHT: f64 = 1e-4;
+
+/// How the masks composite the candidate images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Compositing {
+    /// N + 1 masks over [previous, generated, the first N − 1 transformed images], as Finn's
+    /// code (its `zip` drops the last transformed image).
+    #[default]
+    Finn,
+    /// N + 2 masks over [previous, generated, all N transformed images].
+    All,
+}
+
+/// Options of `cdna`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CdnaOptions {
+    /// Side of the CDNA kernels (the study: 3; Finn: 5).
+    #[serde(default = "default_kernel_size")]
+    kernel_size: usize,
+    /// Number of CDNA kernels (Finn's `num_masks`).
+    #[serde(default = "default_kernels")]
+    kernels: usize,
+    /// Side of the tactile images (a multiple of 8; the study: 64).
+    #[serde(default = "default_image_size")]
+    image_size: usize,
+    /// Scheduled-sampling constant k (Finn's `schedsamp_k`); 0 trains closed-loop throughout.
+    #[serde(default = "default_schedsamp_k")]
+    schedsamp_k: f64,
+    /// Which candidates the masks composite.
+    #[serde(default)]
+    compositing: Compositing,
+}
+
+fn default_kernel_size() -> usize {
+    3
+}
+fn default_kernels() -> usize {
+    10
+}
+fn default_image_size() -> usize {
+    64
+}
+fn default_schedsamp_k() -> f64 {
+    900.0
+}
+
+/// Finn's scheduled-sampling probability of feeding ground truth at training step `step`:
+/// k / (k + exp(step / k)); 0 when k ≤ 0 (no scheduled sampling).
+pub fn ground_truth_probability(k: f64, step: u64) -> f64 {
+    if k <= 0.0 {
+        return 0.0;
+    }
+    let e = (step as f64 / k).exp();
+    if e.is_finite() {
+        k / (k + e)
+    } else {
+        0.0
+    }
+}
+
+/// The CDNA model. Parameter names follow Finn's scopes: `scale1_conv1.*`, `layer_norm1.*` ..
+/// `layer_norm9.*`, `state1.conv.*` .. `state7.conv.*`, `conv2.*` .. `conv4.*`, `convt1.*` ..
+/// `convt4.*`, `convt7.*`, `cdna_params.*`, `state_pred.*`.
+pub struct Cdna {
+    info: ModelInfo,
+    enc0: StridedConv2d,
+    lstms: Vec<ConvLstm>,
+    norms: Vec<LayerNorm>,
+    conv2: StridedConv2d,
+    conv3: StridedConv2d,
+    conv4: Conv2d,
+    convt1: ConvTranspose2d,
+    convt2: ConvTranspose2d,
+    convt3: ConvTranspose2d,
+    convt4: Conv2d,
+    convt7: Conv2d,
+    cdna_params: Linear,
+    state_pred: Linear,
+    kernel_size: usize,
+    kernels: usize,
+    compositing: Compositing,
+    schedsamp_k: f64,
+    seed: u64,
+    step: AtomicU64,
+    varmap: VarMap,
+}
+
+/// A strided / transposed convolution shape.
+fn shape(in_ch: usize, out_ch: usize, k: usize, stride: usize) -> ConvShape {
+    ConvShape { in_ch, out_ch, k, stride, padding: 0 }
+}
+
+impl Cdna {
+    /// Builds the model for `cfg.pose_dim` (state and action of P values each), weights drawn
+    /// from `cfg.seed` in the order of Finn's graph.
+    pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
+        let o: CdnaOptions = parse_options(cfg, "cdna")?;
+        anyhow::ensure!(
+            o.image_size >= 8 && o.image_size % 8 == 0,
+            "options of model cdna: image_size must be a positive multiple of 8, got {}",
+            o.image_size
+        );
+        anyhow::ensure!(o.kernel_size % 2 == 1, "options of model cdna: kernel_size must be odd, got {}", o.kernel_size);
+        anyhow::ensure!(o.kernels >= 1, "options of model cdna: kernels must be at least 1");
+        anyhow::ensure!(o.schedsamp_k.is_finite() && o.schedsamp_k >= 0.0, "options of model cdna: schedsamp_k must be >= 0");
+        let sa = 2 * cfg.pose_dim;
+        let l = LSTM_SIZE;
+        let mut p = ParamStore::for_config(cfg);
+        let pt = Init::PyTorch;
+        let mut lstms = Vec::new();
+        let mut norms = Vec::new();
+        let mut lstm = |p: &mut ParamStore, i: usize, input: usize| -> Result<()> {
+            lstms.push(ConvLstm::with_forget_bias(p, &format!("state{}", i + 1), input, l[i], LSTM_KERNEL, 1.0)?);
+            Ok(())
+        };
+        let enc0 = StridedConv2d::new(&mut p, "scale1_conv1", shape(CHANNELS, 32, 5, 2), pt)?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm1", 32, LN_EPS)?);
+        lstm(&mut p, 0, 32)?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm2", l[0], LN_EPS)?);
+        lstm(&mut p, 1, l[0])?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm3", l[1], LN_EPS)?);
+        let conv2 = StridedConv2d::new(&mut p, "conv2", shape(l[1], l[1], 3, 2), pt)?;
+        lstm(&mut p, 2, l[1])?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm4", l[2], LN_EPS)?);
+        lstm(&mut p, 3, l[2])?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm5", l[3], LN_EPS)?);
+        let conv3 = StridedConv2d::new(&mut p, "conv3", shape(l[3], l[3], 3, 2), pt)?;
+        let conv4 = Conv2d::new(&mut p, "conv4", sa + l[3], l[3], 1)?;
+        lstm(&mut p, 4, l[3])?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm6", l[4], LN_EPS)?);
+        let convt1 = ConvTranspose2d::new(&mut p, "convt1", shape(l[4], l[4], 3, 2), pt)?;
+        lstm(&mut p, 5, l[4])?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm7", l[5], LN_EPS)?);
+        let skip1 = l[5] + l[1];
+        let convt2 = ConvTranspose2d::new(&mut p, "convt2", shape(skip1, skip1, 3, 2), pt)?;
+        lstm(&mut p, 6, skip1)?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm8", l[6], LN_EPS)?);
+        let skip0 = l[6] + 32;
+        let convt3 = ConvTranspose2d::new(&mut p, "convt3", shape(skip0, skip0, 3, 2), pt)?;
+        norms.push(LayerNorm::new(&mut p, "layer_norm9", skip0, LN_EPS)?);
+        let convt4 = Conv2d::new(&mut p, "convt4", skip0, CHANNELS, 1)?;
+        let bottleneck = (o.image_size / 8).pow(2) * l[4];
+        let cdna_params = Linear::new(&mut p, "cdna_params", bottleneck, o.kernels * o.kernel_size * o.kernel_size)?;
+        let masks = o.kernels + 1 + usize::from(o.compositing == Compositing::All);
+        let convt7 = Conv2d::new(&mut p, "convt7", skip0, masks, 1)?;
+        let state_pred = Linear::new(&mut p, "state_pred", sa, cfg.pose_dim)?;
+        let info = ModelInfo {
+            name: "cdna".into(),
+            display_name: "CDNA".into(),
+            representation: Representation::Image { size: o.image_size },
+            features: Features { action_conditioned: true, optical_flow: true, image: true, ..Features::default() },
+            parameters: p.parameter_count(),
+            extends_horizon: true,
+            training: TrainingDefaults { loss: LossKind::Mse, epochs: 5, learning_rate: 1e-3, batch_size: 8 },
+        };
+        Ok(Cdna {
+            info,
+            enc0,
+            lstms,
+            norms,
+            conv2,
+            conv3,
+            conv4,
+            convt1,
+            convt2,
+            convt3,
+            convt4,
+            convt7,
+            cdna_params,
+            state_pred,
+            kernel_size: o.kernel_size,
+            kernels: o.kernels,
+            compositing: o.compositing,
+            schedsamp_k: o.schedsamp_k,
+            seed: cfg.seed,
+            step: AtomicU64::new(0),
+            varmap: p.into_varmap(),
+        })
+    }
+
+    /// The state chain s_0 = p_0, s_{i+1} = state_pred([p_{i+1}, s_i]) for i = 0 .. c+h-2:
+    /// c + h tensors `[B, P]`.
+    fn states(&self, batch: &Batch, fc: &BoundLinear) -> Result<Vec<Tensor>> {
+        let steps = batch.context + batch.horizon;
+        let poses = batch.poses.narrow(1, 0, steps)?.transpose(0, 1)?.contiguous()?;
+        let mut states = vec![poses.get(0)?];
+        for i in 0..steps - 1 {
+            let sa = Tensor::cat(&[&poses.get(i + 1)?, &states[i]], 1)?;
+            states.push(fc.forward(&sa)?);
+        }
+        Ok(states)
+    }
+
+    /// The scheduled-sampling masks of one training batch at the current step: for each of
+    /// the h − 1 horizon input steps, round(B·p) windows drawn at random get 1.
+    fn truth_masks(&self, b: usize, h: usize, device: &candle_core::Device) -> Result<Vec<Tensor>> {
+        let step = self.step.load(Ordering::Relaxed);
+        let n_truth = (b as f64 * ground_truth_probability(self.schedsamp_k, step)).round() as usize;
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        rng.set_stream(step);
+        (0..h.saturating_sub(1))
+            .map(|_| {
+                let mut idx: Vec<usize> = (0..b).collect();
+                idx.shuffle(&mut rng);
+                let mut m = vec![0f32; b];
+                idx[..n_truth.min(b)].iter().for_each(|&i| m[i] = 1.0);
+                Tensor::from_vec(m, b, device)
+            })
+            .collect()
+    }
+
+    /// The h predicted frames `[B, h, 3, S, S]` and the c + h states of the chain; in
+    /// [`Mode::Train`] with scheduled sampling (when k > 0), else closed-loop.
+    fn run(&self, batch: &Batch, mode: Mode) -> Result<(Tensor, Vec<Tensor>)> {
+        let fc = self.state_pred.bind(mode)?;
+        let states = self.states(batch, &fc)?;
+        let cell = CdnaCell {
+            model: self,
+            mode,
+            lstms: self.lstms.iter().map(|l| l.bind(mode)).collect::<Result<_>>()?,
+            conv4: self.conv4.bind(mode)?,
+            convt4: self.convt4.bind(mode)?,
+            convt7: self.convt7.bind(mode)?,
+            cdna_params: self.cdna_params.bind(mode)?,
+            states: &states,
+        };
+        let frames = match mode {
+            Mode::Train if self.schedsamp_k > 0.0 => {
+                let masks = self.truth_masks(batch.len(), batch.horizon, batch.frames.device())?;
+                rollout_scheduled(&cell, batch, &masks)?
+            }
+            _ => rollout(&cell, batch)?,
+        };
+        Ok((frames, states))
+    }
+
+    /// The predicted states s_c .. s_{c+h-1} `[B, h, P]` of a chain from [`Cdna::run`].
+    fn horizon_states(batch: &Batch, states: &[Tensor]) -> Result<Tensor> {
+        Tensor::stack(&states[batch.context..batch.context + batch.horizon], 1)
+    }
+}
+
+/// Pads `x` `[B, C, H, W]` as TensorFlow's "SAME" for a k×k kernel with `stride`: total
+/// max((⌈H/s⌉ − 1)·s + k − H, 0), the smaller half before.
+fn pad_same(x: &Tensor, k: usize, stride: usize) -> Result<Tensor> {
+    let mut x = x.clone();
+    for dim in [2, 3] {
+        let n = x.dims()[dim];
+        let total = ((n.div_ceil(stride) - 1) * stride + k).saturating_sub(n);
+        x = x.pad_with_zeros(dim, total / 2, total - total / 2)?;
+    }
+    Ok(x)
+}
+
+/// A "SAME" transposed convolution of stride 2: the unpadded one, cropped to 2H × 2W from
+/// the start (TensorFlow's alignment for odd kernels: no padding before).
+fn transposed_same(layer: &ConvTranspose2d, x: &Tensor, mode: Mode) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    layer.forward(x, mode)?.narrow(2, 0, 2 * h)?.narrow(3, 0, 2 * w)
+}
+
+/// Softmax over dim 1 (the masks) from primitive ops (candle_nn's softmax has no gradient); the detached
+/// maximum only shifts the logits.
+pub fn softmax_channels(x: &Tensor) -> Result<Tensor> {
+    let e = x.broadcast_sub(&x.max_keepdim(1)?.detach())?.exp()?;
+    e.broadcast_div(&e.sum_keepdim(1)?)
+}
+
+/// The CDNA kernels from the flattened bottleneck: `[B, N, k, k]`, each non-negative
+/// (relu(x − 1e-12) + 1e-12) and summing to 1.
+pub fn normalised_kernels(raw: &Tensor, kernels: usize, k: usize) -> Result<Tensor> {
+    let b = raw.dims2()?.0;
+    let positive = ((raw.reshape((b, kernels, k * k))? - RELU_SHIFT)?.relu()? + RELU_SHIFT)?;
+    positive.broadcast_div(&positive.sum_keepdim(D::Minus1)?)?.reshape((b, kernels, k, k))
+}
+
+/// CDNA's layers bound for one forward pass, with the precomputed state chain.
+struct CdnaCell<'a> {
+    model: &'a Cdna,
+    mode: Mode,
+    lstms: Vec<BoundConvLstm>,
+    conv4: BoundConv2d,
+    convt4: BoundConv2d,
+    convt7: BoundConv2d,
+    cdna_params: BoundLinear,
+    states: &'a [Tensor],
+}
+
+impl CdnaCell<'_> {
+    /// ConvLSTM `i` on `x`, then its layer norm (the state keeps the un-normalised h, as
+    /// Finn's `lstm_state`).
+    fn lstm(&self, i: usize, x: &Tensor, s: &ConvLstmState) -> Result<(Tensor, ConvLstmState)> {
+        let next = self.lstms[i].step(&[Channels::All(x)], s)?;
+        let h = next.h()?.expect("a ConvLSTM step gives a non-zero state");
+        Ok((self.model.norms[i + 1].forward(&h, self.mode)?, next))
+    }
+}
+
+impl RecurrentCell for CdnaCell<'_> {
+    /// The seven ConvLSTM states and the step index (into the state chain).
+    type State = (Vec<ConvLstmState>, usize);
+
+    fn zero_state(&self, _batch: usize) -> Result<Self::State> {
+        Ok((vec![ConvLstmState::zero(); LSTM_SIZE.len()], 0))
+    }
+
+    fn step(&self, x: &Tensor, action: &Tensor, _state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
+        let (m, mode) = (self.model, self.mode);
+        let (st, i) = s;
+        let state_action = Tensor::cat(&[action, &self.states[i]], 1)?;
+        let enc0 = m.norms[0].forward(&m.enc0.forward(&pad_same(x, 5, 2)?, mode)?, mode)?.relu()?;
+        let (hidden1, s1) = self.lstm(0, &enc0, &st[0])?;
+        let (hidden2, s2) = self.lstm(1, &hidden1, &st[1])?;
+        let enc1 = m.conv2.forward(&pad_same(&hidden2, 3, 2)?, mode)?.relu()?;
+        let (hidden3, s3) = self.lstm(2, &enc1, &st[2])?;
+        let (hidden4, s4) = self.lstm(3, &hidden3, &st[3])?;
+        let enc2 = m.conv3.forward(&pad_same(&hidden4, 3, 2)?, mode)?.relu()?;
+        let enc3 = self.conv4.forward_relu(&[Channels::Constant(&state_action), Channels::All(&enc2)])?;
+        let (hidden5, s5) = self.lstm(4, &enc3, &st[4])?;
+        let enc4 = transposed_same(&m.convt1, &hidden5, mode)?.relu()?;
+        let (hidden6, s6) = self.lstm(5, &enc4, &st[5])?;
+        let enc5 = transposed_same(&m.convt2, &Tensor::cat(&[&hidden6, &enc1], 1)?, mode)?.relu()?;
+        let (hidden7, s7) = self.lstm(6, &enc5, &st[6])?;
+        let enc6 = transposed_same(&m.convt3, &Tensor::cat(&[&hidden7, &enc0], 1)?, mode)?;
+        let enc6 = m.norms[8].forward(&enc6, mode)?.relu()?;
+        let generated = candle_nn::ops::sigmoid(&self.convt4.forward_relu(&[Channels::All(&enc6)])?)?;
+
+        let b = x.dims()[0];
+        let raw = self.cdna_params.forward(&hidden5.flatten_from(1)?)?;
+        let kernels = normalised_kernels(&raw, m.kernels, m.kernel_size)?;
+        let used = match m.compositing {
+            Compositing::Finn => m.kernels - 1,
+            Compositing::All => m.kernels,
+        };
+        let transformed = apply_kernels(x, &kernels.narrow(1, 0, used)?)?; // [B, used, 3, S, S]
+        let masks = softmax_channels(&self.convt7.forward_relu(&[Channels::All(&enc6)])?)?; // [B, used + 2, S, S]
+        let candidates = Tensor::cat(&[&x.unsqueeze(1)?, &generated.unsqueeze(1)?, &transformed], 1)?;
+        let y = candidates.broadcast_mul(&masks.unsqueeze(2)?)?.sum(1)?;
+        debug_assert_eq!(y.dims()[0], b);
+        Ok((y, (vec![s1, s2, s3, s4, s5, s6, s7], i + 1)))
+    }
+}
+
+impl Model for Cdna {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
+        Ok(self.run(batch, mode)?.0)
+    }
+
+    fn varmap(&self) -> Option<&VarMap> {
+        Some(&self.varmap)
+    }
+
+    /// `kind` over the predicted frames (MSE in the study) + 1e-4 · MSE of the predicted
+    /// states against the true poses p_c .. p_{c+h-1}.
+    fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
+        let (frames, states) = self.run(batch, Mode::Train)?;
+        let frame_loss = crate::train::loss::horizon_loss(kind, &frames, &batch.target()?)?;
+        let predicted = Cdna::horizon_states(batch, &states)?;
+        let truth = batch.poses.narrow(1, batch.context, batch.horizon)?.to_dtype(DType::F32)?;
+        let state_loss = (predicted - truth)?.sqr()?.mean_all()?;
+        frame_loss + (state_loss * STATE_LOSS_WEIGHT)?
+    }
+
+    fn set_training_step(&self, step: u64) {
+        self.step.store(step, Ordering::Relaxed);
+    }
+}
