@@ -35,7 +35,8 @@ models:
   - name: actvp
   - name: mlp
   - name: mlp_ac
-  - name: cdna
+  - name: cdna          # study settings are its defaults: 64x64, batch 8, lr 1e-3, MSE + 1e-4 state
+                        # MSE, scheduled sampling k = 900, 5 epochs (~22k iterations, see models/cdna.rs)
   - name: svg
 training:
   validation: tail      # the last 10 % of train windows in trial order, as the study

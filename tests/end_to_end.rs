@@ -10,7 +10,17 @@ use tactile_bench::record::{Manifest, ResultRecord, Role};
 use tactile_bench::runner::{run, RunOptions};
 
 fn spec_yaml(root: &Path, models: &[&str]) -> String {
-    spec_yaml_with(root, &models.iter().map(|m| format!("  - name: {m}\n")).collect::<String>())
+    spec_yaml_with(root, &models.iter().map(|m| format!("  - name: {m}\n{}", small_options(m))).collect::<String>())
+}
+
+/// Options that keep the costliest models fast here: CDNA on 16×16 images (the smallest that
+/// standard SSIM takes; the architecture is the same, its 64×64 training step takes about a
+/// minute on a 2-core machine).
+fn small_options(model: &str) -> &'static str {
+    match model {
+        "cdna" => "    options: { image_size: 16 }\n",
+        _ => "",
+    }
 }
 
 /// A synthetic-data spec whose `models:` list is `models` (YAML list items).

@@ -229,3 +229,45 @@ fn the_training_loss_adds_the_state_term() {
     let state_term = loss - frame_mse;
     assert!(state_term > 0.0 && state_term < 1e-4, "state term {state_term}");
 }
+
+/// CDNA's 5×5 ConvLSTMs run on planes smaller than the kernel (its 8×8 bottleneck of 64×64
+/// images is 1×1 at `image_size: 8`): the shared convolution against a plain loop there.
+#[test]
+fn five_by_five_convolution_on_planes_smaller_than_the_kernel() {
+    for (h, w) in [(1, 1), (1, 2), (2, 3), (3, 1)] {
+        let (cin, cout, k) = (2, 3, 5);
+        let x = uniform(cin * h * w, 31, -1.0, 1.0);
+        let wt = uniform(cout * cin * k * k, 32, -1.0, 1.0);
+        let bias = uniform(cout, 33, -1.0, 1.0);
+        let xt = Var::from_vec(x.clone(), (1, cin, h, w), &Device::Cpu).unwrap();
+        let wv = Tensor::from_vec(wt.clone(), (cout, cin, k, k), &Device::Cpu).unwrap();
+        let bv = Tensor::from_vec(bias.clone(), cout, &Device::Cpu).unwrap();
+        let y = tactile_bench::models::conv::conv2d_same(xt.as_tensor(), &wv, &bv).unwrap();
+        let got = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let r = (k / 2) as i64;
+        for o in 0..cout {
+            for yy in 0..h {
+                for xx in 0..w {
+                    let mut want = bias[o];
+                    for c in 0..cin {
+                        for i in 0..k {
+                            for j in 0..k {
+                                let (sy, sx) = (yy as i64 + i as i64 - r, xx as i64 + j as i64 - r);
+                                if sy >= 0 && sx >= 0 && sy < h as i64 && sx < w as i64 {
+                                    want += wt[((o * cin + c) * k + i) * k + j] * x[(c * h + sy as usize) * w + sx as usize];
+                                }
+                            }
+                        }
+                    }
+                    let g = got[(o * h + yy) * w + xx];
+                    assert!((g - want).abs() < 1e-4, "{h}x{w}: {g} vs {want}");
+                }
+            }
+        }
+        let grads = y.sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(xt.as_tensor()).is_some());
+    }
+    let cfg = ModelConfig { context: 2, horizon: 2, ..ModelConfig::study() };
+    let m = cdna(&cfg, "image_size: 8");
+    assert_eq!(m.forward(&batch(2, &cfg, 8, 3), Mode::Eval).unwrap().dims(), [2, 2, 3, 8, 8]);
+}

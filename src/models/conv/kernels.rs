@@ -133,11 +133,15 @@ pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y
                 let dst = &mut row[(ya - y0) * w..(yb - y0) * w];
                 let start = ((ya + ky - pad) * w + kx) as isize - pad as isize;
                 let len = dst.len() as isize;
-                let skip_front = (-start).max(0) as usize;
-                let skip_back = (start + len - plane.len() as isize).max(0) as usize;
+                // Clamped: on planes narrower than the kernel radius the shift can exceed the
+                // block; every value left unwritten lies in a column zeroed below.
+                let skip_front = ((-start).max(0) as usize).min(dst.len());
+                let skip_back = ((start + len - plane.len() as isize).max(0) as usize).min(dst.len() - skip_front);
                 let copy = dst.len() - skip_front - skip_back;
-                let src_start = (start + skip_front as isize) as usize;
-                dst[skip_front..skip_front + copy].copy_from_slice(&plane[src_start..src_start + copy]);
+                if copy > 0 {
+                    let src_start = (start + skip_front as isize) as usize;
+                    dst[skip_front..skip_front + copy].copy_from_slice(&plane[src_start..src_start + copy]);
+                }
                 let (lo, hi) = valid_outputs(kx, w, k);
                 for r in dst.chunks_mut(w) {
                     r[..lo].fill(0.0);
@@ -162,6 +166,9 @@ pub(super) fn col2im_rows(cols: &[f32], cin: usize, h: usize, w: usize, k: usize
             for kx in 0..k {
                 let row = &cols[((c * k + ky) * k + kx) * n..][..n];
                 let (lo, hi) = valid_outputs(kx, w, k);
+                if lo == hi {
+                    continue; // the tap never lands inside the plane
+                }
                 for y in ylo.max(y0)..yhi.min(y1) {
                     let src = &row[(y - y0) * w + lo..(y - y0) * w + hi];
                     let dst = &mut plane[(y + ky - pad) * w + lo + kx - pad..][..hi - lo];

@@ -1,0 +1,132 @@
+//! Speed of a CDNA training step (batch 8, 10 + 10 frames of 64×64×3, the study's setting)
+//! and where its time goes, with ACTVP's training step (batch 32, 32×32) measured in the same
+//! run as the baseline.
+//!
+//! Threads are process-wide: `RAYON_NUM_THREADS=1 cargo bench --bench cdna` (the thread count
+//! is part of every benchmark's name). Groups:
+//!
+//! - `cdna`: one training step (forward, backward, Adam) on 8 windows, scheduled sampling at
+//!   step 0 (every window fed ground truth; the choice costs nothing measurable), and
+//!   closed-loop inference at batch 1 and 8.
+//! - `cdna-parts`: forward + backward of each layer kind at its CDNA shape for 8 images, one
+//!   rollout step's worth (a training step runs 19 of them): the seven 5×5 ConvLSTMs
+//!   (our custom op), the three strided and three transposed convolutions (candle's
+//!   `conv2d` / `conv_transpose2d`), and the kernel application + mask compositing.
+//! - `actvp`: ACTVP's training step at batch 32, the baseline.
+
+use candle_core::{Device, Tensor, Var};
+use criterion::{criterion_group, criterion_main, Criterion};
+use std::hint::black_box;
+use std::time::Duration;
+use tactile_bench::models::cdna::{normalised_kernels, softmax_channels};
+use tactile_bench::models::conv::{apply_kernels, Channels, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d};
+use tactile_bench::models::layers::{Init, ParamStore};
+use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::train::adam::Adam;
+
+fn threads() -> String {
+    format!("{}t", rayon::current_num_threads())
+}
+
+/// A random tensor; candle's generator is unseeded, which does not matter for timing.
+fn rand(dims: &[usize]) -> Tensor {
+    Tensor::rand(-1f32, 1f32, dims, &Device::Cpu).unwrap()
+}
+
+/// `b` random windows of 10 + 10 frames `size`×`size`×3 and 6-D poses.
+fn batch(b: usize, size: usize) -> Batch {
+    let frames = rand(&[b, 20, 3, size, size]).affine(0.5, 0.5).unwrap();
+    Batch { frames, poses: rand(&[b, 20, 6]).affine(0.5, 0.5).unwrap(), context: 10, horizon: 10 }
+}
+
+/// One training step of the registered model `name` on `train`.
+fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
+    let model: Box<dyn Model> = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
+    let mut g = c.benchmark_group(name);
+    g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(seconds));
+    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+    let kind = model.info().training.loss;
+    model.set_training_step(0);
+    g.bench_function(format!("train step b{} {}", train.len(), threads()), |bench| {
+        bench.iter(|| {
+            let loss = model.training_loss(train, kind).unwrap();
+            adam.step(&loss.backward().unwrap()).unwrap();
+            black_box(loss)
+        })
+    });
+    if name == "cdna" {
+        g.measurement_time(Duration::from_secs(10));
+        for b in [1, 8] {
+            let data = batch(b, 64);
+            g.bench_function(format!("inference b{b} {}", threads()), |bench| {
+                bench.iter(|| black_box(model.forward(&data, Mode::Eval).unwrap()))
+            });
+        }
+    }
+    g.finish();
+}
+
+fn cdna(c: &mut Criterion) {
+    train_step(c, "cdna", &batch(8, 64), 60);
+}
+
+fn actvp(c: &mut Criterion) {
+    train_step(c, "actvp", &batch(32, 32), 25);
+}
+
+/// Forward + backward of one layer call, the gradient of every input and parameter kept.
+fn fwd_bwd(out: Tensor) -> candle_core::backprop::GradStore {
+    out.sum_all().unwrap().backward().unwrap()
+}
+
+fn parts(c: &mut Criterion) {
+    let mut g = c.benchmark_group("cdna-parts");
+    g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(3));
+    let mut p = ParamStore::new(1, &Device::Cpu);
+    let b = 8;
+    // ConvLSTMs: (input channels, hidden, side), Finn's state1 .. state7 on 64×64 images.
+    let lstms = [(32, 32, 32), (32, 32, 32), (32, 64, 16), (64, 64, 16), (64, 128, 8), (128, 64, 16), (96, 32, 32)];
+    for (i, &(cin, hidden, side)) in lstms.iter().enumerate() {
+        let cell = ConvLstm::new(&mut p, &format!("state{}", i + 1), cin, hidden, 5).unwrap().bind(Mode::Train).unwrap();
+        let x = Var::from_tensor(&rand(&[b, cin, side, side])).unwrap();
+        let s0 = cell.step(&[Channels::All(&rand(&[b, cin, side, side]))], &ConvLstmState::zero()).unwrap();
+        g.bench_function(format!("state{} convlstm {cin}+{hidden}->{hidden} 5x5 {side}x{side} {}", i + 1, threads()), |bench| {
+            bench.iter(|| {
+                let s = cell.step(&[Channels::All(x.as_tensor())], &s0).unwrap();
+                black_box(fwd_bwd(s.h().unwrap().unwrap()))
+            })
+        });
+    }
+    // Strided convolutions (the input padded as TensorFlow's SAME).
+    for (name, cin, cout, k, side) in [("scale1_conv1", 3, 32, 5, 64), ("conv2", 32, 32, 3, 32), ("conv3", 64, 64, 3, 16)] {
+        let conv = StridedConv2d::new(&mut p, name, ConvShape { in_ch: cin, out_ch: cout, k, stride: 2, padding: 0 }, Init::PyTorch).unwrap();
+        let x = Var::from_tensor(&rand(&[b, cin, side + k - 2, side + k - 2])).unwrap();
+        g.bench_function(format!("{name} conv {cin}->{cout} {k}x{k}/2 from {side}x{side} {}", threads()), |bench| {
+            bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))
+        });
+    }
+    for (name, ch, side) in [("convt1", 128, 8), ("convt2", 96, 16), ("convt3", 64, 32)] {
+        let conv = ConvTranspose2d::new(&mut p, name, ConvShape { in_ch: ch, out_ch: ch, k: 3, stride: 2, padding: 0 }, Init::PyTorch).unwrap();
+        let x = Var::from_tensor(&rand(&[b, ch, side, side])).unwrap();
+        g.bench_function(format!("{name} transposed {ch}->{ch} 3x3/2 from {side}x{side} {}", threads()), |bench| {
+            bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))
+        });
+    }
+    let image = Var::from_tensor(&rand(&[b, 3, 64, 64])).unwrap();
+    let raw = Var::from_tensor(&rand(&[b, 90])).unwrap();
+    let logits = Var::from_tensor(&rand(&[b, 11, 64, 64])).unwrap();
+    let generated = Var::from_tensor(&rand(&[b, 1, 3, 64, 64])).unwrap();
+    g.bench_function(format!("kernels + masks + compositing 64x64 {}", threads()), |bench| {
+        bench.iter(|| {
+            let kernels = normalised_kernels(raw.as_tensor(), 10, 3).unwrap();
+            let transformed = apply_kernels(image.as_tensor(), &kernels.narrow(1, 0, 9).unwrap()).unwrap();
+            let masks = softmax_channels(logits.as_tensor()).unwrap();
+            let candidates = Tensor::cat(&[&image.as_tensor().unsqueeze(1).unwrap(), generated.as_tensor(), &transformed], 1).unwrap();
+            black_box(fwd_bwd(candidates.broadcast_mul(&masks.unsqueeze(2).unwrap()).unwrap().sum(1).unwrap()))
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, parts, cdna, actvp);
+criterion_main!(benches);
