@@ -35,7 +35,8 @@ models:
   - name: actvp
   - name: mlp
   - name: mlp_ac
-  - name: cdna
+  - name: cdna          # study settings are its defaults: 64x64, batch 8, lr 1e-3, MSE + 1e-4 state
+                        # MSE, scheduled sampling k = 900, 5 epochs (~22k iterations, see models/cdna.rs)
   - name: svg           # SVG-LP; its study defaults, written out (STUDY §5)
     training: { epochs: 100, learning_rate: 0.0001, batch_size: 16, loss: l1 }
     # options: { batch_norm_at_test: batch, action: current }   # the study's code exactly

@@ -433,3 +433,55 @@ fn a_run_killed_between_the_weights_and_the_state_resumes_exactly() {
     assert_eq!((resumed.best_epoch, resumed.epochs_run), (whole.best_epoch, whole.epochs_run));
     assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
 }
+
+/// A model that records the training steps the trainer announces (ACTP inside).
+struct StepRecorder {
+    inner: Box<dyn Model>,
+    steps: std::sync::Mutex<Vec<u64>>,
+}
+
+impl Model for StepRecorder {
+    fn info(&self) -> &tactile_bench::models::ModelInfo {
+        self.inner.info()
+    }
+    fn forward(&self, batch: &Batch, mode: tactile_bench::models::Mode) -> candle_core::Result<Tensor> {
+        self.inner.forward(batch, mode)
+    }
+    fn varmap(&self) -> Option<&candle_nn::VarMap> {
+        self.inner.varmap()
+    }
+    fn set_training_step(&self, step: u64) {
+        self.steps.lock().unwrap().push(step);
+    }
+}
+
+#[test]
+fn the_trainer_announces_the_step_before_every_batch_and_resumes_the_count() {
+    let toy = Toy::new(2, 40, 3, false);
+    let windows = toy.windows();
+    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
+    let dir = tempfile::tempdir().unwrap();
+    let s = settings(dir.path(), LossKind::Mse, 3, 1e-3);
+    let per_epoch = train.len().div_ceil(s.batch_size) as u64;
+    assert!(per_epoch >= 2);
+    let recorder = || StepRecorder { inner: model("actp", "hidden: 8"), steps: Default::default() };
+    // Killed in the third epoch (after its first batch): steps 0 .. 2·per_epoch + 1 announced.
+    let calls_per_epoch = per_epoch as usize + val.len().div_ceil(s.batch_size);
+    let calls = std::cell::Cell::new(0usize);
+    let failing = |w: &[WindowRef]| {
+        calls.set(calls.get() + 1);
+        if calls.get() > 2 * calls_per_epoch + 1 {
+            candle_core::bail!("killed")
+        }
+        toy.batch(w)
+    };
+    let first = recorder();
+    assert!(fit(&first, &s, &train, &val, &failing, &Progress::quiet()).is_err());
+    let announced = first.steps.lock().unwrap().clone();
+    assert_eq!(announced[..2 * per_epoch as usize], (0..2 * per_epoch).collect::<Vec<_>>());
+    // Resumed in a fresh process after epoch 2: the count continues from the restored steps.
+    let second = recorder();
+    let r = fit(&second, &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    assert_eq!(r.resumed_from, Some(2));
+    assert_eq!(*second.steps.lock().unwrap(), (2 * per_epoch..3 * per_epoch).collect::<Vec<_>>());
+}
