@@ -16,4 +16,5 @@ pub mod report;
 pub mod runner;
 pub mod slip;
 pub mod spec;
+pub mod stream;
 pub mod train;

@@ -243,6 +243,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
+        save_forest(study, c, k, &train_samples[j])?;
         let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
         slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
     }
@@ -275,6 +276,13 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         trace,
         slip,
     })
+}
+
+/// Keeps what rebuilds the cell's slip forest at horizon `k` in the results folder
+/// ([`crate::slip::store`]), for the streaming predictor.
+fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples) -> anyhow::Result<()> {
+    let path = crate::slip::store::forest_path(&study.dir, &c.id.stem(), k);
+    crate::slip::store::save_samples(&path, train, &study.spec.slip.forest)
 }
 
 /// Test trials for a forest from (trial index, role, first test time, samples).

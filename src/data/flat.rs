@@ -183,6 +183,23 @@ fn trial_files(dir: &Path, folder: &str, name: &str, sensor: u8) -> Result<Trial
     })
 }
 
+/// Reads one trial folder of the flat dataset (`<dataset>/<train|test>/<trial>`), streams
+/// aligned as in [`load_flat`]; errors name the folder or file.
+pub fn read_trial_folder(path: &Path, sensor: u8) -> Result<RawTrial> {
+    if !path.is_dir() {
+        bail!("{}: not a trial folder (expected <dataset>/train/<trial> or <dataset>/test/<trial>)", path.display());
+    }
+    let path = path.canonicalize().with_context(|| format!("{}: cannot resolve", path.display()))?;
+    let name = path.file_name().and_then(|n| n.to_str());
+    let folder_path = path.parent();
+    let folder = folder_path.and_then(|p| p.file_name()).and_then(|n| n.to_str());
+    let (Some(name), Some(folder), Some(dir)) = (name, folder, folder_path.and_then(|p| p.parent())) else {
+        bail!("{}: not a trial folder (expected <dataset>/train/<trial> or <dataset>/test/<trial>)", path.display());
+    };
+    let files = trial_files(dir, folder, name, sensor)?;
+    read_trial(&files, &mut Sha256::new())
+}
+
 /// Reads a file's bytes and feeds them to the data hash.
 fn read_hashed(file: &TrialFile, hasher: &mut Sha256) -> Result<Vec<u8>> {
     let bytes = std::fs::read(&file.path)

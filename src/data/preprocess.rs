@@ -71,19 +71,26 @@ fn axis_major(tactile: &[f32], offset: bool) -> Vec<f64> {
     let shift = if offset { offsets(tactile) } else { [0.0; TACTILE_DIM] };
     let mut out = Vec::with_capacity(tactile.len());
     for row in tactile.chunks_exact(TACTILE_DIM) {
-        for axis in 0..3 {
-            for k in 0..TAXELS {
-                let c = k * 3 + axis;
-                out.push(row[c] as f64 + shift[c]);
-            }
-        }
+        axis_major_row(row, &shift, &mut out);
     }
     out
 }
 
+/// Appends one taxel-major sensor row, shifted by `shift` (per file column), in axis-major
+/// order: x1..x16, y1..y16, z1..z16, in f64.
+pub fn axis_major_row(row: &[f32], shift: &[f64; TACTILE_DIM], out: &mut Vec<f64>) {
+    for axis in 0..3 {
+        for k in 0..TAXELS {
+            let c = k * 3 + axis;
+            out.push(row[c] as f64 + shift[c]);
+        }
+    }
+}
+
 /// Per file column (taxel-major), the constant that brings the first frame's value to its
-/// axis's truncated mean.
-fn offsets(tactile: &[f32]) -> [f64; TACTILE_DIM] {
+/// axis's truncated mean (the offset of step 1; `tactile` starts with the trial's first
+/// frame; all zeros when it has none).
+pub fn offsets(tactile: &[f32]) -> [f64; TACTILE_DIM] {
     let mut shift = [0.0; TACTILE_DIM];
     let Some(first) = tactile.get(..TACTILE_DIM) else { return shift };
     for axis in 0..3 {
@@ -118,22 +125,41 @@ fn moving_average(
 
 /// Poses, row-major, in the given angle presentation.
 fn poses(ee: &[[f64; 7]], angles: Angles) -> Vec<f64> {
-    let mut euler: Vec<[f64; 3]> =
-        ee.iter().map(|e| quat_to_euler_zyx_deg([e[3], e[4], e[5], e[6]])).collect();
-    if angles == Angles::Unwrapped {
-        for a in 0..3 {
-            let mut series: Vec<f64> = euler.iter().map(|e| e[a]).collect();
-            unwrap_deg(&mut series);
-            for (e, v) in euler.iter_mut().zip(series) {
-                e[a] = v;
+    let mut converter = PoseConverter::new(angles);
+    let mut out = Vec::with_capacity(ee.len() * pose_dim(angles));
+    for e in ee {
+        converter.push(e, &mut out);
+    }
+    out
+}
+
+/// Turns end-effector poses into the pose values of step 2, one frame at a time in trial
+/// order (causal: [`Angles::Unwrapped`] carries its unwrapping state from frame to frame).
+/// Cloning it continues a trial on a copy (for planned poses).
+#[derive(Debug, Clone, Copy)]
+pub struct PoseConverter {
+    angles: Angles,
+    unwrap: [Unwrapper; 3],
+}
+
+impl PoseConverter {
+    /// A converter at the start of a trial.
+    pub fn new(angles: Angles) -> Self {
+        PoseConverter { angles, unwrap: [Unwrapper::default(); 3] }
+    }
+
+    /// Appends the [`pose_dim`] values of the next frame's pose `e` (position, quaternion
+    /// x, y, z, w).
+    pub fn push(&mut self, e: &[f64; 7], out: &mut Vec<f64>) {
+        let mut a = quat_to_euler_zyx_deg([e[3], e[4], e[5], e[6]]);
+        if self.angles == Angles::Unwrapped {
+            for (v, u) in a.iter_mut().zip(&mut self.unwrap) {
+                *v = u.next(*v);
             }
         }
-    }
-    let mut out = Vec::with_capacity(ee.len() * pose_dim(angles));
-    for (e, a) in ee.iter().zip(&euler) {
         out.extend_from_slice(&e[..3]);
-        match angles {
-            Angles::Wrapped | Angles::Unwrapped => out.extend_from_slice(a),
+        match self.angles {
+            Angles::Wrapped | Angles::Unwrapped => out.extend_from_slice(&a),
             Angles::Sincos => {
                 for v in a {
                     let (s, c) = v.to_radians().sin_cos();
@@ -142,24 +168,43 @@ fn poses(ee: &[[f64; 7]], angles: Angles) -> Vec<f64> {
             }
         }
     }
-    out
+}
+
+/// [`unwrap_deg`] one value at a time.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Unwrapper {
+    previous: Option<f64>,
+    correction: f64,
+}
+
+impl Unwrapper {
+    /// The unwrapped value of the next angle `x` (degrees) of the series.
+    pub fn next(&mut self, x: f64) -> f64 {
+        let Some(previous) = self.previous else {
+            self.previous = Some(x);
+            return x;
+        };
+        let d = x - (previous - self.correction);
+        let mut dm = (d + 180.0).rem_euclid(360.0) - 180.0;
+        if dm == -180.0 && d > 0.0 {
+            dm = 180.0;
+        }
+        if d.abs() >= 180.0 {
+            self.correction += dm - d;
+        }
+        let y = x + self.correction;
+        self.previous = Some(y);
+        y
+    }
 }
 
 /// Unwraps a series of angles in degrees in place, like `numpy.unwrap(x, period=360)`:
 /// every jump of 180° or more between neighbours is replaced by its equivalent in
 /// [-180, 180) (a jump of exactly +180 stays +180).
 pub fn unwrap_deg(x: &mut [f64]) {
-    let mut correction = 0.0;
-    for i in 1..x.len() {
-        let d = x[i] - (x[i - 1] - correction);
-        let mut dm = (d + 180.0).rem_euclid(360.0) - 180.0;
-        if dm == -180.0 && d > 0.0 {
-            dm = 180.0;
-        }
-        if d.abs() >= 180.0 {
-            correction += dm - d;
-        }
-        x[i] += correction;
+    let mut u = Unwrapper::default();
+    for v in x {
+        *v = u.next(*v);
     }
 }
 

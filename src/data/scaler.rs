@@ -40,15 +40,28 @@ impl Scaler {
 
     /// Maps normalised tactile values (one or more 48-value frames) back to sensor units.
     pub fn unscale_tactile(&self, normalised: &[f32]) -> Vec<f32> {
-        normalised
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let c = i % TACTILE_DIM;
-                let (lo, hi) = (self.tactile_min[c] as f64, self.tactile_max[c] as f64);
-                (v as f64 * (hi - lo) + lo) as f32
-            })
-            .collect()
+        let mut out = vec![0.0; normalised.len()];
+        self.unscale_tactile_into(normalised, &mut out);
+        out
+    }
+
+    /// [`Scaler::unscale_tactile`] into `out` (as long as `normalised`).
+    pub fn unscale_tactile_into(&self, normalised: &[f32], out: &mut [f32]) {
+        for (i, (o, &v)) in out.iter_mut().zip(normalised).enumerate() {
+            let c = i % TACTILE_DIM;
+            let (lo, hi) = (self.tactile_min[c] as f64, self.tactile_max[c] as f64);
+            *o = (v as f64 * (hi - lo) + lo) as f32;
+        }
+    }
+
+    /// Scales tactile frames (rows of 48) into `out`, as [`Scaler::apply`] does.
+    pub fn scale_tactile_into(&self, values: &[f32], out: &mut [f32]) {
+        scale_into(values, &self.tactile_min, &self.tactile_max, out);
+    }
+
+    /// Scales poses (rows of the pose width) into `out`, as [`Scaler::apply`] does.
+    pub fn scale_pose_into(&self, values: &[f32], out: &mut [f32]) {
+        scale_into(values, &self.pose_min, &self.pose_max, out);
     }
 }
 
@@ -77,20 +90,19 @@ fn min_max<'a>(data: impl Iterator<Item = &'a [f32]>, dim: usize) -> (Vec<f32>, 
 
 /// `(v - min) / (max - min)` per channel, computed in f64; 0 for a constant channel.
 fn scale(values: &[f32], min: &[f32], max: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0; values.len()];
+    scale_into(values, min, max, &mut out);
+    out
+}
+
+/// [`scale`] into `out`.
+fn scale_into(values: &[f32], min: &[f32], max: &[f32], out: &mut [f32]) {
     let dim = min.len();
-    values
-        .iter()
-        .enumerate()
-        .map(|(i, &v)| {
-            let c = i % dim;
-            let (lo, hi) = (min[c] as f64, max[c] as f64);
-            if hi > lo {
-                ((v as f64 - lo) / (hi - lo)) as f32
-            } else {
-                0.0
-            }
-        })
-        .collect()
+    for (i, (o, &v)) in out.iter_mut().zip(values).enumerate() {
+        let c = i % dim;
+        let (lo, hi) = (min[c] as f64, max[c] as f64);
+        *o = if hi > lo { ((v as f64 - lo) / (hi - lo)) as f32 } else { 0.0 };
+    }
 }
 
 #[cfg(test)]

@@ -238,7 +238,8 @@ pub fn lstm_hidden(act: &Tensor, c: &Tensor) -> Result<Tensor> {
 
 
 /// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
-fn sigmoid_in_place(v: &mut [f32]) {
+#[inline(always)]
+pub(crate) fn sigmoid_in_place(v: &mut [f32]) {
     for x in v {
         *x = 1.0 / (1.0 + super::fastmath::exp(-*x));
     }
@@ -246,7 +247,8 @@ fn sigmoid_in_place(v: &mut [f32]) {
 
 /// tanh(x) = 1 − 2 / (1 + e^(2x)) for every element of `v`, in place (absolute error about
 /// 1e-7 near 0, exact ±1 in the tails).
-fn tanh_in_place(v: &mut [f32]) {
+#[inline(always)]
+pub(crate) fn tanh_in_place(v: &mut [f32]) {
     for x in v {
         *x = 1.0 - 2.0 / (1.0 + super::fastmath::exp(2.0 * *x));
     }

@@ -5,6 +5,7 @@
 pub mod actp;
 pub mod actvp;
 pub mod conv;
+pub mod fast;
 pub mod fastmath;
 pub mod layers;
 pub mod mlp;
@@ -193,5 +194,13 @@ pub trait Model: Send + Sync {
     /// term, every rollout step) overrides it.
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
         crate::train::loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
+    }
+
+    /// A dedicated inference path for a recurrent model driven by the shared rollout: its
+    /// step on plain f32 buffers, with a copy of the current weights
+    /// ([`fast::FastRecurrent`]). `None` (the default): the model is served through
+    /// [`Model::forward`].
+    fn fast_recurrent(&self) -> Option<anyhow::Result<Box<dyn fast::FastRecurrent>>> {
+        None
     }
 }

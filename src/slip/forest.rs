@@ -147,6 +147,20 @@ impl SlipForest {
         self.forest.predict(&view)[0]
     }
 
+    /// Slip probability of every row of `features` (row-major, [`Self::n_features`] per
+    /// row) into `out` (one value per row).
+    ///
+    /// # Panics
+    /// When the lengths do not fit.
+    pub fn proba_rows(&self, features: &[f64], out: &mut [f64]) {
+        let rows = out.len();
+        assert_eq!(features.len(), rows * self.n_features, "slip forest: fitted on {} features", self.n_features);
+        let view = nd17::ArrayView2::from_shape((rows, self.n_features), features).expect("rows × features");
+        for (o, p) in out.iter_mut().zip(self.forest.predict(&view)) {
+            *o = p;
+        }
+    }
+
     /// Slip (true) or not for one sample.
     pub fn predict_one(&self, features: &[f64]) -> bool {
         self.proba_one(features) > 0.5

@@ -41,6 +41,7 @@ pub mod pipeline;
 pub mod plots;
 pub mod score;
 mod spec;
+pub mod store;
 pub mod synthetic;
 
 pub use features::{frame_features, SlipFeatures};

@@ -92,6 +92,33 @@ impl Samples {
     pub fn slip_rows(&self) -> usize {
         self.targets.iter().filter(|t| **t).count()
     }
+
+    /// The feature kind of the rows.
+    pub fn kind(&self) -> SlipFeatures {
+        self.kind
+    }
+
+    /// The feature rows, row-major `len × kind.dim()`.
+    pub fn features(&self) -> &[f64] {
+        &self.features
+    }
+
+    /// The slip target of every row.
+    pub fn targets(&self) -> &[bool] {
+        &self.targets
+    }
+
+    /// Rows from their features (row-major, `kind.dim()` per row) and targets.
+    pub fn from_parts(kind: SlipFeatures, features: Vec<f64>, targets: Vec<bool>) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            features.len() == targets.len() * kind.dim(),
+            "slip samples: {} feature values for {} rows of {}",
+            features.len(),
+            targets.len(),
+            kind.dim()
+        );
+        Ok(Samples { kind, features, targets })
+    }
 }
 
 /// One test trial's samples for a forest: row i is the frame expected at `first_t + i + step`.

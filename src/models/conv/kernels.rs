@@ -286,41 +286,6 @@ pub(super) fn constant_planes_weight_grad(dw: &mut [f32], values: &[f32], dy: &[
 
 // ---- Vectorised elementwise math ------------------------------------------------------------
 
-/// Defines `$name` as `$kernel` compiled for the widest vector unit the CPU offers (AVX-512,
-/// else AVX2, else the build's baseline), chosen at run time. `$kernel` must be
-/// `#[inline(always)]` so that it is compiled anew inside each variant.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $kernel:ident) => {
-        $(#[$meta])*
-        #[allow(clippy::too_many_arguments)]
-        pub(super) fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                #[allow(clippy::too_many_arguments)]
-                fn wide($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                #[allow(clippy::too_many_arguments)]
-                fn narrow($($arg: $ty),*) {
-                    $kernel($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F.
-                    return unsafe { wide($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA.
-                    return unsafe { narrow($($arg),*) };
-                }
-            }
-            $kernel($($arg),*)
-        }
-    };
-}
-
-
 /// The logistic function 1 / (1 + e⁻ˣ).
 #[inline(always)]
 pub(super) fn sigmoid(x: f32) -> f32 {
@@ -373,15 +338,15 @@ fn gates_backward_kernel(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new
     }
 }
 
-multiversion! {
+crate::models::fastmath::multiversion! {
     /// The ConvLSTM update of one image (i, f, o = σ, g = tanh, c' = f·c + i·g,
     /// h' = o·tanh c'), vectorised for this CPU.
-    fn gates_forward(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_out: &mut [MaybeUninit<f32>]) => gates_forward_kernel
+    pub(super) fn gates_forward(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_out: &mut [MaybeUninit<f32>]) => gates_forward_kernel
 }
 
-multiversion! {
+crate::models::fastmath::multiversion! {
     /// The backward pass of [`gates_forward`], vectorised for this CPU.
-    fn gates_backward(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) => gates_backward_kernel
+    pub(super) fn gates_backward(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) => gates_backward_kernel
 }
 
 #[cfg(test)]

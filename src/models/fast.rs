@@ -1,0 +1,282 @@
+//! A dedicated inference path for recurrent models: the same weights as the candle model,
+//! copied once into plain f32 buffers, and one step of the model over many windows at once
+//! on preallocated buffers (no tensor, no allocation per step).
+//!
+//! A model offers it through [`Model::fast_recurrent`](super::Model::fast_recurrent); the
+//! streaming predictor ([`crate::stream`]) drives it with the rollout rules of
+//! [`rollout`](super::rollout). The building blocks here ([`FastLinear`], [`FastLstm`] and the
+//! matrix kernel [`matmul_acc`]) follow the candle layers of [`super::layers`]: PyTorch's
+//! weight layout and gate order (i, f, g, o), the two LSTM biases summed, and the same
+//! activation formulas as the fused CPU LSTM operations.
+
+use super::layers::{sigmoid_in_place, tanh_in_place};
+use anyhow::Context;
+use candle_nn::VarMap;
+
+/// One step of a recurrent model on plain f32 buffers, for `n` windows at once.
+///
+/// Rows are windows: `x` and `out` are `[n, frame_len]`, `action` and `state_pose` are
+/// `[n, pose_len]`, `state` is `[n, state_len]` and is updated in place. The all-zero state
+/// buffer is the state at the start of every window. A step reads the inputs of row r only
+/// to compute row r, so rows may be at any point of their own windows.
+pub trait FastRecurrent: Send {
+    /// Values per frame (48 for taxel models).
+    fn frame_len(&self) -> usize;
+    /// Values per pose.
+    fn pose_len(&self) -> usize;
+    /// Values of one window's recurrent state.
+    fn state_len(&self) -> usize;
+    /// Makes room for steps of up to `rows` windows, so that [`FastRecurrent::step`] does
+    /// not allocate.
+    fn reserve(&mut self, rows: usize);
+    /// One step of `x.len() / frame_len` windows: input frame, action p_{i+1}, state pose p_0
+    /// and state in; predicted next frame out, state updated.
+    fn step(&mut self, x: &[f32], action: &[f32], state_pose: &[f32], state: &mut [f32], out: &mut [f32]);
+}
+
+/// The values of variable `name` of `varmap` and its shape.
+pub fn varmap_values(varmap: &VarMap, name: &str) -> anyhow::Result<(Vec<f32>, Vec<usize>)> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let var = data.get(name).with_context(|| format!("fast inference: the model has no variable {name}"))?;
+    let t = var.as_tensor();
+    let values = t.flatten_all()?.to_vec1::<f32>().with_context(|| format!("fast inference: reading {name}"))?;
+    Ok((values, t.dims().to_vec()))
+}
+
+/// `[out, in]` row-major → `[in, out]` row-major.
+fn transpose(w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f32> {
+    let mut t = vec![0f32; w.len()];
+    for o in 0..out_dim {
+        for i in 0..in_dim {
+            t[i * out_dim + o] = w[o * in_dim + i];
+        }
+    }
+    t
+}
+
+/// A weight matrix `[out, in]` of `varmap` (PyTorch layout), transposed to `[in, out]`.
+fn weight_t(varmap: &VarMap, name: &str) -> anyhow::Result<(Vec<f32>, usize, usize)> {
+    let (w, dims) = varmap_values(varmap, name)?;
+    let [out_dim, in_dim] = dims[..] else { anyhow::bail!("fast inference: {name} has shape {dims:?}, expected [out, in]") };
+    Ok((transpose(&w, out_dim, in_dim), in_dim, out_dim))
+}
+
+/// A vector of `len` values of `varmap`.
+fn vector(varmap: &VarMap, name: &str, len: usize) -> anyhow::Result<Vec<f32>> {
+    let (v, dims) = varmap_values(varmap, name)?;
+    anyhow::ensure!(dims == [len], "fast inference: {name} has shape {dims:?}, expected [{len}]");
+    Ok(v)
+}
+
+/// A [`Linear`](super::layers::Linear) layer as plain f32: `y = x·Wᵀ + b`.
+pub struct FastLinear {
+    weight_t: Vec<f32>,
+    bias: Vec<f32>,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+impl FastLinear {
+    /// Copies `<name>.weight` and `<name>.bias` from `varmap`.
+    pub fn from_varmap(varmap: &VarMap, name: &str) -> anyhow::Result<Self> {
+        let (weight_t, in_dim, out_dim) = weight_t(varmap, &format!("{name}.weight"))?;
+        let bias = vector(varmap, &format!("{name}.bias"), out_dim)?;
+        Ok(FastLinear { weight_t, bias, in_dim, out_dim })
+    }
+
+    /// Inputs per row.
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// Outputs per row.
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// `out[r] = x[r]·Wᵀ + b` for `rows` rows; row r of `x` starts at `r·x_stride`, `out` is
+    /// `[rows, out]`.
+    pub fn forward(&self, x: &[f32], x_stride: usize, rows: usize, out: &mut [f32]) {
+        let out = &mut out[..rows * self.out_dim];
+        for row in out.chunks_exact_mut(self.out_dim) {
+            row.fill(0.0);
+        }
+        matmul_acc(x, x_stride, rows, self.in_dim, &self.weight_t, self.out_dim, out);
+        for row in out.chunks_exact_mut(self.out_dim) {
+            for (v, &b) in row.iter_mut().zip(&self.bias) {
+                *v += b;
+            }
+        }
+    }
+}
+
+/// An [`Lstm`](super::layers::Lstm) layer as plain f32: gates i, f, g, o; the two biases
+/// summed as in [`super::layers::BoundLstm`].
+pub struct FastLstm {
+    w_ih_t: Vec<f32>,
+    w_hh_t: Vec<f32>,
+    bias: Vec<f32>,
+    in_dim: usize,
+    hidden: usize,
+}
+
+impl FastLstm {
+    /// Copies `<name>.weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0` and `bias_hh_l0` from
+    /// `varmap`.
+    pub fn from_varmap(varmap: &VarMap, name: &str) -> anyhow::Result<Self> {
+        let (w_ih_t, in_dim, gates) = weight_t(varmap, &format!("{name}.weight_ih_l0"))?;
+        let (w_hh_t, hidden, gates_hh) = weight_t(varmap, &format!("{name}.weight_hh_l0"))?;
+        anyhow::ensure!(gates == 4 * hidden && gates_hh == gates, "fast inference: {name} is not an LSTM of {gates} gate rows");
+        let bias_ih = vector(varmap, &format!("{name}.bias_ih_l0"), gates)?;
+        let bias_hh = vector(varmap, &format!("{name}.bias_hh_l0"), gates)?;
+        let bias = bias_ih.iter().zip(&bias_hh).map(|(a, b)| a + b).collect();
+        Ok(FastLstm { w_ih_t, w_hh_t, bias, in_dim, hidden })
+    }
+
+    /// Hidden size H.
+    pub fn hidden(&self) -> usize {
+        self.hidden
+    }
+
+    /// Inputs per row.
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// One step of `rows` rows. Row r's input starts at `x[r·x_stride]`; its state is
+    /// `state[r·state_stride + h_at ..]` (h, H values) and `[.. + c_at ..]` (c), updated in
+    /// place. `gates` is scratch of at least `rows · 4H` values, `tanh_c` of at least H.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        state: &mut [f32],
+        state_stride: usize,
+        (h_at, c_at): (usize, usize),
+        gates: &mut [f32],
+        tanh_c: &mut [f32],
+    ) {
+        let hd = self.hidden;
+        let gates = &mut gates[..rows * 4 * hd];
+        gates.fill(0.0);
+        matmul_acc(x, x_stride, rows, self.in_dim, &self.w_ih_t, 4 * hd, gates);
+        matmul_acc(&state[h_at..], state_stride, rows, hd, &self.w_hh_t, 4 * hd, gates);
+        let tanh_c = &mut tanh_c[..hd];
+        for (r, act) in gates.chunks_exact_mut(4 * hd).enumerate() {
+            for (a, &b) in act.iter_mut().zip(&self.bias) {
+                *a += b;
+            }
+            let (input_forget, rest) = act.split_at_mut(2 * hd);
+            let (g, o) = rest.split_at_mut(hd);
+            sigmoid_in_place(input_forget);
+            tanh_in_place(g);
+            sigmoid_in_place(o);
+            let row = &mut state[r * state_stride..];
+            let c = &mut row[c_at..c_at + hd];
+            for k in 0..hd {
+                c[k] = input_forget[hd + k] * c[k] + input_forget[k] * g[k];
+            }
+            tanh_c.copy_from_slice(c);
+            tanh_in_place(tanh_c);
+            let h = &mut row[h_at..h_at + hd];
+            for k in 0..hd {
+                h[k] = tanh_c[k] * o[k];
+            }
+        }
+    }
+}
+
+/// `out[R rows, cols cb..cb+B] += x[R rows, k] · wt[k, cb..cb+B]`, accumulators in registers.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn panel<const R: usize, const B: usize>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], cb: usize) {
+    let mut acc = [[0f32; B]; R];
+    let xs: [&[f32]; R] = std::array::from_fn(|r| &x[(row0 + r) * x_stride..(row0 + r) * x_stride + k]);
+    for (r, a) in acc.iter_mut().enumerate() {
+        a.copy_from_slice(&out[(row0 + r) * m + cb..(row0 + r) * m + cb + B]);
+    }
+    for (i, wrow) in wt.chunks_exact(m).take(k).enumerate() {
+        let w: &[f32; B] = wrow[cb..cb + B].try_into().expect("B columns");
+        for r in 0..R {
+            let xv = xs[r][i];
+            for j in 0..B {
+                acc[r][j] += xv * w[j];
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        out[(row0 + r) * m + cb..(row0 + r) * m + cb + B].copy_from_slice(a);
+    }
+}
+
+/// Every column of R rows, in panels of `W` columns then narrower ones.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn panels<const R: usize, const W: usize>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+    let mut cb = 0;
+    while cb + W <= m {
+        panel::<R, W>(x, x_stride, row0, k, wt, m, out, cb);
+        cb += W;
+    }
+    while cb + 16 <= m {
+        panel::<R, 16>(x, x_stride, row0, k, wt, m, out, cb);
+        cb += 16;
+    }
+    while cb < m {
+        panel::<R, 1>(x, x_stride, row0, k, wt, m, out, cb);
+        cb += 1;
+    }
+}
+
+#[inline(always)]
+fn matmul_acc_kernel(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+    let mut r = 0;
+    while r + 4 <= rows {
+        panels::<4, 64>(x, x_stride, r, k, wt, m, out);
+        r += 4;
+    }
+    while r + 2 <= rows {
+        panels::<2, 64>(x, x_stride, r, k, wt, m, out);
+        r += 2;
+    }
+    while r < rows {
+        panels::<1, 128>(x, x_stride, r, k, wt, m, out);
+        r += 1;
+    }
+}
+
+crate::models::fastmath::multiversion! {
+    /// `out[rows, m] += x[rows, k] · wt[k, m]` (row r of `x` at `r·x_stride`, `out` and `wt`
+    /// row-major), each output summed in input order, vectorised for this CPU.
+    ///
+    /// # Panics
+    /// When a slice is too short for the sizes.
+    pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) => matmul_acc_kernel
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matmul_acc_matches_a_plain_loop() {
+        for (rows, k, m) in [(1, 248, 800), (9, 200, 800), (3, 248, 200), (5, 200, 48), (2, 7, 13), (1, 1, 1)] {
+            let stride = k + 3;
+            let x: Vec<f32> = (0..rows * stride).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+            let wt: Vec<f32> = (0..k * m).map(|i| ((i * 53 % 97) as f32 - 48.0) / 97.0).collect();
+            let mut out: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
+            let mut want = out.clone();
+            for r in 0..rows {
+                for j in 0..m {
+                    for i in 0..k {
+                        want[r * m + j] += x[r * stride + i] * wt[i * m + j];
+                    }
+                }
+            }
+            matmul_acc(&x, stride, rows, k, &wt, m, &mut out);
+            assert_eq!(out, want, "rows {rows} k {k} m {m}: same sums in the same order");
+        }
+    }
+}
