@@ -1,6 +1,7 @@
 //! ACTP at the study size: one training step (forward + backward + Adam) on a batch of 32
 //! windows of 20 frames, and inference of a 10 + 10 window at batch 1 and 32 — the figures of
-//! the PyTorch peer (`shared/peer/pytorch_models_bench.py`).
+//! the PyTorch peer (`shared/peer/pytorch_models_bench.py`). Group `linear`: the same training
+//! step for the other taxel models (MLP, MLP-AC); the image models are in `conv.rs`.
 //!
 //! candle's thread count is process-wide and read from `RAYON_NUM_THREADS`, so run the bench
 //! once per thread count; the count is part of each benchmark's name:
@@ -44,5 +45,24 @@ fn actp(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, actp);
+fn linear(c: &mut Criterion) {
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
+    let b32 = batch(32);
+    let mut group = c.benchmark_group(format!("linear_threads_{threads}"));
+    group.sample_size(20).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(4));
+    for name in ["mlp", "mlp_ac"] {
+        let model = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
+        let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+        let kind = model.info().training.loss;
+        group.bench_function(format!("{name}_train_step_b32"), |b| {
+            b.iter(|| {
+                let loss = model.training_loss(&b32, kind).unwrap();
+                adam.step(&loss.backward().unwrap()).unwrap();
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, actp, linear);
 criterion_main!(benches);

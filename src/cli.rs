@@ -1,4 +1,5 @@
-//! The command line: `run`, `report`, `list`, `data inspect`, `data fetch`.
+//! The command line: `run`, `report`, `check`, `baseline`, `replay`, `list`, `data inspect`,
+//! `data labels`, `data fetch`.
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
@@ -65,6 +66,21 @@ pub enum Command {
         /// Why the baseline changes (recorded in the file).
         #[arg(long)]
         reason: String,
+    },
+    /// Replay a recorded trial through the streaming predictor: control-step latency
+    /// percentiles and the slip alarms against the labels.
+    Replay {
+        /// A results folder written by `run` (with its checkpoints and forests).
+        results: PathBuf,
+        /// A trial folder of the flat dataset (`<dataset>/test/<trial>`).
+        #[arg(long)]
+        trial: PathBuf,
+        /// The cell's model (needed when the results hold several).
+        #[arg(long)]
+        model: Option<String>,
+        /// Feed frames at the trial's recorded rate (default: as fast as possible).
+        #[arg(long)]
+        realtime: bool,
     },
     /// List the registered models with their features and parameter counts.
     List,
@@ -192,6 +208,10 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             let path = out.unwrap_or_else(|| dir.join("baseline.json"));
             let b = crate::check::update_baseline(&dir, &path, &reason)?;
             println!("wrote {} ({} models) for spec {}: {reason}", path.display(), b.metrics.len(), b.spec_name);
+        }
+        Command::Replay { results, trial, model, realtime } => {
+            let opts = crate::stream::replay::ReplayOptions { model, realtime };
+            print!("{}", crate::stream::replay::replay(&results, &trial, registry, &opts)?.report);
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {

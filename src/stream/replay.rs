@@ -1,1 +1,161 @@
-//! Replay (below).
+//! `replay`: a recorded trial through the streaming predictor, frame by frame, as a controller
+//! would see it: the latency of every control step and the slip alarms over time against the
+//! labels. The recorded poses stand in for the plan (the next poses the robot executed).
+
+use super::{StreamOptions, StreamPredictor};
+use crate::data::preprocess::prepare;
+use crate::data::TACTILE_DIM;
+use crate::models::Registry;
+use crate::record::Manifest;
+use crate::spec::Spec;
+use anyhow::Context;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// How a trial is replayed.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayOptions {
+    /// Registered model name of the cell (needed when the results hold several).
+    pub model: Option<String>,
+    /// Feed frames at the trial's recorded rate instead of as fast as possible.
+    pub realtime: bool,
+}
+
+/// What a replay measured.
+#[derive(Debug, Clone)]
+pub struct Replay {
+    /// Duration of every control step that produced a prediction.
+    pub latencies: Vec<Duration>,
+    /// Per prediction: the newest frame t, the alarm A(t) for t+h and the label of t+h (if the
+    /// trial has frame t+h).
+    pub alarms: Vec<(usize, bool, Option<bool>)>,
+    /// The report as printed.
+    pub report: String,
+}
+
+/// The `q`-quantile (0..=1) of sorted durations, nearest rank.
+pub fn quantile(sorted: &[Duration], q: f64) -> Duration {
+    if sorted.is_empty() {
+        return Duration::ZERO;
+    }
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[rank - 1]
+}
+
+/// Replays the trial folder `trial` (of the flat dataset) through cell `opts.model` of the
+/// results folder `results`.
+pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOptions) -> anyhow::Result<Replay> {
+    let manifest = Manifest::read(results)?;
+    let spec: Spec = serde_json::from_value(manifest.spec.clone())
+        .with_context(|| format!("{}: the spec in the manifest does not parse", results.join(Manifest::FILE).display()))?;
+    let raw = crate::data::flat::read_trial_folder(trial, spec.data.sensor)?;
+    let t_load = Instant::now();
+    let mut predictor = StreamPredictor::load(results, opts.model.as_deref(), registry, &StreamOptions::default())?;
+    let load_s = t_load.elapsed().as_secs_f64();
+    let labels = crate::slip::slip_labels(&prepare(&raw, &spec.preprocess).marker_z, &spec.slip).labels;
+    let (h, delay) = (predictor.horizon(), predictor.delay());
+    let n = raw.ee.len();
+    let hz = raw.meta.frequency_hz;
+    anyhow::ensure!(hz > 0.0 || !opts.realtime, "{}: meta_data.csv gives frequency {hz} Hz: cannot replay in real time", trial.display());
+    let mut latencies = Vec::with_capacity(n);
+    let mut alarms = Vec::with_capacity(n);
+    let mut late = 0usize;
+    let start = Instant::now();
+    for r in 0..n {
+        let ahead = h.saturating_sub(delay);
+        if r + ahead >= n {
+            break;
+        }
+        if opts.realtime {
+            let due = start + Duration::from_secs_f64(r as f64 / hz);
+            match due.checked_duration_since(Instant::now()) {
+                Some(wait) => std::thread::sleep(wait),
+                None if r > 0 => late += 1,
+                None => {}
+            }
+        }
+        let planned = &raw.ee[r + 1..=r + ahead];
+        let t0 = Instant::now();
+        let step = predictor.push(&raw.tactile[r * TACTILE_DIM..(r + 1) * TACTILE_DIM], &raw.ee[r], planned)?;
+        let elapsed = t0.elapsed();
+        if let Some(p) = step {
+            latencies.push(elapsed);
+            let alarm = p.slip_alarm.last().copied().unwrap_or(false);
+            alarms.push((p.frame, alarm, labels.get(p.frame + h).copied()));
+        }
+    }
+    let mut report = String::new();
+    let m = predictor.model().info();
+    writeln!(report, "replay of {} ({} frames at {hz} Hz, object {}) through {} ({} path), c = {}, h = {h}", trial.display(), n, raw.meta.object_id, m.display_name, predictor.engine_name(), predictor.context())?;
+    writeln!(report, "loaded in {load_s:.2} s; {} mode{}", if opts.realtime { "real-time" } else { "as-fast-as-possible" }, if opts.realtime { format!(", {late} frames fed late") } else { String::new() })?;
+    if delay > 0 {
+        writeln!(report, "smoothing is centred: each prediction starts from the frame {delay} raw frames before the newest")?;
+    }
+    let mut sorted = latencies.clone();
+    sorted.sort();
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    writeln!(
+        report,
+        "control step latency over {} predictions: p50 {:.3} ms, p90 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        sorted.len(),
+        ms(quantile(&sorted, 0.5)),
+        ms(quantile(&sorted, 0.9)),
+        ms(quantile(&sorted, 0.99)),
+        ms(quantile(&sorted, 1.0))
+    )?;
+    if predictor.has_slip() {
+        report += &slip_summary(&alarms, h);
+    } else {
+        writeln!(report, "no slip forests in this cell (slip prediction was off)")?;
+    }
+    Ok(Replay { latencies, alarms, report })
+}
+
+/// The alarms A(t) against the labels of t+h: counts and a compact timeline.
+fn slip_summary(alarms: &[(usize, bool, Option<bool>)], h: usize) -> String {
+    let (mut tp, mut fp, mut fneg, mut tn) = (0, 0, 0, 0);
+    for &(_, a, l) in alarms {
+        match (a, l) {
+            (true, Some(true)) => tp += 1,
+            (true, Some(false)) => fp += 1,
+            (false, Some(true)) => fneg += 1,
+            (false, Some(false)) => tn += 1,
+            _ => {}
+        }
+    }
+    let f1 = if tp == 0 { 0.0 } else { 2.0 * tp as f64 / (2 * tp + fp + fneg) as f64 };
+    let mut out = format!("slip at t+{h}: TP {tp}, FP {fp}, FN {fneg}, TN {tn}, f1 {f1:.3}\n");
+    let Some(&(first, _, _)) = alarms.first() else { return out };
+    let width = 100;
+    let per = alarms.len().div_ceil(width).max(1);
+    let line = |pick: &dyn Fn(&(usize, bool, Option<bool>)) -> bool| -> String {
+        alarms.chunks(per).map(|c| if c.iter().any(pick) { '#' } else { '.' }).collect()
+    };
+    out += &format!("timeline from t = {first}, one character per {per} frame(s), # = slip:\n");
+    out += &format!("  label(t+{h}) {}\n", line(&|x| x.2 == Some(true)));
+    out += &format!("  alarm A(t)  {}\n", line(&|x| x.1));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_quantiles() {
+        let d: Vec<Duration> = (1..=100).map(Duration::from_millis).collect();
+        assert_eq!(quantile(&d, 0.5), Duration::from_millis(50));
+        assert_eq!(quantile(&d, 0.99), Duration::from_millis(99));
+        assert_eq!(quantile(&d, 1.0), Duration::from_millis(100));
+        assert_eq!(quantile(&[], 0.5), Duration::ZERO);
+    }
+
+    #[test]
+    fn slip_counts_and_timeline() {
+        let alarms = vec![(10, true, Some(true)), (11, true, Some(false)), (12, false, Some(true)), (13, false, Some(false)), (14, true, None)];
+        let s = slip_summary(&alarms, 10);
+        assert!(s.contains("TP 1, FP 1, FN 1, TN 1, f1 0.500"), "{s}");
+        assert!(s.contains("label(t+10) #.#..") && s.contains("alarm A(t)  ##..#"), "{s}");
+    }
+}
