@@ -78,6 +78,15 @@ impl Feeder {
     }
 }
 
+/// This thread's time on a CPU and waiting in the run queue so far, nanoseconds (Linux
+/// `/proc/thread-self/schedstat`; zeros elsewhere): on a shared machine the wall time of a
+/// step includes the time other processes held the core.
+fn schedstat() -> (u64, u64) {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
+    let mut v = text.split_whitespace().map(|x| x.parse::<u64>().unwrap_or(0));
+    (v.next().unwrap_or(0), v.next().unwrap_or(0))
+}
+
 fn control_step(c: &mut Criterion) {
     let mut g = c.benchmark_group(format!("control_step_{}t", rayon::current_num_threads()));
     g.sample_size(50).warm_up_time(Duration::from_secs(2)).measurement_time(Duration::from_secs(6));
@@ -88,20 +97,26 @@ fn control_step(c: &mut Criterion) {
         while !feeder.step(&mut predictor) {}
         let steps = if engine == EnginePath::Auto { 20_000 } else { 3_000 };
         let mut times = Vec::with_capacity(steps);
+        let (cpu0, wait0) = schedstat();
+        let start = Instant::now();
         for _ in 0..steps {
             let t0 = Instant::now();
             feeder.step(&mut predictor);
             times.push(t0.elapsed());
         }
+        let wall = start.elapsed().as_secs_f64() * 1e6 / steps as f64;
+        let (cpu1, wait1) = schedstat();
         times.sort();
         let us = |q: f64| quantile(&times, q).as_secs_f64() * 1e6;
         println!(
-            "{label} ({what}; {} path): {steps} steps, p50 {:.0} µs, p90 {:.0} µs, p99 {:.0} µs, max {:.0} µs",
+            "{label} ({what}; {} path): {steps} steps, p50 {:.0} µs, p90 {:.0} µs, p99 {:.0} µs, max {:.0} µs; mean wall {wall:.0} µs = on CPU {:.0} µs + waiting for a CPU {:.0} µs",
             predictor.engine_name(),
             us(0.5),
             us(0.9),
             us(0.99),
-            us(1.0)
+            us(1.0),
+            (cpu1 - cpu0) as f64 / 1e3 / steps as f64,
+            (wait1 - wait0) as f64 / 1e3 / steps as f64,
         );
         g.bench_function(label, |b| b.iter(|| feeder.step(&mut predictor)));
     }

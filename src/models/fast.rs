@@ -191,7 +191,7 @@ impl FastLstm {
 /// `out[R rows, cols cb..cb+B] += x[R rows, k] · wt[k, cb..cb+B]`, accumulators in registers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn panel<const R: usize, const B: usize>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], cb: usize) {
+fn panel<const R: usize, const B: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], cb: usize) {
     let mut acc = [[0f32; B]; R];
     let xs: [&[f32]; R] = std::array::from_fn(|r| &x[(row0 + r) * x_stride..(row0 + r) * x_stride + k]);
     for (r, a) in acc.iter_mut().enumerate() {
@@ -202,7 +202,7 @@ fn panel<const R: usize, const B: usize>(x: &[f32], x_stride: usize, row0: usize
         for r in 0..R {
             let xv = xs[r][i];
             for j in 0..B {
-                acc[r][j] += xv * w[j];
+                acc[r][j] = if FMA { xv.mul_add(w[j], acc[r][j]) } else { acc[r][j] + xv * w[j] };
             }
         }
     }
@@ -214,46 +214,78 @@ fn panel<const R: usize, const B: usize>(x: &[f32], x_stride: usize, row0: usize
 /// Every column of R rows, in panels of `W` columns then narrower ones.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn panels<const R: usize, const W: usize>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
     let mut cb = 0;
     while cb + W <= m {
-        panel::<R, W>(x, x_stride, row0, k, wt, m, out, cb);
+        panel::<R, W, FMA>(x, x_stride, row0, k, wt, m, out, cb);
         cb += W;
     }
     while cb + 16 <= m {
-        panel::<R, 16>(x, x_stride, row0, k, wt, m, out, cb);
+        panel::<R, 16, FMA>(x, x_stride, row0, k, wt, m, out, cb);
         cb += 16;
     }
     while cb < m {
-        panel::<R, 1>(x, x_stride, row0, k, wt, m, out, cb);
+        panel::<R, 1, FMA>(x, x_stride, row0, k, wt, m, out, cb);
         cb += 1;
     }
 }
 
 #[inline(always)]
-fn matmul_acc_kernel(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
     let mut r = 0;
     while r + 4 <= rows {
-        panels::<4, 64>(x, x_stride, r, k, wt, m, out);
+        panels::<4, 64, FMA>(x, x_stride, r, k, wt, m, out);
         r += 4;
     }
     while r + 2 <= rows {
-        panels::<2, 64>(x, x_stride, r, k, wt, m, out);
+        panels::<2, 64, FMA>(x, x_stride, r, k, wt, m, out);
         r += 2;
     }
     while r < rows {
-        panels::<1, 128>(x, x_stride, r, k, wt, m, out);
+        panels::<1, 128, FMA>(x, x_stride, r, k, wt, m, out);
         r += 1;
     }
 }
 
-crate::models::fastmath::multiversion! {
-    /// `out[rows, m] += x[rows, k] · wt[k, m]` (row r of `x` at `r·x_stride`, `out` and `wt`
-    /// row-major), each output summed in input order, vectorised for this CPU.
-    ///
-    /// # Panics
-    /// When a slice is too short for the sizes.
-    pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) => matmul_acc_kernel
+/// `out[rows, m] += x[rows, k] · wt[k, m]` (row r of `x` at `r·x_stride`, `out` and `wt`
+/// row-major), each output summed in input order, vectorised for this CPU: with fused
+/// multiply-adds where the CPU has them (AVX-512 or AVX2 + FMA), else multiply then add.
+///
+/// # Panics
+/// When a slice is too short for the sizes.
+pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,fma")]
+        fn wide(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn narrow(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX-512F and FMA.
+            return unsafe { wide(x, x_stride, rows, k, wt, m, out) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { narrow(x, x_stride, rows, k, wt, m, out) };
+        }
+    }
+    matmul_acc_kernel::<false>(x, x_stride, rows, k, wt, m, out)
+}
+
+/// Whether [`matmul_acc`] uses fused multiply-adds on this CPU.
+pub fn fused_multiply_add() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("fma") && (std::arch::is_x86_feature_detected!("avx512f") || std::arch::is_x86_feature_detected!("avx2"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 #[cfg(test)]
@@ -268,10 +300,12 @@ mod tests {
             let wt: Vec<f32> = (0..k * m).map(|i| ((i * 53 % 97) as f32 - 48.0) / 97.0).collect();
             let mut out: Vec<f32> = (0..rows * m).map(|i| (i % 5) as f32).collect();
             let mut want = out.clone();
+            let fma = fused_multiply_add();
             for r in 0..rows {
                 for j in 0..m {
                     for i in 0..k {
-                        want[r * m + j] += x[r * stride + i] * wt[i * m + j];
+                        let (a, b, acc) = (x[r * stride + i], wt[i * m + j], want[r * m + j]);
+                        want[r * m + j] = if fma { a.mul_add(b, acc) } else { acc + a * b };
                     }
                 }
             }
