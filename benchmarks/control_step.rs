@@ -4,7 +4,8 @@
 //!
 //!     RAYON_NUM_THREADS=1 cargo bench --bench control_step
 //!
-//! Criterion gives mean and median; the bench first prints p50 / p90 / p99 / max of its own
+//! Group `fast_actp_step`: one step of the fast ACTP cell alone (1 or 9 windows, hidden size
+//! 100 or 200). Criterion gives mean and median; the bench first prints p50 / p90 / p99 / max of its own
 //! timing loop (every step timed) for both paths. What it serves:
 //!
 //! - `TACTILE_STREAM_RESULTS=<results folder>` (e.g. `results/stream`, written by `run` with
@@ -123,5 +124,27 @@ fn control_step(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, control_step);
+/// One step of the fast ACTP cell for one window and for 9 (the batched context step), at
+/// hidden sizes 100 and 200: how the time grows with the weights (0.6 MB and 2.46 MB).
+fn fast_steps(c: &mut Criterion) {
+    let mut g = c.benchmark_group(format!("fast_actp_step_{}t", rayon::current_num_threads()));
+    g.sample_size(30).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(3));
+    for hidden in [100u64, 200] {
+        let mut cfg = ModelConfig::study();
+        cfg.options.insert("hidden".into(), hidden.into());
+        let model = Registry::builtin().build("actp", &cfg).unwrap();
+        let mut cell = model.fast_recurrent().unwrap().unwrap();
+        for rows in [1usize, 9] {
+            cell.reserve(rows);
+            let x = vec![0.3f32; rows * TACTILE_DIM];
+            let a = vec![0.5f32; rows * cell.pose_len()];
+            let mut s = vec![0f32; rows * cell.state_len()];
+            let mut o = vec![0f32; rows * TACTILE_DIM];
+            g.bench_function(format!("hidden{hidden}_windows{rows}"), |b| b.iter(|| cell.step(&x, &a, &a, &mut s, black_box(&mut o))));
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, control_step, fast_steps);
 criterion_main!(benches);
