@@ -253,6 +253,19 @@ fn a_results_folder_is_served_back() {
         }
         assert!(predictor.has_slip() && predictor.delay() == 2);
     }
+    // replay: a bad trial folder is named; a real trial (any trial: the cell's scaler
+    // applies) replays with latencies and alarms.
+    let opts = tactile_bench::stream::replay::ReplayOptions { model: Some("actp".into()), realtime: false };
+    let missing = tmp.path().join("no-such-trial");
+    let e = tactile_bench::stream::replay::replay(&out.dir, &missing, &registry, &opts).unwrap_err();
+    assert!(e.to_string().contains("no-such-trial"), "{e}");
+    if let Some(data) = common::real_data() {
+        let trial = std::fs::read_dir(data.join("test")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).min().unwrap();
+        let r = tactile_bench::stream::replay::replay(&out.dir, &trial, &registry, &opts).unwrap();
+        assert!(r.report.contains("p50") && r.report.contains("slip at t+10"), "{}", r.report);
+        assert_eq!(r.latencies.len(), r.alarms.len());
+        assert!(r.alarms.len() > 100, "{}", r.report);
+    }
     // A forest file missing: the error names it.
     std::fs::remove_file(tactile_bench::slip::store::forest_path(&out.dir, "mlp-seed42", 5)).unwrap();
     let e = StreamPredictor::load(&out.dir, Some("mlp"), &registry, &StreamOptions::default()).unwrap_err();
