@@ -49,8 +49,8 @@ fn setup(engine: EnginePath) -> (StreamPredictor, RawTrial, &'static str) {
     for t in &train {
         let labels = tactile_bench::slip::slip_labels(&t.marker_z, &slip).labels;
         let s = scaler.apply(t);
-        for f in 1..s.len() {
-            samples.push(frame(&s.tactile, f), Some(frame(&s.tactile, f - 1)), labels[f]);
+        for (f, &slip) in labels.iter().enumerate().skip(1) {
+            samples.push(frame(&s.tactile, f), Some(frame(&s.tactile, f - 1)), slip);
         }
     }
     let forest = samples.fit(&ForestSpec::default()).unwrap();

@@ -22,14 +22,17 @@ pub struct ReplayOptions {
     pub realtime: bool,
 }
 
+/// One prediction's slip: the newest frame t, the alarm A(t) for t+h, the label of t+h (if the
+/// trial has frame t+h).
+pub type Alarm = (usize, bool, Option<bool>);
+
 /// What a replay measured.
 #[derive(Debug, Clone)]
 pub struct Replay {
     /// Duration of every control step that produced a prediction.
     pub latencies: Vec<Duration>,
-    /// Per prediction: the newest frame t, the alarm A(t) for t+h and the label of t+h (if the
-    /// trial has frame t+h).
-    pub alarms: Vec<(usize, bool, Option<bool>)>,
+    /// Per prediction, its [`Alarm`].
+    pub alarms: Vec<Alarm>,
     /// The report as printed.
     pub report: String,
 }
@@ -113,7 +116,7 @@ pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOp
 }
 
 /// The alarms A(t) against the labels of t+h: counts and a compact timeline.
-fn slip_summary(alarms: &[(usize, bool, Option<bool>)], h: usize) -> String {
+fn slip_summary(alarms: &[Alarm], h: usize) -> String {
     let (mut tp, mut fp, mut fneg, mut tn) = (0, 0, 0, 0);
     for &(_, a, l) in alarms {
         match (a, l) {
@@ -129,7 +132,7 @@ fn slip_summary(alarms: &[(usize, bool, Option<bool>)], h: usize) -> String {
     let Some(&(first, _, _)) = alarms.first() else { return out };
     let width = 100;
     let per = alarms.len().div_ceil(width).max(1);
-    let line = |pick: &dyn Fn(&(usize, bool, Option<bool>)) -> bool| -> String {
+    let line = |pick: &dyn Fn(&Alarm) -> bool| -> String {
         alarms.chunks(per).map(|c| if c.iter().any(pick) { '#' } else { '.' }).collect()
     };
     out += &format!("timeline from t = {first}, one character per {per} frame(s), # = slip:\n");
