@@ -1,5 +1,5 @@
-//! The command line: `run`, `report`, `check`, `baseline`, `compare`, `list`, `data inspect`,
-//! `data labels`, `data fetch`.
+//! The command line: `run`, `plan`, `report`, `check`, `baseline`, `compare`, `replay`, `list`,
+//! `data inspect`, `data labels`, `data fetch`.
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
@@ -119,6 +119,21 @@ pub enum Command {
         /// Output: text or json.
         #[arg(long, value_enum, default_value = "text")]
         format: CompareFormat,
+    },
+    /// Replay a recorded trial through the streaming predictor: control-step latency
+    /// percentiles and the slip alarms against the labels.
+    Replay {
+        /// A results folder written by `run` (with its checkpoints and forests).
+        results: PathBuf,
+        /// A trial folder of the flat dataset (`<dataset>/test/<trial>`).
+        #[arg(long)]
+        trial: PathBuf,
+        /// The cell's model (needed when the results hold several).
+        #[arg(long)]
+        model: Option<String>,
+        /// Feed frames at the trial's recorded rate (default: as fast as possible).
+        #[arg(long)]
+        realtime: bool,
     },
     /// List the registered models with their features and parameter counts.
     List,
@@ -331,6 +346,10 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 CompareFormat::Text => print!("{}", compare::render(&c)),
                 CompareFormat::Json => println!("{}", serde_json::to_string_pretty(&c)?),
             }
+        }
+        Command::Replay { results, trial, model, realtime } => {
+            let opts = crate::stream::replay::ReplayOptions { model, realtime };
+            print!("{}", crate::stream::replay::replay(&results, &trial, registry, &opts)?.report);
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {

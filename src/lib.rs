@@ -18,4 +18,5 @@ pub mod runner;
 pub mod slip;
 pub mod slurm;
 pub mod spec;
+pub mod stream;
 pub mod train;

@@ -6,6 +6,7 @@ pub mod actp;
 pub mod actvp;
 pub mod cdna;
 pub mod conv;
+pub mod fast;
 pub mod fastmath;
 pub mod layers;
 pub mod mlp;
@@ -210,4 +211,12 @@ pub trait Model: Send + Sync {
     /// (the trainer calls it before every batch, counting across resumed sessions). Models
     /// whose training depends on it (CDNA's scheduled sampling) keep it; others ignore it.
     fn set_training_step(&self, _step: u64) {}
+
+    /// A dedicated inference path for a recurrent model driven by the shared rollout: its
+    /// step on plain f32 buffers, with a copy of the current weights
+    /// ([`fast::FastRecurrent`]). `None` (the default): the model is served through
+    /// [`Model::forward`].
+    fn fast_recurrent(&self) -> Option<anyhow::Result<Box<dyn fast::FastRecurrent>>> {
+        None
+    }
 }
