@@ -100,10 +100,15 @@ fn normalisation_parameters_get_gradients() {
     }
 }
 
+/// A convolution shape without output padding.
+fn shape(in_ch: usize, out_ch: usize, k: usize, stride: usize, padding: usize) -> ConvShape {
+    ConvShape { in_ch, out_ch, k, stride, padding, output_padding: 0 }
+}
+
 /// A plain-loop `nn.Conv2d` (transposed = false) or `nn.ConvTranspose2d` (true).
 fn reference(x: &[f32], w: &[f32], b: &[f32], (n, h): (usize, usize), s: ConvShape, transposed: bool) -> Vec<f32> {
-    let ConvShape { in_ch, out_ch, k, stride, padding } = s;
-    let oh = if transposed { (h - 1) * stride + k - 2 * padding } else { (h + 2 * padding - k) / stride + 1 };
+    let ConvShape { in_ch, out_ch, k, stride, padding, output_padding } = s;
+    let oh = if transposed { (h - 1) * stride + k + output_padding - 2 * padding } else { (h + 2 * padding - k) / stride + 1 };
     let mut y = vec![0f32; n * out_ch * oh * oh];
     for img in 0..n {
         for o in 0..out_ch {
@@ -151,9 +156,9 @@ fn strided_and_transposed_convolutions_match_plain_loops() {
     // DCGAN's down (4×4, stride 2, padding 1: 8 → 4) and up (4 → 8) layers, and the 1×1 ↔ 4×4
     // bottleneck layers (4×4, stride 1, padding 0).
     for (s, h) in [
-        (ConvShape { in_ch: 3, out_ch: 5, k: 4, stride: 2, padding: 1 }, 8),
-        (ConvShape { in_ch: 4, out_ch: 6, k: 4, stride: 1, padding: 0 }, 4),
-        (ConvShape { in_ch: 3, out_ch: 2, k: 5, stride: 2, padding: 2 }, 9),
+        (shape(3, 5, 4, 2, 1), 8),
+        (shape(4, 6, 4, 1, 0), 4),
+        (shape(3, 2, 5, 2, 2), 9),
     ] {
         let mut p = store();
         let conv = StridedConv2d::new(&mut p, "c", s, Init::PyTorch).unwrap();
@@ -164,7 +169,9 @@ fn strided_and_transposed_convolutions_match_plain_loops() {
         let (w, b) = (values(data["c.weight"].as_tensor()), values(data["c.bias"].as_tensor()));
         close(&values(&y), &reference(&values(&x), &w, &b, (2, h), s, false), 1e-5);
     }
-    for (s, h) in [(ConvShape { in_ch: 5, out_ch: 3, k: 4, stride: 2, padding: 1 }, 4), (ConvShape { in_ch: 6, out_ch: 4, k: 4, stride: 1, padding: 0 }, 1)] {
+    // ... and CDNA's 3×3 stride 2 upsampling, without (8 → 15) and with output padding (8 → 16).
+    let padded = ConvShape { output_padding: 1, ..shape(3, 2, 3, 2, 1) };
+    for (s, h) in [(shape(5, 3, 4, 2, 1), 4), (shape(6, 4, 4, 1, 0), 1), (shape(3, 2, 3, 2, 1), 8), (padded, 8), (shape(3, 4, 1, 1, 0), 5)] {
         let mut p = store();
         let conv = ConvTranspose2d::new(&mut p, "t", s, Init::Normal { std: 0.02 }).unwrap();
         let x = ramp(&[2, s.in_ch, h, h]);
@@ -172,7 +179,8 @@ fn strided_and_transposed_convolutions_match_plain_loops() {
         let vm = p.into_varmap();
         let data = vm.data().lock().unwrap();
         let (w, b) = (values(data["t.weight"].as_tensor()), values(data["t.bias"].as_tensor()));
-        assert_eq!(data["t.weight"].dims(), [s.in_ch, s.out_ch, 4, 4], "PyTorch's transposed-kernel layout");
+        assert_eq!(data["t.weight"].dims(), [s.in_ch, s.out_ch, s.k, s.k], "PyTorch's transposed-kernel layout");
+        assert_eq!(y.dims()[2], s.transposed_side(h).unwrap());
         assert!(b.iter().all(|&v| v == 0.0), "Init::Normal zeroes the bias");
         close(&values(&y), &reference(&values(&x), &w, &b, (2, h), s, true), 1e-5);
     }
@@ -181,8 +189,8 @@ fn strided_and_transposed_convolutions_match_plain_loops() {
 #[test]
 fn strided_convolutions_pass_gradients() {
     let mut p = store();
-    let down = StridedConv2d::new(&mut p, "down", ConvShape { in_ch: 3, out_ch: 4, k: 4, stride: 2, padding: 1 }, Init::PyTorch).unwrap();
-    let up = ConvTranspose2d::new(&mut p, "up", ConvShape { in_ch: 4, out_ch: 3, k: 4, stride: 2, padding: 1 }, Init::PyTorch).unwrap();
+    let down = StridedConv2d::new(&mut p, "down", shape(3, 4, 4, 2, 1), Init::PyTorch).unwrap();
+    let up = ConvTranspose2d::new(&mut p, "up", shape(4, 3, 4, 2, 1), Init::PyTorch).unwrap();
     let x = candle_core::Var::from_tensor(&ramp(&[2, 3, 8, 8])).unwrap();
     let y = up.forward(&down.forward(x.as_tensor(), Mode::Train).unwrap(), Mode::Train).unwrap();
     assert_eq!(y.dims(), [2, 3, 8, 8]);
@@ -192,4 +200,91 @@ fn strided_convolutions_pass_gradients() {
         let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} has no gradient"));
         assert!(values(g).iter().any(|v| v.abs() > 0.0), "{name}: zero gradient");
     }
+}
+
+/// The layer's output and the gradients of Σ y·r (r a fixed ramp) with respect to (input,
+/// weight, bias), computed by the layer (`ours`) or by candle's own `conv2d` /
+/// `conv_transpose2d` on the same values.
+fn layer_grads(s: ConvShape, batch: usize, h: usize, transposed: bool, ours: bool) -> [Vec<f32>; 4] {
+    let mut p = store();
+    let x = candle_core::Var::from_tensor(&ramp(&[batch, s.in_ch, h, h])).unwrap();
+    let y = if transposed {
+        let conv = ConvTranspose2d::new(&mut p, "c", s, Init::PyTorch).unwrap();
+        ours.then(|| conv.forward(x.as_tensor(), Mode::Train).unwrap())
+    } else {
+        let conv = StridedConv2d::new(&mut p, "c", s, Init::PyTorch).unwrap();
+        ours.then(|| conv.forward(x.as_tensor(), Mode::Train).unwrap())
+    };
+    let vm = p.into_varmap();
+    let data = vm.data().lock().unwrap();
+    let (w, b) = (data["c.weight"].as_tensor().clone(), data["c.bias"].as_tensor().clone());
+    let y = y.unwrap_or_else(|| {
+        let xt = x.as_tensor();
+        let y = if transposed {
+            xt.conv_transpose2d(&w, s.padding, s.output_padding, s.stride, 1).unwrap()
+        } else {
+            xt.conv2d(&w, s.padding, s.stride, 1, 1).unwrap()
+        };
+        y.broadcast_add(&b.reshape((1, s.out_ch, 1, 1)).unwrap()).unwrap()
+    });
+    let r = ramp(y.dims()).affine(1.7, 0.1).unwrap();
+    let grads = (&y * r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g = |t: &Tensor| values(grads.get(t).expect("a gradient"));
+    [values(&y), g(x.as_tensor()), g(&w), g(&b)]
+}
+
+/// The SVG (DCGAN-32) and CDNA layer shapes, with the input side.
+fn layer_shapes() -> Vec<(ConvShape, usize, bool)> {
+    vec![
+        (shape(5, 3, 4, 2, 1), 4, true),  // DCGAN up: 4 → 8
+        (shape(6, 4, 4, 1, 0), 1, true),  // DCGAN bottleneck up: 1 → 4
+        (shape(4, 3, 3, 2, 1), 8, true),  // 8 → 15
+        (ConvShape { output_padding: 1, ..shape(4, 3, 3, 2, 1) }, 8, true), // CDNA: 8 → 16
+        (shape(4, 5, 1, 1, 0), 6, true),  // 1×1
+        (shape(3, 5, 4, 2, 1), 8, false), // DCGAN down: 8 → 4
+        (shape(4, 6, 4, 1, 0), 4, false), // DCGAN bottleneck down: 4 → 1
+        (shape(3, 4, 3, 2, 1), 16, false), // 16 → 8
+        (shape(3, 2, 5, 2, 2), 9, false), // 9 → 5
+        (shape(4, 5, 1, 1, 0), 6, false), // 1×1
+    ]
+}
+
+#[test]
+fn strided_and_transposed_gradients_match_candle() {
+    assert_eq!(shape(4, 3, 3, 2, 1).transposed_side(8).unwrap(), 15);
+    assert_eq!(ConvShape { output_padding: 1, ..shape(4, 3, 3, 2, 1) }.transposed_side(8).unwrap(), 16);
+    for (s, h, transposed) in layer_shapes() {
+        let ours = layer_grads(s, 3, h, transposed, true);
+        let candle = layer_grads(s, 3, h, transposed, false);
+        for (what, (a, b)) in ["output", "input gradient", "weight gradient", "bias gradient"].iter().zip(ours.iter().zip(&candle)) {
+            assert_eq!(a.len(), b.len(), "{s:?} transposed {transposed}: {what} sizes");
+            let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert!((x - y).abs() <= 1e-5 * scale, "{s:?} transposed {transposed}: {what} {i}: {x} vs candle {y}");
+            }
+        }
+    }
+}
+
+#[test]
+fn strided_and_transposed_results_do_not_depend_on_the_thread_count() {
+    // A batch large enough for several image chunks and weight-gradient groups.
+    let run = |threads: usize, s: ConvShape, h: usize, transposed: bool| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| layer_grads(s, 37, h, transposed, true))
+    };
+    for (s, h, transposed) in [(shape(16, 8, 4, 2, 1), 4, true), (shape(8, 16, 4, 1, 0), 1, true), (shape(8, 16, 4, 2, 1), 8, false)] {
+        assert_eq!(run(1, s, h, transposed), run(3, s, h, transposed), "{s:?} transposed {transposed}");
+    }
+}
+
+#[test]
+fn bad_convolution_shapes_are_errors() {
+    let mut p = store();
+    let err = ConvTranspose2d::new(&mut p, "t", ConvShape { output_padding: 2, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch).err().unwrap().to_string();
+    assert!(err.contains("output_padding") && err.contains('t'), "{err}");
+    assert!(StridedConv2d::new(&mut p, "s", ConvShape { output_padding: 1, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch).is_err());
+    let conv = StridedConv2d::new(&mut p, "c", shape(2, 2, 5, 1, 0), Init::PyTorch).unwrap();
+    assert!(conv.forward(&ramp(&[1, 2, 3, 3]), Mode::Eval).is_err(), "3×3 input, 5×5 kernel, no padding");
+    assert!(conv.forward(&ramp(&[1, 3, 8, 8]), Mode::Eval).is_err(), "wrong channel count");
 }

@@ -21,7 +21,8 @@
 //! - ReLU can be fused into a convolution ([`BoundConv2d::forward_relu`]).
 //! - 2×2 max-pooling and nearest ×2 upsampling ([`max_pool2`], [`upsample_nearest2`]).
 //! - Strided and transposed convolutions ([`StridedConv2d`], [`ConvTranspose2d`]) for the
-//!   encoder-decoder baselines, on candle's own ops (see `conv/strided.rs`).
+//!   encoder-decoder baselines: one matrix multiply per chunk of images + im2col / col2im,
+//!   forward and backward (see `conv/strided_op.rs`).
 //!
 //! Weights use PyTorch's layout, default initialisation (drawn from the seeded
 //! [`ParamStore`]) and parameter names. Work is split over the images of a batch with rayon
@@ -42,6 +43,7 @@ macro_rules! values {
 mod kernels;
 mod pool;
 mod strided;
+mod strided_op;
 
 pub use pool::{max_pool2, upsample_nearest2};
 pub use strided::{ConvShape, ConvTranspose2d, StridedConv2d};

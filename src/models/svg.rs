@@ -184,7 +184,7 @@ impl Block {
 
 /// 4×4 convolution shape.
 fn k4(in_ch: usize, out_ch: usize, stride: usize, padding: usize) -> ConvShape {
-    ConvShape { in_ch, out_ch, k: 4, stride, padding }
+    ConvShape { in_ch, out_ch, k: 4, stride, padding, output_padding: 0 }
 }
 
 /// The DCGAN-32 encoder (`encoder.*`).

@@ -1,0 +1,551 @@
+//! The CPU custom op behind [`StridedConv2d`](super::StridedConv2d) and
+//! [`ConvTranspose2d`](super::ConvTranspose2d) (candle's CPU `conv_transpose2d` is slow, and
+//! its `conv2d` backward uses it for the input gradient).
+//!
+//! Both layers are one linear map between a "large" side L (`cl` channels, `hl × wl`) and a
+//! "small" side S (`cs` channels, `hs × ws`) with the kernel matrix `Wm` `[cs, cl·k·k]`:
+//! `S = Wm · im2col(L)`, where `im2col(L)[(c, ky, kx), (i, j)] = L[c, i·s + ky − p, j·s + kx − p]`
+//! (zero outside the image). Call that map "down" and its adjoint `col2im(Wmᵀ · S)` "up".
+//! Then, with the weight gradient `G(S, L) = S · im2col(L)ᵀ`:
+//!
+//! - strided conv (weight `[out, in, k, k]` = `Wm`, L = input): y = down(x) + b,
+//!   dx = up(dy), dW = G(dy, x);
+//! - transposed conv (weight `[in, out, k, k]` = `Wm`, S = input): y = up(x) + b,
+//!   dx = down(dy), dW = G(x, dy);
+//!
+//! and d bias = Σ dy. Images are processed in chunks of consecutive images (one matrix
+//! multiply per chunk, its columns the chunk's pixels), chunks in parallel with rayon. The
+//! weight and bias gradients are summed in a fixed order that depends only on the batch and
+//! the layer's sizes (fixed groups of consecutive images, each summed in image order, then the
+//! groups in order), never on the thread count.
+
+use super::kernels::{gemm_into, sum_blocks_in_order, with_scratch, Mat};
+use super::{cpu_values, storage_values, ConvShape};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Patch-matrix values (per thread) up to which consecutive images share one multiply.
+const CHUNK_BUDGET: usize = 1 << 20;
+/// A batch is split into at least this many chunks (when it has that many images).
+const MIN_CHUNKS: usize = 16;
+/// Values of the per-group weight-gradient partials, all groups together, to aim for.
+const PARTIAL_BUDGET: usize = 1 << 22;
+
+/// The sizes of a strided convolution between the large side L and the small side S.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Geometry {
+    cs: usize,
+    cl: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    hs: usize,
+    ws: usize,
+    hl: usize,
+    wl: usize,
+}
+
+impl Geometry {
+    /// Pixels of a small-side plane.
+    fn ps(&self) -> usize {
+        self.hs * self.ws
+    }
+
+    /// Pixels of a large-side plane.
+    fn pl(&self) -> usize {
+        self.hl * self.wl
+    }
+
+    /// Rows of the patch matrix, cl·k·k.
+    fn patch(&self) -> usize {
+        self.cl * self.k * self.k
+    }
+
+    /// The small-side positions `[lo, hi)` (of `n`) whose large-side position
+    /// `i·stride + tap − pad` lies inside `0..size`.
+    fn valid(&self, tap: usize, n: usize, size: usize) -> (usize, usize) {
+        let lo = self.pad.saturating_sub(tap).div_ceil(self.stride).min(n);
+        let hi = (size + self.pad)
+            .saturating_sub(tap)
+            .div_ceil(self.stride)
+            .min(n);
+        (lo, hi.max(lo))
+    }
+
+    /// Calls `f(row, i, jlo, jhi, start)` for every patch row `row` (channel, ky, kx) and
+    /// small-side image row `i` whose source row lies inside the image: small-side columns
+    /// `jlo..jhi` read the large-side plane values `start + t·stride` (t = 0..jhi − jlo),
+    /// `start` counted from the image's first plane.
+    fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize, usize, usize)) {
+        let (k, s, p) = (self.k, self.stride, self.pad);
+        for c in 0..self.cl {
+            for ky in 0..k {
+                let (ilo, ihi) = self.valid(ky, self.hs, self.hl);
+                for kx in 0..k {
+                    let (jlo, jhi) = self.valid(kx, self.ws, self.wl);
+                    let row = (c * k + ky) * k + kx;
+                    if jlo == jhi {
+                        continue;
+                    }
+                    for i in ilo..ihi {
+                        let start = c * self.pl() + (i * s + ky - p) * self.wl + jlo * s + kx - p;
+                        f(row, i, jlo, jhi, start);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Writes the patches of one large-side image `l` (`[cl, hl·wl]`) into columns
+    /// `col0..col0 + hs·ws` of `cols` (`[cl·k·k, ld]`).
+    fn im2col(&self, l: &[f32], cols: &mut [f32], ld: usize, col0: usize) {
+        let (ps, ws, s) = (self.ps(), self.ws, self.stride);
+        for row in 0..self.patch() {
+            cols[row * ld + col0..][..ps].fill(0.0);
+        }
+        self.for_each_tap(|row, i, jlo, jhi, start| {
+            let dst = &mut cols[row * ld + col0 + i * ws..][jlo..jhi];
+            if s == 1 {
+                dst.copy_from_slice(&l[start..start + dst.len()]);
+            } else {
+                dst.iter_mut()
+                    .zip(l[start..].iter().step_by(s))
+                    .for_each(|(d, &v)| *d = v);
+            }
+        });
+    }
+
+    /// The adjoint of [`Geometry::im2col`]: adds columns `col0..col0 + hs·ws` of `cols` onto
+    /// the large-side image `l`.
+    fn col2im(&self, cols: &[f32], ld: usize, col0: usize, l: &mut [f32]) {
+        let (ws, s) = (self.ws, self.stride);
+        self.for_each_tap(|row, i, jlo, jhi, start| {
+            let src = &cols[row * ld + col0 + i * ws..][jlo..jhi];
+            if s == 1 {
+                l[start..start + src.len()]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &v)| *d += v);
+            } else {
+                l[start..]
+                    .iter_mut()
+                    .step_by(s)
+                    .zip(src)
+                    .for_each(|(d, &v)| *d += v);
+            }
+        });
+    }
+
+    /// Lays `g` small-side images (`[g, cs, ps]`) out as the matrix `[cs, g·ps]` into `dst`.
+    fn gather(&self, src: &[f32], g: usize, dst: &mut [f32]) {
+        let (c, p) = (self.cs, self.ps());
+        for b in 0..g {
+            for ch in 0..c {
+                dst[(ch * g + b) * p..][..p].copy_from_slice(&src[(b * c + ch) * p..][..p]);
+            }
+        }
+    }
+
+    /// Runs `f` on the small-side images `s` (`[g, cs, ps]`) as the matrix `[cs, g·ps]`.
+    fn as_matrix<R>(&self, s: &[f32], g: usize, f: impl FnOnce(&[f32]) -> R) -> R {
+        if g == 1 {
+            return f(s);
+        }
+        with_scratch(self.cs * g * self.ps(), |m| {
+            self.gather(s, g, m);
+            f(m)
+        })
+    }
+
+    /// down: the small-side images `out` (`[g, cs, ps]`, overwritten) of the `g` large-side
+    /// images `l`.
+    fn down(&self, wm: &[f32], l: &[f32], g: usize, out: &mut [f32]) {
+        let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
+        with_scratch(patch * n, |cols| {
+            for b in 0..g {
+                self.im2col(
+                    &l[b * self.cl * self.pl()..][..self.cl * self.pl()],
+                    cols,
+                    n,
+                    b * ps,
+                );
+            }
+            let (lhs, rhs) = (
+                Mat {
+                    data: wm,
+                    rs: patch,
+                    cs: 1,
+                },
+                Mat {
+                    data: cols,
+                    rs: n,
+                    cs: 1,
+                },
+            );
+            if g == 1 {
+                gemm_into(self.cs, n, patch, out, n, false, lhs, rhs);
+                return;
+            }
+            with_scratch(self.cs * n, |res| {
+                gemm_into(self.cs, n, patch, res, n, false, lhs, rhs);
+                for b in 0..g {
+                    for ch in 0..self.cs {
+                        out[(b * self.cs + ch) * ps..][..ps]
+                            .copy_from_slice(&res[(ch * g + b) * ps..][..ps]);
+                    }
+                }
+            });
+        });
+    }
+
+    /// up: the large-side images `out` (`[g, cl, pl]`, overwritten) of the `g` small-side
+    /// images `s`.
+    fn up(&self, wm: &[f32], s: &[f32], g: usize, out: &mut [f32]) {
+        let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
+        with_scratch(patch * n, |cols| {
+            self.as_matrix(s, g, |sm| {
+                let lhs = Mat {
+                    data: wm,
+                    rs: 1,
+                    cs: patch,
+                };
+                gemm_into(
+                    patch,
+                    n,
+                    self.cs,
+                    cols,
+                    n,
+                    false,
+                    lhs,
+                    Mat {
+                        data: sm,
+                        rs: n,
+                        cs: 1,
+                    },
+                );
+            });
+            out.fill(0.0);
+            let per = self.cl * self.pl();
+            for b in 0..g {
+                self.col2im(cols, n, b * ps, &mut out[b * per..][..per]);
+            }
+        });
+    }
+
+    /// Adds G(s, l) = S · im2col(L)ᵀ of `g` image pairs to `dwm` (`[cs, cl·k·k]`).
+    fn weight_grad(&self, s: &[f32], l: &[f32], g: usize, dwm: &mut [f32]) {
+        let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
+        with_scratch(patch * n, |cols| {
+            for b in 0..g {
+                self.im2col(
+                    &l[b * self.cl * self.pl()..][..self.cl * self.pl()],
+                    cols,
+                    n,
+                    b * ps,
+                );
+            }
+            self.as_matrix(s, g, |sm| {
+                let (lhs, rhs) = (
+                    Mat {
+                        data: sm,
+                        rs: n,
+                        cs: 1,
+                    },
+                    Mat {
+                        data: cols,
+                        rs: 1,
+                        cs: n,
+                    },
+                );
+                gemm_into(self.cs, patch, n, dwm, patch, true, lhs, rhs);
+            });
+        });
+    }
+
+    /// Images per patch matrix: as many as fit [`CHUNK_BUDGET`], at most `limit`.
+    fn images_per_matrix(&self, limit: usize) -> usize {
+        (CHUNK_BUDGET / (self.patch() * self.ps()).max(1)).clamp(1, limit.max(1))
+    }
+}
+
+/// A strided (`transposed = false`) or transposed convolution of a batch, on (input, weight,
+/// bias).
+struct StridedOp {
+    geo: Geometry,
+    transposed: bool,
+    batch: usize,
+}
+
+impl StridedOp {
+    /// (channels, pixels) of an input image and of an output image.
+    fn sides(&self) -> ((usize, usize), (usize, usize)) {
+        let (s, l) = ((self.geo.cs, self.geo.ps()), (self.geo.cl, self.geo.pl()));
+        if self.transposed {
+            (s, l)
+        } else {
+            (l, s)
+        }
+    }
+
+    /// The output's shape.
+    fn out_shape(&self) -> Shape {
+        let g = self.geo;
+        if self.transposed {
+            Shape::from((self.batch, g.cl, g.hl, g.wl))
+        } else {
+            Shape::from((self.batch, g.cs, g.hs, g.ws))
+        }
+    }
+
+    /// Images per parallel chunk.
+    fn chunk(&self) -> usize {
+        self.geo.images_per_matrix(self.batch.div_ceil(MIN_CHUNKS))
+    }
+
+    /// Applies the layer's linear map forwards (`adjoint = false`: down for a strided conv,
+    /// up for a transposed one) or its adjoint to every image of `x` (`[batch, ...]`).
+    fn apply(&self, wm: &[f32], x: &[f32], adjoint: bool) -> Vec<f32> {
+        let ((ci, pi), (co, po)) = if adjoint {
+            (self.sides().1, self.sides().0)
+        } else {
+            self.sides()
+        };
+        let g = self.chunk();
+        let mut out = vec![0f32; self.batch * co * po];
+        let up = self.transposed != adjoint;
+        out.par_chunks_mut((g * co * po).max(1))
+            .zip(x.par_chunks((g * ci * pi).max(1)))
+            .for_each(|(o, xi)| {
+                let n = xi.len() / (ci * pi).max(1);
+                if up {
+                    self.geo.up(wm, xi, n, o)
+                } else {
+                    self.geo.down(wm, xi, n, o)
+                }
+            });
+        out
+    }
+
+    /// The kernel-matrix and bias gradients `[cs·cl·k·k + out]` from the input `x` and the
+    /// output gradient `dy`, summed over fixed groups of consecutive images in image order,
+    /// then over the groups in order.
+    fn param_grads(&self, x: &[f32], dy: &[f32]) -> Vec<f32> {
+        let geo = self.geo;
+        let ((ci, pi), (co, po)) = self.sides();
+        let wlen = geo.cs * geo.patch();
+        let len = wlen + co;
+        let groups = (PARTIAL_BUDGET / len)
+            .clamp(1, MIN_CHUNKS)
+            .min(self.batch.max(1));
+        let per_group = self.batch.div_ceil(groups).max(1);
+        let step = geo.images_per_matrix(per_group);
+        let mut partials = vec![0f32; groups * len];
+        partials
+            .par_chunks_mut(len)
+            .enumerate()
+            .for_each(|(grp, part)| {
+                let (dw, db) = part.split_at_mut(wlen);
+                let end = ((grp + 1) * per_group).min(self.batch);
+                let mut b0 = grp * per_group;
+                while b0 < end {
+                    let n = step.min(end - b0);
+                    let xs = &x[b0 * ci * pi..][..n * ci * pi];
+                    let dys = &dy[b0 * co * po..][..n * co * po];
+                    if self.transposed {
+                        geo.weight_grad(xs, dys, n, dw)
+                    } else {
+                        geo.weight_grad(dys, xs, n, dw)
+                    }
+                    for (plane, d) in dys.chunks(po.max(1)).zip((0..co).cycle()) {
+                        db[d] += plane.iter().sum::<f32>();
+                    }
+                    b0 += n;
+                }
+            });
+        sum_blocks_in_order(&partials, len)
+    }
+
+    /// Checks the three arguments' dimensions.
+    fn check(&self, x: &[usize], w: &[usize], b: &[usize]) -> Result<()> {
+        let g = self.geo;
+        let ((ci, _), (co, _)) = self.sides();
+        let (hi, wi) = if self.transposed {
+            (g.hs, g.ws)
+        } else {
+            (g.hl, g.wl)
+        };
+        if x != [self.batch, ci, hi, wi] || w != [g.cs, g.cl, g.k, g.k] || b != [co] {
+            candle_core::bail!(
+                "{}: input {x:?}, weight {w:?}, bias {b:?} do not fit the layer",
+                self.name()
+            );
+        }
+        Ok(())
+    }
+
+    fn name(&self) -> &'static str {
+        if self.transposed {
+            "conv-transpose2d"
+        } else {
+            "conv2d-strided"
+        }
+    }
+}
+
+impl CustomOp3 for StridedOp {
+    fn name(&self) -> &'static str {
+        StridedOp::name(self)
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.check(l1.dims(), l2.dims(), l3.dims())?;
+        let (x, wm, bias) = (
+            cpu_values(s1, l1)?,
+            cpu_values(s2, l2)?,
+            cpu_values(s3, l3)?,
+        );
+        let mut y = self.apply(wm, x, false);
+        let po = self.sides().1 .1.max(1);
+        let co = bias.len();
+        y.par_chunks_mut(po).enumerate().for_each(|(i, plane)| {
+            let b = bias[i % co];
+            plane.iter_mut().for_each(|v| *v += b);
+        });
+        Ok((CpuStorage::F32(y), self.out_shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        values!(dy = grad);
+        values!(wm = w);
+        values!(xv = x);
+        let dx = if x.track_op() {
+            Some(Tensor::from_vec(
+                self.apply(wm, dy, true),
+                x.shape(),
+                x.device(),
+            )?)
+        } else {
+            None
+        };
+        let (dw, db) = if w.track_op() || b.track_op() {
+            let mut all = self.param_grads(xv, dy);
+            let db = all.split_off(w.elem_count());
+            (
+                Some(Tensor::from_vec(all, w.shape(), w.device())?),
+                Some(Tensor::from_vec(db, b.shape(), b.device())?),
+            )
+        } else {
+            (None, None)
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// Runs the op on (x, weight, bias) of a layer with sizes `shape` (`transposed`: PyTorch's
+/// `conv_transpose2d`, else `conv2d`), f32 CPU tensors.
+pub(super) fn run(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    shape: ConvShape,
+    transposed: bool,
+) -> Result<Tensor> {
+    let (batch, _, h, w) = x.dims4()?;
+    let ConvShape {
+        in_ch,
+        out_ch,
+        k,
+        stride,
+        padding,
+        ..
+    } = shape;
+    let geo = if transposed {
+        let (hl, wl) = (shape.transposed_side(h)?, shape.transposed_side(w)?);
+        Geometry {
+            cs: in_ch,
+            cl: out_ch,
+            k,
+            stride,
+            pad: padding,
+            hs: h,
+            ws: w,
+            hl,
+            wl,
+        }
+    } else {
+        let (hs, ws) = (shape.strided_side(h)?, shape.strided_side(w)?);
+        Geometry {
+            cs: out_ch,
+            cl: in_ch,
+            k,
+            stride,
+            pad: padding,
+            hs,
+            ws,
+            hl: h,
+            wl: w,
+        }
+    };
+    let op = StridedOp {
+        geo,
+        transposed,
+        batch,
+    };
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn valid_ranges_match_the_definition() {
+        for (k, stride, pad, n, size) in [
+            (4, 2, 1, 4, 8),
+            (3, 2, 1, 8, 16),
+            (4, 1, 0, 1, 4),
+            (5, 2, 2, 5, 9),
+            (1, 1, 0, 3, 3),
+            (3, 2, 1, 8, 15),
+        ] {
+            let g = Geometry {
+                cs: 1,
+                cl: 1,
+                k,
+                stride,
+                pad,
+                hs: n,
+                ws: n,
+                hl: size,
+                wl: size,
+            };
+            for tap in 0..k {
+                let (lo, hi) = g.valid(tap, n, size);
+                for i in 0..n {
+                    let pos = (i * stride + tap) as isize - pad as isize;
+                    assert_eq!(
+                        (lo..hi).contains(&i),
+                        pos >= 0 && pos < size as isize,
+                        "k {k} s {stride} p {pad} tap {tap} i {i}"
+                    );
+                }
+            }
+        }
+    }
+}
