@@ -3,7 +3,8 @@
 //! step at batch 32 in the same process as the baseline (the figure of
 //! `results/conv_performance.md`), and a profile of SVG's convolutions at their training
 //! shapes: every encoder and decoder layer on the 16·20 = 320 (encoder) or 16·19 = 304
-//! (decoder) images one batched call sees, forward and forward + backward.
+//! (decoder) images one batched call sees, forward and forward + backward, tactile-bench's
+//! layers against candle's own `conv2d` / `conv_transpose2d`.
 //!
 //!     RAYON_NUM_THREADS=1 cargo bench --bench svg
 
@@ -63,11 +64,12 @@ fn actvp(c: &mut Criterion) {
     train_step(c, "actvp", 32);
 }
 
-/// SVG's layers (study sizes) on the images of one training batch.
+/// SVG's layers (study sizes) on the images of one training batch: tactile-bench's layers
+/// (`ours`) against candle's own `conv2d` / `conv_transpose2d` + bias on the same values.
 fn layers(c: &mut Criterion) {
     let mut g = c.benchmark_group("svg_layers");
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(4));
-    let k4 = |in_ch, out_ch, stride, padding| ConvShape { in_ch, out_ch, k: 4, stride, padding };
+    let k4 = |in_ch, out_ch, stride, padding| ConvShape { in_ch, out_ch, k: 4, stride, padding, output_padding: 0 };
     let down = [("encoder c1", k4(3, 32, 2, 1), 32), ("encoder c2", k4(32, 64, 2, 1), 16), ("encoder c3", k4(64, 128, 2, 1), 8), ("encoder c4", k4(128, 256, 1, 0), 4)];
     let up = [("decoder upc1", k4(256, 256, 1, 0), 1), ("decoder upc2", k4(384, 64, 2, 1), 4), ("decoder upc3", k4(128, 32, 2, 1), 8), ("decoder upc4", k4(64, 3, 2, 1), 16)];
     let all = down.iter().map(|&(l, s, h)| (l, s, h, false)).chain(up.iter().map(|&(l, s, h)| (l, s, h, true)));
@@ -75,17 +77,40 @@ fn layers(c: &mut Criterion) {
         let n = if transposed { 16 * 19 } else { 16 * 20 };
         let mut p = ParamStore::new(1, &Device::Cpu);
         let x = Var::from_tensor(&rand(&[n, shape.in_ch, side, side])).unwrap();
-        let run: Box<dyn Fn(Mode) -> Tensor> = if transposed {
+        let ours: Box<dyn Fn(Mode) -> Tensor> = if transposed {
             let conv = ConvTranspose2d::new(&mut p, "c", shape, Init::Normal { std: 0.02 }).unwrap();
+            let x = x.clone();
             Box::new(move |m| conv.forward(x.as_tensor(), m).unwrap())
         } else {
             let conv = StridedConv2d::new(&mut p, "c", shape, Init::Normal { std: 0.02 }).unwrap();
+            let x = x.clone();
             Box::new(move |m| conv.forward(x.as_tensor(), m).unwrap())
         };
-        g.bench_function(format!("{label} forward {}", threads()), |bench| bench.iter(|| black_box(run(Mode::Eval))));
-        g.bench_function(format!("{label} forward+backward {}", threads()), |bench| {
-            bench.iter(|| black_box(run(Mode::Train).sum_all().unwrap().backward().unwrap()))
-        });
+        let vm = p.into_varmap();
+        let (w, b) = {
+            let data = vm.data().lock().unwrap();
+            (data["c.weight"].as_tensor().clone(), data["c.bias"].as_tensor().clone())
+        };
+        let candle = |m: Mode| {
+            let (w, b) = match m {
+                Mode::Train => (w.clone(), b.clone()),
+                Mode::Eval => (w.detach(), b.detach()),
+            };
+            let s = shape;
+            let y = if transposed {
+                x.as_tensor().conv_transpose2d(&w, s.padding, s.output_padding, s.stride, 1).unwrap()
+            } else {
+                x.as_tensor().conv2d(&w, s.padding, s.stride, 1, 1).unwrap()
+            };
+            y.broadcast_add(&b.reshape((1, s.out_ch, 1, 1)).unwrap()).unwrap()
+        };
+        let impls: [(&str, &dyn Fn(Mode) -> Tensor); 2] = [("ours", &*ours), ("candle", &candle)];
+        for (which, run) in impls {
+            g.bench_function(format!("{label} forward {which} {}", threads()), |bench| bench.iter(|| black_box(run(Mode::Eval))));
+            g.bench_function(format!("{label} forward+backward {which} {}", threads()), |bench| {
+                bench.iter(|| black_box(run(Mode::Train).sum_all().unwrap().backward().unwrap()))
+            });
+        }
     }
     g.finish();
 }
