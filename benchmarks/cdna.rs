@@ -99,14 +99,14 @@ fn parts(c: &mut Criterion) {
     }
     // Strided convolutions (the input padded as TensorFlow's SAME).
     for (name, cin, cout, k, side) in [("scale1_conv1", 3, 32, 5, 64), ("conv2", 32, 32, 3, 32), ("conv3", 64, 64, 3, 16)] {
-        let conv = StridedConv2d::new(&mut p, name, ConvShape { in_ch: cin, out_ch: cout, k, stride: 2, padding: 0 }, Init::PyTorch).unwrap();
+        let conv = StridedConv2d::new(&mut p, name, ConvShape { in_ch: cin, out_ch: cout, k, stride: 2, padding: 0, output_padding: 0 }, Init::PyTorch).unwrap();
         let x = Var::from_tensor(&rand(&[b, cin, side + k - 2, side + k - 2])).unwrap();
         g.bench_function(format!("{name} conv {cin}->{cout} {k}x{k}/2 from {side}x{side} {}", threads()), |bench| {
             bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))
         });
     }
     for (name, ch, side) in [("convt1", 128, 8), ("convt2", 96, 16), ("convt3", 64, 32)] {
-        let conv = ConvTranspose2d::new(&mut p, name, ConvShape { in_ch: ch, out_ch: ch, k: 3, stride: 2, padding: 0 }, Init::PyTorch).unwrap();
+        let conv = ConvTranspose2d::new(&mut p, name, ConvShape { in_ch: ch, out_ch: ch, k: 3, stride: 2, padding: 0, output_padding: 0 }, Init::PyTorch).unwrap();
         let x = Var::from_tensor(&rand(&[b, ch, side, side])).unwrap();
         g.bench_function(format!("{name} transposed {ch}->{ch} 3x3/2 from {side}x{side} {}", threads()), |bench| {
             bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))

@@ -190,7 +190,7 @@ pub struct Cdna {
 
 /// A strided / transposed convolution shape.
 fn shape(in_ch: usize, out_ch: usize, k: usize, stride: usize) -> ConvShape {
-    ConvShape { in_ch, out_ch, k, stride, padding: 0 }
+    ConvShape { in_ch, out_ch, k, stride, padding: 0, output_padding: 0 }
 }
 
 impl Cdna {

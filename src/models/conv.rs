@@ -21,7 +21,8 @@
 //! - ReLU can be fused into a convolution ([`BoundConv2d::forward_relu`]).
 //! - 2×2 max-pooling and nearest ×2 upsampling ([`max_pool2`], [`upsample_nearest2`]).
 //! - Strided and transposed convolutions ([`StridedConv2d`], [`ConvTranspose2d`]) for the
-//!   encoder-decoder baselines, on candle's own ops (see `conv/strided.rs`).
+//!   encoder-decoder baselines: one matrix multiply per chunk of images + im2col / col2im,
+//!   forward and backward (see `conv/strided_op.rs`).
 //! - Depthwise kernel application ([`apply_kernels`]): each image convolved with its own
 //!   kernels (CDNA's transformations), on candle's ops (see `conv/depthwise.rs`).
 //!
@@ -45,6 +46,7 @@ mod depthwise;
 mod kernels;
 mod pool;
 mod strided;
+mod strided_op;
 
 pub use depthwise::apply_kernels;
 pub use pool::{max_pool2, upsample_nearest2};
