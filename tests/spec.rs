@@ -77,14 +77,13 @@ fn study_models_missing_from_the_build_are_warnings_not_errors() {
     let mut registry = Registry::empty();
     registry.register("persistence", |cfg| Registry::builtin().build("persistence", cfg));
     let spec = parse_spec("name: t\nmodels: [{name: persistence}, {name: svg}]\n", "s").unwrap();
-    let builtin = Registry::builtin();
-    let warnings = validate(&spec, &builtin, "s").unwrap();
-    if builtin.contains("svg") {
-        assert!(warnings.is_empty());
-    } else {
-        assert_eq!(warnings.len(), 1);
-        assert!(warnings[0].contains("models[1]: model \"svg\" is not registered in this build"), "{warnings:?}");
-    }
+    // A build registering only persistence runs it and warns about the study's SVG.
+    let warnings = validate(&spec, &registry, "s").unwrap();
+    assert_eq!(warnings.len(), 1);
+    assert!(warnings[0].contains("models[1]: model \"svg\" is not registered in this build"), "{warnings:?}");
+    // The built-in registry has every study model.
+    assert!(validate(&spec, &Registry::builtin(), "s").unwrap().is_empty());
+    assert_eq!(Registry::builtin().planned().count(), 0);
 }
 
 #[test]

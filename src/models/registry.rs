@@ -5,16 +5,22 @@ use super::{Model, ModelConfig};
 /// Builds a model for one cell of a study.
 pub type Constructor = Box<dyn Fn(&ModelConfig) -> anyhow::Result<Box<dyn Model>> + Send + Sync>;
 
+/// The spec names of the study's nine models (STUDY §4). A spec naming one that a registry
+/// lacks (a plugin build that registers only some) runs the others and says so.
+pub const STUDY_MODELS: [&str; 9] = ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"];
+
+/// Why a study model is missing from a registry.
+const NOT_REGISTERED: &str = "a model of the study not registered in this build";
+
 /// Spec names mapped to constructors, in registration order.
 pub struct Registry {
     entries: Vec<(String, Constructor)>,
-    planned: Vec<(String, String)>,
 }
 
 impl Registry {
     /// An empty registry (add models with [`Registry::register`]).
     pub fn empty() -> Self {
-        Registry { entries: Vec::new(), planned: Vec::new() }
+        Registry { entries: Vec::new() }
     }
 
     /// The models built into tactile-bench.
@@ -30,9 +36,6 @@ impl Registry {
             r.register(variant.name(), move |cfg| Ok(Box::new(super::pmn::Pmn::new(cfg, variant)?)));
         }
         r.register("svg", |cfg| Ok(Box::new(super::svg::Svg::new(cfg)?)));
-        for name in ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"] {
-            r.plan(name, "a model of the study not yet implemented in tactile-bench");
-        }
         r
     }
 
@@ -41,7 +44,6 @@ impl Registry {
     where
         F: Fn(&ModelConfig) -> anyhow::Result<Box<dyn Model>> + Send + Sync + 'static,
     {
-        self.planned.retain(|(n, _)| n != name);
         match self.entries.iter_mut().find(|(n, _)| n == name) {
             Some(entry) => entry.1 = Box::new(build),
             None => self.entries.push((name.to_string(), Box::new(build))),
@@ -49,26 +51,19 @@ impl Registry {
         self
     }
 
-    /// Records a study model that this build does not provide, with the reason.
-    fn plan(&mut self, name: &str, reason: &str) {
-        if !self.contains(name) {
-            self.planned.push((name.to_string(), reason.to_string()));
-        }
-    }
-
     /// Whether `name` is registered.
     pub fn contains(&self, name: &str) -> bool {
         self.entries.iter().any(|(n, _)| n == name)
     }
 
-    /// Why a known study model is missing from this build, if it is one.
+    /// Why a study model ([`STUDY_MODELS`]) is missing from this registry, if `name` is one.
     pub fn planned_reason(&self, name: &str) -> Option<&str> {
-        self.planned.iter().find(|(n, _)| n == name).map(|(_, r)| r.as_str())
+        (STUDY_MODELS.contains(&name) && !self.contains(name)).then_some(NOT_REGISTERED)
     }
 
-    /// Study models this build lacks, with the reason.
+    /// Study models this registry lacks, with the reason.
     pub fn planned(&self) -> impl Iterator<Item = (&str, &str)> {
-        self.planned.iter().map(|(n, r)| (n.as_str(), r.as_str()))
+        STUDY_MODELS.into_iter().filter(|n| !self.contains(n)).map(|n| (n, NOT_REGISTERED))
     }
 
     /// Registered names, in registration order.
