@@ -93,3 +93,12 @@ fn every_error_is_reported_at_once() {
         assert!(msg.contains(expected), "missing {expected:?} in {msg}");
     }
 }
+
+#[test]
+fn a_wall_clock_budget_is_warned_about() {
+    let spec = parse_spec("name: t\nmodels: [{name: mlp, training: {time_budget_s: 60}}]\n", "s").unwrap();
+    let warnings = validate(&spec, &Registry::builtin(), "s").unwrap();
+    assert!(warnings.iter().any(|w| w.contains("training.time_budget_s") && w.contains("wall-clock")), "{warnings:?}");
+    let without = parse_spec("name: t\nmodels: [{name: mlp, training: {epochs: 3}}]\n", "s").unwrap();
+    assert!(validate(&without, &Registry::builtin(), "s").unwrap().is_empty());
+}

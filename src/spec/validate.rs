@@ -60,6 +60,15 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
         err("training.time_budget_s", format!("must be >= 0, got {}", t.time_budget_s));
     }
     check_overrides(&mut err, "training", &t.overrides());
+    let budgets = std::iter::once(t.time_budget_s).chain(spec.models.iter().filter_map(|m| m.training.time_budget_s));
+    if budgets.into_iter().any(|b| b > 0.0) {
+        warnings.push(
+            "training.time_budget_s: training stops on wall-clock time, so how many epochs a budget-limited \
+             model trains depends on the machine's speed and load; for numbers that repeat to the bit, \
+             bound training by epochs (the records give each cell's epochs_run)"
+                .to_string(),
+        );
+    }
     for (i, m) in spec.models.iter().enumerate() {
         let path = format!("models[{i}]");
         if !registry.contains(&m.name) {
