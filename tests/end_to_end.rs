@@ -89,6 +89,17 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
     assert_eq!(dry.tables.matches("cached").count(), models.len(), "{}", dry.tables);
 }
 
+/// The record's first test trial score and that trial scaled independently of the runner
+/// (scaler fitted on the train folder).
+fn first_test_trial<'a>(spec_path: &Path, rec: &'a ResultRecord) -> (&'a tactile_bench::record::TrialScore, tactile_bench::data::ScaledTrial) {
+    let spec = tactile_bench::spec::load_spec(spec_path).unwrap();
+    let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
+    let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();
+    let scaler = tactile_bench::data::scaler::Scaler::fit(&train);
+    let score = rec.trials.iter().find(|t| t.role.is_test()).unwrap();
+    (score, scaler.apply(ds.trials.iter().find(|t| t.name == score.trial).unwrap()))
+}
+
 #[test]
 fn persistence_scores_equal_an_independent_computation() {
     let tmp = tempfile::tempdir().unwrap();
@@ -103,13 +114,7 @@ fn persistence_scores_equal_an_independent_computation() {
     let rec = ResultRecord::read(&out.dir.join("records/persistence-seed42.json")).unwrap();
 
     // Recompute t+1 and t+10 MAE of the first test trial from the scaled data directly.
-    let spec = tactile_bench::spec::load_spec(&spec_path).unwrap();
-    let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
-    let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();
-    let scaler = tactile_bench::data::scaler::Scaler::fit(&train);
-    let score = rec.trials.iter().find(|t| t.role.is_test()).unwrap();
-    let trial = ds.trials.iter().find(|t| t.name == score.trial).unwrap();
-    let scaled = scaler.apply(trial);
+    let (score, scaled) = first_test_trial(&spec_path, &rec);
     let frame = |i: usize| &scaled.tactile[i * 48..(i + 1) * 48];
     let windows = scaled.len() - 20 + 1;
     assert_eq!(score.windows, windows);
@@ -168,12 +173,7 @@ fn test_stride_thins_the_scored_test_windows() {
     let spec_path = common::write_spec(tmp.path(), &yaml);
     let out = run(&spec_path, &Registry::builtin(), &RunOptions::default()).unwrap();
     let rec = ResultRecord::read(&out.dir.join("records/persistence-seed42.json")).unwrap();
-    let spec = tactile_bench::spec::load_spec(&spec_path).unwrap();
-    let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
-    let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();
-    let scaler = tactile_bench::data::scaler::Scaler::fit(&train);
-    let score = rec.trials.iter().find(|t| t.role.is_test()).unwrap();
-    let scaled = scaler.apply(ds.trials.iter().find(|t| t.name == score.trial).unwrap());
+    let (score, scaled) = first_test_trial(&spec_path, &rec);
     let frame = |i: usize| &scaled.tactile[i * 48..(i + 1) * 48];
     let starts: Vec<usize> = (0..scaled.len() - 20 + 1).step_by(3).collect();
     assert_eq!(score.windows, starts.len());
