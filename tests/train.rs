@@ -74,6 +74,19 @@ impl Toy {
     }
 }
 
+/// A batch maker over `toy` that fails (as a killed process would stop) once it has made
+/// `calls` batches, train and validation together.
+fn failing_after(toy: &Toy, calls: usize) -> impl Fn(&[WindowRef]) -> candle_core::Result<Batch> + '_ {
+    let made = std::cell::Cell::new(0usize);
+    move |w: &[WindowRef]| {
+        made.set(made.get() + 1);
+        if made.get() > calls {
+            candle_core::bail!("killed")
+        }
+        toy.batch(w)
+    }
+}
+
 fn model(name: &str, options: &str) -> Box<dyn Model> {
     let cfg = ModelConfig {
         context: C,
@@ -216,14 +229,7 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let dir = tempfile::tempdir().unwrap();
     let s = settings(dir.path(), LossKind::Mse, 5, 2e-3);
     let per_epoch = train.len().div_ceil(s.batch_size) + val.len().div_ceil(s.batch_size);
-    let calls = std::cell::Cell::new(0usize);
-    let failing = |w: &[WindowRef]| {
-        calls.set(calls.get() + 1);
-        if calls.get() > 2 * per_epoch + 2 {
-            candle_core::bail!("interrupted")
-        }
-        toy.batch(w)
-    };
+    let failing = failing_after(&toy, 2 * per_epoch + 2);
     let first = model("actp", "hidden: 8");
     assert!(fit(first.as_ref(), &s, &train, &val, &failing, &Progress::quiet()).is_err());
 
@@ -272,14 +278,7 @@ fn a_run_interrupted_mid_epoch_resumes_from_its_last_batch() {
     s.checkpoint_dir = dir.path().to_path_buf();
     s.checkpoint_every_s = 1e-9;
     let per_epoch = batches + val.len().div_ceil(s.batch_size);
-    let calls = std::cell::Cell::new(0usize);
-    let failing = |w: &[WindowRef]| {
-        calls.set(calls.get() + 1);
-        if calls.get() > 2 * per_epoch + 2 {
-            candle_core::bail!("killed")
-        }
-        toy.batch(w)
-    };
+    let failing = failing_after(&toy, 2 * per_epoch + 2);
     assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing, &Progress::quiet()).is_err());
     let state = tactile_bench::train::checkpoint::read_state(dir.path()).unwrap().unwrap();
     assert_eq!((state.epochs_done, state.partial.map(|p| p.batches_done)), (2, Some(2)));
@@ -409,20 +408,10 @@ fn a_run_killed_between_the_weights_and_the_state_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let s = settings(dir.path(), LossKind::Mse, 5, 2e-3);
     let per_epoch = train.len().div_ceil(s.batch_size) + val.len().div_ceil(s.batch_size);
-    let toy = &toy;
-    let failing_after = |epochs: usize| {
-        let calls = std::cell::Cell::new(0usize);
-        move |w: &[WindowRef]| {
-            calls.set(calls.get() + 1);
-            if calls.get() > epochs * per_epoch + 2 {
-                candle_core::bail!("interrupted")
-            }
-            toy.batch(w)
-        }
-    };
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_after(2), &Progress::quiet()).is_err());
+    let failing_in_epoch = |epochs: usize| failing_after(&toy, epochs * per_epoch + 2);
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_in_epoch(2), &Progress::quiet()).is_err());
     let state2 = std::fs::read(dir.path().join("state.json")).unwrap();
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_after(1), &Progress::quiet()).is_err());
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_in_epoch(1), &Progress::quiet()).is_err());
     std::fs::write(dir.path().join("state.json"), state2).unwrap();
 
     let resumed_model = model("actp", "hidden: 8");
@@ -467,14 +456,7 @@ fn the_trainer_announces_the_step_before_every_batch_and_resumes_the_count() {
     let recorder = || StepRecorder { inner: model("actp", "hidden: 8"), steps: Default::default() };
     // Killed in the third epoch (after its first batch): steps 0 .. 2·per_epoch + 1 announced.
     let calls_per_epoch = per_epoch as usize + val.len().div_ceil(s.batch_size);
-    let calls = std::cell::Cell::new(0usize);
-    let failing = |w: &[WindowRef]| {
-        calls.set(calls.get() + 1);
-        if calls.get() > 2 * calls_per_epoch + 1 {
-            candle_core::bail!("killed")
-        }
-        toy.batch(w)
-    };
+    let failing = failing_after(&toy, 2 * calls_per_epoch + 1);
     let first = recorder();
     assert!(fit(&first, &s, &train, &val, &failing, &Progress::quiet()).is_err());
     let announced = first.steps.lock().unwrap().clone();
