@@ -17,6 +17,8 @@ use candle_core::Device;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+mod dry_run;
+
 /// How `run` behaves.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
@@ -156,13 +158,8 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         !opts.force && ResultRecord::read(&record_path(c)).is_ok_and(|r| r.provenance.cell_key == key)
     };
     if opts.dry_run {
-        let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, path.display());
-        for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
-            let state = if cached(c, key) { "cached" } else { "to run" };
-            let mark = if opts.select != Selection::All && opts.select.includes(i) { "  (selected)" } else { "" };
-            out += &format!("  {i:>4}  {:<32} {state}{mark}\n", c.id.stem());
-        }
-        return Ok(RunOutcome { dir, tables: out });
+        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &cached, opts.select)?;
+        return Ok(RunOutcome { dir, tables });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
     let labels = if spec.slip.enabled {
@@ -297,27 +294,47 @@ struct Study<'a> {
     device: Device,
 }
 
+/// The horizon a cell is scored at: recurrent models may be rolled out past their trained
+/// horizon (on longer windows) when `evaluation.horizon` says so.
+fn evaluated_horizon(spec: &Spec, horizon: usize, extends_horizon: bool) -> usize {
+    match spec.evaluation.horizon {
+        Some(n) if extends_horizon => n.max(horizon),
+        _ => horizon,
+    }
+}
+
+/// The cell's training windows (validation ones included) on its fold's train trials, whose
+/// lengths in frames `len` gives.
+fn train_windows(spec: &Spec, c: &Cell, len: impl Fn(usize) -> usize) -> Vec<WindowRef> {
+    let (context, horizon) = c.model.window(&spec.preprocess);
+    let stride = c.model.training.stride.unwrap_or(spec.preprocess.stride);
+    c.fold
+        .train
+        .iter()
+        .flat_map(|&trial| {
+            window_starts(len(trial), context, horizon, stride, spec.preprocess.window_starts)
+                .into_iter()
+                .map(move |start| WindowRef { trial, start })
+        })
+        .collect()
+}
+
+/// How the cell's model is built: its window, the data's pose size, its seed and options.
+fn model_config(spec: &Spec, c: &Cell, pose_dim: usize, device: Device) -> ModelConfig {
+    let (context, horizon) = c.model.window(&spec.preprocess);
+    ModelConfig { context, horizon, pose_dim, seed: c.id.seed, device, options: c.model.options.clone() }
+}
+
 fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
     let (spec, ds) = (study.spec, study.ds);
     let (context, horizon) = c.model.window(&spec.preprocess);
-    let cfg = ModelConfig {
-        context,
-        horizon,
-        pose_dim: trials.first().map_or(6, |t| t.pose_dim),
-        seed: c.id.seed,
-        device: study.device.clone(),
-        options: c.model.options.clone(),
-    };
+    let cfg = model_config(spec, c, trials.first().map_or(6, |t| t.pose_dim), study.device.clone());
     let model = study.registry.build(&c.model.name, &cfg)?;
     let t_train = Instant::now();
     let training = train_model(study, c, key, model.as_ref(), trials)?;
     let train_s = t_train.elapsed().as_secs_f64();
     let t_eval = Instant::now();
-    // Recurrent models may be rolled out past their trained horizon (on longer windows).
-    let eval_h = match spec.evaluation.horizon {
-        Some(n) if model.info().extends_horizon => n.max(horizon),
-        _ => horizon,
-    };
+    let eval_h = evaluated_horizon(spec, horizon, model.info().extends_horizon);
     let settings = EvalSettings {
         context,
         horizon: eval_h,
@@ -586,17 +603,7 @@ fn train_model(
     }
     let spec = study.spec;
     let (context, horizon) = c.model.window(&spec.preprocess);
-    let stride = c.model.training.stride.unwrap_or(spec.preprocess.stride);
-    let windows: Vec<WindowRef> = c
-        .fold
-        .train
-        .iter()
-        .flat_map(|&trial| {
-            window_starts(trials[trial].len(), context, horizon, stride, spec.preprocess.window_starts)
-                .into_iter()
-                .map(move |start| WindowRef { trial, start })
-        })
-        .collect();
+    let windows = train_windows(spec, c, |trial| trials[trial].len());
     let objects = |trial: usize| study.ds.trials[trial].meta.object_id;
     let (train, val) = train::split_validation(&windows, &spec.training, &objects, c.id.seed);
     let settings = train::TrainSettings::resolve(
@@ -610,10 +617,11 @@ fn train_model(
     let repr = model.info().representation;
     let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &study.device);
     eprintln!(
-        "  training on {} windows ({} validation), at most {} epochs, batch {}, lr {}",
+        "  training on {} windows ({} validation), at most {} epoch{}, batch {}, lr {}",
         train.len(),
         val.len(),
         settings.epochs,
+        if settings.epochs == 1 { "" } else { "s" },
         settings.batch_size,
         settings.learning_rate
     );

@@ -476,7 +476,7 @@ pub fn split_validation(
 }
 
 /// `1h 02m`, `3m 05s` or `12s`.
-fn format_duration(secs: f64) -> String {
+pub fn format_duration(secs: f64) -> String {
     let s = secs.round() as u64;
     match (s / 3600, (s / 60) % 60, s % 60) {
         (0, 0, s) => format!("{s}s"),

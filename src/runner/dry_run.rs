@@ -1,0 +1,217 @@
+//! `run --dry-run`: the cells, which are cached, and an estimate of the time the others have
+//! left from throughput measured earlier (nothing is trained or timed for it).
+//!
+//! A cell still to run is estimated from the best measurement there is, in this order:
+//! 1. its own checkpoint (a run of the same cell key was interrupted): the seconds per epoch
+//!    it measured, times the epochs it has left;
+//! 2. an earlier record of the same cell (same model and seed, another key: the spec changed),
+//!    else of the same model build (options, input size) in another cell of this results
+//!    folder (another seed or fold),
+//!    else in another study's folder beside it (`results/quick` for `results/all`): its
+//!    training throughput (windows per second) times this cell's windows (train and
+//!    validation) and maximum epochs, and its evaluation time scaled by the windows this cell
+//!    scores against the ones it scored.
+//!
+//! Early stopping can end training sooner, so an estimate is an upper bound for the epochs
+//! it counts; a record measured on another machine or under another load is only as good as
+//! that measurement, which is why each estimate names its basis.
+
+use super::{evaluated_horizon, model_config, train_windows, Cell, Selection};
+use crate::data::windows::window_starts;
+use crate::data::Dataset;
+use crate::models::{ModelInfo, Registry};
+use crate::record::ResultRecord;
+use crate::spec::Spec;
+use crate::train::{self, checkpoint, format_duration};
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+
+/// The listing: one line per cell (index, name, cached or to run, and the estimate with its
+/// basis), then the total time left of the selected cells.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn listing(
+    spec: &Spec,
+    spec_path: &Path,
+    registry: &Registry,
+    ds: &Dataset,
+    dir: &Path,
+    cells: &[Cell],
+    keys: &[String],
+    cached: &dyn Fn(&Cell, &str) -> bool,
+    select: Selection,
+) -> anyhow::Result<String> {
+    let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, spec_path.display());
+    let (mut total, mut measured, mut unknown) = (0.0, 0, 0);
+    for (i, (c, key)) in cells.iter().zip(keys).enumerate() {
+        let mark = if select != Selection::All && select.includes(i) { "  (selected)" } else { "" };
+        let stem = c.id.stem();
+        if cached(c, key) {
+            out += &format!("  {i:>4}  {stem:<32} cached{mark}\n");
+            continue;
+        }
+        let guess = match estimate(dir, &pending(spec, registry, ds, c, key)?) {
+            Some(e) => {
+                if select.includes(i) {
+                    total += e.seconds;
+                    measured += 1;
+                }
+                format!("≤ {} ({})", format_duration(e.seconds), e.basis)
+            }
+            None => {
+                unknown += usize::from(select.includes(i));
+                "time unknown: no record of this model build here yet".into()
+            }
+        };
+        out += &format!("  {i:>4}  {stem:<32} to run  {guess}{mark}\n");
+    }
+    if measured + unknown > 0 {
+        out += &format!(
+            "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner)",
+            format_duration(total),
+            cells_word(measured)
+        );
+        if unknown > 0 {
+            out += &format!(", plus {unknown} {} not measured yet", cells_word(unknown));
+        }
+        out += "\n";
+    }
+    Ok(out)
+}
+
+fn cells_word(n: usize) -> &'static str {
+    if n == 1 {
+        "cell"
+    } else {
+        "cells"
+    }
+}
+
+/// What a dry run knows about a cell it did not find cached.
+struct PendingCell {
+    /// The cell's file stem (`actp-seed42`).
+    stem: String,
+    /// The model as built for the cell: records of another build of it (other options, input
+    /// size or parameter count) do not measure it.
+    model: ModelInfo,
+    /// The cell key a resumable checkpoint must carry.
+    key: String,
+    /// Maximum epochs of the cell's training (0 for a model without parameters or one loaded
+    /// from a checkpoint file).
+    max_epochs: usize,
+    /// Windows an epoch passes through the model: train and validation.
+    epoch_windows: usize,
+    /// Windows its evaluation scores, over every trial of the fold.
+    scored_windows: usize,
+}
+
+/// Builds the cell's model (for its training defaults and horizon) and counts its windows.
+fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str) -> anyhow::Result<PendingCell> {
+    let model = registry.build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
+    let trains = model.varmap().is_some() && c.model.checkpoint.is_none();
+    let max_epochs = if trains {
+        let s = train::TrainSettings::resolve(&model.info().training, &spec.training, &c.model.training, c.id.seed, PathBuf::new(), String::new());
+        s.epochs
+    } else {
+        0
+    };
+    let (context, horizon) = c.model.window(&spec.preprocess);
+    let h = evaluated_horizon(spec, horizon, model.info().extends_horizon);
+    let e = &spec.evaluation;
+    let scored_windows = c
+        .fold
+        .scored()
+        .iter()
+        .map(|&(t, role)| {
+            let stride = if role.is_test() { e.test_stride } else { e.train_stride };
+            window_starts(ds.trials[t].len(), context, h, stride, spec.preprocess.window_starts).len()
+        })
+        .sum();
+    Ok(PendingCell {
+        stem: c.id.stem(),
+        model: model.info().clone(),
+        key: key.to_string(),
+        max_epochs,
+        epoch_windows: if trains { train_windows(spec, c, |t| ds.trials[t].len()).len() } else { 0 },
+        scored_windows,
+    })
+}
+
+/// The time one cell is expected to take, and what the estimate rests on.
+struct CellEstimate {
+    /// Seconds left: training at most its remaining epochs, then evaluation and slip.
+    seconds: f64,
+    /// Where the throughput came from, for the listing.
+    basis: String,
+}
+
+/// Estimates `cell` from the checkpoints and records under the results folder `dir` (and
+/// the study folders beside it); `None` when its model was never measured there.
+fn estimate(dir: &Path, cell: &PendingCell) -> Option<CellEstimate> {
+    let state = checkpoint::read_state(&dir.join("checkpoints").join(&cell.stem))
+        .ok()
+        .flatten()
+        .filter(|s| s.tag == cell.key && s.epochs_done > 0);
+    let reference = reference_record(dir, cell);
+    let eval = reference.as_ref().map(|(r, _)| {
+        let scored: usize = r.trials.iter().map(|t| t.windows).sum();
+        r.timings.eval_s * if scored > 0 { cell.scored_windows as f64 / scored as f64 } else { 1.0 }
+    });
+    let (train_s, basis) = match (&state, &reference) {
+        (Some(s), _) => {
+            let left = if s.stop_reason.is_some() { 0 } else { cell.max_epochs.saturating_sub(s.epochs_done) };
+            let evaluation = match &reference {
+                Some((_, name)) => format!("evaluation from {name}"),
+                None => "evaluation not measured yet".into(),
+            };
+            let basis = format!("its checkpoint: {} of at most {} epochs done; {evaluation}", s.epochs_done, cell.max_epochs);
+            (left as f64 * s.wall_s / s.epochs_done as f64, basis)
+        }
+        (None, Some((_, name))) if cell.max_epochs == 0 => (0.0, name.clone()),
+        (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
+        (None, None) => return None,
+    };
+    Some(CellEstimate { seconds: train_s + eval.unwrap_or(0.0), basis })
+}
+
+/// Seconds an epoch of `windows` windows takes at the record's training throughput, else (an
+/// older record without it) at the record's seconds per epoch; `None` if it trained nothing.
+fn epoch_seconds(r: &ResultRecord, windows: usize) -> Option<f64> {
+    let t = r.training.as_ref()?;
+    let rate = t.get("windows_per_s").and_then(|v| v.as_f64()).unwrap_or(0.0);
+    if rate > 0.0 {
+        return Some(windows as f64 / rate);
+    }
+    let epochs = t.get("epochs_run").and_then(|e| e.as_u64()).filter(|&e| e > 0)?;
+    Some(r.timings.train_s / epochs as f64)
+}
+
+/// The record that measured the cell best, with how to name it: its own earlier record, else
+/// the first record of the same model build (by file name) in `dir`, else in the study folders
+/// beside it.
+fn reference_record(dir: &Path, cell: &PendingCell) -> Option<(ResultRecord, String)> {
+    let own = ResultRecord::read(&dir.join("records").join(format!("{}.json", cell.stem)));
+    if let Some(r) = own.ok().filter(|r| r.model == cell.model) {
+        return Some((r, "an earlier record of this cell".into()));
+    }
+    let same_model = |study: &Path| {
+        sorted_entries(&study.join("records")).into_iter().find_map(|p| {
+            let r = ResultRecord::read(&p).ok().filter(|r| r.model == cell.model)?;
+            Some((r, p.file_stem()?.to_string_lossy().into_owned()))
+        })
+    };
+    if let Some((r, stem)) = same_model(dir) {
+        return Some((r, format!("the record {stem}")));
+    }
+    sorted_entries(dir.parent()?).into_iter().filter(|d| d != dir && d.is_dir()).find_map(|d| {
+        let (r, stem) = same_model(&d)?;
+        Some((r, format!("the record {}/{stem}", d.file_name()?.to_string_lossy())))
+    })
+}
+
+/// The entries of a folder, sorted; none if it cannot be read.
+fn sorted_entries(dir: &Path) -> Vec<PathBuf> {
+    let mut paths: Vec<PathBuf> =
+        std::fs::read_dir(dir).map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect()).unwrap_or_default();
+    paths.sort();
+    paths
+}
