@@ -42,6 +42,9 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let tmp = tempfile::tempdir().unwrap();
     let results = tmp.path().join("results");
     let first = spec(tmp.path(), &results, 4, "[1]");
+    let listing = dry(&first);
+    assert!(listing.contains("persistence-seed1 to run time unknown: no record of this model build here yet"), "{listing}");
+    assert!(listing.ends_with("time left: not measured yet for any of the 2 cells to run\n"), "{listing}");
     let out = run(&first, &Registry::builtin(), &RunOptions::default()).unwrap();
     let listing = dry(&first);
     assert_eq!(listing.matches("cached").count(), 2, "{listing}");

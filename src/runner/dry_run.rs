@@ -64,7 +64,9 @@ pub(super) fn listing(
         };
         out += &format!("  {i:>4}  {stem:<32} to run  {guess}{mark}\n");
     }
-    if measured + unknown > 0 {
+    if measured == 0 && unknown > 0 {
+        out += &format!("time left: not measured yet for any of the {unknown} {} to run\n", cells_word(unknown));
+    } else if measured > 0 {
         out += &format!(
             "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner)",
             format_duration(total),
