@@ -3,14 +3,13 @@
 //!
 //! A cell still to run is estimated from the best measurement there is, in this order:
 //! 1. its own checkpoint (a run of the same cell key was interrupted): the seconds per epoch
-//!    it measured, times the epochs it has left;
+//!    it measured, times the epochs it has left, plus the evaluation time 2. gives;
 //! 2. an earlier record of the same cell (same model and seed, another key: the spec changed),
 //!    else of the same model build (options, input size) in another cell of this results
-//!    folder (another seed or fold),
-//!    else in another study's folder beside it (`results/quick` for `results/all`): its
-//!    training throughput (windows per second) times this cell's windows (train and
-//!    validation) and maximum epochs, and its evaluation time scaled by the windows this cell
-//!    scores against the ones it scored.
+//!    folder (another seed or fold), else in another study's folder beside it
+//!    (`results/quick` for `results/all`): its training throughput (windows per second)
+//!    times this cell's windows (train and validation) and maximum epochs, and its evaluation
+//!    time scaled by the windows this cell scores against the ones it scored.
 //!
 //! Early stopping can end training sooner, so an estimate is an upper bound for the epochs
 //! it counts; a record measured on another machine or under another load is only as good as
