@@ -98,7 +98,10 @@ pub fn compare(current: &Metrics, baseline: &Metrics, spec: &CheckSpec) -> Vec<C
                 (Some(b), Some(c)) => {
                     let (lower_better, tol) = rule(metric, spec);
                     let worse = if lower_better { c - b } else { b - c };
-                    !(worse <= tol.abs + tol.rel * b.abs())
+                    // Written so that a NaN metric counts as a regression.
+                    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+                    let regressed = !(worse <= tol.abs + tol.rel * b.abs());
+                    regressed
                 }
                 (Some(_), None) => true,
                 (None, _) => false,

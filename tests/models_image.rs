@@ -384,7 +384,7 @@ fn convlstm_steps_match_composed_candle_ops() {
         let h_new = (sig(part(2)) * c_new.tanh().unwrap()).unwrap();
         (h_new, c_new)
     };
-    let (mut r1, mut r2): (Option<(Tensor, Tensor)>, Option<(Tensor, Tensor)>) = (None, None);
+    let (mut r1, mut r2) = (None::<(Tensor, Tensor)>, None::<(Tensor, Tensor)>);
     for (x, tile) in xs.iter().zip(&tiles) {
         let n1 = cell(x.as_tensor(), r1.take(), &wa, &ba, h1);
         let in2 = Tensor::cat(&[&candle_planes(tile, h, w), &n1.0], 1).unwrap();

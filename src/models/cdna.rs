@@ -199,7 +199,7 @@ impl Cdna {
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         let o: CdnaOptions = parse_options(cfg, "cdna")?;
         anyhow::ensure!(
-            o.image_size >= 8 && o.image_size % 8 == 0,
+            o.image_size >= 8 && o.image_size.is_multiple_of(8),
             "options of model cdna: image_size must be a positive multiple of 8, got {}",
             o.image_size
         );

@@ -659,7 +659,7 @@ impl Conv2d {
     /// Registers `<name>.weight` `[out, in, k, k]` and `<name>.bias` `[out]`, both
     /// U(−1/√fan_in, 1/√fan_in) with fan_in = in·k·k (PyTorch's default).
     pub fn new(p: &mut ParamStore, name: &str, in_ch: usize, out_ch: usize, k: usize) -> Result<Self> {
-        if k % 2 == 0 {
+        if k.is_multiple_of(2) {
             candle_core::bail!("conv {name}: the kernel size {k} must be odd for \"same\" padding");
         }
         let bound = 1.0 / ((in_ch * k * k) as f64).sqrt();

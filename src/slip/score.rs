@@ -87,7 +87,7 @@ impl SlipCounts {
         let onsets = (first_t + horizon..=last_t + 1).filter(|&o| labels[o] && !labels[o - 1]);
         for o in onsets {
             self.instances += 1;
-            let scored = |t: &usize| (t - first_t) % stride == 0;
+            let scored = |t: &usize| (t - first_t).is_multiple_of(stride);
             if let Some(t) = (o - horizon..o).filter(scored).find(|&t| alarms[(t - first_t) / stride]) {
                 self.predicted += 1;
                 self.distance_sum += o - t;

@@ -225,7 +225,7 @@ pub fn fit(
     while state.stop_reason.is_none() {
         let epoch = state.epochs_done;
         if epoch >= settings.epochs {
-            state.stop_reason = Some(format!("reached the maximum of {} epochs", settings.epochs));
+            state.stop_reason = Some(reached_max_epochs(settings.epochs));
             state.wall_s = wall_before + started.elapsed().as_secs_f64();
             checkpoint::write_state(dir, &state)?;
             break;
@@ -296,7 +296,7 @@ pub fn fit(
             state.stop_reason =
                 Some(format!("early stopping: the validation loss rose in {} consecutive epochs", state.rises));
         } else if state.epochs_done >= settings.epochs {
-            state.stop_reason = Some(format!("reached the maximum of {} epochs", settings.epochs));
+            state.stop_reason = Some(reached_max_epochs(settings.epochs));
         } else if settings.time_budget_s > 0.0 && state.wall_s >= settings.time_budget_s {
             state.stop_reason = Some(format!("time budget of {} s spent", settings.time_budget_s));
         }
@@ -473,6 +473,11 @@ pub fn split_validation(
         }
     }
     (kept, validation)
+}
+
+/// The stop reason of a run that trained all its epochs.
+fn reached_max_epochs(epochs: usize) -> String {
+    format!("reached the maximum of {epochs} epoch{}", if epochs == 1 { "" } else { "s" })
 }
 
 /// `1h 02m`, `3m 05s` or `12s`.
