@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 use tactile_bench::models::Registry;
 use tactile_bench::runner::{run, RunOptions, Selection};
-use tactile_bench::train::checkpoint::{write_state, TrainState};
+use tactile_bench::train::checkpoint::{write_state, PartialEpoch, TrainState};
 
 fn spec(root: &Path, out: &Path, mlp_epochs: usize, seeds: &str) -> std::path::PathBuf {
     let yaml = format!(
@@ -18,15 +18,18 @@ fn spec(root: &Path, out: &Path, mlp_epochs: usize, seeds: &str) -> std::path::P
     common::write_spec(root, &yaml)
 }
 
+/// The windows a record scored on its train trials: with train_stride 1, every training window.
+fn train_windows(record: &serde_json::Value) -> u64 {
+    record["trials"].as_array().unwrap().iter().filter(|t| t["role"] == "train").map(|t| t["windows"].as_u64().unwrap()).sum()
+}
+
 /// Sets a record's evaluation time and (for a trained model) its training throughput to
 /// round numbers, as if measured: an epoch over every train window in `epoch_s` seconds.
 fn set_timings(record: &Path, epoch_s: Option<f64>, eval_s: f64) {
     let mut r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(record).unwrap()).unwrap();
     r["timings"]["eval_s"] = eval_s.into();
     if let Some(epoch_s) = epoch_s {
-        // With train_stride 1 the train trials are scored on every training window.
-        let windows: u64 = r["trials"].as_array().unwrap().iter().filter(|t| t["role"] == "train").map(|t| t["windows"].as_u64().unwrap()).sum();
-        r["training"]["windows_per_s"] = (windows as f64 / epoch_s).into();
+        r["training"]["windows_per_s"] = (train_windows(&r) as f64 / epoch_s).into();
     }
     std::fs::write(record, serde_json::to_vec_pretty(&r).unwrap()).unwrap();
 }
@@ -96,6 +99,27 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
         "{listing}"
     );
     assert!(listing.contains("time left: ≤ 5m 37s for 3 cells"), "{listing}");
+
+    // Killed in its first epoch after a mid-epoch checkpoint: half an epoch's windows in 10 s,
+    // so 7.5 epochs of 20 s are left.
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.dir.join("records/mlp-seed1.json")).unwrap()).unwrap();
+    let windows = train_windows(&record) as usize;
+    assert_eq!(windows % 2, 0, "the fixture's epoch has an even number of windows");
+    let half = windows / 2;
+    let first_epoch = TrainState {
+        epochs_done: 0,
+        wall_s: 10.0,
+        partial: Some(PartialEpoch { batches_done: 1, loss_sum: 0.1, windows: half }),
+        ..state.clone()
+    };
+    write_state(&out.dir.join("checkpoints/mlp-seed1"), &first_epoch).unwrap();
+    let listing = dry(&second);
+    assert!(
+        listing.contains(
+            "mlp-seed1 to run ≤ 2m 50s (its checkpoint: 0 of at most 8 epochs done and 1 batch of the next; evaluation from an earlier record of this cell)"
+        ),
+        "{listing}"
+    );
 
     // Another study in the same results root borrows this one's records.
     let third = tmp.path().join("third");

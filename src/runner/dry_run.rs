@@ -2,8 +2,9 @@
 //! left from throughput measured earlier (nothing is trained or timed for it).
 //!
 //! A cell still to run is estimated from the best measurement there is, in this order:
-//! 1. its own checkpoint (a run of the same cell key was interrupted): the seconds per epoch
-//!    it measured, times the epochs it has left, plus the evaluation time 2. gives;
+//! 1. its own checkpoint (a run of the same cell key was interrupted, after an epoch or at a
+//!    mid-epoch checkpoint): the pace it measured, times the windows it has left to train at
+//!    most, plus the evaluation time 2. gives;
 //! 2. an earlier record of the same cell (same model and seed, another key: the spec changed),
 //!    else of the same model build (options, input size) in another cell of this results
 //!    folder (another seed or fold), else in another study's folder beside it
@@ -151,7 +152,7 @@ fn estimate(dir: &Path, cell: &PendingCell) -> Option<CellEstimate> {
     let state = checkpoint::read_state(&dir.join("checkpoints").join(&cell.stem))
         .ok()
         .flatten()
-        .filter(|s| s.tag == cell.key && s.epochs_done > 0);
+        .filter(|s| s.tag == cell.key && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
     let reference = reference_record(dir, cell);
     let eval = reference.as_ref().map(|(r, _)| {
         let scored: usize = r.trials.iter().map(|t| t.windows).sum();
@@ -159,13 +160,20 @@ fn estimate(dir: &Path, cell: &PendingCell) -> Option<CellEstimate> {
     });
     let (train_s, basis) = match (&state, &reference) {
         (Some(s), _) => {
-            let left = if s.stop_reason.is_some() { 0 } else { cell.max_epochs.saturating_sub(s.epochs_done) };
-            let evaluation = match &reference {
-                Some((_, name)) => format!("evaluation from {name}"),
-                None => "evaluation not measured yet".into(),
-            };
-            let basis = format!("its checkpoint: {} of at most {} epochs done; {evaluation}", s.epochs_done, cell.max_epochs);
-            (left as f64 * s.wall_s / s.epochs_done as f64, basis)
+            // Progress in windows: every window of the finished epochs, and the train windows
+            // of an unfinished one (a mid-epoch checkpoint), at the pace the run measured.
+            let partial = s.partial.map_or(0, |p| p.windows);
+            let done = s.epochs_done * cell.epoch_windows + partial;
+            let left = if s.stop_reason.is_some() { 0 } else { (cell.max_epochs * cell.epoch_windows).saturating_sub(done) };
+            let mut basis = format!("its checkpoint: {} of at most {} epochs done", s.epochs_done, cell.max_epochs);
+            if let Some(p) = s.partial {
+                basis += &format!(" and {} batch{} of the next", p.batches_done, if p.batches_done == 1 { "" } else { "es" });
+            }
+            match &reference {
+                Some((_, name)) => basis += &format!("; evaluation from {name}"),
+                None => basis += "; evaluation not measured yet",
+            }
+            (left as f64 * s.wall_s / done as f64, basis)
         }
         (None, Some((_, name))) if cell.max_epochs == 0 => (0.0, name.clone()),
         (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
