@@ -8,7 +8,7 @@ use tactile_bench::data::WindowRef;
 use tactile_bench::models::{Batch, Model, ModelConfig, Registry, TrainingDefaults};
 use tactile_bench::spec::{LossKind, TrainingOverrides, TrainingSpec, Validation};
 use tactile_bench::train::loss::horizon_loss;
-use tactile_bench::train::{fit, split_validation, validation_loss, Progress, TrainSettings};
+use tactile_bench::train::{fit, split_validation, validation_loss, Progress, TrainReport, TrainSettings};
 
 const C: usize = 3;
 const H: usize = 2;
@@ -214,81 +214,94 @@ fn the_same_seed_gives_bit_identical_curves() {
     assert_ne!(a.0, run(43).0, "another shuffle seed, another curve");
 }
 
+/// What the interrupted-run tests compare with: a toy (two trials of 50 frames), its train and
+/// validation windows, and an uninterrupted ACTP run of `epochs` on it.
+struct Uninterrupted {
+    toy: Toy,
+    train: Vec<WindowRef>,
+    val: Vec<WindowRef>,
+    epochs: usize,
+    report: TrainReport,
+    weights: Vec<(String, Vec<f32>)>,
+}
+
+impl Uninterrupted {
+    fn new(epochs: usize) -> Self {
+        let toy = Toy::new(2, 50, 3, false);
+        let (train, val) = split_validation(&toy.windows(), &TrainingSpec::default(), &|_| 0, 42);
+        let dir = tempfile::tempdir().unwrap();
+        let m = model("actp", "hidden: 8");
+        let s = settings(dir.path(), LossKind::Mse, epochs, 2e-3);
+        let report = fit(m.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+        assert_eq!(report.resumed_from, None);
+        Uninterrupted { weights: weights(m.as_ref()), toy, train, val, epochs, report }
+    }
+
+    /// Settings like the uninterrupted run's, checkpointing into `dir`.
+    fn settings(&self, dir: &Path) -> TrainSettings {
+        settings(dir, LossKind::Mse, self.epochs, 2e-3)
+    }
+
+    /// Batches per epoch, train and validation (the batch maker is called once for each).
+    fn batches_per_epoch(&self, s: &TrainSettings) -> usize {
+        self.train.len().div_ceil(s.batch_size) + self.val.len().div_ceil(s.batch_size)
+    }
+
+    /// Trains a freshly built model with `s`, resuming from its checkpoint, and checks that it
+    /// resumed after `from` epochs and ended exactly where the uninterrupted run did.
+    fn assert_resumes(&self, s: &TrainSettings, from: usize) {
+        let m = model("actp", "hidden: 8");
+        let resumed = fit(m.as_ref(), s, &self.train, &self.val, &|w| self.toy.batch(w), &Progress::quiet()).unwrap();
+        assert_eq!(resumed.resumed_from, Some(from));
+        assert_eq!(resumed.train_loss, self.report.train_loss);
+        assert_eq!(resumed.val_loss, self.report.val_loss);
+        assert_eq!((resumed.best_epoch, resumed.epochs_run), (self.report.best_epoch, self.report.epochs_run));
+        assert_eq!(weights(m.as_ref()), self.weights);
+    }
+}
+
 #[test]
 fn a_resumed_run_equals_an_uninterrupted_one() {
-    let toy = Toy::new(2, 50, 3, false);
-    let windows = toy.windows();
-    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
-    let whole_dir = tempfile::tempdir().unwrap();
-    let whole_model = model("actp", "hidden: 8");
-    let s = settings(whole_dir.path(), LossKind::Mse, 5, 2e-3);
-    let whole = fit(whole_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-    assert_eq!(whole.resumed_from, None);
+    let whole = Uninterrupted::new(5);
+    let (toy, train, val) = (&whole.toy, &whole.train, &whole.val);
 
     // Interrupt a second run in the middle of epoch 3 (the batch maker fails).
     let dir = tempfile::tempdir().unwrap();
-    let s = settings(dir.path(), LossKind::Mse, 5, 2e-3);
-    let per_epoch = train.len().div_ceil(s.batch_size) + val.len().div_ceil(s.batch_size);
-    let failing = failing_after(&toy, 2 * per_epoch + 2);
-    let first = model("actp", "hidden: 8");
-    assert!(fit(first.as_ref(), &s, &train, &val, &failing, &Progress::quiet()).is_err());
+    let s = whole.settings(dir.path());
+    let failing = failing_after(toy, 2 * whole.batches_per_epoch(&s) + 2);
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, train, val, &failing, &Progress::quiet()).is_err());
 
     // A fresh process: the model rebuilt from its seed, training resumed from the checkpoint.
-    let resumed_model = model("actp", "hidden: 8");
-    let resumed = fit(resumed_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-    assert_eq!(resumed.resumed_from, Some(2));
-    assert_eq!(resumed.train_loss, whole.train_loss);
-    assert_eq!(resumed.val_loss, whole.val_loss);
-    assert_eq!((resumed.best_epoch, resumed.epochs_run), (whole.best_epoch, whole.epochs_run));
-    assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
+    whole.assert_resumes(&s, 2);
 
     // Calling it again returns the finished run with its best weights, training nothing.
-    let third = model("actp", "hidden: 8");
-    let done = fit(third.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-    assert_eq!(done.resumed_from, Some(5));
-    assert_eq!(done.train_loss, whole.train_loss);
-    assert_eq!(weights(third.as_ref()), weights(whole_model.as_ref()));
+    whole.assert_resumes(&s, 5);
 
     // Another tag discards the checkpoint and trains from scratch.
     let mut other = s.clone();
     other.tag = "another".into();
     other.epochs = 1;
-    let fresh =
-        fit(model("actp", "hidden: 8").as_ref(), &other, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    let fresh = fit(model("actp", "hidden: 8").as_ref(), &other, train, val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
     assert_eq!((fresh.resumed_from, fresh.epochs_run), (None, 1));
-    assert_eq!(fresh.train_loss[0], whole.train_loss[0]);
+    assert_eq!(fresh.train_loss[0], whole.report.train_loss[0]);
 }
 
 /// With mid-epoch checkpoints (here after every batch), a run killed inside an epoch resumes
 /// from the batch it reached and ends bit-identical to an uninterrupted run.
 #[test]
 fn a_run_interrupted_mid_epoch_resumes_from_its_last_batch() {
-    let toy = Toy::new(2, 50, 3, false);
-    let windows = toy.windows();
-    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
-    let mut s = settings(tempfile::tempdir().unwrap().path(), LossKind::Mse, 4, 2e-3);
-    let batches = train.len().div_ceil(s.batch_size);
-    assert!(batches >= 4, "the toy needs a few batches per epoch, has {batches}");
-    let whole_dir = tempfile::tempdir().unwrap();
-    s.checkpoint_dir = whole_dir.path().to_path_buf();
-    let whole_model = model("actp", "hidden: 8");
-    let whole = fit(whole_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-
+    let whole = Uninterrupted::new(4);
     let dir = tempfile::tempdir().unwrap();
-    s.checkpoint_dir = dir.path().to_path_buf();
+    let mut s = whole.settings(dir.path());
     s.checkpoint_every_s = 1e-9;
-    let per_epoch = batches + val.len().div_ceil(s.batch_size);
-    let failing = failing_after(&toy, 2 * per_epoch + 2);
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing, &Progress::quiet()).is_err());
+    let batches = whole.train.len().div_ceil(s.batch_size);
+    assert!(batches >= 4, "the toy needs a few batches per epoch, has {batches}");
+    let failing = failing_after(&whole.toy, 2 * whole.batches_per_epoch(&s) + 2);
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &whole.train, &whole.val, &failing, &Progress::quiet()).is_err());
     let state = tactile_bench::train::checkpoint::read_state(dir.path()).unwrap().unwrap();
     assert_eq!((state.epochs_done, state.partial.map(|p| p.batches_done)), (2, Some(2)));
 
-    let resumed_model = model("actp", "hidden: 8");
-    let resumed = fit(resumed_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-    assert_eq!(resumed.resumed_from, Some(2));
-    assert_eq!(resumed.train_loss, whole.train_loss);
-    assert_eq!(resumed.val_loss, whole.val_loss);
-    assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
+    whole.assert_resumes(&s, 2);
 }
 
 #[test]
@@ -397,30 +410,17 @@ fn a_run_killed_between_the_weights_and_the_state_resumes_exactly() {
     // `last.safetensors` is written before `state.json`: a kill between the two leaves the
     // weights one epoch ahead of the state. Simulated: state.json of epoch 2 put back beside
     // the weights of epoch 3.
-    let toy = Toy::new(2, 50, 3, false);
-    let windows = toy.windows();
-    let (train, val) = split_validation(&windows, &TrainingSpec::default(), &|_| 0, 42);
-    let whole_dir = tempfile::tempdir().unwrap();
-    let whole_model = model("actp", "hidden: 8");
-    let s = settings(whole_dir.path(), LossKind::Mse, 5, 2e-3);
-    let whole = fit(whole_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-
+    let whole = Uninterrupted::new(5);
+    let (toy, train, val) = (&whole.toy, &whole.train, &whole.val);
     let dir = tempfile::tempdir().unwrap();
-    let s = settings(dir.path(), LossKind::Mse, 5, 2e-3);
-    let per_epoch = train.len().div_ceil(s.batch_size) + val.len().div_ceil(s.batch_size);
-    let failing_in_epoch = |epochs: usize| failing_after(&toy, epochs * per_epoch + 2);
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_in_epoch(2), &Progress::quiet()).is_err());
+    let s = whole.settings(dir.path());
+    let failing_in_epoch = |epochs: usize| failing_after(toy, epochs * whole.batches_per_epoch(&s) + 2);
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, train, val, &failing_in_epoch(2), &Progress::quiet()).is_err());
     let state2 = std::fs::read(dir.path().join("state.json")).unwrap();
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &train, &val, &failing_in_epoch(1), &Progress::quiet()).is_err());
+    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, train, val, &failing_in_epoch(1), &Progress::quiet()).is_err());
     std::fs::write(dir.path().join("state.json"), state2).unwrap();
 
-    let resumed_model = model("actp", "hidden: 8");
-    let resumed = fit(resumed_model.as_ref(), &s, &train, &val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
-    assert_eq!(resumed.resumed_from, Some(3));
-    assert_eq!(resumed.train_loss, whole.train_loss);
-    assert_eq!(resumed.val_loss, whole.val_loss);
-    assert_eq!((resumed.best_epoch, resumed.epochs_run), (whole.best_epoch, whole.epochs_run));
-    assert_eq!(weights(resumed_model.as_ref()), weights(whole_model.as_ref()));
+    whole.assert_resumes(&s, 3);
 }
 
 /// A model that records the training steps the trainer announces (ACTP inside).
