@@ -44,7 +44,7 @@ fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
     let model: Box<dyn Model> = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
     let mut g = c.benchmark_group(name);
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(seconds));
-    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
     let kind = model.info().training.loss;
     model.set_training_step(0);
     g.bench_function(format!("train step b{} {}", train.len(), threads()), |bench| {

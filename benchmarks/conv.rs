@@ -65,7 +65,7 @@ fn model_steps(c: &mut Criterion, name: &str) {
     let mut g = c.benchmark_group(name);
     g.sample_size(10).warm_up_time(Duration::from_secs(3)).measurement_time(Duration::from_secs(25));
     let train = batch(32);
-    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
     let kind = model.info().training.loss;
     g.bench_function(format!("train step b32 {}", threads()), |bench| {
         bench.iter(|| {

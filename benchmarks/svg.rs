@@ -36,7 +36,7 @@ fn train_step(c: &mut Criterion, name: &str, b: usize) {
     g.sample_size(10).warm_up_time(Duration::from_secs(3)).measurement_time(Duration::from_secs(20));
     let train = batch(b);
     let info = model.info().clone();
-    let mut adam = Adam::new(model.varmap().unwrap(), info.training.learning_rate);
+    let mut adam = Adam::new(model.varmap().unwrap(), info.training.learning_rate).unwrap();
     g.bench_function(format!("train step b{b} {}", threads()), |bench| {
         bench.iter(|| {
             let loss = model.training_loss(&train, info.training.loss).unwrap();

@@ -30,7 +30,7 @@ fn actp(c: &mut Criterion) {
     tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     let model = Registry::builtin().build("actp", &ModelConfig::study()).unwrap();
-    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+    let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
     let (b32, b1) = (batch(32), batch(1));
     let mut group = c.benchmark_group(format!("actp_threads_{threads}"));
     group.sample_size(20).warm_up_time(Duration::from_secs(2)).measurement_time(Duration::from_secs(6));
@@ -53,7 +53,7 @@ fn linear(c: &mut Criterion) {
     group.sample_size(20).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(4));
     for name in ["mlp", "mlp_ac"] {
         let model = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
-        let mut adam = Adam::new(model.varmap().unwrap(), 1e-3);
+        let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
         let kind = model.info().training.loss;
         group.bench_function(format!("{name}_train_step_b32"), |b| {
             b.iter(|| {

@@ -39,6 +39,9 @@ pub enum Command {
         /// Compute only the cells whose index is k modulo n (`k/n`): records, no tables.
         #[arg(long)]
         shard: Option<String>,
+        /// Train and predict on this device instead of the spec's `device:` (`cpu`, `cuda:N`).
+        #[arg(long)]
+        device: Option<String>,
     },
     /// List a spec's cells with their indices, or write a Slurm job array for them.
     Plan {
@@ -255,13 +258,13 @@ pub fn main_with(registry: Registry) -> ExitCode {
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { spec, force, dry_run, out, cell, shard } => {
+        Command::Run { spec, force, dry_run, out, cell, shard, device } => {
             let select = match (cell, shard) {
                 (Some(i), _) => runner::Selection::Cell(i),
                 (None, Some(s)) => runner::Selection::parse_shard(&s)?,
                 (None, None) => runner::Selection::All,
             };
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select })?;
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());

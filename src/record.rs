@@ -265,6 +265,10 @@ pub struct Machine {
     pub threads: usize,
     /// Operating system and architecture.
     pub os: String,
+    /// Where the cell computed, when not on the CPU kernels: `cuda:0 (composed (cuda))`, or
+    /// `cpu (composed (cpu))` with the composed path forced on the CPU.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
 }
 
 impl Machine {
@@ -284,8 +288,10 @@ impl Machine {
             cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             threads,
             os: format!("{}-{}", std::env::consts::OS, std::env::consts::ARCH),
+            device: None,
         }
     }
+
 }
 
 /// Where a record's numbers came from.

@@ -30,6 +30,8 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     /// Which cells to compute (the others are left to other processes).
     pub select: Selection,
+    /// Device instead of the spec's `device:` (`cpu` or `cuda:N`; `--device`).
+    pub device: Option<String>,
 }
 
 /// Which cells of a study one `run` computes. A partial run writes its cells' records and
@@ -106,7 +108,16 @@ pub struct RunOutcome {
 
 /// Reads and validates a spec file; returns it with its warnings, or every error.
 pub fn load_validated(path: &Path, registry: &Registry) -> anyhow::Result<(Spec, Vec<String>)> {
-    let spec = spec::load_spec(path)?;
+    load_validated_on(path, registry, None)
+}
+
+/// [`load_validated`] with `device` (if given) in place of the spec's `device:`, validated
+/// like it.
+pub fn load_validated_on(path: &Path, registry: &Registry, device: Option<&str>) -> anyhow::Result<(Spec, Vec<String>)> {
+    let mut spec = spec::load_spec(path)?;
+    if let Some(d) = device {
+        spec.device = Some(d.to_string());
+    }
     let file = path.display().to_string();
     match spec::validate(&spec, registry, &file) {
         Ok(warnings) => Ok((spec, warnings)),
@@ -126,13 +137,20 @@ struct Cell<'a> {
 
 /// Runs every cell of the spec at `path` and writes results and tables.
 pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
-    let (mut spec, warnings) = load_validated(path, registry)?;
+    let (mut spec, warnings) = load_validated_on(path, registry, opts.device.as_deref())?;
     if let Some(out) = &opts.out {
         spec.output.dir = out.clone();
     }
     train::set_threads(spec.training.threads);
     for w in &warnings {
         eprintln!("warning: {w}");
+    }
+    // Opened first, so that a missing GPU is reported before anything is loaded or trained.
+    let device = spec.device()?;
+    let device_label = (!device.is_cpu() || crate::models::op_path::composed_on_cpu())
+        .then(|| format!("{} ({})", spec.device.as_deref().unwrap_or("cpu"), crate::models::op_path::describe(&device)));
+    if let Some(label) = &device_label {
+        eprintln!("device: {label}");
     }
     let t0 = Instant::now();
     let ds = crate::data::source::load_dataset(&spec.data, &spec.preprocess)?;
@@ -167,7 +185,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device: spec.device()? };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
@@ -258,6 +276,10 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
     if let Some(device) = spec.device.as_deref().filter(|d| *d != "cpu") {
         inputs["device"] = device.into();
     }
+    // The composed operations forced on the CPU give other last digits than its kernels.
+    if spec.device.as_deref().is_none_or(|d| d == "cpu") && crate::models::op_path::composed_on_cpu() {
+        inputs["ops"] = "composed".into();
+    }
     record::sha256_hex(inputs.to_string().as_bytes())
 }
 
@@ -292,6 +314,8 @@ struct Study<'a> {
     labels: Vec<Vec<bool>>,
     /// Where models train and predict (`device:`).
     device: Device,
+    /// The device and its operations path for records, when not the CPU kernels.
+    device_label: Option<String>,
 }
 
 /// The horizon a cell is scored at: recurrent models may be rolled out past their trained
@@ -403,7 +427,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             git_commit: record::git_commit(),
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
             crates: record::crate_versions(),
-            machine: Machine::current(spec.training.threads),
+            machine: Machine { device: study.device_label.clone(), ..Machine::current(spec.training.threads) },
             created_unix: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),

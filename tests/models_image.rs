@@ -620,7 +620,7 @@ fn conv_ops_do_not_depend_on_the_thread_count() {
 /// Runs `steps` Adam updates of `name` on one fixed batch; returns the losses.
 fn train_losses(name: &str, cfg: &ModelConfig, batch: &Batch, steps: usize, lr: f64) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
     let model = build(name, cfg);
-    let mut adam = Adam::new(model.varmap().unwrap(), lr);
+    let mut adam = Adam::new(model.varmap().unwrap(), lr).unwrap();
     let kind = model.info().training.loss;
     let losses = (0..steps)
         .map(|_| {

@@ -31,7 +31,11 @@
 //! (`RAYON_NUM_THREADS` threads), each image's matrix multiplies on one thread (gemm's own
 //! threading measured slower for these small products, so a batch of one image uses one
 //! thread). Every reduction over images runs in image order, so results do not depend on the
-//! thread count. f32 on the CPU only.
+//! thread count.
+//!
+//! The kernels take f32 on the CPU. On any other device (or with the composed path forced,
+//! [`super::op_path`]) every layer here runs as a composition of candle's own operations
+//! (`conv/composed.rs`), which gives the same function and gradients.
 
 /// Borrows the values of `$t` (made contiguous first) as `$name: &[f32]`.
 macro_rules! values {
@@ -42,6 +46,7 @@ macro_rules! values {
     };
 }
 
+mod composed;
 mod depthwise;
 mod kernels;
 mod pool;
@@ -565,6 +570,9 @@ impl CustomOp3 for ConvOp {
 /// Runs a convolution (`lstm = None`) or a ConvLSTM step (`lstm = Some((hidden, state))`)
 /// over the channel groups `inputs` with the kernel matrix `wb` (`[cout, in·k·k + 1]`).
 fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(usize, &ConvLstmState)>, relu: bool) -> Result<Tensor> {
+    if !super::op_path::fast(wb) {
+        return composed::run(wb, k, in_ch, inputs, lstm, relu);
+    }
     let mut args: Vec<Tensor> = Vec::new();
     let mut groups = Vec::new();
     let mut image: Option<(usize, usize, usize)> = None;
@@ -634,8 +642,8 @@ fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
 
 /// A stride-1 convolution with "same" zero padding (k/2) and a bias, PyTorch's
 /// `F.conv2d(x, weight, bias, padding=k//2)`: `x` `[B, Cin, H, W]`, `weight`
-/// `[Cout, Cin, k, k]` (k odd), `bias` `[Cout]` → `[B, Cout, H, W]`. f32 on the CPU;
-/// gradients flow to all three arguments.
+/// `[Cout, Cin, k, k]` (k odd), `bias` `[Cout]` → `[B, Cout, H, W]`. Gradients flow to all
+/// three arguments.
 pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let (cout, cin, k, k2) = weight.dims4()?;
     if k != k2 || k % 2 == 0 || bias.dims() != [cout] {

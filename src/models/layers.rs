@@ -296,13 +296,14 @@ impl BoundLstm {
     ///
     /// On the CPU the gate arithmetic runs as three fused operations with hand-written
     /// gradients ([`lstm_activations`], [`lstm_cell_state`], [`lstm_hidden`]); on other
-    /// devices as composed tensor operations ([`lstm_gates_composed`]).
+    /// devices (or with the composed path forced, [`super::op_path`]) as composed tensor
+    /// operations ([`lstm_gates_composed`]).
     pub fn step(&self, x: &Tensor, state: &LstmState) -> Result<(Tensor, LstmState)> {
         let mut pre = x.matmul(&self.w_ih_t)?;
         if let Some((h, _)) = &state.0 {
             pre = (pre + h.matmul(&self.w_hh_t)?)?;
         }
-        let (h, c) = if pre.device().is_cpu() {
+        let (h, c) = if super::op_path::fast(&pre) {
             let act = lstm_activations(&pre, &self.bias)?;
             let c_prev = match &state.0 {
                 Some((_, c)) => c.clone(),

@@ -12,6 +12,7 @@ pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;
 pub mod norm;
+pub mod op_path;
 mod persistence;
 pub mod pmn;
 pub mod registry;

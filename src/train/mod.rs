@@ -155,7 +155,7 @@ pub fn fit(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let device =
         varmap.all_vars().first().map(|v| v.device().clone()).context("the model's varmap holds no variable")?;
-    let mut adam = Adam::new(varmap, settings.learning_rate);
+    let mut adam = Adam::new(varmap, settings.learning_rate)?;
 
     let mut state = TrainState {
         tag: settings.tag.clone(),

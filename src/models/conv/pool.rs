@@ -1,4 +1,6 @@
-//! 2×2 max-pooling and nearest ×2 upsampling with their backward passes (PMN family).
+//! 2×2 max-pooling and nearest ×2 upsampling with their backward passes (PMN family): own
+//! CPU kernels, and compositions of candle's reshape, broadcast and max off the fast path
+//! ([`crate::models::op_path`]).
 
 use super::{cpu_values, storage_values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -75,7 +77,14 @@ impl CustomOp1 for MaxPool2 {
 /// 2×2 max-pooling with stride 2 of `[B, C, H, W]` → `[B, C, H/2, W/2]`, PyTorch's
 /// `nn.MaxPool2d(2, stride=2)`.
 pub fn max_pool2(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(MaxPool2)
+    if crate::models::op_path::fast(x) {
+        return x.contiguous()?.apply_op1(MaxPool2);
+    }
+    // The maximum of each 2×2 window as two reductions over a [B, C, H/2, 2, W/2, 2] view; a
+    // tie passes the gradient to every maximum of the window (the kernel: to the first).
+    let (b, c, h, w) = x.dims4()?;
+    let (oh, ow) = (h / 2, w / 2);
+    x.narrow(2, 0, 2 * oh)?.narrow(3, 0, 2 * ow)?.contiguous()?.reshape((b, c, oh, 2, ow, 2))?.max(5)?.max(3)
 }
 
 /// Nearest-neighbour ×2 upsampling (PyTorch's `nn.Upsample(scale_factor=2)`).
@@ -125,5 +134,10 @@ impl CustomOp1 for UpsampleNearest2 {
 /// Nearest-neighbour ×2 upsampling of `[B, C, H, W]` → `[B, C, 2H, 2W]`, PyTorch's
 /// `nn.Upsample(scale_factor=2)`.
 pub fn upsample_nearest2(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(UpsampleNearest2)
+    if crate::models::op_path::fast(x) {
+        return x.contiguous()?.apply_op1(UpsampleNearest2);
+    }
+    // Each value broadcast over a 2×2 block: [B, C, H, 1, W, 1] → [B, C, H, 2, W, 2].
+    let (b, c, h, w) = x.dims4()?;
+    x.reshape((b, c, h, 1, w, 1))?.broadcast_as((b, c, h, 2, w, 2))?.contiguous()?.reshape((b, c, 2 * h, 2 * w))
 }

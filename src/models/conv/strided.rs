@@ -7,7 +7,7 @@
 use super::super::layers::{weight_for, Init, ParamStore};
 use super::super::Mode;
 use super::strided_op;
-use candle_core::{DType, Result, Tensor};
+use candle_core::{Result, Tensor};
 
 /// The size arguments of a convolution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -54,9 +54,9 @@ fn add_channel_bias(y: Tensor, bias: &Tensor) -> Result<Tensor> {
     y.broadcast_add(&bias.reshape((1, c, 1, 1))?)
 }
 
-/// Whether `x` runs through the custom op (f32 on the CPU).
+/// Whether `x` runs through the custom op (f32 on the CPU, see [`crate::models::op_path`]).
 fn custom(x: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32
+    crate::models::op_path::fast(x)
 }
 
 /// PyTorch's `nn.Conv2d(in, out, k, stride, padding)` with bias: weight `[out, in, k, k]`.
