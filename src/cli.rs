@@ -1,5 +1,5 @@
-//! The command line: `run`, `plan`, `report`, `check`, `baseline`, `compare`, `replay`, `list`,
-//! `data inspect`, `data labels`, `data fetch`.
+//! The command line: `run`, `plan`, `report`, `check`, `baseline`, `compare`, `replay`,
+//! `throughput`, `list`, `data inspect`, `data labels`, `data fetch`.
 
 use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
@@ -138,6 +138,28 @@ pub enum Command {
         #[arg(long)]
         realtime: bool,
     },
+    /// Time every model of a spec at its settings (training steps and evaluation batches on
+    /// the real windows, nothing trained to the end); writes `<results>/throughput.json`,
+    /// from which `run --dry-run` estimates cells not measured otherwise.
+    Throughput {
+        /// The experiment spec (YAML).
+        spec: PathBuf,
+        /// Timed training steps per model.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        /// Untimed steps before them.
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// Stop timing a model after this many seconds, even if fewer steps ran.
+        #[arg(long, default_value_t = 60.0)]
+        max_seconds: f64,
+        /// Run on this device instead of the spec's `device:` (`cpu`, `cuda:N`).
+        #[arg(long)]
+        device: Option<String>,
+        /// Results root instead of the spec's `output.dir`.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// List the registered models with their features and parameter counts.
     List,
     /// Inspect or fetch the dataset.
@@ -269,6 +291,10 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());
             }
+        }
+        Command::Throughput { spec, steps, warmup, max_seconds, device, out } => {
+            let opts = runner::throughput::ThroughputOptions { steps, warmup, max_seconds, device, out };
+            print!("{}", runner::throughput::measure(&spec, registry, &opts)?);
         }
         Command::Report { dir, format, taxel, axis } => {
             let formats: Vec<Format> = if format.is_empty() {

@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod dry_run;
+pub mod throughput;
 
 /// How `run` behaves.
 #[derive(Debug, Clone, Default)]
@@ -147,8 +148,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     }
     // Opened first, so that a missing GPU is reported before anything is loaded or trained.
     let device = spec.device()?;
-    let device_label = (!device.is_cpu() || crate::models::op_path::composed_on_cpu())
-        .then(|| format!("{} ({})", spec.device.as_deref().unwrap_or("cpu"), crate::models::op_path::describe(&device)));
+    let device_label = device_label(&spec, &device);
     if let Some(label) = &device_label {
         eprintln!("device: {label}");
     }
@@ -176,7 +176,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         !opts.force && ResultRecord::read(&record_path(c)).is_ok_and(|r| r.provenance.cell_key == key)
     };
     if opts.dry_run {
-        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &cached, opts.select)?;
+        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &cached, opts.select, device_label.as_deref())?;
         return Ok(RunOutcome { dir, tables });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
@@ -242,6 +242,14 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     }
     let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
+}
+
+/// The device and operations path that records name, when not the CPU kernels:
+/// `cuda:0 (composed (cuda))`, or `cpu (composed (cpu))` with the composed path forced.
+fn device_label(spec: &Spec, device: &Device) -> Option<String> {
+    use crate::models::op_path;
+    (!device.is_cpu() || op_path::composed_on_cpu())
+        .then(|| format!("{} ({})", spec.device.as_deref().unwrap_or("cpu"), op_path::describe(device)))
 }
 
 /// Fits the fold's scaler (on its train trials, or on all of its trials) and scales every

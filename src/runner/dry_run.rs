@@ -10,7 +10,14 @@
 //!    folder (another seed or fold), else in another study's folder beside it
 //!    (`results/quick` for `results/all`): its training throughput (windows per second)
 //!    times this cell's windows (train and validation) and maximum epochs, and its evaluation
-//!    time scaled by the windows this cell scores against the ones it scored.
+//!    time scaled by the windows this cell scores against the ones it scored;
+//! 3. a measurement of the same model build by `tactile-bench throughput` in this results
+//!    folder (`throughput.json`): training windows per second × this cell's windows and
+//!    maximum epochs, plus its scored windows at the measured evaluation pace (the model's
+//!    forward passes only: metrics and slip forests not counted).
+//!
+//! Records and measurements count only when they ran on the same device and operations path
+//! as this run (a GPU's pace says nothing about the CPU's).
 //!
 //! Early stopping can end training sooner, so an estimate is an upper bound for the epochs
 //! it counts; a record measured on another machine or under another load is only as good as
@@ -23,6 +30,7 @@ use crate::models::{ModelInfo, Registry};
 use crate::record::ResultRecord;
 use crate::spec::Spec;
 use crate::train::{self, checkpoint, format_duration};
+use super::throughput::Throughput;
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
@@ -39,7 +47,9 @@ pub(super) fn listing(
     keys: &[String],
     cached: &dyn Fn(&Cell, &str) -> bool,
     select: Selection,
+    device: Option<&str>,
 ) -> anyhow::Result<String> {
+    let paces = super::throughput::read(dir)?;
     let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, spec_path.display());
     let (mut total, mut measured, mut unknown) = (0.0, 0, 0);
     for (i, (c, key)) in cells.iter().zip(keys).enumerate() {
@@ -49,7 +59,7 @@ pub(super) fn listing(
             out += &format!("  {i:>4}  {stem:<32} cached{mark}\n");
             continue;
         }
-        let guess = match estimate(dir, &pending(spec, registry, ds, c, key)?) {
+        let guess = match estimate(dir, &pending(spec, registry, ds, c, key, device)?, &paces) {
             Some(e) => {
                 if select.includes(i) {
                     total += e.seconds;
@@ -104,10 +114,12 @@ struct PendingCell {
     epoch_windows: usize,
     /// Windows its evaluation scores, over every trial of the fold.
     scored_windows: usize,
+    /// The device label records carry (`Machine::device`; `None`: the CPU kernels).
+    device: Option<String>,
 }
 
 /// Builds the cell's model (for its training defaults and horizon) and counts its windows.
-fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str) -> anyhow::Result<PendingCell> {
+fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str, device: Option<&str>) -> anyhow::Result<PendingCell> {
     let model = registry.build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
     let trains = model.varmap().is_some() && c.model.checkpoint.is_none();
     let max_epochs = if trains {
@@ -135,6 +147,7 @@ fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str) 
         max_epochs,
         epoch_windows: if trains { train_windows(spec, c, |t| ds.trials[t].len()).len() } else { 0 },
         scored_windows,
+        device: device.map(str::to_string),
     })
 }
 
@@ -147,8 +160,9 @@ struct CellEstimate {
 }
 
 /// Estimates `cell` from the checkpoints and records under the results folder `dir` (and
-/// the study folders beside it); `None` when its model was never measured there.
-fn estimate(dir: &Path, cell: &PendingCell) -> Option<CellEstimate> {
+/// the study folders beside it), else from the folder's throughput measurements `paces`;
+/// `None` when its model was never measured there on this device.
+fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
     let state = checkpoint::read_state(&dir.join("checkpoints").join(&cell.stem))
         .ok()
         .flatten()
@@ -177,9 +191,33 @@ fn estimate(dir: &Path, cell: &PendingCell) -> Option<CellEstimate> {
         }
         (None, Some((_, name))) if cell.max_epochs == 0 => (0.0, name.clone()),
         (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
-        (None, None) => return None,
+        (None, None) => return from_throughput(cell, paces),
     };
     Some(CellEstimate { seconds: train_s + eval.unwrap_or(0.0), basis })
+}
+
+/// The estimate from a `throughput` measurement of the cell's model build on its device.
+fn from_throughput(cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
+    let device = cell.device.as_deref().unwrap_or("cpu");
+    let t = paces.iter().find(|t| t.model == cell.model && t.device == device)?;
+    let train = if cell.max_epochs == 0 {
+        0.0
+    } else if t.train_windows_per_s > 0.0 {
+        cell.max_epochs as f64 * cell.epoch_windows as f64 / t.train_windows_per_s
+    } else {
+        return None;
+    };
+    let eval = cell.scored_windows as f64 / t.eval_windows_per_s.max(f64::MIN_POSITIVE);
+    let basis = match t.steps {
+        0 => format!("measured throughput on {device}: evaluation only"),
+        n => format!(
+            "measured throughput on {device}: {:.0} ms per step of {}, {n} step{}",
+            t.step_s_median * 1e3,
+            t.batch_size,
+            if n == 1 { "" } else { "s" }
+        ),
+    };
+    Some(CellEstimate { seconds: train + eval, basis })
 }
 
 /// Seconds an epoch of `windows` windows takes at the record's training throughput, else (an
@@ -198,13 +236,14 @@ fn epoch_seconds(r: &ResultRecord, windows: usize) -> Option<f64> {
 /// the first record of the same model build (by file name) in `dir`, else in the study folders
 /// beside it.
 fn reference_record(dir: &Path, cell: &PendingCell) -> Option<(ResultRecord, String)> {
+    let same_build = |r: &ResultRecord| r.model == cell.model && r.provenance.machine.device == cell.device;
     let own = ResultRecord::read(&dir.join("records").join(format!("{}.json", cell.stem)));
-    if let Some(r) = own.ok().filter(|r| r.model == cell.model) {
+    if let Some(r) = own.ok().filter(same_build) {
         return Some((r, "an earlier record of this cell".into()));
     }
     let same_model = |study: &Path| {
         sorted_entries(&study.join("records")).into_iter().find_map(|p| {
-            let r = ResultRecord::read(&p).ok().filter(|r| r.model == cell.model)?;
+            let r = ResultRecord::read(&p).ok().filter(same_build)?;
             Some((r, p.file_stem()?.to_string_lossy().into_owned()))
         })
     };

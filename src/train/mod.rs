@@ -37,6 +37,15 @@ pub fn set_threads(n: usize) {
     std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
 }
 
+/// One optimiser step of `model` on `batch`: the training loss, its gradients and Adam's
+/// update. Returns the loss (reading it waits for the device to finish the step).
+pub fn train_step(model: &dyn Model, adam: &mut Adam, batch: &Batch, loss: LossKind) -> candle_core::Result<f32> {
+    model.set_training_step(adam.steps());
+    let loss = model.training_loss(batch, loss)?;
+    adam.step(&loss.backward()?)?;
+    loss.to_scalar::<f32>()
+}
+
 /// Everything [`fit`] needs to know about one training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainSettings {
@@ -241,12 +250,8 @@ pub fn fit(
         let mut last_save = Instant::now();
         let (mut sum, mut n) = (resumed.loss_sum, resumed.windows);
         for (b, chunk) in order.chunks(settings.batch_size).enumerate().skip(resumed.batches_done) {
-            let batch = make_batch(chunk)?;
-            model.set_training_step(adam.steps());
-            let loss = model.training_loss(&batch, settings.loss)?;
-            let grads = loss.backward()?;
-            adam.step(&grads)?;
-            sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+            let loss = train_step(model, &mut adam, &make_batch(chunk)?, settings.loss)?;
+            sum += loss as f64 * chunk.len() as f64;
             n += chunk.len();
             bar.batch(sum / n as f64, (n - resumed.windows) as f64 / t0.elapsed().as_secs_f64());
             let every = settings.checkpoint_every_s;
