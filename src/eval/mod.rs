@@ -210,6 +210,9 @@ fn best_sample<'a>(candidates: impl Iterator<Item = &'a [f32]>, gt: &[f32]) -> u
     best.0
 }
 
+/// Taken by a trial's predictions on a non-CPU device while other threads score theirs.
+static GPU_TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Predicts every window of trial `index` and scores it. Train trials (`role`) get MAE only;
 /// test trials get every metric. A stochastic model is run `s.samples` times per window
 /// ([`Model::forward_sample`] with samples 0 .. N−1): the scores are the mean over samples,
@@ -235,6 +238,9 @@ pub fn score_trial(
     let mut predictions = Vec::with_capacity(refs.len() * h * TACTILE_DIM);
     let window_taxels = h * TACTILE_DIM;
     for chunk in refs.chunks(s.batch_size.max(1)) {
+        // One trial at a time on a GPU (one stream, one cuBLAS handle); its metrics below run
+        // beside the other trials' on the CPU.
+        let device_turn = (!s.device.is_cpu()).then(|| GPU_TURN.lock().unwrap_or_else(|e| e.into_inner()));
         let batch = build_batch(trials, chunk, c, h, repr, &s.device)?;
         let target = match repr {
             Representation::Image { .. } => batch.target()?.flatten_all()?.to_vec1::<f32>()?,
@@ -256,6 +262,7 @@ pub fn score_trial(
                 Representation::Taxels => Drawn { taxels: pred, image: None },
             });
         }
+        drop(device_turn);
         predictions.extend_from_slice(&drawn[0].taxels);
         let window_image = target.len() / chunk.len().max(1);
         for (b, r) in chunk.iter().enumerate() {

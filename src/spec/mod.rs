@@ -720,7 +720,13 @@ impl Spec {
     pub fn device(&self) -> anyhow::Result<candle_core::Device> {
         match parse_device(self.device.as_deref().unwrap_or("cpu")) {
             Ok(None) => Ok(candle_core::Device::Cpu),
-            Ok(Some(n)) => candle_core::Device::new_cuda(n).map_err(|e| anyhow::anyhow!("device: cuda:{n}: {e}")),
+            Ok(Some(n)) => candle_core::Device::new_cuda(n).map_err(|e| {
+                let e = match e {
+                    candle_core::Error::WithBacktrace { inner, .. } => *inner,
+                    e => e,
+                };
+                anyhow::anyhow!("device: cuda:{n} cannot be opened ({e}): is there an NVIDIA GPU {n} with its driver here? `nvidia-smi` lists them")
+            }),
             Err(e) => anyhow::bail!("device: {e}"),
         }
     }
