@@ -42,6 +42,9 @@ pub enum Command {
         /// Train and predict on this device instead of the spec's `device:` (`cpu`, `cuda:N`).
         #[arg(long)]
         device: Option<String>,
+        /// Compute up to N cells at once, each with its share of the cores.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
     },
     /// List a spec's cells with their indices, or write a Slurm job array for them.
     Plan {
@@ -280,13 +283,13 @@ pub fn main_with(registry: Registry) -> ExitCode {
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { spec, force, dry_run, out, cell, shard, device } => {
+        Command::Run { spec, force, dry_run, out, cell, shard, device, jobs } => {
             let select = match (cell, shard) {
                 (Some(i), _) => runner::Selection::Cell(i),
                 (None, Some(s)) => runner::Selection::parse_shard(&s)?,
                 (None, None) => runner::Selection::All,
             };
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device })?;
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device, jobs })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());

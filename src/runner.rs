@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod dry_run;
+mod side_by_side;
 pub mod throughput;
 
 /// How `run` behaves.
@@ -33,6 +34,8 @@ pub struct RunOptions {
     pub select: Selection,
     /// Device instead of the spec's `device:` (`cpu` or `cuda:N`; `--device`).
     pub device: Option<String>,
+    /// Cells computed at once (`--jobs`; 0 and 1: one after the other).
+    pub jobs: usize,
 }
 
 /// Which cells of a study one `run` computes. A partial run writes its cells' records and
@@ -198,20 +201,26 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
             ground_truth.push(ground_truth_file(fold));
         }
     }
+    let mut todo = Vec::new();
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
         if !opts.select.includes(i) {
             continue;
         }
         if cached(c, key) {
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
-            continue;
+        } else {
+            todo.push(i);
         }
+    }
+    let compute = |i: usize| -> anyhow::Result<()> {
+        let c = &cells[i];
         eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
         let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
         let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, key, scaler, trials)?;
-        record.write(&record_path(c))?;
-    }
+        let record = run_cell(&study, c, &keys[i], scaler, trials)?;
+        record.write(&record_path(c))
+    };
+    side_by_side::run(&todo, opts.jobs, spec.training.threads, &|i| cells[i].id.stem(), &compute)?;
     let manifest = Manifest {
         schema: record::RECORD_SCHEMA,
         spec_name: spec.name.clone(),

@@ -1,6 +1,7 @@
 //! Cells run as separate processes (`run --cell I`, `run --shard k/n`, as Slurm array tasks
-//! do), concurrently into one folder, then merged by `report`: the same table bytes as one
-//! plain run. And `plan --slurm` writes the array for them.
+//! do), concurrently into one folder, then merged by `report`, or side by side in one process
+//! (`run --jobs N`): the same table bytes as one plain run. And `plan --slurm` writes the
+//! array for them.
 
 mod common;
 
@@ -82,6 +83,27 @@ fn cells_and_shards_merge_to_the_tables_of_one_run() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--cell 4: the spec has 4 cells (indices 0..=3)"), "{}", String::from_utf8_lossy(&o.stderr));
     let o = Command::new(BIN).arg("run").arg(&spec).args(["--shard", "2/2"]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--shard: expected k/n with 0 <= k < n"));
+}
+
+#[test]
+fn cells_side_by_side_give_the_tables_of_one_after_the_other() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = common::write_spec(tmp.path(), &yaml(tmp.path(), "splits:\n  folds: { holdout: [2, 4] }\n"));
+    let reference = tables(&plain(&spec, tmp.path()));
+    let opts = RunOptions { out: Some(tmp.path().join("jobs")), jobs: 3, ..Default::default() };
+    let side_by_side = run(&spec, &Registry::builtin(), &opts).unwrap();
+    assert_eq!(tables(&side_by_side.dir), reference, "--jobs 3");
+    // The records' scores and training curves too (their times and spec hash differ).
+    let numbers = |p: PathBuf| {
+        let r = tactile_bench::record::ResultRecord::read(&p).unwrap();
+        let curves = r.training.map(|t| (t["train_loss"].clone(), t["val_loss"].clone()));
+        serde_json::to_string(&(r.trials, curves, r.provenance.cell_key)).unwrap()
+    };
+    for stem in ["mlp-seed1-fold2", "persistence-seed2-fold4", "mlp-seed2-fold4"] {
+        let name = format!("records/{stem}.json");
+        let same = numbers(side_by_side.dir.join(&name)) == numbers(tmp.path().join("plain/cells").join(&name));
+        assert!(same, "{name}: other scores, curves or key at --jobs 3");
+    }
 }
 
 #[test]

@@ -1,11 +1,22 @@
 //! Training progress on stderr: an `indicatif` bar (epoch, batch, loss, windows/s, ETA) when
 //! stderr is a terminal, else one plain line per epoch with the same numbers (and one a minute
-//! within long epochs).
+//! within long epochs). Cells trained at once (`run --jobs`) each get a bar, stacked.
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use std::cell::Cell;
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
+
+/// Every bar of the process, so that the bars of cells trained at once stack.
+fn bars() -> &'static MultiProgress {
+    static BARS: std::sync::OnceLock<MultiProgress> = std::sync::OnceLock::new();
+    BARS.get_or_init(MultiProgress::new)
+}
+
+/// Prints a line on stderr above the bars.
+fn line(text: &str) {
+    bars().suspend(|| eprintln!("{text}"));
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Style {
@@ -41,7 +52,7 @@ impl Progress {
     /// A one-off message (resume notes and the like).
     pub(crate) fn note(&self, msg: &str) {
         if self.style != Style::Quiet {
-            eprintln!("{}: {msg}", self.label);
+            line(&format!("{}: {msg}", self.label));
         }
     }
 
@@ -49,7 +60,7 @@ impl Progress {
     /// already trained (a resumed epoch).
     pub(crate) fn epoch(&self, epoch: usize, epochs: usize, batches: usize, done: usize) -> EpochProgress {
         let bar = (self.style == Style::Bar).then(|| {
-            let bar = ProgressBar::new(batches as u64);
+            let bar = bars().add(ProgressBar::new(batches as u64));
             bar.set_style(
                 ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches {msg} eta {eta}")
                     .expect("valid template")
@@ -111,7 +122,8 @@ impl EpochProgress {
         match (self.bar, self.style) {
             (Some(bar), _) => {
                 bar.finish_and_clear();
-                eprintln!("{}: {summary}", self.label);
+                bars().remove(&bar);
+                line(&format!("{}: {summary}", self.label));
             }
             (None, Style::Lines) => eprintln!("{}: {summary}", self.label),
             (None, _) => {}
