@@ -94,7 +94,7 @@ fn pass(name: &str, composed: bool) -> Pass {
 #[test]
 fn every_model_agrees_on_both_paths() {
     for name in Registry::builtin().names() {
-        let (fast, composed) = (pass(&name, false), pass(&name, true));
+        let (fast, composed) = (pass(name, false), pass(name, true));
         assert_close(&composed.prediction, &fast.prediction, 1e-4, &format!("{name}: prediction"));
         assert_close(&[composed.loss], &[fast.loss], 1e-4, &format!("{name}: training loss"));
         assert_eq!(composed.grads.len(), fast.grads.len(), "{name}: parameters");

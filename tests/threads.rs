@@ -1,0 +1,59 @@
+//! The thread count does not change a single bit: a few Adam steps of each model family at 1
+//! and at 2 threads give identical weights. The kernels split their work over the images of
+//! a batch and reduce in image order; candle's matrix products split over output blocks.
+//!
+//! One test, since it sets `RAYON_NUM_THREADS` (candle's matrix products read it) for the
+//! whole process.
+
+use candle_core::{Device, Tensor};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tactile_bench::models::{Batch, ModelConfig, Registry, Representation};
+use tactile_bench::train::{adam::Adam, train_step};
+
+/// The weights after three training steps of `name` on `threads` threads.
+fn weights_after_steps(name: &str, threads: usize) -> Vec<(String, Vec<u32>)> {
+    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+    pool.install(|| {
+        let options = if name == "cdna" { "{ image_size: 16, schedsamp_k: 5 }" } else { "{}" };
+        let cfg = ModelConfig { context: 4, horizon: 3, options: serde_yaml_ng::from_str(options).unwrap(), ..ModelConfig::study() };
+        let model = Registry::builtin().build(name, &cfg).unwrap();
+        let frame = match model.info().representation {
+            Representation::Taxels => vec![48],
+            Representation::Image { size } => vec![3, size, size],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut random = |dims: Vec<usize>| {
+            let n = dims.iter().product();
+            Tensor::from_vec((0..n).map(|_| rng.random_range(0f32..1.0)).collect::<Vec<_>>(), dims, &Device::Cpu).unwrap()
+        };
+        let (b, t) = (6, cfg.context + cfg.horizon);
+        let batch = Batch { frames: random([vec![b, t], frame].concat()), poses: random(vec![b, t, 6]), context: cfg.context, horizon: cfg.horizon };
+        let varmap = model.varmap().unwrap();
+        let mut adam = Adam::new(varmap, 1e-3).unwrap();
+        for _ in 0..3 {
+            train_step(model.as_ref(), &mut adam, &batch, model.info().training.loss).unwrap();
+        }
+        let mut w: Vec<_> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+            .collect();
+        w.sort_by(|a, b| a.0.cmp(&b.0));
+        w
+    })
+}
+
+#[test]
+fn one_and_two_threads_train_the_same_bits() {
+    for name in ["mlp", "mlp_ac", "actp", "actvp", "pmn_ac", "svg", "cdna"] {
+        let (one, two) = (weights_after_steps(name, 1), weights_after_steps(name, 2));
+        for ((n, a), (_, b)) in one.iter().zip(&two) {
+            let differ = a.iter().zip(b).filter(|(x, y)| x != y).count();
+            assert_eq!(differ, 0, "{name}: {differ} of {} values of {n} differ between 1 and 2 threads", a.len());
+        }
+    }
+}
