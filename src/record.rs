@@ -265,8 +265,8 @@ pub struct Machine {
     pub threads: usize,
     /// Operating system and architecture.
     pub os: String,
-    /// Where the cell computed, when not on the CPU kernels: `cuda:0 (composed (cuda))`, or
-    /// `cpu (composed (cpu))` with the composed path forced on the CPU.
+    /// Where the cell computed, when not on the CPU kernels: `cuda:0`, or
+    /// `cpu (composed ops)` with the composed path forced on the CPU.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<String>,
 }

@@ -253,12 +253,14 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     Ok(RunOutcome { dir, tables })
 }
 
-/// The device and operations path that records name, when not the CPU kernels:
-/// `cuda:0 (composed (cuda))`, or `cpu (composed (cpu))` with the composed path forced.
+/// Where a run computes, for records, when not on the CPU kernels: the spec's device
+/// (`cuda:0`), or `cpu (composed ops)` with the composed path forced on the CPU.
 fn device_label(spec: &Spec, device: &Device) -> Option<String> {
-    use crate::models::op_path;
-    (!device.is_cpu() || op_path::composed_on_cpu())
-        .then(|| format!("{} ({})", spec.device.as_deref().unwrap_or("cpu"), op_path::describe(device)))
+    if !device.is_cpu() {
+        spec.device.clone()
+    } else {
+        crate::models::op_path::composed_on_cpu().then(|| "cpu (composed ops)".to_string())
+    }
 }
 
 /// Fits the fold's scaler (on its train trials, or on all of its trials) and scales every
@@ -331,7 +333,7 @@ struct Study<'a> {
     labels: Vec<Vec<bool>>,
     /// Where models train and predict (`device:`).
     device: Device,
-    /// The device and its operations path for records, when not the CPU kernels.
+    /// Where the cells compute, for records, when not on the CPU kernels ([`device_label`]).
     device_label: Option<String>,
 }
 

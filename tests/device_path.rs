@@ -163,7 +163,7 @@ fn a_study_trains_checkpoints_and_scores_on_the_composed_path() {
     let composed = run(true);
     assert!(composed.tables.contains("PMN"), "{}", composed.tables);
     let on_composed = record(&composed.dir, "pmn-seed42");
-    assert_eq!(on_composed.provenance.machine.device.as_deref(), Some("cpu (composed (cpu))"));
+    assert_eq!(on_composed.provenance.machine.device.as_deref(), Some("cpu (composed ops)"));
     // The composed path is another cell (its last digits differ from the kernels'): the
     // fast run beside it trains again instead of taking the composed records as its own.
     let fast = run(false);

@@ -45,13 +45,3 @@ pub fn composed_on_cpu() -> bool {
 pub fn fast(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32 && !composed_on_cpu()
 }
-
-/// A short name of the path operations on `device` take, for records and logs: `cpu kernels`,
-/// `composed (cpu)` or `composed (cuda)`.
-pub fn describe(device: &candle_core::Device) -> &'static str {
-    match (device.is_cpu(), composed_on_cpu()) {
-        (true, false) => "cpu kernels",
-        (true, true) => "composed (cpu)",
-        (false, _) => "composed (cuda)",
-    }
-}

@@ -42,7 +42,7 @@ impl Default for ThroughputOptions {
 pub struct Throughput {
     /// The model as built for the spec's first cell of it.
     pub model: ModelInfo,
-    /// Where it ran: `cpu`, or the device and operations path (`cuda:0 (composed (cuda))`).
+    /// Where it ran: `cpu`, `cuda:0`, or `cpu (composed ops)` with the composed path forced.
     pub device: String,
     /// Training windows per batch.
     pub batch_size: usize,
