@@ -140,10 +140,14 @@ pub fn read_baseline(path: &Path) -> anyhow::Result<Baseline> {
     serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid baseline: {e}", path.display()))
 }
 
-/// Checks the results in `dir` against `baseline`; returns the report and whether it passed.
-pub fn check(dir: &Path, baseline: &Path) -> anyhow::Result<(String, bool)> {
+/// Checks the results in `dir` against `baseline` with the spec's tolerances times `scale`
+/// (1 in CI; more for arithmetic that rounds differently, a GPU's); returns the report and
+/// whether it passed.
+pub fn check(dir: &Path, baseline: &Path, scale: f64) -> anyhow::Result<(String, bool)> {
     let crate::report::Results { manifest, records, .. } = crate::report::load_results(dir)?;
     let spec: CheckSpec = serde_json::from_value(manifest.spec["check"].clone()).unwrap_or_default();
+    let scaled = |t: &Tolerance| Tolerance { abs: t.abs * scale, rel: t.rel * scale };
+    let spec = CheckSpec { mae: scaled(&spec.mae), psnr: scaled(&spec.psnr), ssim: scaled(&spec.ssim) };
     let base = read_baseline(baseline)?;
     let comparisons = compare(&headline_metrics(&manifest, &records), &base.metrics, &spec);
     let passed = !comparisons.iter().any(|c| c.regressed);

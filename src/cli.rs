@@ -81,6 +81,10 @@ pub enum Command {
         /// The baseline file (e.g. results/ci/baseline.json).
         #[arg(long)]
         baseline: PathBuf,
+        /// Multiply the spec's tolerances (`check:`) by this factor, for a run on arithmetic
+        /// that rounds differently (a GPU: see results/gpu.md).
+        #[arg(long, default_value_t = 1.0)]
+        tolerance_scale: f64,
     },
     /// Make a run's metrics the new baseline, saying why.
     Baseline {
@@ -343,8 +347,9 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 None => print!("{script}"),
             }
         }
-        Command::Check { dir, baseline } => {
-            let (report, passed) = crate::check::check(&dir, &baseline)?;
+        Command::Check { dir, baseline, tolerance_scale } => {
+            anyhow::ensure!(tolerance_scale >= 1.0, "--tolerance-scale must be >= 1 (the spec's tolerances or looser), got {tolerance_scale}");
+            let (report, passed) = crate::check::check(&dir, &baseline, tolerance_scale)?;
             print!("{report}");
             anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
             println!("check passed against {}", baseline.display());

@@ -45,7 +45,7 @@ fn a_run_passes_its_own_baseline_and_fails_a_perturbed_one() {
     let err = update_baseline(&out.dir, &baseline, " ").unwrap_err().to_string();
     assert!(err.contains("needs a reason"), "{err}");
     update_baseline(&out.dir, &baseline, "first baseline").unwrap();
-    let (report, passed) = check(&out.dir, &baseline).unwrap();
+    let (report, passed) = check(&out.dir, &baseline, 1.0).unwrap();
     assert!(passed, "{report}");
     assert!(report.contains("equal the baseline"), "{report}");
 
@@ -54,9 +54,12 @@ fn a_run_passes_its_own_baseline_and_fails_a_perturbed_one() {
     *b.metrics.get_mut("mlp").unwrap().get_mut("mae").unwrap() *= 0.9;
     let planted = tmp.path().join("planted.json");
     std::fs::write(&planted, serde_json::to_vec(&b).unwrap()).unwrap();
-    let (report, passed) = check(&out.dir, &planted).unwrap();
+    let (report, passed) = check(&out.dir, &planted, 1.0).unwrap();
     assert!(!passed);
     assert!(report.contains("REGRESSION") && report.contains("mlp"), "{report}");
+    // Twenty times the spec's 1 % lets the 11 % rise through; five times does not.
+    assert!(check(&out.dir, &planted, 20.0).unwrap().1);
+    assert!(!check(&out.dir, &planted, 5.0).unwrap().1);
 
     // The CLI exits non-zero on it.
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_tactile-bench"))
