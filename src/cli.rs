@@ -15,6 +15,13 @@ pub struct Cli {
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
+    /// Never fetch the dataset: a missing default data folder is an error (also
+    /// `TACTILE_OFFLINE=1`).
+    #[arg(long, global = true)]
+    pub offline: bool,
+    /// Say more: one line per trial whose streams were aligned, and the like.
+    #[arg(short, long, global = true)]
+    pub verbose: bool,
 }
 
 /// The subcommands.
@@ -279,6 +286,10 @@ pub fn main_with(registry: Registry) -> ExitCode {
 
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
+    if cli.offline {
+        crate::data::fetch::set_offline(true);
+    }
+    let verbose = cli.verbose;
     match cli.command {
         Command::Run { spec, force, dry_run, out, cell, shard, device } => {
             let select = match (cell, shard) {
@@ -286,7 +297,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 (None, Some(s)) => runner::Selection::parse_shard(&s)?,
                 (None, None) => runner::Selection::All,
             };
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device })?;
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device, verbose })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());
@@ -388,8 +399,8 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 let inspection =
                     crate::data::inspect::inspect(&ds, true, pre.context, pre.horizon, pre.stride, pre.window_starts);
                 println!("{} ({} trials)", ds.source, ds.trials.len());
-                for note in &ds.notes {
-                    println!("note: {note}");
+                for line in ds.load_messages(true) {
+                    println!("note: {line}");
                 }
                 print!("{}", inspection.render());
             }

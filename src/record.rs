@@ -315,6 +315,28 @@ pub struct Provenance {
     pub machine: Machine,
     /// Seconds since the Unix epoch when the record was written.
     pub created_unix: u64,
+    /// Frames dropped to align the trials' streams, when any were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<AlignmentDrop>,
+}
+
+/// Frames the loader dropped to align the trials' streams (each cut to the shortest).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+pub struct AlignmentDrop {
+    /// Trials whose streams had different lengths.
+    pub trials: usize,
+    /// Frames dropped over those trials (per trial, the longest stream minus the shortest).
+    pub frames_dropped: usize,
+    /// The bound they were within (`data.max_misalignment`).
+    pub max_misalignment: usize,
+}
+
+impl AlignmentDrop {
+    /// What the loading of `ds` dropped under the bound `max_misalignment`; `None` when nothing.
+    pub fn of(ds: &crate::data::Dataset, max_misalignment: usize) -> Option<Self> {
+        let (trials, frames_dropped) = ds.alignment_counts();
+        (trials > 0).then_some(AlignmentDrop { trials, frames_dropped, max_misalignment })
+    }
 }
 
 /// Wall-clock times of a cell.

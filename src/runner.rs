@@ -33,6 +33,8 @@ pub struct RunOptions {
     pub select: Selection,
     /// Device instead of the spec's `device:` (`cpu` or `cuda:N`; `--device`).
     pub device: Option<String>,
+    /// Print the per-trial loading notes (`-v`), not only their summary.
+    pub verbose: bool,
 }
 
 /// Which cells of a study one `run` computes. A partial run writes its cells' records and
@@ -155,8 +157,8 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let t0 = Instant::now();
     let ds = crate::data::source::load_dataset(&spec.data, &spec.preprocess)?;
     eprintln!("data: {} trials from {} ({:.1} s)", ds.trials.len(), ds.source, t0.elapsed().as_secs_f64());
-    for note in &ds.notes {
-        eprintln!("data: {note}");
+    for line in ds.load_messages(opts.verbose) {
+        eprintln!("data: {line}");
     }
     let folds = splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let dir = spec.results_dir();
@@ -439,6 +441,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             created_unix: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
+            alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
         },
         timings: Timings { train_s, eval_s },
         scaler: serde_json::to_value(scaler)?,

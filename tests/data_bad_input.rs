@@ -352,3 +352,42 @@ fn fetch_into_a_foreign_folder_explains() {
         ],
     );
 }
+
+#[test]
+fn a_stream_cut_to_half_its_rows_is_an_error_naming_the_trial() {
+    let f = Fake::new(170);
+    f.write("train", "robot_state.csv", &csv(&robot_header(), (0..169).map(robot_row)));
+    f.write("train", "marker.csv", &csv(&marker_header(), (0..85).map(marker_row)));
+    assert_has(
+        &f.error(),
+        &[
+            "train/data_sample_2021-11-24-15-19-34: its streams differ by 85 rows, more than data.max_misalignment = 2",
+            "xela_sensor1.csv has 170 rows",
+            "robot_state.csv 169",
+            "marker.csv 85",
+            "raise data.max_misalignment",
+        ],
+    );
+}
+
+#[test]
+fn a_raised_bound_aligns_and_counts_the_dropped_frames() {
+    use tactile_bench::data::source::load_dataset;
+    use tactile_bench::spec::{DataSpec, PreprocessSpec};
+    let f = Fake::new(40);
+    f.write("train", "marker.csv", &csv(&marker_header(), (0..20).map(marker_row)));
+    let cache = tempfile::tempdir().expect("tempdir");
+    let spec = |max| DataSpec { path: Some(f.root().into()), cache_dir: cache.path().into(), max_misalignment: max, ..Default::default() };
+    let pre = PreprocessSpec { smoothing: false, ..Default::default() };
+    let e = format!("{:#}", load_dataset(&spec(2), &pre).expect_err("beyond the default bound"));
+    assert_has(&e, &["differ by 20 rows", "marker.csv 20"]);
+    let ds = load_dataset(&spec(20), &pre).expect("the user raised the bound");
+    assert_eq!(ds.alignment_counts(), (1, 20));
+    assert_eq!(ds.alignment_summary().as_deref(), Some("1 trial aligned by dropping ≤ 20 rows"));
+    let ins = tactile_bench::data::inspect::inspect(&ds, true, 5, 5, 1, tactile_bench::spec::WindowStarts::All);
+    let train = ins.folder(Some("train")).expect("train row");
+    assert_eq!((train.counts.aligned_frames, train.counts.dropped_frames, train.counts.truncated_trials), (20, 20, 1));
+    // The cached trials are checked against the spec's bound too.
+    let e = format!("{:#}", load_dataset(&spec(2), &pre).expect_err("cached, still beyond the bound"));
+    assert_has(&e, &["differ by 20 rows"]);
+}

@@ -208,7 +208,8 @@ fn cache_miss_hit_and_corrupt() {
     eprintln!("cache hit (hash + read) {:.3} s", t.elapsed().as_secs_f64());
     assert_eq!(hit, miss);
     assert_eq!(miss.hash, l.hash);
-    assert_eq!(miss.notes, l.notes);
+    assert_eq!(miss.alignment_notes(), l.notes, "the per-trial lines come from the trials");
+    assert!(miss.notes.is_empty(), "{:?}", miss.notes);
     let expect: Vec<_> = l.raw.iter().map(|r| prepare(r, &pre)).collect();
     assert_eq!(hit.trials, expect);
 
@@ -229,4 +230,17 @@ fn cache_miss_hit_and_corrupt() {
     let other = load_dataset(&data, &unsmoothed).expect("other key");
     assert_eq!(other.trials.iter().map(|t| t.len()).sum::<usize>(), 52_645);
     assert_eq!(std::fs::read_dir(cache.path()).expect("ls").count(), 2);
+}
+
+#[test]
+fn the_real_off_by_one_fits_the_default_bound_in_one_line() {
+    let Some(l) = loaded() else { return };
+    let cache = tempfile::tempdir().expect("tempdir");
+    let spec = DataSpec { path: Some(l.dir.clone()), cache_dir: cache.path().into(), ..Default::default() };
+    let ds = load_dataset(&spec, &PreprocessSpec::default()).expect("loads under the default bound");
+    assert_eq!(ds.alignment_counts(), (19, 19));
+    assert_eq!(ds.load_messages(false), vec!["19 trials aligned by dropping ≤ 1 row; `data inspect` (or -v) lists them".to_string()]);
+    assert_eq!(ds.load_messages(true).len(), 20, "the summary and one line per trial");
+    let e = tactile_bench::data::flat::load_flat_aligned(&l.dir, 1, 0).expect_err("a bound of 0 refuses the off-by-one");
+    assert!(format!("{e:#}").contains("differ by 1 rows"), "{e:#}");
 }

@@ -13,8 +13,9 @@ use sha2::{Digest, Sha256};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Magic bytes and format version at the start of every cache file.
-const MAGIC: &[u8; 8] = b"TBCACHE\x01";
+/// Magic bytes and format version at the start of every cache file. Version 2: the notes no
+/// longer hold one line per aligned trial (those come from the trials themselves).
+const MAGIC: &[u8; 8] = b"TBCACHE\x02";
 
 /// The cache key: SHA-256 (hex) of the data hash, the sensor and the preprocessing options
 /// that affect trials (offset, angles, smoothing and, when smoothing, its window).

@@ -66,17 +66,31 @@ impl TrialFiles {
     }
 }
 
+/// The default of `data.max_misalignment`: the public dataset's streams differ by one row
+/// in 19 trials.
+pub const DEFAULT_MAX_MISALIGNMENT: usize = 2;
+
+/// [`load_flat_aligned`] with the default bound, [`DEFAULT_MAX_MISALIGNMENT`].
+pub fn load_flat(dir: &Path, sensor: u8) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
+    load_flat_aligned(dir, sensor, DEFAULT_MAX_MISALIGNMENT)
+}
+
 /// Loads every trial of the flat dataset in `dir`, reading `xela_sensor{sensor}.csv`.
 ///
 /// Returns the trials (`train/` then `test/`, each sorted by folder name, streams aligned
 /// to the shortest), the data hash (see [`hash_flat`]) and one note per truncated trial.
-pub fn load_flat(dir: &Path, sensor: u8) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
+/// A trial whose streams differ by more than `max_misalignment` rows is an error
+/// ([`check_alignment`]).
+pub fn load_flat_aligned(dir: &Path, sensor: u8, max_misalignment: usize) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
     let trials = list_trials(dir, sensor)?;
     let mut hasher = Sha256::new();
     let mut raw = Vec::with_capacity(trials.len());
     let mut notes = Vec::new();
     for files in &trials {
         let trial = read_trial(files, &mut hasher)?;
+        if let Some(rows) = &trial.truncation {
+            check_alignment(dir, sensor, (&trial.folder, &trial.name), rows, max_misalignment)?;
+        }
         if let Some(note) = truncation_note(&trial) {
             notes.push(note);
         }
@@ -100,12 +114,31 @@ pub fn hash_flat(dir: &Path, sensor: u8) -> Result<String> {
 
 /// The log line for a trial whose streams had different lengths, if it had.
 pub fn truncation_note(trial: &RawTrial) -> Option<String> {
-    let t = trial.truncation?;
-    let n = t.tactile_rows.min(t.robot_rows).min(t.marker_rows);
-    Some(format!(
-        "{}/{}: xela {} rows, robot_state {}, marker {}: truncated to {n}",
-        trial.folder, trial.name, t.tactile_rows, t.robot_rows, t.marker_rows
-    ))
+    trial.truncation.map(|t| t.note(&trial.folder, &trial.name))
+}
+
+/// Checks that the streams of trial `folder/name` of the dataset in `dir` differ by at most
+/// `max` rows (`data.max_misalignment`); otherwise the error names the trial, its three
+/// files and their row counts. A larger mismatch is damage (a partial copy, a full disk),
+/// not the dataset's off-by-one.
+pub fn check_alignment(dir: &Path, sensor: u8, (folder, name): (&str, &str), rows: &Truncation, max: usize) -> Result<()> {
+    if rows.dropped() <= max {
+        return Ok(());
+    }
+    let trial = dir.join(folder).join(name);
+    bail!(
+        "{folder}/{name}: its streams differ by {} rows, more than data.max_misalignment = {max}: \
+         {} has {} rows, {} {}, {} {} (a partial copy or a damaged file? fetch the trial again; \
+         to align it by dropping {} frames, raise data.max_misalignment in the spec)",
+        rows.dropped(),
+        trial.join(format!("xela_sensor{sensor}.csv")).display(),
+        rows.tactile_rows,
+        trial.join("robot_state.csv").display(),
+        rows.robot_rows,
+        trial.join("marker.csv").display(),
+        rows.marker_rows,
+        rows.dropped()
+    )
 }
 
 fn hex(bytes: &[u8]) -> String {

@@ -43,6 +43,8 @@ pub struct Counts {
     pub missing_marker_frames: usize,
     /// Trials whose streams were truncated for alignment.
     pub truncated_trials: usize,
+    /// Frames those truncations dropped (per trial, the longest stream minus the shortest).
+    pub dropped_frames: usize,
 }
 
 /// One line of the inspection: a whole folder (`object: None`) or one object in it.
@@ -99,6 +101,7 @@ impl Inspection {
             "windows",
             "no marker",
             "truncated",
+            "dropped",
         ]);
         for r in &self.rows {
             let c = &r.counts;
@@ -113,6 +116,7 @@ impl Inspection {
                 c.windows.to_string(),
                 c.missing_marker_frames.to_string(),
                 c.truncated_trials.to_string(),
+                c.dropped_frames.to_string(),
             ]);
         }
         let (c, h, s, starts) = self.window;
@@ -121,7 +125,8 @@ impl Inspection {
         if self.raw_frames_note {
             out += "raw frames: rows of the tactile file; aligned: every stream cut to the \
                     shortest; frames: after preprocessing (smoothing drops the trial ends); \
-                    no marker: frames whose marker 1 was not seen.\n";
+                    no marker: frames whose marker 1 was not seen; truncated: trials aligned \
+                    that way, dropped: the frames it dropped (longest stream minus shortest).\n";
         }
         out
     }
@@ -185,12 +190,12 @@ pub fn inspect(
 fn add_trial(c: &mut Counts, t: &super::Trial, windows: usize) {
     c.trials += 1;
     c.raw_frames += t.raw_frames;
-    c.aligned_frames +=
-        t.truncation.map_or(t.raw_frames, |r| r.tactile_rows.min(r.robot_rows).min(r.marker_rows));
+    c.aligned_frames += t.truncation.map_or(t.raw_frames, |r| r.kept());
     c.frames += t.len();
     c.windows += windows;
     c.missing_marker_frames += t.missing_marker_frames();
     c.truncated_trials += t.truncation.is_some() as usize;
+    c.dropped_frames += t.truncation.map_or(0, |r| r.dropped());
 }
 
 fn add_counts(total: &mut Counts, c: &Counts) {
@@ -201,6 +206,7 @@ fn add_counts(total: &mut Counts, c: &Counts) {
     total.windows += c.windows;
     total.missing_marker_frames += c.missing_marker_frames;
     total.truncated_trials += c.truncated_trials;
+    total.dropped_frames += c.dropped_frames;
 }
 
 #[cfg(test)]

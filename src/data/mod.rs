@@ -68,6 +68,29 @@ pub struct Truncation {
     pub marker_rows: usize,
 }
 
+impl Truncation {
+    /// Frames kept: the rows of the shortest stream.
+    pub fn kept(&self) -> usize {
+        self.tactile_rows.min(self.robot_rows).min(self.marker_rows)
+    }
+
+    /// Rows by which the streams differ (longest minus shortest): the frames alignment drops.
+    pub fn dropped(&self) -> usize {
+        self.tactile_rows.max(self.robot_rows).max(self.marker_rows) - self.kept()
+    }
+
+    /// The log line of trial `folder/name` aligned by this truncation.
+    pub fn note(&self, folder: &str, name: &str) -> String {
+        format!(
+            "{folder}/{name}: xela {} rows, robot_state {}, marker {}: truncated to {}",
+            self.tactile_rows,
+            self.robot_rows,
+            self.marker_rows,
+            self.kept()
+        )
+    }
+}
+
 /// A preprocessed trial (STUDY §2 steps 1–3): offset, axis-major, poses, smoothing; not
 /// yet scaled.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -156,6 +179,41 @@ pub struct Dataset {
     pub hash: String,
     /// Human-readable source: a folder, or `synthetic(seed=…)`.
     pub source: String,
-    /// Notes made while loading (alignment truncations and the like).
+    /// Notes made while loading (a corrupt or unwritable cache and the like); the trials'
+    /// alignment is reported by [`Dataset::alignment_notes`] and [`Dataset::alignment_summary`].
     pub notes: Vec<String>,
+}
+
+impl Dataset {
+    /// One line per trial whose streams were aligned by dropping rows.
+    pub fn alignment_notes(&self) -> Vec<String> {
+        self.trials.iter().filter_map(|t| t.truncation.map(|r| r.note(&t.folder, &t.name))).collect()
+    }
+
+    /// Trials aligned by dropping rows and the frames dropped (longest minus shortest stream,
+    /// summed over those trials).
+    pub fn alignment_counts(&self) -> (usize, usize) {
+        let dropped: Vec<usize> = self.trials.iter().filter_map(|t| t.truncation.map(|r| r.dropped())).collect();
+        (dropped.len(), dropped.iter().sum())
+    }
+
+    /// The one line that sums up the alignment, e.g. `19 trials aligned by dropping ≤ 1 row`;
+    /// `None` when every trial's streams had the same length.
+    pub fn alignment_summary(&self) -> Option<String> {
+        let most = self.trials.iter().filter_map(|t| t.truncation.map(|r| r.dropped())).max()?;
+        let (trials, _) = self.alignment_counts();
+        let (trials_word, rows_word) = (if trials == 1 { "trial" } else { "trials" }, if most == 1 { "row" } else { "rows" });
+        Some(format!("{trials} {trials_word} aligned by dropping ≤ {most} {rows_word}"))
+    }
+
+    /// What loading has to say: the alignment summary (and, `verbose`, one line per aligned
+    /// trial), then the other notes.
+    pub fn load_messages(&self, verbose: bool) -> Vec<String> {
+        let alignment = match self.alignment_summary() {
+            Some(s) if verbose => std::iter::once(format!("{s}:")).chain(self.alignment_notes().into_iter().map(|n| format!("  {n}"))).collect(),
+            Some(s) => vec![format!("{s}; `data inspect` (or -v) lists them")],
+            None => Vec::new(),
+        };
+        alignment.into_iter().chain(self.notes.iter().cloned()).collect()
+    }
 }

@@ -1,6 +1,6 @@
 //! Where a run's trials come from: the flat dataset (through the cache) or the synthetic one.
 
-use super::{cache, flat, preprocess::prepare, synthetic, Dataset, RawTrial, Trial};
+use super::{cache, fetch, flat, preprocess::prepare, synthetic, Dataset, RawTrial, Trial};
 use crate::spec::{DataSource, DataSpec, PreprocessSpec};
 use anyhow::{bail, Result};
 use std::ffi::OsString;
@@ -32,16 +32,28 @@ fn resolve_with_env(spec: &DataSpec, env: Option<OsString>) -> Result<PathBuf> {
     Ok(dir)
 }
 
+/// [`resolve_data_path`], fetching the public dataset first ([`fetch::fetch_missing_default`])
+/// when the folder is the default one and missing. A folder the user named (`data.path`,
+/// [`DATA_ENV`]) is never fetched into: a missing one is the loader's error.
+pub fn ensure_data_path(spec: &DataSpec) -> Result<PathBuf> {
+    let dir = resolve_data_path(spec)?;
+    let chosen = spec.path.is_some() || std::env::var_os(DATA_ENV).is_some();
+    if !chosen && !dir.exists() {
+        fetch::fetch_missing_default(&dir)?;
+    }
+    Ok(dir)
+}
+
 /// Loads and preprocesses every trial of the configured source.
 ///
-/// Flat: resolves the folder, then returns the cached trials when the cache in
+/// Flat: resolves the folder (fetching the default one when missing), then returns the cached trials when the cache in
 /// `data.cache_dir` holds them for this data hash and these options; otherwise parses the
 /// CSVs, prepares every trial and writes the cache. A corrupt cache file, or a cache that
 /// cannot be written, is reported in the notes, never an error. Synthetic: generates the
 /// trials from `data.synthetic` (no cache); the hash is that of the serialised settings.
 pub fn load_dataset(data: &DataSpec, pre: &PreprocessSpec) -> Result<Dataset> {
     match data.source {
-        DataSource::Flat => load_flat_cached(&resolve_data_path(data)?, data, pre),
+        DataSource::Flat => load_flat_cached(&ensure_data_path(data)?, data, pre),
         DataSource::Synthetic => Ok(load_synthetic(data, pre)),
     }
 }
@@ -56,21 +68,29 @@ fn load_flat_cached(dir: &Path, data: &DataSpec, pre: &PreprocessSpec) -> Result
     let key = cache::cache_key(&hash, data.sensor, pre);
     let mut extra = Vec::new();
     match cache::read_cache(&cache::cache_path(&data.cache_dir, &key), &key) {
-        Ok(Some((trials, notes))) => return Ok(Dataset { trials, hash, source, notes }),
+        Ok(Some((trials, notes))) => {
+            // The bound is the spec's, not the cache's: check it again on cached trials.
+            for t in &trials {
+                if let Some(rows) = &t.truncation {
+                    flat::check_alignment(dir, data.sensor, (&t.folder, &t.name), rows, data.max_misalignment)?;
+                }
+            }
+            return Ok(Dataset { trials, hash, source, notes });
+        }
         Ok(None) => {}
         Err(e) => extra.push(format!("{e:#}: rebuilt")),
     }
     // The hash of what was parsed keys the new file (the same unless the files changed).
-    let (raw, hash, mut notes) = flat::load_flat(dir, data.sensor)?;
+    // The per-trial alignment lines are not kept: the trials carry their stream lengths.
+    let (raw, hash, _) = flat::load_flat_aligned(dir, data.sensor, data.max_misalignment)?;
     let trials = prepare_all(&raw, pre);
     let key = cache::cache_key(&hash, data.sensor, pre);
     if let Err(e) =
-        cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &notes)
+        cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &[])
     {
         extra.push(format!("{e:#} (continuing without a cache)"));
     }
-    notes.extend(extra);
-    Ok(Dataset { trials, hash, source, notes })
+    Ok(Dataset { trials, hash, source, notes: extra })
 }
 
 fn load_synthetic(data: &DataSpec, pre: &PreprocessSpec) -> Dataset {
@@ -80,7 +100,7 @@ fn load_synthetic(data: &DataSpec, pre: &PreprocessSpec) -> Dataset {
         trials: prepare_all(&raw, pre),
         hash: crate::record::sha256_hex(&settings),
         source: format!("synthetic(seed={})", data.synthetic.seed),
-        notes: raw.iter().filter_map(flat::truncation_note).collect(),
+        notes: Vec::new(),
     }
 }
 

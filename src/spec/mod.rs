@@ -166,10 +166,22 @@ pub struct DataSpec {
     /// Folder for the preprocessed-data cache.
     #[serde(default = "default_cache_dir")]
     pub cache_dir: PathBuf,
+    /// Most rows by which a trial's streams (tactile, robot state, marker) may differ; they
+    /// are aligned by cutting every stream to the shortest. A larger mismatch is an error
+    /// naming the trial (default 2: the dataset's own off-by-one fits). Left out of the
+    /// normalised spec at its default, so that the spec hash of older runs stays as it was.
+    #[serde(default = "default_max_misalignment", skip_serializing_if = "is_default_max_misalignment")]
+    pub max_misalignment: usize,
 }
 
 fn default_sensor() -> u8 {
     1
+}
+fn default_max_misalignment() -> usize {
+    crate::data::flat::DEFAULT_MAX_MISALIGNMENT
+}
+fn is_default_max_misalignment(n: &usize) -> bool {
+    *n == default_max_misalignment()
 }
 fn default_cache_dir() -> PathBuf {
     PathBuf::from(".tactile-cache")
@@ -183,6 +195,7 @@ impl Default for DataSpec {
             sensor: 1,
             synthetic: SyntheticSpec::default(),
             cache_dir: default_cache_dir(),
+            max_misalignment: default_max_misalignment(),
         }
     }
 }
