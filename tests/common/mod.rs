@@ -34,3 +34,48 @@ pub fn write_spec(root: &std::path::Path, yaml: &str) -> PathBuf {
     std::fs::write(&path, yaml).unwrap();
     path
 }
+
+/// Writes a small flat-format dataset into `root`: trials of `frames` frames of object 7
+/// in `train/` and `test/` (seen) and of object 9 in `test/` (novel), in the public
+/// dataset's file layout and columns.
+pub fn write_fake_dataset(root: &std::path::Path, frames: usize) {
+    let tactile: Vec<String> = (1..=16).flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}"))).collect();
+    let mut robot: Vec<String> = (1..=7).map(|j| format!("position_panda_joint{j}")).collect();
+    robot.push("position_panda_finger".into());
+    robot.extend((1..=7).map(|j| format!("velocity_panda_joint{j}")));
+    robot.extend(["x", "y", "z"].map(|a| format!("ee_state_position_{a}")));
+    robot.extend(["x", "y", "z", "w"].map(|a| format!("ee_state_orientation_{a}")));
+    let marker: Vec<String> = (1..=2)
+        .flat_map(|m| {
+            let pos = ["x", "y", "z"].map(|a| format!("marker{m}_position_{a}"));
+            let quat = ["x", "y", "z", "w"].map(|a| format!("marker{m}_quaternion_{a}"));
+            pos.into_iter().chain(quat)
+        })
+        .collect();
+    let trials = [("train", "data_sample_2021-11-24-15-19-34", 7, 1), ("test", "data_sample_2021-11-25-13-00-00", 7, 1), ("test", "data_sample_2021-11-25-13-10-00", 9, 0)];
+    for (folder, name, object, seen) in trials {
+        let dir = root.join(folder).join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = |file: &str, header: &[String], row: &dyn Fn(usize) -> String| {
+            let mut text = header.join(",") + "\n";
+            for i in 0..frames {
+                text += &(row(i) + "\n");
+            }
+            std::fs::write(dir.join(file), text).unwrap();
+        };
+        file("xela_sensor1.csv", &tactile, &|i| {
+            (0..48).map(|c| format!("{:.1}", 30000.0 + 10.0 * c as f64 + (i as f64 * 0.3 + c as f64).sin() * 40.0)).collect::<Vec<_>>().join(",")
+        });
+        file("robot_state.csv", &robot, &|i| {
+            let mut v = vec!["0.1".to_string(); 15];
+            v.extend([format!("{:.4}", 0.4 + 0.001 * i as f64), "0.0".into(), "0.17".into(), "0.0".into(), "1.0".into(), "0.0".into(), "0.0".into()]);
+            v.join(",")
+        });
+        file("marker.csv", &marker, &|i| format!("0.01,0.02,{:.4},0.0,0.0,0.0,1.0,10.0,10.0,10.0,10.0,10.0,10.0,10.0", 0.1 + 0.0001 * i as f64));
+        std::fs::write(
+            dir.join("meta_data.csv"),
+            format!("object_name,object_class,seen,dropped,sensor_type,frequency_hz,start_time,stop_time\n{object},box,{seen},0,xela_2fingers_noglove,41.7,2021-11-24 15:19:09.1,2021-11-24 15:19:34.6\n"),
+        )
+        .unwrap();
+    }
+}
