@@ -13,6 +13,7 @@ pub mod data;
 pub mod eval;
 pub mod models;
 pub mod record;
+pub mod recovery;
 pub mod report;
 pub mod runner;
 pub mod slip;

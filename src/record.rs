@@ -228,7 +228,7 @@ impl GroundTruthRecord {
     /// Reads a record, naming the file in errors.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid ground-truth slip record: {e}", path.display()))
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "ground-truth slip record", e))
     }
 }
 
@@ -397,7 +397,7 @@ impl ResultRecord {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read result record: {e}", path.display()))?;
         let rec: ResultRecord = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: not a valid result record: {e}", path.display()))?;
+            .map_err(|e| crate::recovery::damaged(path, "result record", e))?;
         if rec.schema != RECORD_SCHEMA {
             anyhow::bail!("{}: record schema {} (this build reads {RECORD_SCHEMA})", path.display(), rec.schema);
         }
@@ -484,7 +484,7 @@ impl Manifest {
         let text = std::fs::read_to_string(&path).map_err(|e| {
             anyhow::anyhow!("{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?", path.display(), dir.display())
         })?;
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid manifest: {e}", path.display()))
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "run manifest", e))
     }
 }
 

@@ -187,7 +187,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label, force: opts.force };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
@@ -211,7 +211,8 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
         let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
         let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, key, scaler, trials)?;
+        let record = run_cell(&study, c, key, scaler, trials)
+            .map_err(|e| crate::recovery::during_run(e, path, opts.out.as_deref(), i))?;
         record.write(&record_path(c))?;
     }
     let manifest = Manifest {
@@ -326,6 +327,8 @@ struct Study<'a> {
     device: Device,
     /// The device and its operations path for records, when not the CPU kernels.
     device_label: Option<String>,
+    /// `--force`: a damaged checkpoint is discarded and its cell retrained from scratch.
+    force: bool,
 }
 
 /// The horizon a cell is scored at: recurrent models may be rolled out past their trained
@@ -660,6 +663,13 @@ fn train_model(
         settings.batch_size,
         settings.learning_rate
     );
-    let report = train::fit(model, &settings, &train, &val, &make_batch, &train::Progress::auto(c.id.stem()))?;
+    let progress = train::Progress::auto(c.id.stem());
+    if study.force {
+        if let Err(e) = train::checkpoint::probe(&settings.checkpoint_dir) {
+            progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
+            train::checkpoint::discard(&settings.checkpoint_dir)?;
+        }
+    }
+    let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
     Ok(Some(serde_json::to_value(report)?))
 }

@@ -13,6 +13,7 @@ pub use aggregate::{Metric, Space, Stat, Steps, Summary};
 pub use render::render;
 
 use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
+use crate::recovery;
 use crate::spec::{FigureSpec, Format};
 use serde::Serialize;
 use std::path::Path;
@@ -49,13 +50,38 @@ pub struct Results {
     pub ground_truth: Vec<GroundTruthRecord>,
 }
 
-/// Reads a results folder's manifest and records.
+/// Reads a results folder's manifest and records. A damaged file is an error naming it and
+/// the command that recovers it ([`crate::recovery`]).
 pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
-    let manifest = Manifest::read(dir)?;
-    let records = manifest.records.iter().map(|r| ResultRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
-    let ground_truth =
-        manifest.ground_truth.iter().map(|r| GroundTruthRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
+    let manifest = read_manifest(dir)?;
+    let records = manifest
+        .records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| ResultRecord::read(&dir.join(r)).map_err(|e| recovery::cell_recovery(e, dir, &manifest, i)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let output_dir = manifest.spec["output"]["dir"].as_str().map(std::path::PathBuf::from);
+    let ground_truth = manifest
+        .ground_truth
+        .iter()
+        .map(|r| {
+            GroundTruthRecord::read(&dir.join(r))
+                .map_err(|e| recovery::run_recovery(e, dir, &manifest.spec_name, output_dir.as_deref()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(Results { manifest, records, ground_truth })
+}
+
+/// Reads the manifest of the results folder `dir`; a damaged one is an error with the
+/// command that rewrites it (the spec is guessed from the folder's name).
+pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
+    Manifest::read(dir).map_err(|e| {
+        if !recovery::is_damaged(&e) {
+            return e;
+        }
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("SPEC");
+        recovery::run_recovery(e, dir, name, None)
+    })
 }
 
 /// File name a format is written to inside a results folder (CSV: one file per table).
@@ -89,7 +115,7 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
 /// The table formats the spec of a results folder asks for (`output.formats`), else every
 /// format.
 pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
-    let manifest = Manifest::read(dir)?;
+    let manifest = read_manifest(dir)?;
     Ok(serde_json::from_value(manifest.spec["output"]["formats"].clone())
         .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
 }

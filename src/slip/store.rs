@@ -10,7 +10,7 @@
 
 use super::pipeline::Samples;
 use super::{ForestSpec, SlipFeatures, SlipForest};
-use crate::train::checkpoint::{load_tensors, save_tensors};
+use crate::train::checkpoint::{load_tensors_of, save_tensors};
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
@@ -39,7 +39,7 @@ pub fn save_samples(path: &Path, samples: &Samples, spec: &ForestSpec) -> anyhow
 
 /// Reads the samples and settings saved at `path`.
 pub fn load_samples(path: &Path) -> anyhow::Result<(Samples, ForestSpec)> {
-    let (tensors, meta) = load_tensors(path, &Device::Cpu)?;
+    let (tensors, meta) = load_tensors_of(path, &Device::Cpu, "slip forest file")?;
     let field = |name: &str| meta.get(name).with_context(|| format!("{}: no `{name}` metadata (not a slip forest file)", path.display()));
     let spec: ForestSpec = serde_json::from_str(field("forest")?).with_context(|| format!("{}: metadata `forest`", path.display()))?;
     let kind: SlipFeatures = serde_json::from_str(field("features")?).with_context(|| format!("{}: metadata `features`", path.display()))?;

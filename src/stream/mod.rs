@@ -183,7 +183,7 @@ impl StreamPredictor {
     /// record, its forests from `forests/` (refitted: seconds), the preprocessing from the
     /// manifest's spec.
     pub fn load(dir: &Path, model: Option<&str>, registry: &Registry, opts: &StreamOptions) -> anyhow::Result<Self> {
-        let manifest = Manifest::read(dir)?;
+        let manifest = crate::report::read_manifest(dir)?;
         let manifest_path = dir.join(Manifest::FILE);
         let spec: Spec = serde_json::from_value(manifest.spec.clone())
             .with_context(|| format!("{}: the spec in the manifest does not parse", manifest_path.display()))?;
@@ -203,7 +203,9 @@ impl StreamPredictor {
                 many.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
             ),
         };
-        let record = ResultRecord::read(&dir.join(record_file))?;
+        let index = manifest.records.iter().position(|r| r == record_file).unwrap_or(0);
+        let recover = |e| crate::recovery::cell_recovery(e, dir, &manifest, index);
+        let record = ResultRecord::read(&dir.join(record_file)).map_err(recover)?;
         let name = &record.cell.model;
         let model_spec = spec
             .models
@@ -230,7 +232,7 @@ impl StreamPredictor {
                         "{}: missing: the trained weights of cell {stem} (checkpoints are not committed; re-run `run` on the spec to train them)",
                         path.display()
                     );
-                    let (tensors, _) = crate::train::checkpoint::load_tensors(&path, &Device::Cpu)?;
+                    let (tensors, _) = crate::train::checkpoint::load_tensors(&path, &Device::Cpu).map_err(recover)?;
                     crate::train::checkpoint::set_weights(varmap, &tensors, &path)?;
                 }
             }
@@ -247,7 +249,7 @@ impl StreamPredictor {
                 path.display(),
                 slip.horizon
             );
-            let (forest, k) = crate::slip::store::load_forest(&path)?;
+            let (forest, k) = crate::slip::store::load_forest(&path).map_err(recover)?;
             kind = k;
             forests.push((slip.horizon, forest));
         }

@@ -90,17 +90,22 @@ pub fn save_tensors(
     write_atomic(path, &bytes)
 }
 
-/// Reads a safetensors file: its tensors and its metadata.
-pub fn load_tensors(
-    path: &Path,
-    device: &Device,
-) -> anyhow::Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (_, meta) =
-        safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("reading {}", path.display()))?;
+/// Tensors and string metadata of a safetensors file.
+pub type TensorFile = (HashMap<String, Tensor>, HashMap<String, String>);
+
+/// Reads a checkpoint's safetensors file: its tensors and its metadata. A file that cannot
+/// be read or parsed is a [`crate::recovery::DamagedFile`].
+pub fn load_tensors(path: &Path, device: &Device) -> anyhow::Result<TensorFile> {
+    load_tensors_of(path, device, "checkpoint")
+}
+
+/// [`load_tensors`] for a file holding `what` (named in the error when it is damaged).
+pub fn load_tensors_of(path: &Path, device: &Device, what: &'static str) -> anyhow::Result<TensorFile> {
+    let damaged = |e: &dyn std::fmt::Display| crate::recovery::damaged(path, what, e);
+    let bytes = std::fs::read(path).map_err(|e| damaged(&e))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| damaged(&e))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
-    let tensors =
-        candle_core::safetensors::load_buffer(&bytes, device).with_context(|| format!("reading {}", path.display()))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| damaged(&e))?;
     Ok((tensors, metadata))
 }
 
@@ -121,9 +126,35 @@ pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
     if !path.exists() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let state = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let damaged = |e: &dyn std::fmt::Display| crate::recovery::damaged(&path, "training state", e);
+    let text = std::fs::read_to_string(&path).map_err(|e| damaged(&e))?;
+    let state = serde_json::from_str(&text).map_err(|e| damaged(&e))?;
     Ok(Some(state))
+}
+
+/// Reads every checkpoint file of `dir` that exists (state, last and best weights): an error
+/// ([`crate::recovery::DamagedFile`]) when one does not parse.
+pub fn probe(dir: &Path) -> anyhow::Result<()> {
+    read_state(dir)?;
+    for name in [LAST, BEST] {
+        let path = dir.join(name);
+        if path.exists() {
+            load_tensors(&path, &Device::Cpu)?;
+        }
+    }
+    Ok(())
+}
+
+/// Removes the checkpoint files of `dir` (state, best and last weights), so that training
+/// starts afresh.
+pub fn discard(dir: &Path) -> anyhow::Result<()> {
+    for name in [STATE, BEST, LAST] {
+        let path = dir.join(name);
+        if path.exists() {
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// Writes `state.json` to `dir`, atomically.

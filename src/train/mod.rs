@@ -218,12 +218,7 @@ pub fn fit(
             if let Some(prev) = other {
                 progress.note(&format!("discarding the checkpoint of another run (tag {:?})", prev.tag));
             }
-            for name in [STATE, BEST, LAST] {
-                let path = dir.join(name);
-                if path.exists() {
-                    std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-                }
-            }
+            checkpoint::discard(dir)?;
         }
     }
 
