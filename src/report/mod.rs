@@ -10,7 +10,7 @@ mod slip;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
-pub use render::render;
+pub use render::{detect_terminal_width, render, terminal_fit};
 
 use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
 use crate::recovery;
@@ -96,7 +96,17 @@ fn file_name(format: Format, table: Option<&Table>) -> String {
     }
 }
 
-/// Writes the tables in every format atomically into `dir`; returns the terminal rendering.
+/// Width the returned terminal rendering fits (0: none, every table whole).
+static TERMINAL_WIDTH: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Makes [`write_tables`] (and so `run` and `report`) return the tables fitted to a terminal
+/// this wide ([`terminal_fit`]), or whole (`None`, the default). The files are unaffected.
+pub fn set_terminal_width(width: Option<usize>) {
+    TERMINAL_WIDTH.store(width.unwrap_or(0), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Writes the tables in every format atomically into `dir`; returns the terminal rendering
+/// (fitted to the width of [`set_terminal_width`], if set).
 pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow::Result<String> {
     for &format in formats {
         if format == Format::Csv {
@@ -109,7 +119,10 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
             crate::record::write_atomic(&path, render(tables, format)?.as_bytes())?;
         }
     }
-    render(tables, Format::Terminal)
+    match TERMINAL_WIDTH.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => render(tables, Format::Terminal),
+        width => Ok(terminal_fit(tables, width)),
+    }
 }
 
 /// The table formats the spec of a results folder asks for (`output.formats`), else every

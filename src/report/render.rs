@@ -2,7 +2,7 @@
 
 use super::Table;
 use crate::spec::Format;
-use comfy_table::{presets::UTF8_FULL, ContentArrangement};
+use comfy_table::{presets::{UTF8_FULL, UTF8_FULL_CONDENSED}, ContentArrangement};
 
 /// Renders every table in one format (CSV: the tables one after another, blank-line separated).
 pub fn render(tables: &[Table], format: Format) -> anyhow::Result<String> {
@@ -22,6 +22,117 @@ fn terminal(t: &Table) -> String {
         table.add_row(row);
     }
     format!("Table {}: {}\n{table}\n{}\n", t.id, t.title, t.caption)
+}
+
+/// Every table for a terminal `width` columns wide: a table wider than that is shown in
+/// column groups, each repeating the key columns ([`key_columns`]: the model, and table 5's
+/// slip horizon) and titled with the columns it holds; titles and captions are wrapped at
+/// word boundaries and rows are not separated by rules. Every cell is shown; only the layout
+/// differs from the `terminal` format (the `tables.txt` file), which keeps each table whole.
+pub fn terminal_fit(tables: &[Table], width: usize) -> String {
+    tables.iter().map(|t| fit_table(t, width)).collect::<Vec<_>>().join("\n")
+}
+
+/// The terminal's width for printed tables: `COLUMNS` when set to a number, else the width of
+/// the terminal on stdout; `None` when stdout is not a terminal (a pipe, a file).
+pub fn detect_terminal_width() -> Option<usize> {
+    if let Some(n) = std::env::var("COLUMNS").ok().and_then(|c| c.trim().parse::<usize>().ok()).filter(|&n| n > 0) {
+        return Some(n);
+    }
+    comfy_table::Table::new().width().map(usize::from)
+}
+
+fn fit_table(t: &Table, width: usize) -> String {
+    let groups = column_groups(t, width);
+    let caption = wrap(&t.caption, width);
+    if groups.len() == 1 {
+        let title = wrap(&format!("Table {}: {}", t.id, t.title), width);
+        return format!("{title}\n{}\n{caption}\n", boxed(t, &groups[0], width));
+    }
+    let (n, keys) = (t.header.len(), key_columns(t));
+    let mut out = String::new();
+    for g in &groups {
+        let (first, last) = (g[keys] + 1, g[g.len() - 1] + 1);
+        let title = wrap(&format!("Table {}: {} (columns {first}–{last} of {n})", t.id, t.title), width);
+        out += &format!("{title}\n{}\n", boxed(t, g, width));
+    }
+    out + &caption + "\n"
+}
+
+/// The leading columns that name a row, repeated in every column group: the model, and in
+/// table 5 (header `Slip at`) the slip horizon beside it.
+fn key_columns(t: &Table) -> usize {
+    if t.header.get(1).is_some_and(|h| h == "Slip at") {
+        2
+    } else {
+        1
+    }
+}
+
+/// Column indices per group: the key columns, then as many of the next as fit in `width`.
+fn column_groups(t: &Table, width: usize) -> Vec<Vec<usize>> {
+    let (n, keys) = (t.header.len(), key_columns(t));
+    if n <= keys || rendered_width(t, &(0..n).collect::<Vec<_>>()) <= width {
+        return vec![(0..n).collect()];
+    }
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let mut group: Vec<usize> = (0..keys).collect();
+    for col in keys..n {
+        group.push(col);
+        if group.len() > keys + 1 && rendered_width(t, &group) > width {
+            group.pop();
+            groups.push(std::mem::replace(&mut group, (0..keys).chain([col]).collect()));
+        }
+    }
+    groups.push(group);
+    groups
+}
+
+/// The columns `cols` of `t` box-drawn; cells wrap only where one group is still too wide.
+fn boxed(t: &Table, cols: &[usize], width: usize) -> comfy_table::Table {
+    let pick = |cells: &[String]| cols.iter().map(|&c| cells.get(c).cloned().unwrap_or_default()).collect::<Vec<_>>();
+    let mut table = comfy_table::Table::new();
+    table.load_style(UTF8_FULL_CONDENSED).set_header(pick(&t.header));
+    for row in &t.rows {
+        table.add_row(pick(row));
+    }
+    if rendered_lines_width(&table.to_string()) > width {
+        table.set_content_arrangement(ContentArrangement::Dynamic).set_width(width.min(u16::MAX as usize) as u16);
+    }
+    table
+}
+
+fn rendered_width(t: &Table, cols: &[usize]) -> usize {
+    let pick = |cells: &[String]| cols.iter().map(|&c| cells.get(c).cloned().unwrap_or_default()).collect::<Vec<_>>();
+    let mut table = comfy_table::Table::new();
+    table.load_style(UTF8_FULL_CONDENSED).set_content_arrangement(ContentArrangement::Disabled).set_header(pick(&t.header));
+    for row in &t.rows {
+        table.add_row(pick(row));
+    }
+    rendered_lines_width(&table.to_string())
+}
+
+/// The widest line, in characters (every character the tables use is one column wide).
+fn rendered_lines_width(text: &str) -> usize {
+    text.lines().map(|l| l.chars().count()).max().unwrap_or(0)
+}
+
+/// `text` wrapped at spaces into lines of at most `width` characters (a longer word keeps
+/// its own line).
+fn wrap(text: &str, width: usize) -> String {
+    let mut lines: Vec<String> = Vec::new();
+    let mut line = String::new();
+    for word in text.split_whitespace() {
+        if !line.is_empty() && line.chars().count() + 1 + word.chars().count() > width {
+            lines.push(std::mem::take(&mut line));
+        }
+        if !line.is_empty() {
+            line.push(' ');
+        }
+        line.push_str(word);
+    }
+    lines.push(line);
+    lines.join("\n")
 }
 
 fn markdown(t: &Table) -> String {
