@@ -426,7 +426,10 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                     .map(|(t, l)| crate::slip::TrialLabelInfo { name: &t.name, split: &t.folder, object: t.meta.object_id, dropped: t.meta.dropped, labels: l })
                     .collect();
                 print!("{}", crate::slip::summarize(&info).render());
-                println!("study: 10.5 % of frames labelled slip; plots per trial in {}", out.display());
+                if ds.hash == crate::data::flat::STUDY_DATA_HASH {
+                    println!("study: 10.5 % of frames labelled slip");
+                }
+                println!("plots per trial in {}", out.display());
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;

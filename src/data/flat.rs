@@ -14,6 +14,9 @@ use std::path::{Path, PathBuf};
 
 /// Where the dataset is published.
 pub const DATASET_URL: &str = "https://github.com/imanlab/tactile_prediction_flat_dataset";
+/// The data hash ([`hash_flat`], sensor 1) of the public dataset the study used: captions
+/// and summaries compare with the study's numbers only on this data.
+pub const STUDY_DATA_HASH: &str = "7c1b8733a11928cf02d3fe0ff5334fec9a1782004bf6cf8ac1c6422d12328075";
 /// The dataset's split folders, in load order.
 pub const FOLDERS: [&str; 2] = ["train", "test"];
 /// Value of every marker field in a row where that marker was not seen.

@@ -92,8 +92,11 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
             vec![r.label.clone(), format!("t+{}", r.horizon), fmt(spread(r, 0).0), fmt(spread(r, 1).0), fmt(spread(r, 2).0), fmt(score), fmt(worst), fmt(best)]
         })
         .collect();
+    // The study's 10.5 % is a fact of its dataset: compared only on that data.
+    let study_data = records.iter().all(|r| r.provenance.data_hash == crate::data::flat::STUDY_DATA_HASH);
     let fraction = truth.first().map_or(String::new(), |g| {
-        format!(" Slip labels: {:.1} % of train frames (the study reports 10.5 %).", 100.0 * g.train_slip_fraction)
+        let study = if study_data { " (the study reports 10.5 %)" } else { "" };
+        format!(" Slip labels: {:.1} % of train frames{study}.", 100.0 * g.train_slip_fraction)
     });
     Some(Table {
         id: "5".into(),
