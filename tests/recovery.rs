@@ -85,7 +85,8 @@ fn a_damaged_forest_names_the_file_and_the_cell_to_recompute() {
     let forest = dir.join("forests/mlp-seed42-h5.safetensors");
     damage(&forest);
     let registry = Registry::builtin();
-    let e = format!("{:#}", StreamPredictor::load(&dir, Some("mlp"), &registry, &StreamOptions::default()).err().expect("damaged"));
+    let Err(e) = StreamPredictor::load(&dir, Some("mlp"), &registry, &StreamOptions::default()) else { panic!("a damaged forest loaded") };
+    let e = format!("{e:#}");
     assert_has(&e, &[&forest.display().to_string(), "damaged or unreadable slip forest file", "--cell 1 --force"]);
     recompute_cell_1(&spec);
     StreamPredictor::load(&dir, Some("mlp"), &registry, &StreamOptions::default()).expect("recovered");
