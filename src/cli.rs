@@ -15,6 +15,13 @@ pub struct Cli {
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
+    /// Never fetch the dataset: a missing default data folder is an error (also
+    /// `TACTILE_OFFLINE=1`).
+    #[arg(long, global = true)]
+    pub offline: bool,
+    /// Say more: one line per trial whose streams were aligned, and the like.
+    #[arg(short, long, global = true)]
+    pub verbose: bool,
 }
 
 /// The subcommands.
@@ -275,6 +282,7 @@ impl From<FormatArg> for Format {
 /// their own, extended with [`Registry::register`].
 pub fn main_with(registry: Registry) -> ExitCode {
     crate::allocator::keep_freed_memory();
+    crate::report::set_terminal_width(crate::report::detect_terminal_width());
     match execute(Cli::parse(), &registry) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -286,6 +294,10 @@ pub fn main_with(registry: Registry) -> ExitCode {
 
 /// Executes one parsed command.
 pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
+    if cli.offline {
+        crate::data::fetch::set_offline(true);
+    }
+    let verbose = cli.verbose;
     match cli.command {
         Command::Run { spec, force, dry_run, out, cell, shard, device, jobs } => {
             let select = match (cell, shard) {
@@ -293,7 +305,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 (None, Some(s)) => runner::Selection::parse_shard(&s)?,
                 (None, None) => runner::Selection::All,
             };
-            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device, jobs })?;
+            let out = runner::run(&spec, registry, &RunOptions { force, dry_run, out, select, device, jobs, verbose })?;
             print!("{}", out.tables);
             if !dry_run {
                 eprintln!("results: {}", out.dir.display());
@@ -396,8 +408,8 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 let inspection =
                     crate::data::inspect::inspect(&ds, true, pre.context, pre.horizon, pre.stride, pre.window_starts);
                 println!("{} ({} trials)", ds.source, ds.trials.len());
-                for note in &ds.notes {
-                    println!("note: {note}");
+                for line in ds.load_messages(true) {
+                    println!("note: {line}");
                 }
                 print!("{}", inspection.render());
             }
@@ -422,7 +434,10 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                     .map(|(t, l)| crate::slip::TrialLabelInfo { name: &t.name, split: &t.folder, object: t.meta.object_id, dropped: t.meta.dropped, labels: l })
                     .collect();
                 print!("{}", crate::slip::summarize(&info).render());
-                println!("study: 10.5 % of frames labelled slip; plots per trial in {}", out.display());
+                if ds.hash == crate::data::flat::STUDY_DATA_HASH {
+                    println!("study: 10.5 % of frames labelled slip");
+                }
+                println!("plots per trial in {}", out.display());
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;

@@ -228,7 +228,7 @@ impl GroundTruthRecord {
     /// Reads a record, naming the file in errors.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid ground-truth slip record: {e}", path.display()))
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "ground-truth slip record", e))
     }
 }
 
@@ -315,6 +315,28 @@ pub struct Provenance {
     pub machine: Machine,
     /// Seconds since the Unix epoch when the record was written.
     pub created_unix: u64,
+    /// Frames dropped to align the trials' streams, when any were.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<AlignmentDrop>,
+}
+
+/// Frames the loader dropped to align the trials' streams (each cut to the shortest).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+pub struct AlignmentDrop {
+    /// Trials whose streams had different lengths.
+    pub trials: usize,
+    /// Frames dropped over those trials (per trial, the longest stream minus the shortest).
+    pub frames_dropped: usize,
+    /// The bound they were within (`data.max_misalignment`).
+    pub max_misalignment: usize,
+}
+
+impl AlignmentDrop {
+    /// What the loading of `ds` dropped under the bound `max_misalignment`; `None` when nothing.
+    pub fn of(ds: &crate::data::Dataset, max_misalignment: usize) -> Option<Self> {
+        let (trials, frames_dropped) = ds.alignment_counts();
+        (trials > 0).then_some(AlignmentDrop { trials, frames_dropped, max_misalignment })
+    }
 }
 
 /// Wall-clock times of a cell.
@@ -375,7 +397,7 @@ impl ResultRecord {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read result record: {e}", path.display()))?;
         let rec: ResultRecord = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: not a valid result record: {e}", path.display()))?;
+            .map_err(|e| crate::recovery::damaged(path, "result record", e))?;
         if rec.schema != RECORD_SCHEMA {
             anyhow::bail!("{}: record schema {} (this build reads {RECORD_SCHEMA})", path.display(), rec.schema);
         }
@@ -462,7 +484,7 @@ impl Manifest {
         let text = std::fs::read_to_string(&path).map_err(|e| {
             anyhow::anyhow!("{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?", path.display(), dir.display())
         })?;
-        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid manifest: {e}", path.display()))
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "run manifest", e))
     }
 }
 

@@ -36,6 +36,8 @@ pub struct RunOptions {
     pub device: Option<String>,
     /// Cells computed at once (`--jobs`; 0 and 1: one after the other).
     pub jobs: usize,
+    /// Print the per-trial loading notes (`-v`), not only their summary.
+    pub verbose: bool,
 }
 
 /// Which cells of a study one `run` computes. A partial run writes its cells' records and
@@ -158,8 +160,8 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let t0 = Instant::now();
     let ds = crate::data::source::load_dataset(&spec.data, &spec.preprocess)?;
     eprintln!("data: {} trials from {} ({:.1} s)", ds.trials.len(), ds.source, t0.elapsed().as_secs_f64());
-    for note in &ds.notes {
-        eprintln!("data: {note}");
+    for line in ds.load_messages(opts.verbose) {
+        eprintln!("data: {line}");
     }
     let folds = splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let dir = spec.results_dir();
@@ -188,7 +190,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label };
+    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label, force: opts.force };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
     let mut ground_truth = Vec::new();
@@ -217,7 +219,8 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
         let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
         let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, &keys[i], scaler, trials)?;
+        let record = run_cell(&study, c, &keys[i], scaler, trials)
+            .map_err(|e| crate::recovery::during_run(e, path, opts.out.as_deref(), i))?;
         record.write(&record_path(c))
     };
     side_by_side::run(&todo, opts.jobs, spec.training.threads, &|i| cells[i].id.stem(), &compute)?;
@@ -335,6 +338,8 @@ struct Study<'a> {
     device: Device,
     /// Where the cells compute, for records, when not on the CPU kernels ([`device_label`]).
     device_label: Option<String>,
+    /// `--force`: a damaged checkpoint is discarded and its cell retrained from scratch.
+    force: bool,
 }
 
 /// The horizon a cell is scored at: recurrent models may be rolled out past their trained
@@ -450,6 +455,7 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
             created_unix: std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),
+            alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
         },
         timings: Timings { train_s, eval_s },
         scaler: serde_json::to_value(scaler)?,
@@ -668,6 +674,13 @@ fn train_model(
         settings.batch_size,
         settings.learning_rate
     );
-    let report = train::fit(model, &settings, &train, &val, &make_batch, &train::Progress::auto(c.id.stem()))?;
+    let progress = train::Progress::auto(c.id.stem());
+    if study.force {
+        if let Err(e) = train::checkpoint::probe(&settings.checkpoint_dir) {
+            progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
+            train::checkpoint::discard(&settings.checkpoint_dir)?;
+        }
+    }
+    let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
     Ok(Some(serde_json::to_value(report)?))
 }

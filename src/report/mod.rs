@@ -10,9 +10,10 @@ mod slip;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
-pub use render::render;
+pub use render::{detect_terminal_width, render, terminal_fit};
 
 use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
+use crate::recovery;
 use crate::spec::{FigureSpec, Format};
 use serde::Serialize;
 use std::path::Path;
@@ -49,13 +50,38 @@ pub struct Results {
     pub ground_truth: Vec<GroundTruthRecord>,
 }
 
-/// Reads a results folder's manifest and records.
+/// Reads a results folder's manifest and records. A damaged file is an error naming it and
+/// the command that recovers it ([`crate::recovery`]).
 pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
-    let manifest = Manifest::read(dir)?;
-    let records = manifest.records.iter().map(|r| ResultRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
-    let ground_truth =
-        manifest.ground_truth.iter().map(|r| GroundTruthRecord::read(&dir.join(r))).collect::<anyhow::Result<Vec<_>>>()?;
+    let manifest = read_manifest(dir)?;
+    let records = manifest
+        .records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| ResultRecord::read(&dir.join(r)).map_err(|e| recovery::cell_recovery(e, dir, &manifest, i)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let output_dir = manifest.spec["output"]["dir"].as_str().map(std::path::PathBuf::from);
+    let ground_truth = manifest
+        .ground_truth
+        .iter()
+        .map(|r| {
+            GroundTruthRecord::read(&dir.join(r))
+                .map_err(|e| recovery::run_recovery(e, dir, &manifest.spec_name, output_dir.as_deref()))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(Results { manifest, records, ground_truth })
+}
+
+/// Reads the manifest of the results folder `dir`; a damaged one is an error with the
+/// command that rewrites it (the spec is guessed from the folder's name).
+pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
+    Manifest::read(dir).map_err(|e| {
+        if !recovery::is_damaged(&e) {
+            return e;
+        }
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("SPEC");
+        recovery::run_recovery(e, dir, name, None)
+    })
 }
 
 /// File name a format is written to inside a results folder (CSV: one file per table).
@@ -70,7 +96,17 @@ fn file_name(format: Format, table: Option<&Table>) -> String {
     }
 }
 
-/// Writes the tables in every format atomically into `dir`; returns the terminal rendering.
+/// Width the returned terminal rendering fits (0: none, every table whole).
+static TERMINAL_WIDTH: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Makes [`write_tables`] (and so `run` and `report`) return the tables fitted to a terminal
+/// this wide ([`terminal_fit`]), or whole (`None`, the default). The files are unaffected.
+pub fn set_terminal_width(width: Option<usize>) {
+    TERMINAL_WIDTH.store(width.unwrap_or(0), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Writes the tables in every format atomically into `dir`; returns the terminal rendering
+/// (fitted to the width of [`set_terminal_width`], if set).
 pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow::Result<String> {
     for &format in formats {
         if format == Format::Csv {
@@ -83,13 +119,16 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
             crate::record::write_atomic(&path, render(tables, format)?.as_bytes())?;
         }
     }
-    render(tables, Format::Terminal)
+    match TERMINAL_WIDTH.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => render(tables, Format::Terminal),
+        width => Ok(terminal_fit(tables, width)),
+    }
 }
 
 /// The table formats the spec of a results folder asks for (`output.formats`), else every
 /// format.
 pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
-    let manifest = Manifest::read(dir)?;
+    let manifest = read_manifest(dir)?;
     Ok(serde_json::from_value(manifest.spec["output"]["formats"].clone())
         .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
 }
