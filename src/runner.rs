@@ -10,6 +10,7 @@ use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
 use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
+use crate::slip::SlipForest;
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -413,9 +414,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
-        save_forest(study, c, k, &train_samples[j])?;
         let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
-        slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
+        let (result, forest) = forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?;
+        save_forest(study, c, k, &train_samples[j], &forest)?;
+        slip.push(result);
     }
     let eval_s = t_eval.elapsed().as_secs_f64();
     eprintln!("  trained {train_s:.1} s, evaluated {} trials and slip in {eval_s:.1} s", scores.len());
@@ -449,11 +451,11 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     })
 }
 
-/// Keeps what rebuilds the cell's slip forest at horizon `k` in the results folder
-/// ([`crate::slip::store`]), for the streaming predictor.
-fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples) -> anyhow::Result<()> {
+/// Keeps the cell's slip forest at horizon `k` (its trees and training samples) in the
+/// results folder ([`crate::slip::store`]), for the streaming predictor.
+fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples, forest: &SlipForest) -> anyhow::Result<()> {
     let path = crate::slip::store::forest_path(&study.dir, &c.id.stem(), k);
-    crate::slip::store::save_samples(&path, train, &study.spec.slip.forest)
+    crate::slip::store::save_forest(&path, train, &study.spec.slip.forest, forest)
 }
 
 /// Test trials for a forest from (trial index, role, first test time, samples).
@@ -554,7 +556,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
             })
             .collect();
         let tests = test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
-        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?);
+        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?.0);
     }
     let rec = GroundTruthRecord {
         schema: record::RECORD_SCHEMA,

@@ -253,6 +253,29 @@ fn a_results_folder_is_served_back() {
         }
         assert!(predictor.has_slip() && predictor.delay() == 2);
     }
+    // The saved forests predict what the refitted ones do, bit for bit, on every frame of
+    // every test trial.
+    let spec = tactile_bench::spec::load_spec(&spec_path).unwrap();
+    let synthetic = tactile_bench::spec::SyntheticSpec { train_trials: 4, test_trials: 4, frames: 60, seed: 3 };
+    for model in ["actp", "mlp"] {
+        let record = ResultRecord::read(&out.dir.join(format!("records/{model}-seed42.json"))).unwrap();
+        let scaler: Scaler = serde_json::from_value(record.scaler.clone()).unwrap();
+        let mut frames = Samples::new(SlipFeatures::FrameAndDelta);
+        for raw in tactile_bench::data::synthetic::generate(&synthetic).iter().filter(|t| t.folder == "test") {
+            let scaled = scaler.apply(&prepare(raw, &spec.preprocess));
+            for f in 1..scaled.tactile.len() / TACTILE_DIM {
+                frames.push(frame(&scaled.tactile, f), Some(frame(&scaled.tactile, f - 1)), false);
+            }
+        }
+        let x = ndarray::Array2::from_shape_vec((frames.len(), SlipFeatures::FrameAndDelta.dim()), frames.features().to_vec()).unwrap();
+        for k in [5, 10] {
+            let path = tactile_bench::slip::store::forest_path(&out.dir, &format!("{model}-seed42"), k);
+            let (saved, _) = tactile_bench::slip::store::load_forest(&path).unwrap();
+            let refitted = tactile_bench::slip::store::refit_forest(&path).unwrap();
+            let bits = |f: &tactile_bench::slip::SlipForest| f.predict_proba(&x).iter().map(|p| p.to_bits()).collect::<Vec<u64>>();
+            assert_eq!(bits(&saved), bits(&refitted), "{model} h{k}: {} test frames", frames.len());
+        }
+    }
     // replay: a bad trial folder is named; a real trial (any trial: the cell's scaler
     // applies) replays with latencies and alarms.
     let opts = tactile_bench::stream::replay::ReplayOptions { model: Some("actp".into()), realtime: false };

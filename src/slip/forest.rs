@@ -7,7 +7,9 @@
 //! when that exceeds 0.5. `class_weight: balanced` is done by replicating every minority-class
 //! sample `round(majority / minority)` times before fitting, the integer-weight equivalent of
 //! scikit-learn's balanced weights. Trees are seeded from `seed` one by one in order, so the
-//! same seed and data give the same forest whatever the thread count.
+//! same seed and data give the same forest whatever the thread count. The fitted trees are
+//! kept flat ([`Trees`]), which is what predicts and what is saved: predictions equal the
+//! biosphere forest's bit for bit.
 
 use biosphere::{MaxFeatures, RandomForest, RandomForestParameters};
 use linfa::dataset::{AsSingleTargets, DatasetBase};
@@ -16,6 +18,7 @@ use ndarray::{Array1, ArrayBase, Data, Ix2};
 use ndarray_biosphere as nd17;
 
 use super::spec::{ClassWeight, FeaturesPerSplit, ForestSpec};
+use super::trees::Trees;
 
 /// Errors of fitting or using a [`SlipForest`].
 #[derive(Debug, thiserror::Error)]
@@ -44,15 +47,10 @@ pub enum SlipForestError {
 pub struct SlipForestParams(pub ForestSpec);
 
 /// A fitted slip forest.
+#[derive(Debug, Clone, PartialEq)]
 pub struct SlipForest {
-    forest: RandomForest,
+    trees: Trees,
     n_features: usize,
-}
-
-impl std::fmt::Debug for SlipForest {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SlipForest").field("n_features", &self.n_features).finish_non_exhaustive()
-    }
 }
 
 fn backend_params(spec: &ForestSpec) -> RandomForestParameters {
@@ -94,6 +92,18 @@ where
     type Object = SlipForest;
 
     fn fit(&self, dataset: &DatasetBase<ArrayBase<D, Ix2>, T>) -> Result<SlipForest, SlipForestError> {
+        let forest = self.fit_backend(dataset)?;
+        Ok(SlipForest { trees: Trees::from_forest(&forest), n_features: dataset.records.ncols() })
+    }
+}
+
+impl SlipForestParams {
+    /// The biosphere forest of `dataset` (what [`Fit::fit`] flattens).
+    fn fit_backend<D, T>(&self, dataset: &DatasetBase<ArrayBase<D, Ix2>, T>) -> Result<RandomForest, SlipForestError>
+    where
+        D: Data<Elem = f64>,
+        T: AsSingleTargets<Elem = bool>,
+    {
         let x = &dataset.records;
         let y = dataset.targets.as_single_targets();
         if x.nrows() != y.len() {
@@ -116,11 +126,21 @@ where
         let ys = nd17::Array1::from_iter(rows.iter().map(|&r| if y[r] { 1.0 } else { 0.0 }));
         let mut forest = RandomForest::new(backend_params(&self.0));
         forest.fit(&xs.view(), &ys.view());
-        Ok(SlipForest { forest, n_features: d })
+        Ok(forest)
     }
 }
 
 impl SlipForest {
+    /// A forest from its trees over `n_features` features (a saved forest, [`super::store`]).
+    pub fn from_trees(trees: Trees, n_features: usize) -> Self {
+        SlipForest { trees, n_features }
+    }
+
+    /// The trees.
+    pub fn trees(&self) -> &Trees {
+        &self.trees
+    }
+
     /// Number of features per sample the forest was fitted on.
     pub fn n_features(&self) -> usize {
         self.n_features
@@ -132,9 +152,7 @@ impl SlipForest {
     /// When the rows do not have [`Self::n_features`] columns.
     pub fn predict_proba<D: Data<Elem = f64>>(&self, x: &ArrayBase<D, Ix2>) -> Array1<f64> {
         assert_eq!(x.ncols(), self.n_features, "slip forest: fitted on {} features", self.n_features);
-        let x = x.as_standard_layout();
-        let view = nd17::ArrayView2::from_shape(x.dim(), x.as_slice().expect("standard layout")).expect("same shape");
-        Array1::from_iter(self.forest.predict(&view).iter().copied())
+        Array1::from_iter(x.outer_iter().map(|row| self.trees.proba(row.as_standard_layout().as_slice().expect("standard layout"))))
     }
 
     /// Slip probability of one sample (the control step's single-frame call).
@@ -143,8 +161,7 @@ impl SlipForest {
     /// When `features` does not have [`Self::n_features`] values.
     pub fn proba_one(&self, features: &[f64]) -> f64 {
         assert_eq!(features.len(), self.n_features, "slip forest: fitted on {} features", self.n_features);
-        let view = nd17::ArrayView2::from_shape((1, features.len()), features).expect("one row");
-        self.forest.predict(&view)[0]
+        self.trees.proba(features)
     }
 
     /// Slip probability of every row of `features` (row-major, [`Self::n_features`] per
@@ -155,9 +172,8 @@ impl SlipForest {
     pub fn proba_rows(&self, features: &[f64], out: &mut [f64]) {
         let rows = out.len();
         assert_eq!(features.len(), rows * self.n_features, "slip forest: fitted on {} features", self.n_features);
-        let view = nd17::ArrayView2::from_shape((rows, self.n_features), features).expect("rows × features");
-        for (o, p) in out.iter_mut().zip(self.forest.predict(&view)) {
-            *o = p;
+        for (o, row) in out.iter_mut().zip(features.chunks_exact(self.n_features)) {
+            *o = self.trees.proba(row);
         }
     }
 
@@ -177,5 +193,37 @@ impl<D: Data<Elem = f64>> PredictInplace<ArrayBase<D, Ix2>, Array1<bool>> for Sl
 
     fn default_target(&self, x: &ArrayBase<D, Ix2>) -> Array1<bool> {
         Array1::from_elem(x.nrows(), false)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array2;
+    use rand::{RngExt, SeedableRng};
+
+    /// Features on a coarse grid (ties between samples, as sensor counts give) and a noisy
+    /// slip target; `rows` samples of `d` features.
+    fn dataset(rows: usize, d: usize, seed: u64) -> DatasetBase<Array2<f64>, Array1<bool>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let x = Array2::from_shape_fn((rows, d), |_| (rng.random::<f64>() * 20.0).round() / 20.0);
+        let y = Array1::from_iter(x.outer_iter().map(|r| r[0] + r[1] > 1.0 || r[2] > 0.95));
+        DatasetBase::new(x, y)
+    }
+
+    #[test]
+    fn flat_trees_predict_bit_for_bit_what_the_biosphere_forest_predicts() {
+        for spec in [ForestSpec::default(), ForestSpec { max_depth: Some(4), features_per_split: FeaturesPerSplit::All, class_weight: ClassWeight::Balanced, ..ForestSpec::default() }] {
+            let params = SlipForestParams(ForestSpec { trees: 30, ..spec });
+            let train = dataset(400, 12, 1);
+            let backend = params.fit_backend(&train).unwrap();
+            let forest = params.fit(&train).unwrap();
+            for x in [train.records, dataset(300, 12, 2).records] {
+                let xs = nd17::Array2::from_shape_vec(x.dim(), x.iter().copied().collect()).unwrap();
+                let expected: Vec<u64> = backend.predict(&xs.view()).iter().map(|p| p.to_bits()).collect();
+                let got: Vec<u64> = forest.predict_proba(&x).iter().map(|p| p.to_bits()).collect();
+                assert_eq!(got, expected);
+            }
+        }
     }
 }

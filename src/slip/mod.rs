@@ -43,6 +43,7 @@ pub mod score;
 mod spec;
 pub mod store;
 pub mod synthetic;
+pub mod trees;
 
 pub use features::{frame_features, SlipFeatures};
 pub use forest::{SlipForest, SlipForestError, SlipForestParams};

@@ -143,8 +143,8 @@ pub struct TestTrial<'a> {
 }
 
 /// Fits a forest on `train` and scores it on every test trial at `step` frames ahead; keeps
-/// the alarms of trial `traced` for the figure.
-pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &ForestSpec, traced: usize) -> anyhow::Result<SlipResult> {
+/// the alarms of trial `traced` for the figure. Returns the forest beside its result.
+pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &ForestSpec, traced: usize) -> anyhow::Result<(SlipResult, SlipForest)> {
     let t0 = std::time::Instant::now();
     let forest = train.fit(spec)?;
     let fit_s = t0.elapsed().as_secs_f64();
@@ -162,5 +162,5 @@ pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &F
             trace = Some(SlipTrace { trial: t.name.to_string(), first_t: t.first_t, stride: t.stride, alarms, labels: t.labels.to_vec() });
         }
     }
-    Ok(SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace })
+    Ok((SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace }, forest))
 }

@@ -1,14 +1,18 @@
 //! A cell's slip forests, kept in its results folder so that a trained predictor can be
 //! served later ([`crate::stream`]).
 //!
-//! biosphere's fitted forest is not serialisable (its trees are private), so what is kept is
-//! what rebuilds it bit for bit: the training samples (f64 features exactly as the forest saw
-//! them, and targets) and the forest settings, seed included. Fitting is deterministic for a
-//! given seed and data whatever the thread count ([`super::forest`]), so [`load_forest`]
-//! returns the forest the run scored with. File: `forests/<cell>-h<k>.safetensors` (tensors
-//! `features` f64 `[n, dim]` and `targets` u8 `[n]`; metadata `forest` and `features`, JSON).
+//! A forest file keeps the fitted trees ([`super::trees`]), which load in milliseconds and
+//! predict bit for bit what the run scored with, and beside them the training samples (f64
+//! features exactly as the forest saw them, and targets) and the forest settings, seed
+//! included, from which the forest can be refitted ([`refit_forest`]; fitting is
+//! deterministic for a given seed and data whatever the thread count, [`super::forest`]).
+//! File: `forests/<cell>-h<k>.safetensors`: tensors `features` f64 `[n, dim]`, `targets` u8
+//! `[n]`, `tree_feature` u32, `tree_value` f64 and `tree_right` u32 `[nodes]`, `tree_roots`
+//! u32 `[trees]`; metadata `forest` and `features`, JSON. Files written before trees were
+//! kept have only the samples: [`load_forest`] refits those (seconds).
 
 use super::pipeline::Samples;
+use super::trees::{TreeArrays, Trees};
 use super::{ForestSpec, SlipFeatures, SlipForest};
 use crate::train::checkpoint::{load_tensors, save_tensors};
 use anyhow::Context;
@@ -24,21 +28,43 @@ pub fn forest_path(results: &Path, stem: &str, horizon: usize) -> PathBuf {
     results.join(FOREST_DIR).join(format!("{stem}-h{horizon}.safetensors"))
 }
 
-/// Writes the training samples and settings of a forest to `path`, atomically.
-pub fn save_samples(path: &Path, samples: &Samples, spec: &ForestSpec) -> anyhow::Result<()> {
+/// Writes `forest`, fitted on `samples` with `spec`, to `path`, atomically.
+pub fn save_forest(path: &Path, samples: &Samples, spec: &ForestSpec, forest: &SlipForest) -> anyhow::Result<()> {
+    write(path, samples, spec, Some(forest))
+}
+
+/// Writes the samples and settings, and the trees when given.
+fn write(path: &Path, samples: &Samples, spec: &ForestSpec, forest: Option<&SlipForest>) -> anyhow::Result<()> {
     let n = samples.len();
     let dim = samples.kind().dim();
-    let features = Tensor::from_vec(samples.features().to_vec(), (n, dim), &Device::Cpu)?;
-    let targets = Tensor::from_vec(samples.targets().iter().map(|&t| t as u8).collect::<Vec<u8>>(), n, &Device::Cpu)?;
+    let cpu = &Device::Cpu;
+    let mut tensors = vec![
+        ("features".to_string(), Tensor::from_vec(samples.features().to_vec(), (n, dim), cpu)?),
+        ("targets".to_string(), Tensor::from_vec(samples.targets().iter().map(|&t| t as u8).collect::<Vec<u8>>(), n, cpu)?),
+    ];
+    if let Some(forest) = forest {
+        let a = forest.trees().to_arrays();
+        let nodes = a.feature.len();
+        tensors.push(("tree_feature".to_string(), Tensor::from_vec(a.feature, nodes, cpu)?));
+        tensors.push(("tree_value".to_string(), Tensor::from_vec(a.value, nodes, cpu)?));
+        tensors.push(("tree_right".to_string(), Tensor::from_vec(a.right, nodes, cpu)?));
+        tensors.push(("tree_roots".to_string(), Tensor::from_vec(a.roots.clone(), a.roots.len(), cpu)?));
+    }
     let metadata = HashMap::from([
         ("forest".to_string(), serde_json::to_string(spec)?),
         ("features".to_string(), serde_json::to_string(&samples.kind())?),
     ]);
-    save_tensors(path, &[("features".to_string(), features), ("targets".to_string(), targets)], metadata)
+    save_tensors(path, &tensors, metadata)
 }
 
-/// Reads the samples and settings saved at `path`.
-pub fn load_samples(path: &Path) -> anyhow::Result<(Samples, ForestSpec)> {
+/// What a forest file holds.
+struct Contents {
+    samples: Samples,
+    spec: ForestSpec,
+    trees: Option<Trees>,
+}
+
+fn read(path: &Path) -> anyhow::Result<Contents> {
     let (tensors, meta) = load_tensors(path, &Device::Cpu)?;
     let field = |name: &str| meta.get(name).with_context(|| format!("{}: no `{name}` metadata (not a slip forest file)", path.display()));
     let spec: ForestSpec = serde_json::from_str(field("forest")?).with_context(|| format!("{}: metadata `forest`", path.display()))?;
@@ -48,13 +74,63 @@ pub fn load_samples(path: &Path) -> anyhow::Result<(Samples, ForestSpec)> {
     let targets = tensor("targets")?.to_vec1::<u8>().with_context(|| format!("{}: `targets` must be u8 [n]", path.display()))?;
     let samples = Samples::from_parts(kind, features, targets.into_iter().map(|t| t != 0).collect())
         .with_context(|| format!("{}", path.display()))?;
-    Ok((samples, spec))
+    let trees = if tensors.contains_key("tree_feature") {
+        let u32s = |name: &str| -> anyhow::Result<Vec<u32>> { tensor(name)?.to_vec1::<u32>().with_context(|| format!("{}: `{name}` must be u32 [n]", path.display())) };
+        let value = tensor("tree_value")?.to_vec1::<f64>().with_context(|| format!("{}: `tree_value` must be f64 [nodes]", path.display()))?;
+        let arrays = TreeArrays { feature: u32s("tree_feature")?, value, right: u32s("tree_right")?, roots: u32s("tree_roots")? };
+        let trees = Trees::from_arrays(arrays, kind.dim()).map_err(|e| anyhow::anyhow!("{}: the trees do not fit together: {e}", path.display()))?;
+        Some(trees)
+    } else {
+        None
+    };
+    Ok(Contents { samples, spec, trees })
 }
 
-/// Rebuilds the forest saved at `path` (a fit: seconds on the full train split) and its
-/// feature kind.
+/// The forest saved at `path` (its trees; a refit for a file without them) and its feature
+/// kind.
 pub fn load_forest(path: &Path) -> anyhow::Result<(SlipForest, SlipFeatures)> {
-    let (samples, spec) = load_samples(path)?;
-    let forest = samples.fit(&spec).with_context(|| format!("{}: refitting the forest", path.display()))?;
-    Ok((forest, samples.kind()))
+    let c = read(path)?;
+    let kind = c.samples.kind();
+    match c.trees {
+        Some(trees) => Ok((SlipForest::from_trees(trees, kind.dim()), kind)),
+        None => Ok((refit(path, &c.samples, &c.spec)?, kind)),
+    }
+}
+
+/// The forest refitted from the samples and settings saved at `path` (seconds on the full
+/// train split), as the run fitted it.
+pub fn refit_forest(path: &Path) -> anyhow::Result<SlipForest> {
+    let c = read(path)?;
+    refit(path, &c.samples, &c.spec)
+}
+
+fn refit(path: &Path, samples: &Samples, spec: &ForestSpec) -> anyhow::Result<SlipForest> {
+    samples.fit(spec).with_context(|| format!("{}: refitting the forest", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn samples() -> Samples {
+        let mut s = Samples::new(SlipFeatures::FrameAndDelta);
+        for i in 0..200 {
+            let frame: Vec<f32> = (0..48).map(|j| ((i * 7 + j * 13) % 17) as f32 / 17.0).collect();
+            s.push(&frame, None, i % 5 == 0 || frame[3] > 0.8);
+        }
+        s
+    }
+
+    #[test]
+    fn a_saved_forest_loads_its_trees_and_an_old_file_is_refitted() {
+        let dir = tempfile::tempdir().unwrap();
+        let (s, spec) = (samples(), ForestSpec { trees: 20, ..ForestSpec::default() });
+        let forest = s.fit(&spec).unwrap();
+        let (new, old) = (dir.path().join("new.safetensors"), dir.path().join("old.safetensors"));
+        save_forest(&new, &s, &spec, &forest).unwrap();
+        write(&old, &s, &spec, None).unwrap();
+        assert_eq!(load_forest(&new).unwrap().0, forest);
+        assert_eq!(load_forest(&old).unwrap().0, forest);
+        assert_eq!(refit_forest(&new).unwrap(), forest);
+    }
 }

@@ -180,7 +180,7 @@ impl StreamPredictor {
     /// one cell) of the results folder `dir` written by `run`: the model rebuilt through
     /// `registry` from the record and the spec, its weights from
     /// `checkpoints/<cell>/best.safetensors` (or the spec's `checkpoint`), its scaler from the
-    /// record, its forests from `forests/` (refitted: seconds), the preprocessing from the
+    /// record, its forests from `forests/` (their saved trees: milliseconds), the preprocessing from the
     /// manifest's spec.
     pub fn load(dir: &Path, model: Option<&str>, registry: &Registry, opts: &StreamOptions) -> anyhow::Result<Self> {
         let manifest = Manifest::read(dir)?;
