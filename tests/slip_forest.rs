@@ -19,17 +19,11 @@ fn fit(spec: ForestSpec, x: &Array2<f64>, y: &Array1<bool>) -> SlipForest {
 }
 
 fn accuracy_f1(pred: &Array1<bool>, y: &Array1<bool>) -> (f64, f64) {
-    let (mut tp, mut fp, mut fn_, mut ok) = (0, 0, 0, 0);
+    let mut counts = tactile_bench::slip::SlipCounts::default();
     for (&p, &t) in pred.iter().zip(y) {
-        ok += usize::from(p == t);
-        match (p, t) {
-            (true, true) => tp += 1,
-            (true, false) => fp += 1,
-            (false, true) => fn_ += 1,
-            _ => {}
-        }
+        counts.add_pair(p, t);
     }
-    (ok as f64 / y.len() as f64, 2.0 * tp as f64 / (2 * tp + fp + fn_).max(1) as f64)
+    ((counts.tp + counts.tn) as f64 / y.len() as f64, counts.f1())
 }
 
 #[test]

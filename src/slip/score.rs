@@ -76,12 +76,7 @@ impl SlipCounts {
             labels.len()
         );
         for (i, &a) in alarms.iter().enumerate() {
-            match (a, labels[first_t + i * stride + horizon]) {
-                (true, true) => self.tp += 1,
-                (true, false) => self.fp += 1,
-                (false, true) => self.fn_ += 1,
-                (false, false) => self.tn += 1,
-            }
+            self.add_pair(a, labels[first_t + i * stride + horizon]);
         }
         // Onsets o whose window o-h ..= o-1 lies within first_t ..= last_t.
         let onsets = (first_t + horizon..=last_t + 1).filter(|&o| labels[o] && !labels[o - 1]);
@@ -92,6 +87,27 @@ impl SlipCounts {
                 self.predicted += 1;
                 self.distance_sum += o - t;
             }
+        }
+    }
+
+    /// Counts one test time: its alarm A(t) against the label of t+h.
+    pub fn add_pair(&mut self, alarm: bool, label: bool) {
+        match (alarm, label) {
+            (true, true) => self.tp += 1,
+            (true, false) => self.fp += 1,
+            (false, true) => self.fn_ += 1,
+            (false, false) => self.tn += 1,
+        }
+    }
+
+    /// F1 of the counts; 1 when there is neither an alarm nor a slip (TP + FP + FN = 0), the
+    /// one convention of table 5, `replay` and the library.
+    pub fn f1(&self) -> f64 {
+        let errors = self.fp + self.fn_;
+        if self.tp + errors == 0 {
+            1.0
+        } else {
+            2.0 * self.tp as f64 / (2 * self.tp + errors) as f64
         }
     }
 
@@ -108,8 +124,7 @@ impl SlipCounts {
 
     /// The score of the pooled counts.
     pub fn score(&self) -> SlipScore {
-        let errors = self.fp + self.fn_;
-        let f1 = if self.tp + errors == 0 { 1.0 } else { 2.0 * self.tp as f64 / (2 * self.tp + errors) as f64 };
+        let f1 = self.f1();
         let s1 = (self.instances > 0).then(|| self.predicted as f64 / self.instances as f64);
         let s2 = (self.predicted > 0).then(|| 0.1 * self.distance_sum as f64 / self.predicted as f64);
         let score = C1 * f1 + C2 * s1.unwrap_or(0.0) + C3 * s2.unwrap_or(0.0);

@@ -7,6 +7,7 @@ use crate::data::preprocess::prepare;
 use crate::data::TACTILE_DIM;
 use crate::models::Registry;
 use crate::record::Manifest;
+use crate::slip::SlipCounts;
 use crate::spec::Spec;
 use anyhow::Context;
 use std::fmt::Write as _;
@@ -115,20 +116,16 @@ pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOp
     Ok(Replay { latencies, alarms, report })
 }
 
-/// The alarms A(t) against the labels of t+h: counts and a compact timeline.
+/// The alarms A(t) against the labels of t+h: counts, f1 as table 5 scores it
+/// ([`SlipCounts::f1`]), and a compact timeline.
 fn slip_summary(alarms: &[Alarm], h: usize) -> String {
-    let (mut tp, mut fp, mut fneg, mut tn) = (0, 0, 0, 0);
+    let mut c = SlipCounts::default();
     for &(_, a, l) in alarms {
-        match (a, l) {
-            (true, Some(true)) => tp += 1,
-            (true, Some(false)) => fp += 1,
-            (false, Some(true)) => fneg += 1,
-            (false, Some(false)) => tn += 1,
-            _ => {}
+        if let Some(l) = l {
+            c.add_pair(a, l);
         }
     }
-    let f1 = if tp == 0 { 0.0 } else { 2.0 * tp as f64 / (2 * tp + fp + fneg) as f64 };
-    let mut out = format!("slip at t+{h}: TP {tp}, FP {fp}, FN {fneg}, TN {tn}, f1 {f1:.3}\n");
+    let mut out = format!("slip at t+{h}: TP {}, FP {}, FN {}, TN {}, f1 {:.3}\n", c.tp, c.fp, c.fn_, c.tn, c.f1());
     let Some(&(first, _, _)) = alarms.first() else { return out };
     let width = 100;
     let per = alarms.len().div_ceil(width).max(1);
@@ -160,5 +157,15 @@ mod tests {
         let s = slip_summary(&alarms, 10);
         assert!(s.contains("TP 1, FP 1, FN 1, TN 1, f1 0.500"), "{s}");
         assert!(s.contains("label(t+10) #.#..") && s.contains("alarm A(t)  ##..#"), "{s}");
+    }
+
+    #[test]
+    fn a_trial_without_slip_or_alarm_scores_f1_1_as_table_5_does() {
+        let alarms: Vec<Alarm> = (0..146).map(|t| (t, false, Some(false))).collect();
+        let s = slip_summary(&alarms, 10);
+        assert!(s.contains("TP 0, FP 0, FN 0, TN 146, f1 1.000"), "{s}");
+        let mut table5 = SlipCounts::default();
+        table5.add_trial(&[false; 146], &[false; 156], 0, 10);
+        assert_eq!(table5.score().f1, 1.0);
     }
 }
