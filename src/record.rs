@@ -39,17 +39,22 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
+/// This machine's host name (empty when it cannot be read).
+pub fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default()
+}
+
 /// A temporary file name in `dir` for writing `name`, unique across the hosts, processes and
 /// threads that may write into one shared folder (Slurm tasks on several nodes):
 /// `.<name>.<host>.<pid>.<n>.tmp`.
 pub fn temp_path(dir: &Path, name: &str) -> std::path::PathBuf {
     use std::sync::atomic::{AtomicU64, Ordering};
     static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .ok()
-        .or_else(|| std::env::var("HOSTNAME").ok())
-        .map(|h| h.trim().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').collect::<String>())
-        .unwrap_or_default();
+    let host: String = hostname().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').collect();
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     dir.join(format!(".{name}.{host}.{}.{n}.tmp", std::process::id()))
 }

@@ -19,6 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod dry_run;
+pub mod lock;
 pub mod throughput;
 
 /// How `run` behaves.
@@ -189,16 +190,39 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
+    // Work another live process is doing in this folder (its lock, [`lock`]) is left to it
+    // and waited for before the tables.
     let mut ground_truth = Vec::new();
+    let mut held_folds = Vec::new();
     if spec.slip.enabled {
         for (fold, (_, trials)) in folds.iter().zip(&scaled) {
             let first = cells.iter().position(|c| std::ptr::eq(c.fold, fold));
             if first.is_some_and(|i| opts.select.includes(i)) {
-                ground_truth_slip(&study, fold, trials, opts.force)?;
+                let file = ground_truth_file(fold);
+                let path = lock::lock_path(&dir, &Path::new(&file).file_stem().expect("a record file").to_string_lossy());
+                if let Some(h) = lock::run_locked(&path, || ground_truth_slip(&study, fold, trials, opts.force))? {
+                    eprintln!("ground-truth slip forest: being computed by {h}; going on");
+                    held_folds.push((path, fold, trials));
+                }
             }
             ground_truth.push(ground_truth_file(fold));
         }
     }
+    // Computes cell i (holding its lock) unless another process has just written its record;
+    // `waited`: the cell was left to another process, whose record is taken even under --force.
+    let compute = |i: usize, waited: bool| -> anyhow::Result<()> {
+        let (c, key) = (&cells[i], &keys[i]);
+        if (waited || !opts.force) && ResultRecord::read(&record_path(c)).is_ok_and(|r| &r.provenance.cell_key == key) {
+            eprintln!("[{}/{}] {}: computed by another process", i + 1, cells.len(), c.id.stem());
+            return Ok(());
+        }
+        eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
+        let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
+        let (scaler, trials) = &scaled[fold_index];
+        let record = run_cell(&study, c, key, scaler, trials)?;
+        record.write(&record_path(c))
+    };
+    let mut held_cells = Vec::new();
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
         if !opts.select.includes(i) {
             continue;
@@ -207,11 +231,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
             eprintln!("[{}/{}] {}: cached", i + 1, cells.len(), c.id.stem());
             continue;
         }
-        eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
-        let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
-        let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, key, scaler, trials)?;
-        record.write(&record_path(c))?;
+        if let Some(h) = lock::run_locked(&lock::lock_path(&dir, &c.id.stem()), || compute(i, false))? {
+            eprintln!("[{}/{}] {}: being computed by {h}; going on, its record is picked up when it appears", i + 1, cells.len(), c.id.stem());
+            held_cells.push(i);
+        }
+    }
+    for i in held_cells {
+        eprintln!("waiting for {} (being computed by another process)", cells[i].id.stem());
+        lock::wait_then(&lock::lock_path(&dir, &cells[i].id.stem()), || compute(i, true))?;
+    }
+    for (path, fold, trials) in held_folds {
+        eprintln!("waiting for the ground-truth slip forest (being computed by another process)");
+        lock::wait_then(&path, || ground_truth_slip(&study, fold, trials, false))?;
     }
     let manifest = Manifest {
         schema: record::RECORD_SCHEMA,
