@@ -68,9 +68,28 @@ fn vector(varmap: &VarMap, name: &str, len: usize) -> anyhow::Result<Vec<f32>> {
     Ok(v)
 }
 
+/// Alternates the direction in which a layer's products sweep their weight columns, one
+/// product forward, the next backward: a control step reads ACTP's 2.5 MB of weights 11 times,
+/// more than a core's L2 holds, and a sweep that starts where the last one ended finds its
+/// most recently read weights still in L2 (a same-direction sweep finds none). Sums are the
+/// same either way.
+#[derive(Debug, Default)]
+struct Sweep(std::cell::Cell<bool>);
+
+impl Sweep {
+    /// The direction of this product (true: backward), flipping it for the next.
+    fn next(&self) -> bool {
+        let reverse = self.0.get();
+        self.0.set(!reverse);
+        reverse
+    }
+}
+
 /// A [`Linear`](super::layers::Linear) layer as plain f32: `y = x·Wᵀ + b`.
 pub struct FastLinear {
     weight_t: Vec<f32>,
+    /// Direction of the next product's column sweep ([`Sweep`]).
+    sweep: Sweep,
     bias: Vec<f32>,
     in_dim: usize,
     out_dim: usize,
@@ -81,7 +100,7 @@ impl FastLinear {
     pub fn from_varmap(varmap: &VarMap, name: &str) -> anyhow::Result<Self> {
         let (weight_t, in_dim, out_dim) = weight_t(varmap, &format!("{name}.weight"))?;
         let bias = vector(varmap, &format!("{name}.bias"), out_dim)?;
-        Ok(FastLinear { weight_t, bias, in_dim, out_dim })
+        Ok(FastLinear { weight_t, sweep: Sweep::default(), bias, in_dim, out_dim })
     }
 
     /// Inputs per row.
@@ -101,7 +120,7 @@ impl FastLinear {
         for row in out.chunks_exact_mut(self.out_dim) {
             row.fill(0.0);
         }
-        matmul_acc(x, x_stride, rows, self.in_dim, &self.weight_t, self.out_dim, out);
+        matmul_acc(x, x_stride, rows, self.in_dim, &self.weight_t, self.out_dim, out, self.sweep.next());
         for row in out.chunks_exact_mut(self.out_dim) {
             for (v, &b) in row.iter_mut().zip(&self.bias) {
                 *v += b;
@@ -115,6 +134,8 @@ impl FastLinear {
 pub struct FastLstm {
     w_ih_t: Vec<f32>,
     w_hh_t: Vec<f32>,
+    /// Direction of the next step's column sweeps ([`Sweep`]).
+    sweep: Sweep,
     bias: Vec<f32>,
     in_dim: usize,
     hidden: usize,
@@ -130,7 +151,7 @@ impl FastLstm {
         let bias_ih = vector(varmap, &format!("{name}.bias_ih_l0"), gates)?;
         let bias_hh = vector(varmap, &format!("{name}.bias_hh_l0"), gates)?;
         let bias = bias_ih.iter().zip(&bias_hh).map(|(a, b)| a + b).collect();
-        Ok(FastLstm { w_ih_t, w_hh_t, bias, in_dim, hidden })
+        Ok(FastLstm { w_ih_t, w_hh_t, sweep: Sweep::default(), bias, in_dim, hidden })
     }
 
     /// Hidden size H.
@@ -161,8 +182,9 @@ impl FastLstm {
         let hd = self.hidden;
         let gates = &mut gates[..rows * 4 * hd];
         gates.fill(0.0);
-        matmul_acc(x, x_stride, rows, self.in_dim, &self.w_ih_t, 4 * hd, gates);
-        matmul_acc(&state[h_at..], state_stride, rows, hd, &self.w_hh_t, 4 * hd, gates);
+        let reverse = self.sweep.next();
+        matmul_acc(x, x_stride, rows, self.in_dim, &self.w_ih_t, 4 * hd, gates, reverse);
+        matmul_acc(&state[h_at..], state_stride, rows, hd, &self.w_hh_t, 4 * hd, gates, reverse);
         let tanh_c = &mut tanh_c[..hd];
         for (r, act) in gates.chunks_exact_mut(4 * hd).enumerate() {
             for (a, &b) in act.iter_mut().zip(&self.bias) {
@@ -211,39 +233,41 @@ fn panel<const R: usize, const B: usize, const FMA: bool>(x: &[f32], x_stride: u
     }
 }
 
-/// Every column of R rows, in panels of `W` columns then narrower ones.
+/// Every column of R rows, in panels of `W` columns then narrower ones; the panels in
+/// reverse order when `reverse` (the order of the columns does not change any sum).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
-    let mut cb = 0;
-    while cb + W <= m {
-        panel::<R, W, FMA>(x, x_stride, row0, k, wt, m, out, cb);
-        cb += W;
-    }
-    while cb + 16 <= m {
-        panel::<R, 16, FMA>(x, x_stride, row0, k, wt, m, out, cb);
-        cb += 16;
-    }
-    while cb < m {
-        panel::<R, 1, FMA>(x, x_stride, row0, k, wt, m, out, cb);
-        cb += 1;
+fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+    let (wide, sixteens) = (m / W, (m % W) / 16);
+    let ones = m - wide * W - sixteens * 16;
+    let n = wide + sixteens + ones;
+    for i in 0..n {
+        let b = if reverse { n - 1 - i } else { i };
+        if b < wide {
+            panel::<R, W, FMA>(x, x_stride, row0, k, wt, m, out, b * W);
+        } else if b < wide + sixteens {
+            panel::<R, 16, FMA>(x, x_stride, row0, k, wt, m, out, wide * W + (b - wide) * 16);
+        } else {
+            panel::<R, 1, FMA>(x, x_stride, row0, k, wt, m, out, wide * W + sixteens * 16 + (b - wide - sixteens));
+        }
     }
 }
 
 #[inline(always)]
-fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
-    let mut r = 0;
+fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+    // Each block of rows sweeps the columns the other way from the block before (see Sweep).
+    let (mut r, mut reverse) = (0, reverse);
     while r + 4 <= rows {
-        panels::<4, 64, FMA>(x, x_stride, r, k, wt, m, out);
-        r += 4;
+        panels::<4, 64, FMA>(x, x_stride, r, k, wt, m, out, reverse);
+        (r, reverse) = (r + 4, !reverse);
     }
     while r + 2 <= rows {
-        panels::<2, 64, FMA>(x, x_stride, r, k, wt, m, out);
-        r += 2;
+        panels::<2, 64, FMA>(x, x_stride, r, k, wt, m, out, reverse);
+        (r, reverse) = (r + 2, !reverse);
     }
     while r < rows {
-        panels::<1, 128, FMA>(x, x_stride, r, k, wt, m, out);
-        r += 1;
+        panels::<1, 128, FMA>(x, x_stride, r, k, wt, m, out, reverse);
+        (r, reverse) = (r + 1, !reverse);
     }
 }
 
@@ -253,27 +277,30 @@ fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k
 ///
 /// # Panics
 /// When a slice is too short for the sizes.
-pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,fma")]
-        fn wide(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
-            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out)
+        #[allow(clippy::too_many_arguments)]
+        fn wide(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out, reverse)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn narrow(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32]) {
-            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out)
+        #[allow(clippy::too_many_arguments)]
+        fn narrow(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+            matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out, reverse)
         }
         if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX-512F and FMA.
-            return unsafe { wide(x, x_stride, rows, k, wt, m, out) };
+            return unsafe { wide(x, x_stride, rows, k, wt, m, out, reverse) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX2 and FMA.
-            return unsafe { narrow(x, x_stride, rows, k, wt, m, out) };
+            return unsafe { narrow(x, x_stride, rows, k, wt, m, out, reverse) };
         }
     }
-    matmul_acc_kernel::<false>(x, x_stride, rows, k, wt, m, out)
+    matmul_acc_kernel::<false>(x, x_stride, rows, k, wt, m, out, reverse)
 }
 
 /// Whether [`matmul_acc`] uses fused multiply-adds on this CPU.
@@ -309,8 +336,11 @@ mod tests {
                     }
                 }
             }
-            matmul_acc(&x, stride, rows, k, &wt, m, &mut out);
+            let mut backward = out.clone();
+            matmul_acc(&x, stride, rows, k, &wt, m, &mut out, false);
+            matmul_acc(&x, stride, rows, k, &wt, m, &mut backward, true);
             assert_eq!(out, want, "rows {rows} k {k} m {m}: same sums in the same order");
+            assert_eq!(backward, want, "rows {rows} k {k} m {m}: the backward sweep too");
         }
     }
 }
