@@ -9,8 +9,8 @@
 //! timing loop (every step timed) for both paths. What it serves:
 //!
 //! - `TACTILE_STREAM_RESULTS=<results folder>` (e.g. `results/stream`, written by `run` with
-//!   an `actp` cell): that trained ACTP and its forests; the frames of a test trial of
-//!   `TACTILE_DATA` (which must then be set);
+//!   an `actp` cell): that trained ACTP and its forests (the time to load them is printed
+//!   first); the frames of a test trial of `TACTILE_DATA` (which must then be set);
 //! - otherwise ACTP at the study size (seeded weights) with a 100-tree forest fitted on the
 //!   built-in synthetic dataset, fed a synthetic trial. Tree depth, hence forest time, depends
 //!   on the data: the first is the figure to report.
@@ -34,7 +34,10 @@ fn setup(engine: EnginePath) -> (StreamPredictor, RawTrial, &'static str) {
     let registry = Registry::builtin();
     if let Some(dir) = std::env::var_os("TACTILE_STREAM_RESULTS") {
         let data = std::env::var_os("TACTILE_DATA").expect("TACTILE_STREAM_RESULTS needs TACTILE_DATA for the trial's frames");
+        let t0 = Instant::now();
         let predictor = StreamPredictor::load(dir.as_ref(), Some("actp"), &registry, &opts).unwrap();
+        // A cell's model, scaler and forests (their saved trees) load before the first step.
+        println!("{engine:?}: loaded the ACTP cell with its slip forests in {:.3} s", t0.elapsed().as_secs_f64());
         let (raw, _, _) = tactile_bench::data::flat::load_flat(data.as_ref(), 1).unwrap();
         let trial = raw.into_iter().filter(|t| t.folder == "test").max_by_key(|t| t.ee.len()).unwrap();
         return (predictor, trial, "trained ACTP and forest from TACTILE_STREAM_RESULTS, real test trial");

@@ -254,6 +254,7 @@ fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: 
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
     // Each block of rows sweeps the columns the other way from the block before (see Sweep).
     let (mut r, mut reverse) = (0, reverse);
