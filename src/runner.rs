@@ -10,6 +10,7 @@ use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
 use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
+use crate::slip::SlipForest;
 use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -18,6 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 mod dry_run;
+pub mod lock;
 mod side_by_side;
 pub mod throughput;
 
@@ -193,16 +195,39 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label, force: opts.force };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
+    // Work another live process is doing in this folder (its lock, [`lock`]) is left to it
+    // and waited for before the tables.
     let mut ground_truth = Vec::new();
+    let mut held_folds = Vec::new();
     if spec.slip.enabled {
         for (fold, (_, trials)) in folds.iter().zip(&scaled) {
             let first = cells.iter().position(|c| std::ptr::eq(c.fold, fold));
             if first.is_some_and(|i| opts.select.includes(i)) {
-                ground_truth_slip(&study, fold, trials, opts.force)?;
+                let file = ground_truth_file(fold);
+                let path = lock::lock_path(&dir, &Path::new(&file).file_stem().expect("a record file").to_string_lossy());
+                if let Some(h) = lock::run_locked(&path, || ground_truth_slip(&study, fold, trials, opts.force))? {
+                    eprintln!("ground-truth slip forest: being computed by {h}; going on");
+                    held_folds.push((path, fold, trials));
+                }
             }
             ground_truth.push(ground_truth_file(fold));
         }
     }
+    // Computes cell i (holding its lock) unless another process has just written its record;
+    // `waited`: the cell was left to another process, whose record is taken even under --force.
+    let compute = |i: usize, waited: bool| -> anyhow::Result<()> {
+        let (c, key) = (&cells[i], &keys[i]);
+        if (waited || !opts.force) && ResultRecord::read(&record_path(c)).is_ok_and(|r| &r.provenance.cell_key == key) {
+            eprintln!("[{}/{}] {}: computed by another process", i + 1, cells.len(), c.id.stem());
+            return Ok(());
+        }
+        eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
+        let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
+        let (scaler, trials) = &scaled[fold_index];
+        let record = run_cell(&study, c, key, scaler, trials)
+            .map_err(|e| crate::recovery::during_run(e, path, opts.out.as_deref(), i))?;
+        record.write(&record_path(c))
+    };
     let mut todo = Vec::new();
     for (i, (c, key)) in cells.iter().zip(&keys).enumerate() {
         if !opts.select.includes(i) {
@@ -214,16 +239,26 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
             todo.push(i);
         }
     }
-    let compute = |i: usize| -> anyhow::Result<()> {
-        let c = &cells[i];
-        eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
-        let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
-        let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, &keys[i], scaler, trials)
-            .map_err(|e| crate::recovery::during_run(e, path, opts.out.as_deref(), i))?;
-        record.write(&record_path(c))
+    // Cells another live process holds are left to it, and waited for before the tables.
+    let held_cells = std::sync::Mutex::new(Vec::new());
+    let attempt = |i: usize| -> anyhow::Result<()> {
+        if let Some(h) = lock::run_locked(&lock::lock_path(&dir, &cells[i].id.stem()), || compute(i, false))? {
+            eprintln!("[{}/{}] {}: being computed by {h}; going on, its record is picked up when it appears", i + 1, cells.len(), cells[i].id.stem());
+            held_cells.lock().unwrap_or_else(|e| e.into_inner()).push(i);
+        }
+        Ok(())
     };
-    side_by_side::run(&todo, opts.jobs, spec.training.threads, &|i| cells[i].id.stem(), &compute)?;
+    side_by_side::run(&todo, opts.jobs, spec.training.threads, &|i| cells[i].id.stem(), &attempt)?;
+    let mut held_cells = held_cells.into_inner().unwrap_or_else(|e| e.into_inner());
+    held_cells.sort_unstable();
+    for i in held_cells {
+        eprintln!("waiting for {} (being computed by another process)", cells[i].id.stem());
+        lock::wait_then(&lock::lock_path(&dir, &cells[i].id.stem()), || compute(i, true))?;
+    }
+    for (path, fold, trials) in held_folds {
+        eprintln!("waiting for the ground-truth slip forest (being computed by another process)");
+        lock::wait_then(&path, || ground_truth_slip(&study, fold, trials, false))?;
+    }
     let manifest = Manifest {
         schema: record::RECORD_SCHEMA,
         spec_name: spec.name.clone(),
@@ -429,9 +464,10 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
-        save_forest(study, c, k, &train_samples[j])?;
         let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
-        slip.push(forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?);
+        let (result, forest) = forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?;
+        save_forest(study, c, k, &train_samples[j], &forest)?;
+        slip.push(result);
     }
     let eval_s = t_eval.elapsed().as_secs_f64();
     eprintln!("  trained {train_s:.1} s, evaluated {} trials and slip in {eval_s:.1} s", scores.len());
@@ -466,11 +502,11 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
     })
 }
 
-/// Keeps what rebuilds the cell's slip forest at horizon `k` in the results folder
-/// ([`crate::slip::store`]), for the streaming predictor.
-fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples) -> anyhow::Result<()> {
+/// Keeps the cell's slip forest at horizon `k` (its trees and training samples) in the
+/// results folder ([`crate::slip::store`]), for the streaming predictor.
+fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples, forest: &SlipForest) -> anyhow::Result<()> {
     let path = crate::slip::store::forest_path(&study.dir, &c.id.stem(), k);
-    crate::slip::store::save_samples(&path, train, &study.spec.slip.forest)
+    crate::slip::store::save_forest(&path, train, &study.spec.slip.forest, forest)
 }
 
 /// Test trials for a forest from (trial index, role, first test time, samples).
@@ -571,7 +607,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
             })
             .collect();
         let tests = test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
-        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?);
+        slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?.0);
     }
     let rec = GroundTruthRecord {
         schema: record::RECORD_SCHEMA,
