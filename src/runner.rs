@@ -665,9 +665,12 @@ fn train_model(
     );
     let progress = train::Progress::auto(c.id.stem());
     if study.force {
-        if let Err(e) = train::checkpoint::probe(&settings.checkpoint_dir) {
-            progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
-            train::checkpoint::discard(&settings.checkpoint_dir)?;
+        match train::checkpoint::probe(&settings.checkpoint_dir) {
+            Err(e) if crate::recovery::is_damaged(&e) => {
+                progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
+                train::checkpoint::discard(&settings.checkpoint_dir)?;
+            }
+            other => other?,
         }
     }
     let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
