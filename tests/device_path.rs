@@ -11,12 +11,10 @@
 
 mod common;
 
-use candle_core::{Device, Tensor};
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use candle_core::Tensor;
 use std::sync::Mutex;
 use tactile_bench::models::op_path::set_composed_on_cpu;
-use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
+use tactile_bench::models::{Mode, ModelConfig, Registry};
 use tactile_bench::spec::LossKind;
 use tactile_bench::train::adam::Adam;
 
@@ -50,23 +48,6 @@ fn config(name: &str) -> ModelConfig {
     ModelConfig { context: 3, horizon: 2, seed: 7, options: serde_yaml_ng::from_str(options).unwrap(), ..ModelConfig::study() }
 }
 
-/// A batch of 3 random windows in the model's representation.
-fn batch(model: &dyn Model, cfg: &ModelConfig) -> Batch {
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let (b, t) = (3, cfg.context + cfg.horizon);
-    let frame: Vec<usize> = match model.info().representation {
-        Representation::Taxels => vec![48],
-        Representation::Image { size } => vec![3, size, size],
-    };
-    let mut random = |dims: Vec<usize>| {
-        let n = dims.iter().product();
-        Tensor::from_vec((0..n).map(|_| rng.random_range(0f32..1.0)).collect::<Vec<_>>(), dims, &Device::Cpu).unwrap()
-    };
-    let frames = random([vec![b, t], frame].concat());
-    let poses = random(vec![b, t, cfg.pose_dim]);
-    Batch { frames, poses, context: cfg.context, horizon: cfg.horizon }
-}
-
 /// What one path computes for a model: evaluation predictions, the training loss and the
 /// gradient of every parameter (by name; `None` where a parameter gets none).
 struct Pass {
@@ -79,7 +60,7 @@ fn pass(name: &str, composed: bool) -> Pass {
     on_path(composed, || {
         let cfg = config(name);
         let model = Registry::builtin().build(name, &cfg).unwrap();
-        let batch = batch(model.as_ref(), &cfg);
+        let batch = common::random_batch(model.as_ref(), &cfg, 3, 11);
         let prediction = flat(&model.forward(&batch, Mode::Eval).unwrap());
         let Some(varmap) = model.varmap() else { return Pass { prediction, loss: 0.0, grads: Vec::new() } };
         let loss = model.training_loss(&batch, LossKind::L1).unwrap();
@@ -115,7 +96,7 @@ fn adams_device_update_matches_the_host_loop() {
     let cfg = config("actp");
     let model = Registry::builtin().build("actp", &cfg).unwrap();
     let varmap = model.varmap().unwrap();
-    let batch = batch(model.as_ref(), &cfg);
+    let batch = common::random_batch(model.as_ref(), &cfg, 3, 11);
     let vars: Vec<_> = {
         let mut v: Vec<_> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));

@@ -5,10 +5,9 @@
 //! One test, since it sets `RAYON_NUM_THREADS` (candle's matrix products read it) for the
 //! whole process.
 
-use candle_core::{Device, Tensor};
-use rand::{RngExt, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use tactile_bench::models::{Batch, ModelConfig, Registry, Representation};
+mod common;
+
+use tactile_bench::models::{ModelConfig, Registry};
 use tactile_bench::train::{adam::Adam, train_step};
 
 /// The weights after three training steps of `name` on `threads` threads.
@@ -19,17 +18,7 @@ fn weights_after_steps(name: &str, threads: usize) -> Vec<(String, Vec<u32>)> {
         let options = if name == "cdna" { "{ image_size: 16, schedsamp_k: 5 }" } else { "{}" };
         let cfg = ModelConfig { context: 4, horizon: 3, options: serde_yaml_ng::from_str(options).unwrap(), ..ModelConfig::study() };
         let model = Registry::builtin().build(name, &cfg).unwrap();
-        let frame = match model.info().representation {
-            Representation::Taxels => vec![48],
-            Representation::Image { size } => vec![3, size, size],
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let mut random = |dims: Vec<usize>| {
-            let n = dims.iter().product();
-            Tensor::from_vec((0..n).map(|_| rng.random_range(0f32..1.0)).collect::<Vec<_>>(), dims, &Device::Cpu).unwrap()
-        };
-        let (b, t) = (6, cfg.context + cfg.horizon);
-        let batch = Batch { frames: random([vec![b, t], frame].concat()), poses: random(vec![b, t, 6]), context: cfg.context, horizon: cfg.horizon };
+        let batch = common::random_batch(model.as_ref(), &cfg, 6, 5);
         let varmap = model.varmap().unwrap();
         let mut adam = Adam::new(varmap, 1e-3).unwrap();
         for _ in 0..3 {

@@ -79,3 +79,23 @@ pub fn write_fake_dataset(root: &std::path::Path, frames: usize) {
         .unwrap();
     }
 }
+
+/// A batch of `b` windows of uniform random values in [0, 1) in `model`'s representation
+/// (frames `[b, c + h, ...]`, poses `[b, c + h, P]`), from `seed`.
+pub fn random_batch(model: &dyn tactile_bench::models::Model, cfg: &tactile_bench::models::ModelConfig, b: usize, seed: u64) -> tactile_bench::models::Batch {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let t = cfg.context + cfg.horizon;
+    let frame: Vec<usize> = match model.info().representation {
+        tactile_bench::models::Representation::Taxels => vec![48],
+        tactile_bench::models::Representation::Image { size } => vec![3, size, size],
+    };
+    let mut random = |dims: Vec<usize>| {
+        let n = dims.iter().product();
+        let values: Vec<f32> = (0..n).map(|_| rng.random_range(0f32..1.0)).collect();
+        candle_core::Tensor::from_vec(values, dims, &candle_core::Device::Cpu).unwrap()
+    };
+    let frames = random([vec![b, t], frame].concat());
+    let poses = random(vec![b, t, cfg.pose_dim]);
+    tactile_bench::models::Batch { frames, poses, context: cfg.context, horizon: cfg.horizon }
+}
