@@ -22,12 +22,7 @@ fn yaml(root: &Path, splits: &str) -> String {
 
 /// The table files of a results folder.
 fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    let out: BTreeMap<String, Vec<u8>> = std::fs::read_dir(dir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
-        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
-        .collect();
+    let out = common::table_files(dir);
     assert!(out.contains_key("tables.txt") && out.contains_key("table5.csv"), "{:?}", out.keys());
     out
 }

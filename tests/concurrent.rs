@@ -4,20 +4,11 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
 
-fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    std::fs::read_dir(dir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
-        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
-        .collect()
-}
 
 fn start(spec: &Path, out: &Path, log: &Path) -> std::process::Child {
     let log = std::fs::File::create(log).unwrap();
@@ -51,6 +42,6 @@ fn two_concurrent_runs_into_one_folder_train_each_cell_once_and_give_the_tables_
     }
     let trained = logs.iter().map(|l| l.matches("training on").count()).sum::<usize>();
     assert_eq!(trained, 4, "mlp and actp, two seeds each, trained once: {logs:#?}");
-    assert_eq!(tables(&shared.join("shared")), tables(&single.join("shared")));
+    assert_eq!(common::table_files(&shared.join("shared")), common::table_files(&single.join("shared")));
     assert!(std::fs::read_dir(shared.join("shared/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"), "no lock left behind");
 }

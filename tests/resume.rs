@@ -6,21 +6,12 @@
 mod common;
 
 use rand::{RngExt, SeedableRng};
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
 
-fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    std::fs::read_dir(dir)
-        .unwrap()
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
-        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
-        .collect()
-}
 
 fn start(spec: &Path, out: &Path) -> std::process::Child {
     Command::new(BIN).arg("run").arg(spec).arg("--out").arg(out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
@@ -52,7 +43,7 @@ fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
     let t0 = Instant::now();
     assert!(start(&spec, &whole).wait().unwrap().success());
     let took = t0.elapsed();
-    let reference = tables(&whole.join("resume"));
+    let reference = common::table_files(&whole.join("resume"));
     assert!(reference.contains_key("tables.txt"));
 
     // Three kills, each after a seeded fraction (15–30 %) of the uninterrupted wall time, so
@@ -80,5 +71,5 @@ fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
         .map_or(0, |d| d.flatten().filter(|e| !e.file_name().to_string_lossy().starts_with('.')).count());
     assert!(records < 7, "the kills left {records} of 6 records and the ground truth: nothing was interrupted");
     assert!(start(&spec, &out).wait().unwrap().success());
-    assert_eq!(tables(&out.join("resume")), reference, "tables after 3 kills and restarts");
+    assert_eq!(common::table_files(&out.join("resume")), reference, "tables after 3 kills and restarts");
 }

@@ -6,7 +6,6 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -19,14 +18,6 @@ fn installed(tool: &str) -> bool {
     Command::new(tool).arg("--version").output().is_ok_and(|o| o.status.success())
 }
 
-fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    std::fs::read_dir(dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
-        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
-        .collect()
-}
 
 /// Every log of the study's Slurm jobs, for a failure message.
 fn logs(dir: &Path) -> String {
@@ -50,7 +41,7 @@ fn job_array_on_a_one_node_cluster_merges_to_the_local_tables() {
     );
     let spec = common::write_spec(tmp.path(), &yaml);
     let local = run(&spec, &Registry::builtin(), &RunOptions { out: Some(tmp.path().join("local")), ..Default::default() }).unwrap();
-    let reference = tables(&local.dir);
+    let reference = common::table_files(&local.dir);
 
     let shared = tmp.path().join("shared");
     let script = tmp.path().join("plan.sh");
@@ -80,7 +71,7 @@ fn job_array_on_a_one_node_cluster_merges_to_the_local_tables() {
         std::thread::sleep(Duration::from_secs(1));
     }
     assert!(dir.join("tables.txt").is_file(), "the merge job wrote no tables:\n{}", logs(&dir));
-    assert_eq!(tables(&dir), reference, "merged tables differ from the local run:\n{}", logs(&dir));
+    assert_eq!(common::table_files(&dir), reference, "merged tables differ from the local run:\n{}", logs(&dir));
     for i in 0..6 {
         assert!(dir.join(format!("slurm/{array}_{i}.out")).is_file(), "no log of task {i}:\n{}", logs(&dir));
     }

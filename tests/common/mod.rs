@@ -99,3 +99,13 @@ pub fn random_batch(model: &dyn tactile_bench::models::Model, cfg: &tactile_benc
     let poses = random(vec![b, t, cfg.pose_dim]);
     tactile_bench::models::Batch { frames, poses, context: cfg.context, horizon: cfg.horizon }
 }
+
+/// The table files (`table*`) of a results folder by name, with their bytes.
+pub fn table_files(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("table"))
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
