@@ -31,6 +31,7 @@ fn batch(b: usize) -> Batch {
 }
 
 fn train_step(c: &mut Criterion, name: &str, b: usize) {
+    tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
     let model: Box<dyn Model> = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
     let mut g = c.benchmark_group(name);
     g.sample_size(10).warm_up_time(Duration::from_secs(3)).measurement_time(Duration::from_secs(20));

@@ -371,7 +371,7 @@ pub(crate) fn tanh_in_place(v: &mut [f32]) {
 }
 
 /// The f32 values of a contiguous CPU storage.
-fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(super) fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensors only") };
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
@@ -389,13 +389,13 @@ fn gate_dims(gates: &Layout, other: &Layout, op: &str) -> Result<(usize, usize)>
 }
 
 /// Runs `f` on the f32 values of `tensors` (made contiguous), for gradients on the CPU.
-fn with_f32<const N: usize, R>(tensors: [&Tensor; N], f: impl FnOnce([&[f32]; N]) -> R) -> Result<R> {
+pub(super) fn with_f32<const N: usize, R>(tensors: [&Tensor; N], f: impl FnOnce([&[f32]; N]) -> R) -> Result<R> {
     let tensors: Vec<Tensor> = tensors.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
     let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
     let mut slices: Vec<&[f32]> = Vec::with_capacity(N);
     for (storage, layout) in &guards {
-        let Storage::Cpu(cpu) = &**storage else { candle_core::bail!("fused LSTM gradients run on the CPU") };
-        slices.push(cpu_f32(cpu, layout, "fused LSTM gradient")?);
+        let Storage::Cpu(cpu) = &**storage else { candle_core::bail!("fused operations run on the CPU only") };
+        slices.push(cpu_f32(cpu, layout, "fused operation")?);
     }
     let slices: [&[f32]; N] = slices.try_into().expect("N slices");
     Ok(f(slices))

@@ -8,6 +8,7 @@ pub mod cdna;
 pub mod conv;
 pub mod fast;
 pub mod fastmath;
+pub mod fused;
 pub mod layers;
 pub mod mlp;
 pub mod mlp_ac;

@@ -7,7 +7,7 @@
 //! - [`LayerNorm`]: normalisation over every dimension but the batch (dim 0), with a
 //!   per-channel scale and shift, as TensorFlow's `layer_norm` on NHWC images (CDNA's).
 
-use super::layers::{weight_for, Init, ParamStore};
+use super::layers::{weight_for, with_f32, Init, ParamStore};
 use super::Mode;
 use candle_core::{Result, Tensor, Var};
 
@@ -76,6 +76,9 @@ impl BatchNorm {
         let mut channel_shape = vec![1; dims.len()];
         channel_shape[1] = self.channels;
         let per_channel = |t: &Tensor| t.reshape(channel_shape.as_slice());
+        if stats != BatchStats::Running && super::op_path::fast(x) {
+            return self.forward_fused(x, stats, mode);
+        }
         let (mean, var) = match stats {
             BatchStats::Batch | BatchStats::BatchFrozen => {
                 let n = x.elem_count() / self.channels;
@@ -98,6 +101,24 @@ impl BatchNorm {
         let beta = per_channel(&weight_for(&self.bias, mode))?;
         let scale = (var + self.eps)?.sqrt()?.recip()?.broadcast_mul(&gamma)?;
         x.broadcast_sub(&mean)?.broadcast_mul(&scale)?.broadcast_add(&beta)
+    }
+
+    /// [`BatchNorm::forward`] with the batch's statistics as one CPU operation
+    /// ([`super::fused::batch_norm`]).
+    fn forward_fused(&self, x: &Tensor, stats: BatchStats, mode: Mode) -> Result<Tensor> {
+        let dims = x.dims();
+        let (b, c) = (dims[0], self.channels);
+        let n = x.elem_count() / c;
+        if n < 2 && stats == BatchStats::Batch {
+            candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
+        }
+        let (mean, var) = with_f32([x], |[v]| super::fused::channel_stats(v, b, c, n / b))?;
+        if stats == BatchStats::Batch {
+            let dev = x.device();
+            self.update_running(&Tensor::new(mean.as_slice(), dev)?, &Tensor::new(var.as_slice(), dev)?, n)?;
+        }
+        let (gamma, beta) = (weight_for(&self.weight, mode), weight_for(&self.bias, mode));
+        super::fused::batch_norm(x, &gamma, &beta, mean, &var, self.eps)
     }
 
     /// running ← (1 − momentum)·running + momentum·batch, the variance made unbiased (n/(n−1)).

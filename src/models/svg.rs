@@ -136,6 +136,7 @@ impl Act {
     fn apply(self, x: &Tensor) -> Result<Tensor> {
         match self {
             // max(x, 0) − 0.2·max(−x, 0): leaky ReLU from ops with gradients.
+            Act::Leaky if super::op_path::fast(x) => super::fused::leaky_relu(x, LEAK as f32),
             Act::Leaky => x.relu()? - (x.neg()?.relu()? * LEAK)?,
             Act::Tanh => x.tanh(),
             Act::Sigmoid => candle_nn::ops::sigmoid(x),
