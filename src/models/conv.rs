@@ -54,6 +54,7 @@ mod strided;
 mod strided_op;
 
 pub use depthwise::apply_kernels;
+pub(crate) use kernels::{gemm_into, Mat};
 pub use pool::{max_pool2, upsample_nearest2};
 pub use strided::{ConvShape, ConvTranspose2d, StridedConv2d};
 
@@ -61,8 +62,8 @@ use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use kernels::{
-    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_into, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
-    with_scratch, zeroed, Mat,
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
+    with_scratch, zeroed,
 };
 use rayon::prelude::*;
 use std::mem::MaybeUninit;

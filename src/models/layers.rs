@@ -292,6 +292,26 @@ pub struct BoundLstm {
 }
 
 impl BoundLstm {
+    /// The whole sequence `xs` (`[T, B, in]`, every input known in advance) from the zero
+    /// state: the outputs h `[T, B, H]`. On the CPU the input projection is one product over
+    /// all rows and the recurrence one operation ([`super::lstm_sequence`]); elsewhere it is
+    /// [`BoundLstm::step`] T times.
+    pub fn sequence(&self, xs: &Tensor) -> Result<Tensor> {
+        let (t, b, input) = xs.dims3()?;
+        if super::op_path::fast(xs) {
+            let pre = xs.reshape((t * b, input))?.matmul(&self.w_ih_t)?.reshape((t, b, 4 * self.hidden))?;
+            return super::lstm_sequence::lstm_sequence(&pre, &self.w_hh_t.t()?, &self.bias);
+        }
+        let mut state = LstmState::zero();
+        let mut hs = Vec::with_capacity(t);
+        for i in 0..t {
+            let (h, next) = self.step(&xs.get(i)?, &state)?;
+            hs.push(h);
+            state = next;
+        }
+        Tensor::stack(&hs, 0)
+    }
+
     /// One time step on `x` (`[B, in]`): returns the output h (`[B, H]`) and the new state.
     ///
     /// On the CPU the gate arithmetic runs as three fused operations with hand-written

@@ -10,6 +10,7 @@ pub mod fast;
 pub mod fastmath;
 pub mod fused;
 pub mod layers;
+pub mod lstm_sequence;
 pub mod mlp;
 pub mod mlp_ac;
 pub mod norm;

@@ -295,6 +295,17 @@ impl BoundStack {
         }
         Ok((h, next))
     }
+
+    /// The whole sequence `xs` `[T, B, input]` from the zero state, layer by layer (every
+    /// input known in advance): the top cell's outputs `[T, B, 256]`.
+    fn sequence(&self, xs: &Tensor) -> Result<Tensor> {
+        let (t, b, input) = xs.dims3()?;
+        let mut h = self.embed.forward(&xs.reshape((t * b, input))?)?.reshape((t, b, RNN_SIZE))?;
+        for cell in &self.cells {
+            h = cell.sequence(&h)?;
+        }
+        Ok(h)
+    }
 }
 
 /// Denton's `gaussian_lstm` (posterior or prior): a stack and the μ / log-variance heads.
@@ -330,6 +341,13 @@ impl BoundGaussian {
     fn step(&self, g: &Tensor, states: &[LstmState]) -> Result<(Tensor, Tensor, Vec<LstmState>)> {
         let (h, next) = self.stack.step(g, states)?;
         Ok((self.mu.forward(&h)?, self.logvar.forward(&h)?, next))
+    }
+
+    /// The whole sequence of encodings `[T, B, g]` from the zero state: (μ, log σ²) `[T, B, z]`.
+    fn sequence(&self, g: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (t, b, _) = g.dims3()?;
+        let h = self.stack.sequence(g)?.reshape((t * b, RNN_SIZE))?;
+        Ok((self.mu.forward(&h)?.reshape((t, b, Z_DIM))?, self.logvar.forward(&h)?.reshape((t, b, Z_DIM))?))
     }
 }
 
@@ -423,37 +441,31 @@ impl Svg {
         let frames = batch.frames.narrow(1, 0, t)?;
         let image = &dims[2..];
         let enc = self.encoder.forward(&frames.reshape([&[b * t], image].concat())?, stats, mode)?;
-        let g = enc.g.reshape((b, t, G_DIM))?;
+        // Teacher forcing: every input of the three recurrent stacks is known before the
+        // recurrence, so each runs layer by layer over all steps ([`BoundStack::sequence`]).
+        let g = enc.g.reshape((b, t, G_DIM))?.transpose(0, 1)?.contiguous()?; // [T, B, g]
+        let (g_in, g_next) = (g.narrow(0, 0, steps)?, g.narrow(0, 1, steps)?);
         let poses = batch.poses.narrow(1, 0, t)?.transpose(0, 1)?.contiguous()?; // [T, B, P]
-        let state_pose = poses.get(0)?;
+        let state_pose = poses.get(0)?.unsqueeze(0)?.broadcast_as((steps, b, poses.dims()[2]))?;
+        let actions = poses.narrow(0, self.action_index(0), steps)?;
         let eps = self.train_noise(batch, steps)?; // [steps, B, z]
         let (fp, posterior, prior) = (self.frame_predictor.bind(mode)?, self.posterior.bind(mode)?, self.prior.bind(mode)?);
         let out = self.predictor_out.bind(mode)?;
-        let (mut fp_s, mut post_s, mut prior_s) = (fp.zero(), posterior.stack.zero(), prior.stack.zero());
-        let mut predicted = Vec::with_capacity(steps);
-        let mut kl = Vec::with_capacity(steps);
-        for i in 0..steps {
-            let (g_i, g_next) = (g.narrow(1, i, 1)?.squeeze(1)?, g.narrow(1, i + 1, 1)?.squeeze(1)?);
-            let (mu, logvar, s) = posterior.step(&g_next, &post_s)?;
-            post_s = s;
-            let (mu_p, logvar_p, s) = prior.step(&g_i, &prior_s)?;
-            prior_s = s;
-            let z = reparameterise(&mu, &logvar, &eps.get(i)?)?;
-            let action = poses.get(self.action_index(i))?;
-            let (h, s) = fp.step(&Tensor::cat(&[&g_i, &z, &state_pose, &action], 1)?, &fp_s)?;
-            fp_s = s;
-            predicted.push(out.forward(&h)?.tanh()?);
-            kl.push(gaussian_kl(&mu, &logvar, &mu_p, &logvar_p)?.sum_all()?);
-        }
+        let (mu, logvar) = posterior.sequence(&g_next)?;
+        let (mu_p, logvar_p) = prior.sequence(&g_in)?;
+        let z = reparameterise(&mu, &logvar, &eps)?;
+        let h = fp.sequence(&Tensor::cat(&[&g_in, &z, &state_pose.contiguous()?, &actions], 2)?)?;
+        // [steps, B, g] → window-major [B·steps, g], like the skips below.
+        let g_pred = out.forward(&h.reshape((steps * b, RNN_SIZE))?)?.tanh()?.reshape((steps, b, G_DIM))?.transpose(0, 1)?.contiguous()?;
+        let kl = gaussian_kl(&mu, &logvar, &mu_p, &logvar_p)?.sum_all()?;
         // The skips of input frames 0 ..= c+h−2, window-major like the stacked predictions.
         let skips = enc.skips.each_ref().map(|s| {
             let d = s.dims();
             s.reshape((b, t, d[1], d[2], d[3]))?.narrow(1, 0, steps)?.reshape((b * steps, d[1], d[2], d[3]))
         });
         let [s1, s2, s3] = skips;
-        let g_pred = Tensor::stack(&predicted, 1)?.reshape((b * steps, G_DIM))?;
-        let pred = self.decoder.forward(&g_pred, &[s1?, s2?, s3?], stats, mode)?;
-        Ok((pred.reshape([&[b, steps], image].concat())?, Tensor::stack(&kl, 0)?.sum_all()?))
+        let pred = self.decoder.forward(&g_pred.reshape((b * steps, G_DIM))?, &[s1?, s2?, s3?], stats, mode)?;
+        Ok((pred.reshape([&[b, steps], image].concat())?, kl))
     }
 
     /// Index of the pose used as the action of step `i`.

@@ -12,7 +12,7 @@ pub(super) const COLS_BUDGET: usize = 1 << 17;
 
 /// A strided read-only matrix view: element (i, j) at `data[i·rs + j·cs]`.
 #[derive(Clone, Copy)]
-pub(super) struct Mat<'a> {
+pub(crate) struct Mat<'a> {
     pub data: &'a [f32],
     pub rs: usize,
     pub cs: usize,
@@ -21,7 +21,7 @@ pub(super) struct Mat<'a> {
 /// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked, on the
 /// calling thread.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat) {
+pub(crate) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat) {
     if m == 0 || n == 0 {
         return;
     }
