@@ -41,6 +41,7 @@ fn batch(b: usize, size: usize) -> Batch {
 
 /// One training step of the registered model `name` on `train`.
 fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
+    tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
     let model: Box<dyn Model> = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
     let mut g = c.benchmark_group(name);
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(seconds));
