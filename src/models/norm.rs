@@ -76,15 +76,15 @@ impl BatchNorm {
         let mut channel_shape = vec![1; dims.len()];
         channel_shape[1] = self.channels;
         let per_channel = |t: &Tensor| t.reshape(channel_shape.as_slice());
+        let n = x.elem_count() / self.channels;
+        if n < 2 && stats == BatchStats::Batch {
+            candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
+        }
         if stats != BatchStats::Running && super::op_path::fast(x) {
-            return self.forward_fused(x, stats, mode);
+            return self.forward_fused(x, n, stats, mode);
         }
         let (mean, var) = match stats {
             BatchStats::Batch | BatchStats::BatchFrozen => {
-                let n = x.elem_count() / self.channels;
-                if n < 2 && stats == BatchStats::Batch {
-                    candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
-                }
                 let xc = x.transpose(0, 1)?.flatten_from(1)?; // [C, n]
                 let mean = xc.mean_keepdim(1)?;
                 let var = xc.broadcast_sub(&mean)?.sqr()?.mean_keepdim(1)?;
@@ -103,15 +103,10 @@ impl BatchNorm {
         x.broadcast_sub(&mean)?.broadcast_mul(&scale)?.broadcast_add(&beta)
     }
 
-    /// [`BatchNorm::forward`] with the batch's statistics as one CPU operation
-    /// ([`super::fused::batch_norm`]).
-    fn forward_fused(&self, x: &Tensor, stats: BatchStats, mode: Mode) -> Result<Tensor> {
-        let dims = x.dims();
-        let (b, c) = (dims[0], self.channels);
-        let n = x.elem_count() / c;
-        if n < 2 && stats == BatchStats::Batch {
-            candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
-        }
+    /// [`BatchNorm::forward`] with the batch's statistics (`n` values per channel) as one CPU
+    /// operation ([`super::fused::batch_norm`]).
+    fn forward_fused(&self, x: &Tensor, n: usize, stats: BatchStats, mode: Mode) -> Result<Tensor> {
+        let (b, c) = (x.dims()[0], self.channels);
         let (mean, var) = with_f32([x], |[v]| super::fused::channel_stats(v, b, c, n / b))?;
         if stats == BatchStats::Batch {
             let dev = x.device();
