@@ -3,8 +3,8 @@
 
 mod common;
 
-#[path = "../examples/custom_model/drift.rs"]
-mod drift;
+#[path = "../examples/custom_model/correction.rs"]
+mod correction;
 
 use tactile_bench::models::Registry;
 use tactile_bench::record::ResultRecord;
@@ -14,22 +14,22 @@ use tactile_bench::runner::{run, RunOptions};
 fn an_outside_model_runs_from_yaml_through_train_eval_and_tables() {
     let tmp = tempfile::tempdir().unwrap();
     let mut registry = Registry::builtin();
-    registry.register("drift", |cfg| Ok(Box::new(drift::Drift::new(cfg)?)));
+    registry.register("correction", |cfg| Ok(Box::new(correction::Correction::new(cfg)?)));
     let yaml = format!(
-        "name: plugin\n{}models: [{{name: persistence}}, {{name: drift, training: {{epochs: 2}}}}]\noutput: {{ dir: {} }}\n",
+        "name: plugin\n{}models: [{{name: persistence}}, {{name: correction, training: {{epochs: 2}}}}]\noutput: {{ dir: {} }}\n",
         common::synthetic_data_yaml(tmp.path()),
         tmp.path().join("results").display()
     );
     let spec = common::write_spec(tmp.path(), &yaml);
     let out = run(&spec, &registry, &RunOptions::default()).unwrap();
-    let rec = ResultRecord::read(&out.dir.join("records/drift-seed42.json")).unwrap();
+    let rec = ResultRecord::read(&out.dir.join("records/correction-seed42.json")).unwrap();
     assert_eq!(rec.model.parameters, (48 + 6) * 48 + 48);
-    let training = rec.training.expect("drift was trained");
+    let training = rec.training.expect("correction was trained");
     assert_eq!(training["epochs_run"], 2);
     let table3 = out.tables.split("Table 3").nth(1).unwrap();
-    assert!(table3.contains("Drift") && table3.contains("Persistence"), "{table3}");
+    assert!(table3.contains("Correction") && table3.contains("Persistence"), "{table3}");
 
     // The built-in registry alone rejects the outside model's name.
     let err = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err().to_string();
-    assert!(err.contains("model \"drift\" is not registered"), "{err}");
+    assert!(err.contains("model \"correction\" is not registered"), "{err}");
 }

@@ -1,12 +1,12 @@
 //! Adding a model to tactile-bench from your own crate: register it beside the built-in
 //! models and hand the registry to the same CLI.
 //!
-//!     cargo run --release --example custom_model -- run examples/custom_model/drift.yaml
+//!     cargo run --release --example custom_model -- run examples/custom_model/correction.yaml
 
-mod drift;
+mod correction;
 
 fn main() -> std::process::ExitCode {
     let mut registry = tactile_bench::models::Registry::builtin();
-    registry.register("drift", |cfg| Ok(Box::new(drift::Drift::new(cfg)?)));
+    registry.register("correction", |cfg| Ok(Box::new(correction::Correction::new(cfg)?)));
     tactile_bench::cli::main_with(registry)
 }

@@ -1,4 +1,4 @@
-//! A model defined outside tactile-bench: "drift" predicts every horizon frame as the last
+//! A model defined outside tactile-bench: "correction" predicts every horizon frame as the last
 //! context frame plus a learned correction from the last tactile change and the planned
 //! motion: x̂_{c-1+k} = x_{c-1} + tanh(W·[x_{c-1} − x_{c-2}, p_{c-1+k} − p_{c-1}] + b).
 //! One Linear layer, trained by tactile-bench's own trainer.
@@ -10,33 +10,34 @@ use tactile_bench::models::layers::{Linear, ParamStore};
 use tactile_bench::models::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use tactile_bench::spec::LossKind;
 
-/// The drift model.
-pub struct Drift {
+/// The correction model.
+pub struct Correction {
     info: ModelInfo,
     correction: Linear,
     varmap: VarMap,
 }
 
-impl Drift {
+impl Correction {
     /// Builds the model for `cfg`, weights drawn from `cfg.seed`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
-        anyhow::ensure!(cfg.context >= 2, "drift needs at least 2 context frames");
+        anyhow::ensure!(cfg.context >= 2, "correction needs at least 2 context frames");
         let mut p = ParamStore::for_config(cfg);
         let correction = Linear::new(&mut p, "correction", TACTILE_DIM + cfg.pose_dim, TACTILE_DIM)?;
         let info = ModelInfo {
-            name: "drift".into(),
-            display_name: "Drift".into(),
+            name: "correction".into(),
+            display_name: "Correction".into(),
             representation: Representation::Taxels,
             features: Features { action_conditioned: true, linear: true, ..Features::default() },
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 10, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
-        Ok(Drift { info, correction, varmap: p.into_varmap() })
+        Ok(Correction { info, correction, varmap: p.into_varmap() })
     }
 }
 
-impl Model for Drift {
+impl Model for Correction {
     fn info(&self) -> &ModelInfo {
         &self.info
     }
