@@ -98,7 +98,7 @@ pub fn cell_ids(spec: &Spec, registry: &Registry) -> Vec<CellId> {
     for fold in folds {
         for m in spec.models.iter().filter(|m| registry.contains(&m.name)) {
             for &seed in &spec.seeds {
-                ids.push(CellId { model: m.name.clone(), seed, fold });
+                ids.push(CellId { model: m.cell_name(), seed, fold });
             }
         }
     }
@@ -171,7 +171,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     let cells: Vec<Cell> = cell_ids(&spec, registry)
         .into_iter()
         .map(|id| Cell {
-            model: models.iter().find(|m| m.name == id.model).expect("a registered model of the spec"),
+            model: models.iter().find(|m| m.cell_name() == id.model).expect("a registered model of the spec"),
             fold: folds.iter().find(|f| f.holdout == id.fold).expect("a resolved fold"),
             id,
         })
@@ -265,7 +265,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         description: spec.description.clone(),
         spec_hash: study.spec_hash.clone(),
         spec: serde_json::to_value(&spec)?,
-        models: models.iter().map(|m| m.name.clone()).collect(),
+        models: models.iter().map(|m| m.cell_name()).collect(),
         not_registered: spec
             .models
             .iter()
@@ -679,7 +679,7 @@ fn train_model(
     model: &dyn Model,
     trials: &[ScaledTrial],
 ) -> anyhow::Result<Option<serde_json::Value>> {
-    if model.varmap().is_none() {
+    if model.varmap().is_none() && model.fitted_vars().is_none() {
         return Ok(None);
     }
     if let Some(path) = &c.model.checkpoint {
@@ -701,6 +701,9 @@ fn train_model(
     );
     let repr = model.info().representation;
     let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &study.device);
+    if let Some(fitted) = model.fitted_vars() {
+        return fit_closed_form(model, fitted, &settings, &train, &val, &make_batch).map(Some);
+    }
     eprintln!(
         "  training on {} windows ({} validation), at most {} epoch{}, batch {}, lr {}",
         train.len(),
@@ -722,4 +725,27 @@ fn train_model(
     }
     let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
     Ok(Some(serde_json::to_value(report)?))
+}
+
+/// Fits a model that learns in closed form ([`Model::fit_closed_form`]) on the cell's train
+/// windows, choosing on its validation windows, and saves the fitted values as the cell's
+/// `best.safetensors` (for the streaming predictor); returns the fit's report.
+fn fit_closed_form(
+    model: &dyn Model,
+    fitted: &candle_nn::VarMap,
+    settings: &train::TrainSettings,
+    train: &[WindowRef],
+    val: &[WindowRef],
+    make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<crate::models::Batch>,
+) -> anyhow::Result<serde_json::Value> {
+    eprintln!("  fitting in closed form on {} windows ({} validation)", train.len(), val.len());
+    let windows = crate::models::FitWindows { train, val, batch_size: settings.batch_size, loss: settings.loss, make_batch };
+    let report = model
+        .fit_closed_form(&windows)
+        .ok_or_else(|| anyhow::anyhow!("{} has fitted variables but no closed-form fit", model.info().name))??;
+    let dir = &settings.checkpoint_dir;
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
+    let meta = std::collections::HashMap::from([("tag".to_string(), settings.tag.clone())]);
+    train::checkpoint::save_tensors(&dir.join(train::checkpoint::BEST), &train::checkpoint::named_weights(fitted), meta)?;
+    Ok(report)
 }

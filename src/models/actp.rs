@@ -63,6 +63,7 @@ impl Actp {
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::Mse, epochs: 50, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
         Ok(Actp { info, lstm1, lstm2, fc1, fc2, varmap: p.into_varmap() })
     }

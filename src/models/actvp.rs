@@ -60,6 +60,7 @@ impl Actvp {
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::WeightedL1, epochs: 50, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
         Ok(Actvp { info, convlstm1, convlstm2, conv1, conv2, varmap: p.into_varmap() })
     }

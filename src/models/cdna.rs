@@ -255,6 +255,7 @@ impl Cdna {
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::Mse, epochs: 5, learning_rate: 1e-3, batch_size: 8 },
+            residual: false,
         };
         Ok(Cdna {
             info,

@@ -35,6 +35,7 @@ impl Mlp {
             parameters: p.parameter_count(),
             extends_horizon: false,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 50, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
         Ok(Mlp { info, head, varmap: p.into_varmap() })
     }

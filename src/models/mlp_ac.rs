@@ -39,6 +39,7 @@ impl MlpAc {
             parameters: p.parameter_count(),
             extends_horizon: false,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 50, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
         Ok(MlpAc { info, head, poses, varmap: p.into_varmap() })
     }

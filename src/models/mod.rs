@@ -6,6 +6,7 @@ pub mod actp;
 pub mod actvp;
 pub mod cdna;
 pub mod conv;
+mod drift;
 pub mod fast;
 pub mod fastmath;
 pub mod layers;
@@ -16,6 +17,8 @@ pub mod op_path;
 mod persistence;
 pub mod pmn;
 pub mod registry;
+mod residual;
+mod ridge;
 pub mod rollout;
 pub mod svg;
 pub mod torch_import;
@@ -102,6 +105,10 @@ pub struct ModelInfo {
     pub extends_horizon: bool,
     /// Study training settings.
     pub training: TrainingDefaults,
+    /// Whether the model predicts the change from the last context frame, which the harness
+    /// adds back (`options: { residual: true }`; see [`Registry::build`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub residual: bool,
 }
 
 /// Whether a forward pass is for training or evaluation.
@@ -146,6 +153,21 @@ impl Batch {
     pub fn target(&self) -> Result<Tensor> {
         self.frames.narrow(1, self.context, self.horizon)
     }
+}
+
+/// The windows a model fitted in closed form ([`Model::fit_closed_form`]) learns from: the
+/// cell's train windows and its validation windows, and how to batch them.
+pub struct FitWindows<'a> {
+    /// Train windows (validation ones excluded).
+    pub train: &'a [crate::data::WindowRef],
+    /// Validation windows, for choosing hyperparameters.
+    pub val: &'a [crate::data::WindowRef],
+    /// Windows per batch.
+    pub batch_size: usize,
+    /// The cell's loss, for validation scores.
+    pub loss: LossKind,
+    /// Builds the batch of some windows, in the model's representation.
+    pub make_batch: &'a dyn Fn(&[crate::data::WindowRef]) -> Result<Batch>,
 }
 
 /// Everything a constructor needs to build a model for one cell.
@@ -198,6 +220,20 @@ pub trait Model: Send + Sync {
 
     /// The trainable variables, or `None` for a model that needs no training.
     fn varmap(&self) -> Option<&candle_nn::VarMap> {
+        None
+    }
+
+    /// Fits a model that learns without gradient steps (a closed-form solution) on
+    /// `windows`; returns what it did, for the record (`training`). `None` (the default): the
+    /// model is not fitted so. The fitted values live in [`Model::fitted_vars`].
+    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<serde_json::Value>> {
+        let _ = windows;
+        None
+    }
+
+    /// The variables a closed-form fit sets (saved with the cell like trained weights, and
+    /// loaded back by the streaming predictor); `None` for other models.
+    fn fitted_vars(&self) -> Option<&candle_nn::VarMap> {
         None
     }
 

@@ -21,6 +21,7 @@ impl Persistence {
                 parameters: 0,
                 extends_horizon: true,
                 training: TrainingDefaults { epochs: 0, ..TrainingDefaults::default() },
+                residual: false,
             },
         }
     }

@@ -112,6 +112,7 @@ impl Pmn {
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 25, learning_rate: 1e-3, batch_size: 32 },
+            residual: false,
         };
         Ok(Pmn { info, variant, conv1, conv2, convlstm1, convlstm2, upconv1, upconv2, outconv, varmap: p.into_varmap() })
     }

@@ -27,6 +27,8 @@ impl Registry {
     pub fn builtin() -> Self {
         let mut r = Registry::empty();
         r.register("persistence", |cfg| Ok(Box::new(super::persistence::Persistence::new(cfg))));
+        r.register("drift", |cfg| Ok(Box::new(super::drift::Drift::new(cfg)?)));
+        r.register("ridge", |cfg| Ok(Box::new(super::ridge::Ridge::new(cfg)?)));
         r.register("mlp", |cfg| Ok(Box::new(super::mlp::Mlp::new(cfg)?)));
         r.register("mlp_ac", |cfg| Ok(Box::new(super::mlp_ac::MlpAc::new(cfg)?)));
         r.register("actp", |cfg| Ok(Box::new(super::actp::Actp::new(cfg)?)));
@@ -71,13 +73,30 @@ impl Registry {
         self.entries.iter().map(|(n, _)| n.as_str()).collect()
     }
 
-    /// Builds the model registered as `name`.
+    /// Builds the model registered as `name`. The option `residual` (`true` or `false`,
+    /// default `false`) is the harness's, taken out of the options the constructor sees:
+    /// `true` wraps a model with trainable variables so that it predicts the change from the
+    /// last context frame ([`super::residual`]); a model without them is an error.
     pub fn build(&self, name: &str, cfg: &ModelConfig) -> anyhow::Result<Box<dyn Model>> {
         let (_, build) = self
             .entries
             .iter()
             .find(|(n, _)| n == name)
             .ok_or_else(|| anyhow::anyhow!("model {name:?} is not registered; registered: {}", self.names().join(", ")))?;
-        build(cfg)
+        let (residual, options) = residual_option(name, &cfg.options)?;
+        if !residual {
+            return build(&ModelConfig { options, ..cfg.clone() });
+        }
+        Ok(Box::new(super::residual::Residual::new(build(&ModelConfig { options, ..cfg.clone() })?)?))
+    }
+}
+
+/// The `residual` option of a model's options (default `false`), and the options without it.
+pub fn residual_option(name: &str, options: &serde_yaml_ng::Mapping) -> anyhow::Result<(bool, serde_yaml_ng::Mapping)> {
+    let mut rest = options.clone();
+    match rest.remove("residual") {
+        None => Ok((false, rest)),
+        Some(serde_yaml_ng::Value::Bool(b)) => Ok((b, rest)),
+        Some(other) => anyhow::bail!("options of model {name}: residual: expected true or false, got {other:?}"),
     }
 }

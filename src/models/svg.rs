@@ -383,6 +383,7 @@ impl Svg {
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 100, learning_rate: 1e-4, batch_size: 16 },
+            residual: false,
         };
         Ok(Svg {
             info,

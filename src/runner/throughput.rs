@@ -99,7 +99,7 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
     let mut measured = Vec::new();
     for m in spec.models.iter().filter(|m| registry.contains(&m.name)) {
         let seed = spec.seeds.first().copied().unwrap_or(42);
-        let c = Cell { id: record::CellId { model: m.name.clone(), seed, fold: fold.holdout }, model: m, fold };
+        let c = Cell { id: record::CellId { model: m.cell_name(), seed, fold: fold.holdout }, model: m, fold };
         let cfg = model_config(&spec, &c, trials.first().map_or(6, |t| t.pose_dim), device.clone());
         let model = registry.build(&m.name, &cfg)?;
         let settings = train::TrainSettings::resolve(&model.info().training, &spec.training, &m.training, seed, PathBuf::new(), String::new());

@@ -716,6 +716,22 @@ impl ModelSpec {
     pub fn window(&self, p: &PreprocessSpec) -> (usize, usize) {
         (self.context.unwrap_or(p.context), self.horizon.unwrap_or(p.horizon))
     }
+
+    /// Whether the spec asks for the model's residual form (`options: { residual: true }`).
+    pub fn residual(&self) -> bool {
+        self.options.get("residual") == Some(&serde_yaml_ng::Value::Bool(true))
+    }
+
+    /// The model's name in its cells (record files, tables, `compare`, `replay --model`): the
+    /// registered name, with `+residual` for the residual form, so that a spec can run a
+    /// model both ways.
+    pub fn cell_name(&self) -> String {
+        if self.residual() {
+            format!("{}+residual", self.name)
+        } else {
+            self.name.clone()
+        }
+    }
 }
 
 impl Spec {

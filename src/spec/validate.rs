@@ -90,6 +90,12 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             }
         }
         check_overrides(&mut err, &format!("{path}.training"), &m.training);
+        if let Err(e) = crate::models::registry::residual_option(&m.name, &m.options) {
+            err(&format!("{path}.options.residual"), format!("{e:#}"));
+        }
+        if let Some(j) = spec.models[..i].iter().position(|o| o.cell_name() == m.cell_name()) {
+            err(&path, format!("models[{j}] is already {:?}; a model may appear once in each form (plain, residual)", m.cell_name()));
+        }
         if let Some(ckpt) = &m.checkpoint {
             if !ckpt.exists() {
                 err(&format!("{path}.checkpoint"), format!("file {} does not exist", ckpt.display()));

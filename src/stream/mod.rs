@@ -210,7 +210,7 @@ impl StreamPredictor {
         let model_spec = spec
             .models
             .iter()
-            .find(|m| &m.name == name)
+            .find(|m| &m.cell_name() == name)
             .with_context(|| format!("{}: the spec has no model {name:?}", manifest_path.display()))?;
         let cfg = ModelConfig {
             context: record.context,
@@ -220,9 +220,10 @@ impl StreamPredictor {
             device: Device::Cpu,
             options: model_spec.options.clone(),
         };
-        let built = registry.build(name, &cfg)?;
+        let built = registry.build(&model_spec.name, &cfg)?;
         let stem = record.cell.stem();
-        if let Some(varmap) = built.varmap() {
+        // Trained weights, or the values of a closed-form fit, saved alike.
+        if let Some(varmap) = built.varmap().or(built.fitted_vars()) {
             match &model_spec.checkpoint {
                 Some(path) => crate::models::torch_import::load_state_dict(built.as_ref(), path)?,
                 None => {
