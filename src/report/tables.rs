@@ -1,6 +1,7 @@
 //! Tables 1–4 of STUDY §8 from a [`Summary`].
 
 use super::aggregate::{Draw, Metric, Space, Stat, Steps, Summary};
+use super::compare::{self, CompareOptions, Split};
 use super::Table;
 use crate::record::{Manifest, ResultRecord, Role, TrialScore};
 
@@ -43,11 +44,12 @@ fn is_test(t: &TrialScore) -> bool {
     t.role.is_test()
 }
 
-/// Every table, in order; tables with nothing to show are left out.
-pub fn all(manifest: &Manifest, s: &Summary) -> Vec<Table> {
-    let mut tables = vec![features(manifest, s), per_object(s), whole_horizon(manifest, s, Space::Taxels)];
+/// Every table, in order; tables with nothing to show are left out. `records`: every cell's
+/// record (table 3's paired comparison with persistence).
+pub fn all(manifest: &Manifest, s: &Summary, records: &[ResultRecord]) -> Vec<Table> {
+    let mut tables = vec![features(manifest, s), per_object(s), whole_horizon(manifest, s, Space::Taxels, records)];
     if s.models.iter().any(|r| r.model.features.image) {
-        tables.push(whole_horizon(manifest, s, Space::Image));
+        tables.push(whole_horizon(manifest, s, Space::Image, records));
     }
     tables.push(per_step(manifest, s));
     tables
@@ -146,12 +148,54 @@ fn per_object(s: &Summary) -> Table {
     }
 }
 
-fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
+/// The model table 3 compares every other model with.
+const FLOOR: &str = "persistence";
+
+/// Bootstrap resamples and seed of table 3's comparison with persistence.
+const FLOOR_RESAMPLES: usize = 10_000;
+
+/// Table 3's two cells comparing `model` with persistence over the test trials: the mean
+/// whole-horizon MAE difference × 100 with its 95 % bootstrap interval, and the verdict mark
+/// with the Wilcoxon p (the legend is in the caption). `—` where no trial pairs.
+fn versus_floor(records: &[ResultRecord], model: &str) -> [String; 2] {
+    if model == FLOOR {
+        return ["—".into(), "(reference)".into()];
+    }
+    let options = CompareOptions {
+        a: model.to_string(),
+        b: FLOOR.to_string(),
+        metric: Metric::Mae,
+        space: Space::Taxels,
+        split: Split::Test,
+        step: None,
+        resamples: FLOOR_RESAMPLES,
+        seed: 0,
+    };
+    let Ok(c) = compare::compare(records, &options) else { return ["—".into(), "—".into()] };
+    let (b, w) = (&c.bootstrap, &c.wilcoxon);
+    let significant = w.p < 0.05;
+    let mark = if b.ci_high < 0.0 && significant {
+        "✓"
+    } else if b.ci_low > 0.0 && significant {
+        "×"
+    } else {
+        "~"
+    };
+    let p = if w.p < 1e-3 { format!("{:.1e}", w.p) } else { format!("{:.3}", w.p) };
+    [
+        format!("{:+.3} [{:+.3}, {:+.3}]", 100.0 * c.mean_diff, 100.0 * b.ci_low, 100.0 * b.ci_high),
+        format!("{mark} (p {p})"),
+    ]
+}
+
+fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space, records: &[ResultRecord]) -> Table {
     let (id, title, what) = match space {
         Space::Taxels => ("3", "Whole-horizon scores on the test split (taxels)", "the normalised 48 taxels of every model (image models: predictions downsampled to 4×4); SSIM on both frames upsampled bicubically to 32×32"),
         Space::Image => ("3b", "Whole-horizon scores on the test split (images, as the study scored them)", "each image model's own tactile images"),
     };
     let extended = extended_horizon(s);
+    // The comparison with persistence: in the taxel table, when persistence was run.
+    let floor = space == Space::Taxels && s.models.iter().any(|r| r.cell.model == FLOOR);
     let row = |r: &ResultRecord, label: String, draw: Draw| {
         let name = &r.cell.model;
         let st = |m| s.stat_of(name, draw, space, m, Steps::Whole, is_test);
@@ -170,6 +214,12 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
         row.push(cell(st(Metric::PsnrStandard), 1.0, 2));
         row.push(cell(st(Metric::SsimStudy), 1.0, 4));
         row.push(cell(st(Metric::SsimStandard), 1.0, 4));
+        if floor {
+            match draw {
+                Draw::Mean => row.extend(versus_floor(records, name)),
+                Draw::Best => row.extend(["—".to_string(), "—".to_string()]),
+            }
+        }
         row
     };
     let mut rows = Vec::new();
@@ -200,6 +250,18 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
         header.extend(["MAE×100 x", "MAE×100 y", "MAE×100 z"].map(String::from));
     }
     header.extend(["PSNR‡ dB", "PSNR dB", "SSIM‡", "SSIM"].map(String::from));
+    let floor_note = if floor {
+        header.extend(["ΔMAE×100 vs Persistence [95 % CI]", "Beats Persistence? (Wilcoxon p)"].map(String::from));
+        format!(
+            " vs Persistence: the mean over (seed, fold, test trial) pairs of the model's whole-horizon MAE minus \
+             persistence's, × 100, with its paired-bootstrap 95 % interval ({FLOOR_RESAMPLES} resamples, seed 0) and \
+             the two-sided Wilcoxon signed-rank p; ✓ beats persistence (the interval below 0 and p < 0.05), \
+             × persistence is better (the interval above 0 and p < 0.05), ~ no significant difference or the two \
+             tests disagree (`tactile-bench compare --a MODEL --b persistence` gives the details)."
+        )
+    } else {
+        String::new()
+    };
     Table {
         id: id.into(),
         title: title.into(),
@@ -209,7 +271,7 @@ fn whole_horizon(manifest: &Manifest, s: &Summary, space: Space) -> Table {
             "Mean over the horizon steps and over the test trials (seen and novel), on {what}. \
              ‡ study conventions: PSNR = 20·log10(255/RMSE) on [0, 1] data (standard + 48.13 dB); \
              SSIM with a 32-wide Gaussian window (σ 1.5) and zero padding, averaged over all steps. \
-             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{sampling_note}{} {}{}",
+             Unmarked: standard PSNR (peak 1) and SSIM (11×11 Gaussian, σ 1.5, valid region).{sampling_note}{floor_note}{} {}{}",
             extended_note(s),
             seeds_note(s),
             test_stride_note(manifest)
