@@ -21,14 +21,14 @@ use candle_nn::VarMap;
 use serde::Deserialize;
 use std::time::Instant;
 
-/// The default λ grid: 10⁻⁶ .. 10⁰.
-const LAMBDAS: [f64; 7] = [1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0];
+/// The default λ grid: 10⁻⁸ .. 10⁰.
+const LAMBDAS: [f64; 9] = [1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0];
 
 /// Options of `ridge`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RidgeOptions {
-    /// The λ values tried (each > 0); default 10⁻⁶ .. 10⁰ by decades.
+    /// The λ values tried (each > 0); default 10⁻⁸ .. 10⁰ by decades.
     #[serde(default)]
     lambdas: Option<Vec<f64>>,
 }
