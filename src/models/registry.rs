@@ -76,7 +76,7 @@ impl Registry {
     /// Builds the model registered as `name`. The option `residual` (`true` or `false`,
     /// default `false`) is the harness's, taken out of the options the constructor sees:
     /// `true` wraps a model with trainable variables so that it predicts the change from the
-    /// last context frame ([`super::residual`]); a model without them is an error.
+    /// last context frame (`src/models/residual.rs`); a model without them is an error.
     pub fn build(&self, name: &str, cfg: &ModelConfig) -> anyhow::Result<Box<dyn Model>> {
         let (_, build) = self
             .entries
