@@ -14,6 +14,8 @@ preprocess:
   stride: 8
 models:
   - name: persistence
+  - name: drift
+  - name: ridge
   - name: mlp
   - name: mlp_ac
   - name: actp
