@@ -304,8 +304,19 @@ impl Machine {
 pub struct Provenance {
     /// Hash of the normalised spec.
     pub spec_hash: String,
-    /// Hash of the cell's inputs (data, preprocessing, model, training, seed, fold, code version).
+    /// The scoring key: hash of every input of the record (the training key's inputs, and the
+    /// evaluation and slip settings); a record is reused when it matches.
     pub cell_key: String,
+    /// The training key: hash of what the cell's trained weights depend on (data,
+    /// preprocessing, splits, model and its options, training settings, seed, fold, device).
+    /// Absent in records written before the weight store.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_key: Option<String>,
+    /// The weights the record was scored with (a folder of the weight store, relative to the
+    /// results folder when it lies beside it); absent for a model without trained weights
+    /// and in records written before the weight store (`checkpoints/<cell>/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
     /// Hash of the source data.
     pub data_hash: String,
     /// The data source, e.g. a folder or `synthetic(seed=7)`.

@@ -178,12 +178,13 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         .collect();
     opts.select.check(cells.len())?;
     let keys: Vec<String> = cells.iter().map(|c| cell_key(&spec, &ds, c)).collect();
+    let training_keys: Vec<String> = cells.iter().map(|c| training_key(&spec, &ds, c)).collect();
     let record_path = |c: &Cell| dir.join("records").join(format!("{}.json", c.id.stem()));
     let cached = |c: &Cell, key: &str| {
         !opts.force && ResultRecord::read(&record_path(c)).is_ok_and(|r| r.provenance.cell_key == key)
     };
     if opts.dry_run {
-        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &cached, opts.select, device_label.as_deref())?;
+        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &training_keys, &cached, opts.select, device_label.as_deref())?;
         return Ok(RunOutcome { dir, tables });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
@@ -192,7 +193,18 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     } else {
         Vec::new()
     };
-    let study = Study { spec: &spec, spec_hash: spec.hash(), ds: &ds, registry, dir: dir.clone(), labels, device, device_label, force: opts.force };
+    let study = Study {
+        spec: &spec,
+        spec_hash: spec.hash(),
+        ds: &ds,
+        registry,
+        dir: dir.clone(),
+        weights: spec.weights_dir(),
+        labels,
+        device,
+        device_label,
+        force: opts.force,
+    };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
     // Work another live process is doing in this folder (its lock, [`lock`]) is left to it
@@ -224,7 +236,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         eprintln!("[{}/{}] {}", i + 1, cells.len(), c.id.stem());
         let fold_index = folds.iter().position(|f| std::ptr::eq(f, c.fold)).expect("fold of cell");
         let (scaler, trials) = &scaled[fold_index];
-        let record = run_cell(&study, c, key, scaler, trials)
+        let record = run_cell(&study, c, (key, &training_keys[i]), scaler, trials)
             .map_err(|e| crate::recovery::during_run(e, path, opts.out.as_deref(), i))?;
         record.write(&record_path(c))
     };
@@ -314,7 +326,9 @@ fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
     (scaler, scaled)
 }
 
-/// Hash of everything that affects a cell's numbers.
+/// The scoring key: hash of everything that affects a cell's record, the inputs of its
+/// training key and the evaluation and slip settings. Its inputs are those of the cell key
+/// before the weight store, so records written then are still reused.
 fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
     let mut inputs = serde_json::json!({
         "data_hash": ds.hash,
@@ -330,14 +344,69 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "code": env!("CARGO_PKG_VERSION"),
         "schema": record::RECORD_SCHEMA,
     });
+    add_device(spec, &mut inputs);
+    record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// The training key: hash of what a cell's trained weights depend on — the data, its
+/// preprocessing and splits, the model with its options and training overrides, the
+/// training settings (without `threads` and `checkpoint_every_s`, which change no number),
+/// the seed, the fold and the device — and nothing of evaluation or slip. It names the
+/// cell's folder in the weight store, so every spec with the same training inputs reuses
+/// the weights.
+fn training_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
+    let mut training = serde_json::to_value(&spec.training).expect("the training settings serialise");
+    if let Some(t) = training.as_object_mut() {
+        t.remove("threads");
+        t.remove("checkpoint_every_s");
+    }
+    let mut inputs = serde_json::json!({
+        "data_hash": ds.hash,
+        "sensor": spec.data.sensor,
+        "preprocess": spec.preprocess,
+        "splits": spec.splits,
+        "model": c.model,
+        "training": training,
+        "seed": c.id.seed,
+        "fold": c.id.fold,
+        "code": env!("CARGO_PKG_VERSION"),
+        "schema": record::RECORD_SCHEMA,
+        "key": "training",
+    });
+    add_device(spec, &mut inputs);
+    record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// Adds where the cell computes to a key's inputs: a device other than the CPU, or the
+/// composed operations forced on the CPU (they give other last digits than its kernels).
+fn add_device(spec: &Spec, inputs: &mut serde_json::Value) {
     if let Some(device) = spec.device.as_deref().filter(|d| *d != "cpu") {
         inputs["device"] = device.into();
     }
-    // The composed operations forced on the CPU give other last digits than its kernels.
     if spec.device.as_deref().is_none_or(|d| d == "cpu") && crate::models::op_path::composed_on_cpu() {
         inputs["ops"] = "composed".into();
     }
-    record::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// The folder of a cell's trained weights in the weight store `weights`: the cell's name and
+/// the start of its training key (`mlp-seed42-0123456789abcdef`; the whole key is the
+/// checkpoint's tag).
+pub fn cell_weights_dir(weights: &Path, stem: &str, training_key: &str) -> PathBuf {
+    weights.join(format!("{stem}-{}", &training_key[..16.min(training_key.len())]))
+}
+
+/// `path` relative to `base` (both made absolute against the working folder), so that a
+/// record names weights beside its results folder by a path that moves with both.
+fn relative_to(path: &Path, base: &Path) -> PathBuf {
+    let (Ok(path), Ok(base)) = (std::path::absolute(path), std::path::absolute(base)) else { return path.to_path_buf() };
+    let (p, b): (Vec<_>, Vec<_>) = (path.components().collect(), base.components().collect());
+    let common = p.iter().zip(&b).take_while(|(x, y)| x == y).count();
+    if common == 0 {
+        return path;
+    }
+    let mut out: PathBuf = b[common..].iter().map(|_| std::path::Component::ParentDir).collect();
+    out.extend(&p[common..]);
+    out
 }
 
 /// The evaluation settings that change a cell's numbers, for its key (`samples` only when
@@ -367,6 +436,8 @@ struct Study<'a> {
     ds: &'a Dataset,
     registry: &'a Registry,
     dir: PathBuf,
+    /// The weight store ([`Spec::weights_dir`]).
+    weights: PathBuf,
     /// Slip labels of every trial (empty when slip prediction is off).
     labels: Vec<Vec<bool>>,
     /// Where models train and predict (`device:`).
@@ -408,13 +479,16 @@ fn model_config(spec: &Spec, c: &Cell, pose_dim: usize, device: Device) -> Model
     ModelConfig { context, horizon, pose_dim, seed: c.id.seed, device, options: c.model.options.clone() }
 }
 
-fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
+/// Computes cell `c` under its scoring and training keys `(key, training_key)`: trains its
+/// model (or reuses its trained weights from the weight store), scores it and returns its
+/// record.
+fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
     let (spec, ds) = (study.spec, study.ds);
     let (context, horizon) = c.model.window(&spec.preprocess);
     let cfg = model_config(spec, c, trials.first().map_or(6, |t| t.pose_dim), study.device.clone());
     let model = study.registry.build(&c.model.name, &cfg)?;
     let t_train = Instant::now();
-    let training = train_model(study, c, key, model.as_ref(), trials)?;
+    let (training, weights) = train_model(study, c, training_key, model.as_ref(), trials)?;
     let train_s = t_train.elapsed().as_secs_f64();
     let t_eval = Instant::now();
     let eval_h = evaluated_horizon(spec, horizon, model.info().extends_horizon);
@@ -482,6 +556,8 @@ fn run_cell(study: &Study, c: &Cell, key: &str, scaler: &Scaler, trials: &[Scale
         provenance: Provenance {
             spec_hash: study.spec_hash.clone(),
             cell_key: key.to_string(),
+            training_key: Some(training_key.to_string()),
+            weights: weights.map(|w| relative_to(&w, &study.dir).display().to_string()),
             data_hash: ds.hash.clone(),
             data_source: ds.source.clone(),
             git_commit: record::git_commit(),
@@ -670,56 +746,101 @@ fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize,
     }
 }
 
-/// Trains a model that has parameters on the fold's train windows (or loads the spec's
-/// checkpoint instead); returns the training report for the record.
+/// Trains a model that has parameters on the fold's train windows into its folder of the
+/// weight store (or loads the spec's checkpoint instead), holding the training lock of its
+/// training key; a finished training there is reused, not repeated ("re-scoring"). Returns
+/// the training report for the record and the folder of the weights.
 fn train_model(
     study: &Study,
     c: &Cell,
-    key: &str,
+    training_key: &str,
     model: &dyn Model,
     trials: &[ScaledTrial],
-) -> anyhow::Result<Option<serde_json::Value>> {
+) -> anyhow::Result<(Option<serde_json::Value>, Option<PathBuf>)> {
     if model.varmap().is_none() {
-        return Ok(None);
+        return Ok((None, None));
     }
     if let Some(path) = &c.model.checkpoint {
         crate::models::torch_import::load_state_dict(model, path)?;
-        return Ok(Some(serde_json::json!({ "checkpoint": path })));
+        return Ok((Some(serde_json::json!({ "checkpoint": path })), None));
     }
     let spec = study.spec;
     let (context, horizon) = c.model.window(&spec.preprocess);
     let windows = train_windows(spec, c, |trial| trials[trial].len());
     let objects = |trial: usize| study.ds.trials[trial].meta.object_id;
     let (train, val) = train::split_validation(&windows, &spec.training, &objects, c.id.seed);
+    let dir = cell_weights_dir(&study.weights, &c.id.stem(), training_key);
     let settings = train::TrainSettings::resolve(
         &model.info().training,
         &spec.training,
         &c.model.training,
         c.id.seed,
-        study.dir.join("checkpoints").join(c.id.stem()),
-        key.to_string(),
+        dir.clone(),
+        training_key.to_string(),
     );
     let repr = model.info().representation;
     let make_batch = |refs: &[WindowRef]| build_batch(trials, refs, context, horizon, repr, &study.device);
-    eprintln!(
-        "  training on {} windows ({} validation), at most {} epoch{}, batch {}, lr {}",
-        train.len(),
-        val.len(),
-        settings.epochs,
-        if settings.epochs == 1 { "" } else { "s" },
-        settings.batch_size,
-        settings.learning_rate
-    );
     let progress = train::Progress::auto(c.id.stem());
-    if study.force {
-        match train::checkpoint::probe(&settings.checkpoint_dir) {
-            Err(e) if crate::recovery::is_damaged(&e) => {
-                progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
-                train::checkpoint::discard(&settings.checkpoint_dir)?;
+    let lock_name = dir.file_name().expect("a weights folder").to_string_lossy().into_owned();
+    let lock = lock::lock_path(&study.weights, &lock_name);
+    let mut out = None;
+    let mut work = || -> anyhow::Result<()> {
+        if study.force {
+            match train::checkpoint::probe(&dir) {
+                Err(e) if crate::recovery::is_damaged(&e) => {
+                    progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
+                    train::checkpoint::discard(&dir)?;
+                }
+                other => other?,
             }
-            other => other?,
+        }
+        let trained = train::checkpoint::read_state(&dir)?.filter(|s| s.tag == training_key && s.stop_reason.is_some());
+        match &trained {
+            Some(_) => eprintln!("  re-scoring: trained weights reused ({})", dir.display()),
+            None => eprintln!(
+                "  training on {} windows ({} validation), at most {} epoch{}, batch {}, lr {}",
+                train.len(),
+                val.len(),
+                settings.epochs,
+                if settings.epochs == 1 { "" } else { "s" },
+                settings.batch_size,
+                settings.learning_rate
+            ),
+        }
+        let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
+        let report_path = dir.join(TRAIN_REPORT);
+        // The report of the run that trained the weights; a reuse records it (its epochs,
+        // losses and throughput), marked as reused.
+        let value = match trained.map(|_| std::fs::read(&report_path)) {
+            Some(Ok(bytes)) => {
+                let mut v: serde_json::Value = serde_json::from_slice(&bytes)
+                    .map_err(|e| crate::recovery::damaged(&report_path, "training report", e))?;
+                v["weights_reused"] = true.into();
+                v
+            }
+            Some(Err(_)) => {
+                let mut v = serde_json::to_value(report)?;
+                v["weights_reused"] = true.into();
+                v
+            }
+            None => {
+                let v = serde_json::to_value(report)?;
+                record::write_atomic(&report_path, &serde_json::to_vec_pretty(&v)?)?;
+                v
+            }
+        };
+        out = Some(value);
+        Ok(())
+    };
+    match lock::try_lock(&lock)? {
+        lock::Lock::Mine(_held) => work()?,
+        lock::Lock::Held(h) => {
+            eprintln!("  its training (key {}) is being done by {h}: waiting for it", &training_key[..16]);
+            lock::wait_then(&lock, work)?;
         }
     }
-    let report = train::fit(model, &settings, &train, &val, &make_batch, &progress)?;
-    Ok(Some(serde_json::to_value(report)?))
+    Ok((out, Some(dir)))
 }
+
+/// File of the training report in a cell's folder of the weight store.
+const TRAIN_REPORT: &str = "report.json";

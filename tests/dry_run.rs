@@ -46,7 +46,8 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let results = tmp.path().join("results");
     let first = spec(tmp.path(), &results, 4, "[1]");
     let listing = dry(&first);
-    assert!(listing.contains("persistence-seed1 to run time unknown: no record of this model build here yet"), "{listing}");
+    assert!(listing.contains("persistence-seed1 to score time unknown: no record of this model build here yet"), "{listing}");
+    assert!(listing.contains("mlp-seed1 to train time unknown"), "{listing}");
     assert!(listing.ends_with("time left: not measured yet for any of the 2 cells to run\n"), "{listing}");
     let out = run(&first, &Registry::builtin(), &RunOptions::default()).unwrap();
     let listing = dry(&first);
@@ -55,6 +56,17 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     set_timings(&out.dir.join("records/mlp-seed1.json"), Some(25.0), 20.0);
     set_timings(&out.dir.join("records/persistence-seed1.json"), None, 7.0);
 
+    // Only a slip setting changed: the MLP's trained weights are reused, only its evaluation
+    // (20 s, as its record measured) is left; persistence has nothing to train.
+    let rescore_root = tmp.path().join("rescore");
+    std::fs::create_dir_all(&rescore_root).unwrap();
+    let rescore = spec(&rescore_root, &results, 4, "[1]");
+    std::fs::write(&rescore, std::fs::read_to_string(&rescore).unwrap() + "slip: { forest: { trees: 3 } }\n").unwrap();
+    let listing = dry(&rescore);
+    assert!(listing.contains("persistence-seed1 to score ≤ 7s (an earlier record of this cell)"), "{listing}");
+    assert!(listing.contains("mlp-seed1 to re-score ≤ 20s (trained weights reused; evaluation from an earlier record of this cell)"), "{listing}");
+    assert!(listing.ends_with("time left: ≤ 27s for 2 cells from measured throughput (early stopping can end training sooner): to re-score ≤ 20s (1), to score ≤ 7s (1)\n"), "{listing}");
+
     // Twice the epochs and a second seed: the MLP's own record measured 25 s an epoch and
     // 20 s of evaluation; the new seed's cells borrow the first seed's records.
     let second = spec(tmp.path(), &results, 8, "[1, 2]");
@@ -62,12 +74,12 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let lines: Vec<&str> = listing.lines().collect();
     assert_eq!(lines[0], format!("4 cells for spec d ({}):", second.display()));
     assert!(lines[1].ends_with("persistence-seed1 cached"), "{listing}");
-    assert!(lines[2].ends_with("persistence-seed2 to run ≤ 7s (the record persistence-seed1)"), "{listing}");
-    assert!(lines[3].ends_with("mlp-seed1 to run ≤ 3m 40s (an earlier record of this cell)"), "{listing}");
-    assert!(lines[4].ends_with("mlp-seed2 to run ≤ 3m 40s (the record mlp-seed1)"), "{listing}");
+    assert!(lines[2].ends_with("persistence-seed2 to score ≤ 7s (the record persistence-seed1)"), "{listing}");
+    assert!(lines[3].ends_with("mlp-seed1 to train ≤ 3m 40s (an earlier record of this cell)"), "{listing}");
+    assert!(lines[4].ends_with("mlp-seed2 to train ≤ 3m 40s (the record mlp-seed1)"), "{listing}");
     assert_eq!(
         lines[5],
-        "time left: ≤ 7m 27s for 3 cells from measured throughput (early stopping can end training sooner)"
+        "time left: ≤ 7m 27s for 3 cells from measured throughput (early stopping can end training sooner): to train ≤ 7m 20s (2), to score ≤ 7s (1)"
     );
 
     // An interrupted run of the changed MLP cell left a checkpoint after 2 of its 8 epochs,
@@ -76,7 +88,8 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     std::fs::create_dir_all(&other).unwrap();
     let probe = spec(&other, &other.join("results"), 8, "[1, 2]");
     let probed = run(&probe, &Registry::builtin(), &RunOptions { select: Selection::Cell(2), ..Default::default() }).unwrap();
-    let key = tactile_bench::record::ResultRecord::read(&probed.dir.join("records/mlp-seed1.json")).unwrap().provenance.cell_key;
+    let key = tactile_bench::record::ResultRecord::read(&probed.dir.join("records/mlp-seed1.json")).unwrap().provenance.training_key.unwrap();
+    let weights = tactile_bench::runner::cell_weights_dir(&results.join("weights"), "mlp-seed1", &key);
     let state = TrainState {
         tag: key,
         epochs_done: 2,
@@ -90,11 +103,11 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
         stop_reason: None,
         partial: None,
     };
-    write_state(&out.dir.join("checkpoints/mlp-seed1"), &state).unwrap();
+    write_state(&weights, &state).unwrap();
     let listing = dry(&second);
     assert!(
         listing.contains(
-            "mlp-seed1 to run ≤ 1m 50s (its checkpoint: 2 of at most 8 epochs done; evaluation from an earlier record of this cell)"
+            "mlp-seed1 to train ≤ 1m 50s (its checkpoint: 2 of at most 8 epochs done; evaluation from an earlier record of this cell)"
         ),
         "{listing}"
     );
@@ -112,28 +125,32 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
         partial: Some(PartialEpoch { batches_done: 1, loss_sum: 0.1, windows: half }),
         ..state.clone()
     };
-    write_state(&out.dir.join("checkpoints/mlp-seed1"), &first_epoch).unwrap();
+    write_state(&weights, &first_epoch).unwrap();
     let listing = dry(&second);
     assert!(
         listing.contains(
-            "mlp-seed1 to run ≤ 2m 50s (its checkpoint: 0 of at most 8 epochs done and 1 batch of the next; evaluation from an earlier record of this cell)"
+            "mlp-seed1 to train ≤ 2m 50s (its checkpoint: 0 of at most 8 epochs done and 1 batch of the next; evaluation from an earlier record of this cell)"
         ),
         "{listing}"
     );
 
-    // Another study in the same results root borrows this one's records.
+    // Another study in the same results root borrows this one's records, and shares the
+    // weight store: the same training inputs resume the same checkpoint.
     let third = tmp.path().join("third");
     std::fs::create_dir_all(&third).unwrap();
     let beside = spec(&third, &results, 8, "[1]");
     std::fs::write(&beside, std::fs::read_to_string(&beside).unwrap().replacen("name: d\n", "name: e\n", 1)).unwrap();
     let listing = dry(&beside);
-    assert!(listing.contains("persistence-seed1 to run ≤ 7s (the record d/persistence-seed1)"), "{listing}");
-    assert!(listing.contains("mlp-seed1 to run ≤ 3m 40s (the record d/mlp-seed1)"), "{listing}");
+    assert!(listing.contains("persistence-seed1 to score ≤ 7s (the record d/persistence-seed1)"), "{listing}");
+    assert!(
+        listing.contains("mlp-seed1 to train ≤ 2m 50s (its checkpoint: 0 of at most 8 epochs done and 1 batch of the next; evaluation from the record d/mlp-seed1)"),
+        "{listing}"
+    );
 
     // A model never measured here has no estimate, and the total says so.
-    std::fs::remove_dir_all(out.dir.join("checkpoints/mlp-seed1")).unwrap();
+    std::fs::remove_dir_all(&weights).unwrap();
     std::fs::remove_file(out.dir.join("records/mlp-seed1.json")).unwrap();
     let listing = dry(&second);
-    assert!(listing.contains("mlp-seed1 to run time unknown: no record of this model build here yet"), "{listing}");
-    assert!(listing.ends_with("time left: ≤ 7s for 1 cell from measured throughput (early stopping can end training sooner), plus 2 cells not measured yet\n"), "{listing}");
+    assert!(listing.contains("mlp-seed1 to train time unknown: no record of this model build here yet"), "{listing}");
+    assert!(listing.ends_with("time left: ≤ 7s for 1 cell from measured throughput (early stopping can end training sooner): to score ≤ 7s (1); plus 2 cells not measured yet\n"), "{listing}");
 }

@@ -246,5 +246,5 @@ fn a_pytorch_checkpoint_is_evaluated_without_training() {
     let training = rec.training.expect("a checkpoint is recorded");
     assert!(training["checkpoint"].as_str().unwrap().ends_with("actp_h8.pt"), "{training}");
     assert!(training.get("epochs_run").is_none(), "no training may run");
-    assert!(!out.dir.join("checkpoints").exists());
+    assert!(!out.dir.join("checkpoints").exists() && !tmp.path().join("results/weights").exists());
 }

@@ -66,7 +66,7 @@ fn a_damaged_checkpoint_names_the_file_and_force_retrains_the_cell() {
     let (spec, dir, tables) = study(root.path());
     // Killed after training, before the record: the run needs the checkpoint.
     std::fs::remove_file(dir.join("records/mlp-seed42.json")).unwrap();
-    let best = dir.join("checkpoints/mlp-seed42/best.safetensors");
+    let best = common::weights_of(&root.path().join("results/weights"), "mlp-seed42")[0].join("best.safetensors");
     damage(&best);
     let e = format!("{:#}", run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err());
     let cmd = format!("`tactile-bench run {} --cell 1 --force` recomputes the cell", spec.display());

@@ -61,7 +61,7 @@ fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
             killed_running += 1;
         }
         child.wait().unwrap();
-        let unfinished = unfinished_training(&out.join("resume/checkpoints"));
+        let unfinished = unfinished_training(&out.join("weights"));
         eprintln!("killed after {:.0} % of {took:?}; unfinished training: {unfinished:?}", fraction * 100.0);
         mid_training |= !unfinished.is_empty();
     }

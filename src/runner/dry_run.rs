@@ -1,9 +1,13 @@
-//! `run --dry-run`: the cells, which are cached, and an estimate of the time the others have
-//! left from throughput measured earlier (nothing is trained or timed for it).
+//! `run --dry-run`: the cells, what each needs — "cached" (its record matches), "to re-score"
+//! (its trained weights are in the weight store: evaluation and slip only), "to score" (a
+//! model with nothing to train), "to train" — and an estimate of the time the others have
+//! left from throughput measured earlier (nothing is trained or timed for it), in total and
+//! per kind.
 //!
 //! A cell still to run is estimated from the best measurement there is, in this order:
-//! 1. its own checkpoint (a run of the same cell key was interrupted, after an epoch or at a
-//!    mid-epoch checkpoint): the pace it measured, times the windows it has left to train at
+//! 1. its own checkpoint in the weight store (a run of the same training key was
+//!    interrupted, after an epoch or at a mid-epoch checkpoint; or it finished, and only the
+//!    evaluation is left): the pace it measured, times the windows it has left to train at
 //!    most, plus the evaluation time 2. gives;
 //! 2. an earlier record of the same cell (same model and seed, another key: the spec changed),
 //!    else of the same model build (options, input size) in another cell of this results
@@ -45,6 +49,7 @@ pub(super) fn listing(
     dir: &Path,
     cells: &[Cell],
     keys: &[String],
+    training_keys: &[String],
     cached: &dyn Fn(&Cell, &str) -> bool,
     select: Selection,
     device: Option<&str>,
@@ -52,18 +57,25 @@ pub(super) fn listing(
     let paces = super::throughput::read(dir)?;
     let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, spec_path.display());
     let (mut total, mut measured, mut unknown) = (0.0, 0, 0);
-    for (i, (c, key)) in cells.iter().zip(keys).enumerate() {
+    // Seconds and measured cells per kind of work, in [`Work`] order.
+    let mut per_kind = [(0.0, 0usize); 3];
+    let weights = spec.weights_dir();
+    for (i, ((c, key), training_key)) in cells.iter().zip(keys).zip(training_keys).enumerate() {
         let mark = if select != Selection::All && select.includes(i) { "  (selected)" } else { "" };
         let stem = c.id.stem();
         if cached(c, key) {
             out += &format!("  {i:>4}  {stem:<32} cached{mark}\n");
             continue;
         }
-        let guess = match estimate(dir, &pending(spec, registry, ds, c, key, device)?, &paces) {
+        let cell = pending(spec, registry, ds, c, &super::cell_weights_dir(&weights, &stem, training_key), training_key, device)?;
+        let work = cell.work();
+        let guess = match estimate(dir, &cell, &paces) {
             Some(e) => {
                 if select.includes(i) {
                     total += e.seconds;
                     measured += 1;
+                    per_kind[work as usize].0 += e.seconds;
+                    per_kind[work as usize].1 += 1;
                 }
                 format!("≤ {} ({})", format_duration(e.seconds), e.basis)
             }
@@ -72,22 +84,49 @@ pub(super) fn listing(
                 "time unknown: no record of this model build here yet".into()
             }
         };
-        out += &format!("  {i:>4}  {stem:<32} to run  {guess}{mark}\n");
+        out += &format!("  {i:>4}  {stem:<32} {}  {guess}{mark}\n", work.label());
     }
     if measured == 0 && unknown > 0 {
         out += &format!("time left: not measured yet for any of the {unknown} {} to run\n", cells_word(unknown));
     } else if measured > 0 {
+        let kinds: Vec<String> = [Work::Train, Work::Rescore, Work::Score]
+            .iter()
+            .filter(|&&w| per_kind[w as usize].1 > 0)
+            .map(|&w| format!("{} ≤ {} ({})", w.label(), format_duration(per_kind[w as usize].0), per_kind[w as usize].1))
+            .collect();
         out += &format!(
-            "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner)",
+            "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner): {}",
             format_duration(total),
-            cells_word(measured)
+            cells_word(measured),
+            kinds.join(", ")
         );
         if unknown > 0 {
-            out += &format!(", plus {unknown} {} not measured yet", cells_word(unknown));
+            out += &format!("; plus {unknown} {} not measured yet", cells_word(unknown));
         }
         out += "\n";
     }
     Ok(out)
+}
+
+/// What a cell that is not cached needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Work {
+    /// Training (from scratch or from its checkpoint), then scoring.
+    Train = 0,
+    /// Scoring only: its trained weights are in the weight store.
+    Rescore = 1,
+    /// Scoring only: the model has nothing to train (no parameters, or a checkpoint file).
+    Score = 2,
+}
+
+impl Work {
+    fn label(self) -> &'static str {
+        match self {
+            Work::Train => "to train",
+            Work::Rescore => "to re-score",
+            Work::Score => "to score",
+        }
+    }
 }
 
 fn cells_word(n: usize) -> &'static str {
@@ -105,8 +144,10 @@ struct PendingCell {
     /// The model as built for the cell: records of another build of it (other options, input
     /// size or parameter count) do not measure it.
     model: ModelInfo,
-    /// The cell key a resumable checkpoint must carry.
-    key: String,
+    /// The training key a resumable checkpoint must carry (its tag).
+    training_key: String,
+    /// The cell's folder in the weight store.
+    weights: PathBuf,
     /// Maximum epochs of the cell's training (0 for a model without parameters or one loaded
     /// from a checkpoint file).
     max_epochs: usize,
@@ -119,7 +160,16 @@ struct PendingCell {
 }
 
 /// Builds the cell's model (for its training defaults and horizon) and counts its windows.
-fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str, device: Option<&str>) -> anyhow::Result<PendingCell> {
+#[allow(clippy::too_many_arguments)]
+fn pending(
+    spec: &Spec,
+    registry: &Registry,
+    ds: &Dataset,
+    c: &Cell,
+    weights: &Path,
+    training_key: &str,
+    device: Option<&str>,
+) -> anyhow::Result<PendingCell> {
     let model = registry.build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
     let trains = model.varmap().is_some() && c.model.checkpoint.is_none();
     let max_epochs = if trains {
@@ -143,12 +193,31 @@ fn pending(spec: &Spec, registry: &Registry, ds: &Dataset, c: &Cell, key: &str, 
     Ok(PendingCell {
         stem: c.id.stem(),
         model: model.info().clone(),
-        key: key.to_string(),
+        training_key: training_key.to_string(),
+        weights: weights.to_path_buf(),
         max_epochs,
         epoch_windows: if trains { train_windows(spec, c, |t| ds.trials[t].len()).len() } else { 0 },
         scored_windows,
         device: device.map(str::to_string),
     })
+}
+
+impl PendingCell {
+    /// Its checkpoint in the weight store, when it is of its training key.
+    fn state(&self) -> Option<checkpoint::TrainState> {
+        checkpoint::read_state(&self.weights).ok().flatten().filter(|s| s.tag == self.training_key)
+    }
+
+    /// What it needs: training, unless it has nothing to train or finished training.
+    fn work(&self) -> Work {
+        if self.max_epochs == 0 {
+            Work::Score
+        } else if self.state().is_some_and(|s| s.stop_reason.is_some()) {
+            Work::Rescore
+        } else {
+            Work::Train
+        }
+    }
 }
 
 /// The time one cell is expected to take, and what the estimate rests on.
@@ -163,10 +232,7 @@ struct CellEstimate {
 /// the study folders beside it), else from the folder's throughput measurements `paces`;
 /// `None` when its model was never measured there on this device.
 fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
-    let state = checkpoint::read_state(&dir.join("checkpoints").join(&cell.stem))
-        .ok()
-        .flatten()
-        .filter(|s| s.tag == cell.key && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
+    let state = cell.state().filter(|s| s.stop_reason.is_none() && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
     let reference = reference_record(dir, cell);
     let eval = reference.as_ref().map(|(r, _)| {
         let scored: usize = r.trials.iter().map(|t| t.windows).sum();
@@ -190,6 +256,7 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
             (left as f64 * s.wall_s / done as f64, basis)
         }
         (None, Some((_, name))) if cell.max_epochs == 0 => (0.0, name.clone()),
+        (None, Some((_, name))) if cell.work() == Work::Rescore => (0.0, format!("trained weights reused; evaluation from {name}")),
         (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
         (None, None) => return from_throughput(cell, paces),
     };
@@ -200,7 +267,7 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
 fn from_throughput(cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
     let device = cell.device.as_deref().unwrap_or("cpu");
     let t = paces.iter().find(|t| t.model == cell.model && t.device == device)?;
-    let train = if cell.max_epochs == 0 {
+    let train = if cell.max_epochs == 0 || cell.work() == Work::Rescore {
         0.0
     } else if t.train_windows_per_s > 0.0 {
         cell.max_epochs as f64 * cell.epoch_windows as f64 / t.train_windows_per_s

@@ -696,7 +696,15 @@ pub struct OutputSpec {
     /// Table formats written.
     #[serde(default = "default_formats")]
     pub formats: Vec<Format>,
+    /// The weight store: trained weights named by their cells' training keys, shared by
+    /// every spec and results folder that uses it (default `<dir>/weights`, [`Spec::weights_dir`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<PathBuf>,
 }
+
+/// Folder of the weight store under `output.dir` when `output.weights` is not set; no study
+/// may be named so.
+pub const WEIGHTS_DIR: &str = "weights";
 
 fn default_out_dir() -> PathBuf {
     PathBuf::from("results")
@@ -707,7 +715,7 @@ fn default_formats() -> Vec<Format> {
 
 impl Default for OutputSpec {
     fn default() -> Self {
-        OutputSpec { dir: default_out_dir(), formats: default_formats() }
+        OutputSpec { dir: default_out_dir(), formats: default_formats(), weights: None }
     }
 }
 
@@ -747,6 +755,12 @@ impl Spec {
     /// The folder this study's results go to.
     pub fn results_dir(&self) -> PathBuf {
         self.output.dir.join(&self.name)
+    }
+
+    /// The weight store: `output.weights`, else `<output.dir>/weights`, beside the results
+    /// folders of every study written there, so that they share trained weights.
+    pub fn weights_dir(&self) -> PathBuf {
+        self.output.weights.clone().unwrap_or_else(|| self.output.dir.join(WEIGHTS_DIR))
     }
 }
 

@@ -17,6 +17,9 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.name.is_empty() || !spec.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
         err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
     }
+    if spec.name == super::WEIGHTS_DIR && spec.output.weights.is_none() {
+        err("name", format!("{:?} is the weight store's folder under output.dir; choose another name (or set output.weights)", spec.name));
+    }
     let p = &spec.preprocess;
     for (key, v) in [("context", p.context), ("horizon", p.horizon), ("stride", p.stride)] {
         if v < 1 {

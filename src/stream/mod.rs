@@ -179,7 +179,7 @@ impl StreamPredictor {
     /// Loads cell `model` (a registered model name; may be left out when the folder holds
     /// one cell) of the results folder `dir` written by `run`: the model rebuilt through
     /// `registry` from the record and the spec, its weights from
-    /// `checkpoints/<cell>/best.safetensors` (or the spec's `checkpoint`), its scaler from the
+    /// the weight store's `best.safetensors` the record names (or the spec's `checkpoint`), its scaler from the
     /// record, its forests from `forests/` (their saved trees: milliseconds), the preprocessing from the
     /// manifest's spec.
     pub fn load(dir: &Path, model: Option<&str>, registry: &Registry, opts: &StreamOptions) -> anyhow::Result<Self> {
@@ -226,10 +226,13 @@ impl StreamPredictor {
             match &model_spec.checkpoint {
                 Some(path) => crate::models::torch_import::load_state_dict(built.as_ref(), path)?,
                 None => {
-                    let path = dir.join("checkpoints").join(&stem).join(crate::train::checkpoint::BEST);
+                    // The weight store's folder the record names, else (a record written
+                    // before the store) the results folder's own checkpoints.
+                    let weights = record.provenance.weights.as_ref().map_or_else(|| dir.join("checkpoints").join(&stem), |w| dir.join(w));
+                    let path = weights.join(crate::train::checkpoint::BEST);
                     anyhow::ensure!(
                         path.is_file(),
-                        "{}: missing: the trained weights of cell {stem} (checkpoints are not committed; re-run `run` on the spec to train them)",
+                        "{}: missing: the trained weights of cell {stem} (the weight store is not committed; re-run `run` on the spec to train them)",
                         path.display()
                     );
                     let (tensors, _) = crate::train::checkpoint::load_tensors(&path, &Device::Cpu).map_err(recover)?;

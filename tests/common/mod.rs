@@ -28,6 +28,21 @@ pub fn flat_data_yaml(dir: &std::path::Path, root: &std::path::Path) -> String {
     format!("data:\n  source: flat\n  path: {}\n  cache_dir: {}\n", dir.display(), root.join("cache").display())
 }
 
+/// The folders of cell `stem` in the weight store `weights` (`<output.dir>/weights`), one
+/// per training key, sorted.
+pub fn weights_of(weights: &std::path::Path, stem: &str) -> Vec<PathBuf> {
+    let prefix = format!("{stem}-");
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(weights)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.file_name().to_str().is_some_and(|n| n.strip_prefix(&prefix).is_some_and(|key| key.len() == 16 && key.chars().all(|c| c.is_ascii_hexdigit()))))
+        .map(|e| e.path())
+        .collect();
+    dirs.sort();
+    dirs
+}
+
 /// Writes `yaml` as `spec.yaml` in `root` and returns its path.
 pub fn write_spec(root: &std::path::Path, yaml: &str) -> PathBuf {
     let path = root.join("spec.yaml");
