@@ -504,6 +504,52 @@ impl Manifest {
     }
 }
 
+/// What a label-sensitivity run (`slip.sweep`) produced: one results folder per label
+/// setting inside its own folder, each a study of its own; `report` renders the sweep's
+/// tables from this and those folders alone.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SweepManifest {
+    /// [`RECORD_SCHEMA`].
+    pub schema: u32,
+    /// The spec's name.
+    pub spec_name: String,
+    /// The spec's description.
+    pub description: String,
+    /// Hash of the normalised spec (with its sweep).
+    pub spec_hash: String,
+    /// The normalised spec itself.
+    pub spec: serde_json::Value,
+    /// The settings in sweep order.
+    pub settings: Vec<SweepSetting>,
+}
+
+/// One label setting of a sweep and where its study lies.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SweepSetting {
+    /// Its results folder, relative to the sweep's folder (the setting's label).
+    pub dir: String,
+    /// CUSUM drift k (metres per frame).
+    pub drift_k: f64,
+    /// CUSUM threshold h (metres).
+    pub threshold_h: f64,
+    /// Reset level (metres).
+    pub reset_level: f64,
+    /// Whether these are the settings of the spec outside its sweep (the defaults).
+    pub is_default: bool,
+}
+
+impl SweepManifest {
+    /// File name of the sweep manifest inside a sweep's folder.
+    pub const FILE: &'static str = "sweep.json";
+
+    /// Reads `dir/sweep.json`, naming the file in errors.
+    pub fn read(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(Self::FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "sweep manifest", e))
+    }
+}
+
 fn one() -> usize {
     1
 }

@@ -153,6 +153,92 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
     for w in &warnings {
         eprintln!("warning: {w}");
     }
+    if spec.slip.sweep.is_some() {
+        return run_sweep(spec, path, registry, opts);
+    }
+    run_spec(spec, path, registry, opts, None)
+}
+
+/// Runs a label-sensitivity study (`slip.sweep`): every label setting as a study of its own
+/// in `<results>/<setting>/` (a results folder like any other, its cells' weights shared
+/// through the weight store, so the cells train once), then the sweep's tables and figures
+/// in `<results>/` ([`crate::report`]). Within the run each cell is evaluated once: the
+/// settings re-score its predictions (labels, forests, slip scores).
+fn run_sweep(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Result<RunOutcome> {
+    anyhow::ensure!(
+        opts.select == Selection::All,
+        "{}: slip.sweep: a sweep runs every cell of every setting; --cell and --shard are for studies without one",
+        path.display()
+    );
+    let dir = spec.results_dir();
+    let own = crate::slip::SlipSpec { sweep: None, ..spec.slip.clone() }.label();
+    let settings = spec.slip.sweep_settings();
+    let cache = ScoreCache::default();
+    let mut listing = String::new();
+    let mut manifest_settings = Vec::new();
+    for (i, slip) in settings.iter().enumerate() {
+        let label = slip.label();
+        let mut variant = spec.clone();
+        variant.name = label.clone();
+        variant.output.dir = dir.clone();
+        variant.output.weights = Some(spec.weights_dir());
+        variant.slip = slip.clone();
+        eprintln!(
+            "slip setting {}/{}: {label} (drift k {} mm/frame, threshold h {} mm, reset level {} mm)",
+            i + 1,
+            settings.len(),
+            slip.drift_k * 1e3,
+            slip.threshold_h * 1e3,
+            slip.reset_level * 1e3
+        );
+        let out = run_spec(variant, path, registry, opts, Some(&cache))?;
+        if opts.dry_run {
+            listing += &format!("slip setting {}/{}, {label}: {}", i + 1, settings.len(), out.tables);
+        }
+        manifest_settings.push(record::SweepSetting {
+            dir: label.clone(),
+            drift_k: slip.drift_k,
+            threshold_h: slip.threshold_h,
+            reset_level: slip.reset_level,
+            is_default: label == own,
+        });
+    }
+    if opts.dry_run {
+        return Ok(RunOutcome { dir, tables: listing });
+    }
+    let manifest = record::SweepManifest {
+        schema: record::RECORD_SCHEMA,
+        spec_name: spec.name.clone(),
+        description: spec.description.clone(),
+        spec_hash: spec.hash(),
+        spec: serde_json::to_value(&spec)?,
+        settings: manifest_settings,
+    };
+    record::write_atomic(&dir.join(record::SweepManifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    let tables = report::report(&dir, &spec.output.formats, None)?;
+    Ok(RunOutcome { dir, tables })
+}
+
+/// Predictions and scores of the cells evaluated so far in this process, by their training
+/// key and evaluation settings, so that the label settings of a sweep score each cell's
+/// predictions without evaluating it again (the same numbers: evaluation is deterministic).
+#[derive(Default)]
+struct ScoreCache(std::sync::Mutex<std::collections::HashMap<String, std::sync::Arc<Vec<eval::Scored>>>>);
+
+impl ScoreCache {
+    /// The scores under `key`, computing them with `score` the first time.
+    fn get_or(&self, key: String, score: impl FnOnce() -> anyhow::Result<Vec<eval::Scored>>) -> anyhow::Result<std::sync::Arc<Vec<eval::Scored>>> {
+        if let Some(hit) = self.0.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
+            return Ok(hit.clone());
+        }
+        let scored = std::sync::Arc::new(score()?);
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).insert(key, scored.clone());
+        Ok(scored)
+    }
+}
+
+/// Runs the cells of one study (no sweep), sharing evaluated cells through `cache` when given.
+fn run_spec(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions, cache: Option<&ScoreCache>) -> anyhow::Result<RunOutcome> {
     // Opened first, so that a missing GPU is reported before anything is loaded or trained.
     let device = spec.device()?;
     let device_label = device_label(&spec, &device);
@@ -204,6 +290,7 @@ pub fn run(path: &Path, registry: &Registry, opts: &RunOptions) -> anyhow::Resul
         device,
         device_label,
         force: opts.force,
+        scores: cache,
     };
     // A fold's ground-truth forest is computed by the run that computes the fold's first
     // cell, so that cells run as separate processes write it once.
@@ -446,6 +533,8 @@ struct Study<'a> {
     device_label: Option<String>,
     /// `--force`: a damaged checkpoint is discarded and its cell retrained from scratch.
     force: bool,
+    /// Cells evaluated earlier in this process (a sweep), if they are kept.
+    scores: Option<&'a ScoreCache>,
 }
 
 /// The horizon a cell is scored at: recurrent models may be rolled out past their trained
@@ -511,8 +600,15 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
     let mut scores = Vec::new();
     let mut trace = None;
     let jobs = c.fold.scored();
-    let scored = eval::score_trials(model.as_ref(), trials, &jobs, &settings, spec.evaluation.threads)?;
-    for (&(index, role), s) in jobs.iter().zip(scored) {
+    let score = || eval::score_trials(model.as_ref(), trials, &jobs, &settings, spec.evaluation.threads);
+    let scored = match study.scores {
+        Some(cache) => {
+            let key = serde_json::json!({ "training": training_key, "evaluation": evaluation_key(spec), "horizon": eval_h });
+            cache.get_or(record::sha256_hex(key.to_string().as_bytes()), score)?
+        }
+        None => std::sync::Arc::new(score()?),
+    };
+    for (&(index, role), s) in jobs.iter().zip(scored.iter()) {
         let t = &ds.trials[index];
         if index == traced {
             trace = Some(make_trace(&t.name, &trials[index], &s, (context, eval_h), spec.evaluation.test_stride, &spec.evaluation.table_steps));
@@ -531,9 +627,9 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
             object: t.meta.object_id,
             role,
             windows: s.windows,
-            taxels: s.taxels,
-            image: s.image,
-            best_of: s.best_of,
+            taxels: s.taxels.clone(),
+            image: s.image.clone(),
+            best_of: s.best_of.clone(),
         });
     }
     let mut slip = Vec::new();

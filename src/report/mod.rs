@@ -7,12 +7,13 @@ mod figures;
 pub mod plot;
 mod render;
 mod slip;
+mod sweep;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
 pub use render::{detect_terminal_width, render, terminal_fit};
 
-use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
+use crate::record::{GroundTruthRecord, Manifest, ResultRecord, SweepManifest};
 use crate::recovery;
 use crate::spec::{FigureSpec, Format};
 use serde::Serialize;
@@ -84,6 +85,11 @@ pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
     })
 }
 
+/// Whether `dir` is the folder of a label-sensitivity study (it holds `sweep.json`).
+fn is_sweep(dir: &Path) -> bool {
+    dir.join(SweepManifest::FILE).is_file()
+}
+
 /// File name a format is written to inside a results folder (CSV: one file per table).
 fn file_name(format: Format, table: Option<&Table>) -> String {
     match (format, table) {
@@ -128,14 +134,22 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
 /// The table formats the spec of a results folder asks for (`output.formats`), else every
 /// format.
 pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
-    let manifest = read_manifest(dir)?;
-    Ok(serde_json::from_value(manifest.spec["output"]["formats"].clone())
+    let spec = if is_sweep(dir) { SweepManifest::read(dir)?.spec } else { read_manifest(dir)?.spec };
+    Ok(serde_json::from_value(spec["output"]["formats"].clone())
         .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
 }
 
 /// Re-renders the tables and figures of a results folder from its saved records (no
 /// recomputation). `figure` overrides the spec's choice of taxel signal.
+///
+/// The folder of a label-sensitivity study (`slip.sweep`, with its `sweep.json`) gets the
+/// sweep's tables and figures, from its settings' folders (each of which `report` renders
+/// like any study).
 pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> anyhow::Result<String> {
+    if is_sweep(dir) {
+        let manifest = SweepManifest::read(dir)?;
+        return write_tables(dir, &sweep::tables_and_figures(dir, &manifest)?, formats);
+    }
     let results = load_results(dir)?;
     let spec_figure: FigureSpec =
         serde_json::from_value(results.manifest.spec["evaluation"]["figure"].clone()).unwrap_or_default();

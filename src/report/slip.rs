@@ -11,12 +11,12 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// Name of the reference row: the forest on ground-truth frames.
-const GROUND_TRUTH: &str = "Forest on ground truth";
+pub(super) const GROUND_TRUTH: &str = "Forest on ground truth";
 
 /// Per-object (f1, s1, s2, score) of one row, averaged over seeds.
-struct Row {
-    label: String,
-    horizon: usize,
+pub(super) struct Row {
+    pub(super) label: String,
+    pub(super) horizon: usize,
     objects: BTreeMap<u32, [Option<f64>; 4]>,
 }
 
@@ -47,7 +47,8 @@ fn row(label: String, horizon: usize, results: &[&SlipResult]) -> Row {
     Row { label, horizon, objects }
 }
 
-fn rows(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruthRecord]) -> Vec<Row> {
+/// One row per model and slip horizon, then the ground-truth forest's, per horizon.
+pub(super) fn rows(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruthRecord]) -> Vec<Row> {
     let mut out = Vec::new();
     let horizons: std::collections::BTreeSet<usize> =
         records.iter().flat_map(|r| r.slip.iter().map(|s| s.horizon)).chain(truth.iter().flat_map(|g| g.slip.iter().map(|s| s.horizon))).collect();
@@ -69,12 +70,12 @@ fn rows(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruthRecor
     out
 }
 
-fn fmt(v: Option<f64>) -> String {
+pub(super) fn fmt(v: Option<f64>) -> String {
     v.map_or("—".into(), |v| format!("{v:.3}"))
 }
 
 /// Mean, min and max over objects of component `i`.
-fn spread(r: &Row, i: usize) -> (Option<f64>, Option<f64>, Option<f64>) {
+pub(super) fn spread(r: &Row, i: usize) -> (Option<f64>, Option<f64>, Option<f64>) {
     let v: Vec<f64> = r.objects.values().filter_map(|o| o[i]).collect();
     (mean(&v), v.iter().copied().reduce(f64::min), v.iter().copied().reduce(f64::max))
 }

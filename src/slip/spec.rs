@@ -35,6 +35,23 @@ pub struct SlipSpec {
     pub horizons: Vec<usize>,
     /// Random-forest settings.
     pub forest: ForestSpec,
+    /// A grid of label settings to score the same trained cells under (a label-sensitivity
+    /// study); absent: the settings above alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sweep: Option<SlipSweep>,
+}
+
+/// A grid of CUSUM label settings: every combination of the values listed (an axis left
+/// empty keeps the spec's own value). Each setting is scored as its own study.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlipSweep {
+    /// Values of the drift k (metres per frame).
+    pub drift_k: Vec<f64>,
+    /// Values of the threshold h (metres).
+    pub threshold_h: Vec<f64>,
+    /// Values of the reset level (metres).
+    pub reset_level: Vec<f64>,
 }
 
 impl Default for SlipSpec {
@@ -50,6 +67,7 @@ impl Default for SlipSpec {
             features: SlipFeatures::FrameAndDelta,
             horizons: vec![10],
             forest: ForestSpec::default(),
+            sweep: None,
         }
     }
 }
@@ -160,9 +178,50 @@ pub enum ClassWeight {
 }
 
 impl SlipSpec {
+    /// The settings of the sweep, in order (drift k, then threshold h, then reset level
+    /// varying fastest), each without a sweep; just these settings without one.
+    pub fn sweep_settings(&self) -> Vec<SlipSpec> {
+        let one = SlipSpec { sweep: None, ..self.clone() };
+        let Some(sweep) = &self.sweep else { return vec![one] };
+        let axis = |values: &[f64], own: f64| if values.is_empty() { vec![own] } else { values.to_vec() };
+        let mut out = Vec::new();
+        for &drift_k in &axis(&sweep.drift_k, self.drift_k) {
+            for &threshold_h in &axis(&sweep.threshold_h, self.threshold_h) {
+                for &reset_level in &axis(&sweep.reset_level, self.reset_level) {
+                    out.push(SlipSpec { drift_k, threshold_h, reset_level, ..one.clone() });
+                }
+            }
+        }
+        out
+    }
+
+    /// A name for these label settings, in millimetres: `k0.30-h1.00-r0.50` (drift k,
+    /// threshold h, reset level).
+    pub fn label(&self) -> String {
+        format!("k{:.2}-h{:.2}-r{:.2}", self.drift_k * 1e3, self.threshold_h * 1e3, self.reset_level * 1e3)
+    }
+
     /// Every problem with these settings, each prefixed with `path` (e.g. `slip`).
     pub fn validate(&self, path: &str) -> Vec<String> {
         let mut errors = Vec::new();
+        if let Some(sweep) = &self.sweep {
+            if sweep.drift_k.is_empty() && sweep.threshold_h.is_empty() && sweep.reset_level.is_empty() {
+                errors.push(format!("{path}.sweep: must list values of drift_k, threshold_h or reset_level"));
+            }
+            if !self.enabled {
+                errors.push(format!("{path}.sweep: needs slip prediction on (enabled: true)"));
+            }
+            let settings = self.sweep_settings();
+            let mut labels = std::collections::BTreeSet::new();
+            for (i, s) in settings.iter().enumerate() {
+                for e in s.validate(&format!("{path}.sweep (setting {} of {}, {})", i + 1, settings.len(), s.label())) {
+                    errors.push(e);
+                }
+                if !labels.insert(s.label()) {
+                    errors.push(format!("{path}.sweep: two settings share the name {} (values closer than 0.01 mm)", s.label()));
+                }
+            }
+        }
         let mut positive = |name: &str, v: f64, strict: bool| {
             let bad = !v.is_finite() || if strict { v <= 0.0 } else { v < 0.0 };
             if bad {
