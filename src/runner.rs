@@ -611,10 +611,10 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
     for (&(index, role), s) in jobs.iter().zip(scored.iter()) {
         let t = &ds.trials[index];
         if index == traced {
-            trace = Some(make_trace(&t.name, &trials[index], &s, (context, eval_h), spec.evaluation.test_stride, &spec.evaluation.table_steps));
+            trace = Some(make_trace(&t.name, &trials[index], s, (context, eval_h), spec.evaluation.test_stride, &spec.evaluation.table_steps));
         }
         if !steps.is_empty() {
-            let per_step = predicted_samples(&study.labels[index], &trials[index], &s, context, eval_h, &steps, kind);
+            let per_step = predicted_samples(&study.labels[index], &trials[index], s, context, eval_h, &steps, kind);
             if role.is_test() {
                 test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
             } else {

@@ -41,8 +41,12 @@ fn ranking(models: &[String], scores: &[Option<f64>]) -> String {
     out
 }
 
-/// The scores of every setting at every slip horizon: (models, horizon, per setting).
-fn collect(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<(Vec<String>, Vec<(usize, Vec<SettingScores>)>)> {
+/// Per slip horizon, every setting's scores.
+type ByHorizon = Vec<(usize, Vec<SettingScores>)>;
+
+/// The scores of every setting at every slip horizon: the models (in table order) and,
+/// per horizon, the settings' scores.
+fn collect(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<(Vec<String>, ByHorizon)> {
     let mut models: Vec<String> = Vec::new();
     let mut per_setting = Vec::new();
     for s in &manifest.settings {
