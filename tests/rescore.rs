@@ -103,6 +103,39 @@ fn two_specs_sharing_a_training_key_in_one_folder_share_one_checkpoint_and_the_f
     StreamPredictor::load(&out.join("a"), Some("mlp"), &Registry::builtin(), &StreamOptions::default()).expect("a's mlp cell loads");
 }
 
+#[test]
+fn two_specs_started_together_that_share_training_keys_train_each_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, out) = (tmp.path(), tmp.path().join("results"));
+    let (a, b) = (spec(root, "a", ""), spec(root, "b", "slip: { threshold_h: 0.0008 }\n"));
+    let start = |spec: &Path| {
+        Command::new(BIN).arg("run").arg(spec).arg("--out").arg(&out).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+    };
+    let runs = [start(&a), start(&b)];
+    let logs: Vec<String> = runs
+        .into_iter()
+        .map(|r| {
+            let o = r.wait_with_output().unwrap();
+            let log = String::from_utf8_lossy(&o.stderr).into_owned();
+            assert!(o.status.success(), "{log}");
+            log
+        })
+        .collect();
+    let all = logs.concat();
+    // Each trained cell (mlp, actp) is trained by one of the runs, under the training lock;
+    // the other waits for it, or finds it done, and re-scores.
+    assert_eq!((count(&all, "training on"), count(&all, "re-scoring: trained weights reused")), (2, 2), "{logs:#?}");
+    for stem in ["mlp-seed1", "actp-seed1"] {
+        assert_eq!(common::weights_of(&out.join("weights"), stem).len(), 1, "{stem}");
+    }
+    assert!(std::fs::read_dir(out.join("weights/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"), "no lock left behind");
+    for (spec, name) in [(&a, "a"), (&b, "b")] {
+        let alone = root.join(format!("alone-{name}"));
+        run(spec, &alone);
+        assert_eq!(common::table_files(&out.join(name)), common::table_files(&alone.join(name)), "{name}");
+    }
+}
+
 /// Copies the folder `from` to `to`, recursively.
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
