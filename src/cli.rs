@@ -336,6 +336,11 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
         }
         Command::Plan { spec: path, slurm, out, results } => {
             let (spec, _) = runner::load_validated(&path, registry)?;
+            anyhow::ensure!(
+                spec.slip.sweep.is_none(),
+                "{}: slip.sweep: a label-sensitivity study runs as one `run` (its settings share the cells' training); `plan` is for studies without a sweep",
+                path.display()
+            );
             if !slurm {
                 let cells = runner::cell_ids(&spec, registry);
                 println!("{} cells for spec {} ({}):", cells.len(), spec.name, path.display());

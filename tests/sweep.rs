@@ -88,4 +88,10 @@ fn a_sweep_with_a_bad_setting_names_it() {
     let same = spec(tmp.path(), "same.yaml", "same", "{ sweep: { drift_k: [0.0003, 0.000301] } }");
     let e = format!("{:#}", run(&same, &Registry::builtin(), &RunOptions::default()).unwrap_err());
     assert!(e.contains("two settings share the name k0.30-h1.00-r0.50"), "{e}");
+    let sweep = spec(tmp.path(), "sweep.yaml", "sweep", "{ sweep: { drift_k: [0.0002, 0.0003] } }");
+    for args in [&["run", "--cell", "0"][..], &["plan"][..]] {
+        let o = Command::new(BIN).arg(args[0]).arg(&sweep).args(&args[1..]).output().unwrap();
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && e.contains("sweep.yaml: slip.sweep: a"), "{args:?}: {e}");
+    }
 }
