@@ -95,3 +95,18 @@ fn a_sweep_with_a_bad_setting_names_it() {
         assert!(!o.status.success() && e.contains("sweep.yaml: slip.sweep: a"), "{args:?}: {e}");
     }
 }
+
+#[test]
+fn a_list_of_grids_takes_each_setting_once_in_order() {
+    let yaml = "sweep:\n  - { drift_k: [0.0002, 0.0003], threshold_h: [0.0008, 0.001] }\n  - { reset_level: [0.00025, 0.0005] }\n";
+    let slip: tactile_bench::slip::SlipSpec = serde_yaml_ng::from_str(yaml).unwrap();
+    let labels: Vec<String> = slip.sweep_settings().iter().map(|s| s.label()).collect();
+    assert_eq!(
+        labels,
+        ["k0.20-h0.80-r0.50", "k0.20-h1.00-r0.50", "k0.30-h0.80-r0.50", "k0.30-h1.00-r0.50", "k0.30-h1.00-r0.25"],
+        "the second grid's k0.30-h1.00-r0.50 is the first grid's"
+    );
+    assert!(slip.validate("slip").is_empty());
+    let empty: tactile_bench::slip::SlipSpec = serde_yaml_ng::from_str("sweep: [{ drift_k: [0.0002] }, {}]\n").unwrap();
+    assert_eq!(empty.validate("slip"), ["slip.sweep[1]: must list values of drift_k, threshold_h or reset_level"]);
+}

@@ -49,4 +49,4 @@ pub use features::{frame_features, SlipFeatures};
 pub use forest::{SlipForest, SlipForestError, SlipForestParams};
 pub use labels::{calibrate, slip_labels, summarize, LabelSummary, SlipLabels, TrialLabelInfo};
 pub use score::{SlipCounts, SlipScore};
-pub use spec::{ClassWeight, FeaturesPerSplit, ForestSpec, Sided, SlipDuration, SlipSpec};
+pub use spec::{ClassWeight, FeaturesPerSplit, ForestSpec, Sided, SlipDuration, SlipGrid, SlipSpec, SlipSweep};

@@ -41,11 +41,32 @@ pub struct SlipSpec {
     pub sweep: Option<SlipSweep>,
 }
 
+/// The label settings of a sweep: one grid, or a list of grids whose settings are taken in
+/// order (a setting already listed is not repeated). Each setting is scored as its own study.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(untagged)]
+pub enum SlipSweep {
+    /// One grid.
+    Grid(SlipGrid),
+    /// Several grids, e.g. drift k × threshold h, then the reset level alone.
+    Grids(Vec<SlipGrid>),
+}
+
+impl SlipSweep {
+    /// The grids, in order.
+    pub fn grids(&self) -> &[SlipGrid] {
+        match self {
+            SlipSweep::Grid(g) => std::slice::from_ref(g),
+            SlipSweep::Grids(g) => g,
+        }
+    }
+}
+
 /// A grid of CUSUM label settings: every combination of the values listed (an axis left
-/// empty keeps the spec's own value). Each setting is scored as its own study.
+/// empty keeps the spec's own value).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq, Default)]
 #[serde(deny_unknown_fields, default)]
-pub struct SlipSweep {
+pub struct SlipGrid {
     /// Values of the drift k (metres per frame).
     pub drift_k: Vec<f64>,
     /// Values of the threshold h (metres).
@@ -178,17 +199,23 @@ pub enum ClassWeight {
 }
 
 impl SlipSpec {
-    /// The settings of the sweep, in order (drift k, then threshold h, then reset level
-    /// varying fastest), each without a sweep; just these settings without one.
+    /// The settings of the sweep, in order (grid by grid; in a grid drift k, then threshold
+    /// h, then reset level varying fastest; a setting listed before is left out), each
+    /// without a sweep; just these settings without one.
     pub fn sweep_settings(&self) -> Vec<SlipSpec> {
         let one = SlipSpec { sweep: None, ..self.clone() };
         let Some(sweep) = &self.sweep else { return vec![one] };
         let axis = |values: &[f64], own: f64| if values.is_empty() { vec![own] } else { values.to_vec() };
-        let mut out = Vec::new();
-        for &drift_k in &axis(&sweep.drift_k, self.drift_k) {
-            for &threshold_h in &axis(&sweep.threshold_h, self.threshold_h) {
-                for &reset_level in &axis(&sweep.reset_level, self.reset_level) {
-                    out.push(SlipSpec { drift_k, threshold_h, reset_level, ..one.clone() });
+        let mut out: Vec<SlipSpec> = Vec::new();
+        for grid in sweep.grids() {
+            for &drift_k in &axis(&grid.drift_k, self.drift_k) {
+                for &threshold_h in &axis(&grid.threshold_h, self.threshold_h) {
+                    for &reset_level in &axis(&grid.reset_level, self.reset_level) {
+                        let s = SlipSpec { drift_k, threshold_h, reset_level, ..one.clone() };
+                        if !out.contains(&s) {
+                            out.push(s);
+                        }
+                    }
                 }
             }
         }
@@ -205,8 +232,14 @@ impl SlipSpec {
     pub fn validate(&self, path: &str) -> Vec<String> {
         let mut errors = Vec::new();
         if let Some(sweep) = &self.sweep {
-            if sweep.drift_k.is_empty() && sweep.threshold_h.is_empty() && sweep.reset_level.is_empty() {
-                errors.push(format!("{path}.sweep: must list values of drift_k, threshold_h or reset_level"));
+            for (i, g) in sweep.grids().iter().enumerate() {
+                if g.drift_k.is_empty() && g.threshold_h.is_empty() && g.reset_level.is_empty() {
+                    let at = if matches!(sweep, SlipSweep::Grids(_)) { format!("{path}.sweep[{i}]") } else { format!("{path}.sweep") };
+                    errors.push(format!("{at}: must list values of drift_k, threshold_h or reset_level"));
+                }
+            }
+            if sweep.grids().is_empty() {
+                errors.push(format!("{path}.sweep: must list at least one grid"));
             }
             if !self.enabled {
                 errors.push(format!("{path}.sweep: needs slip prediction on (enabled: true)"));
