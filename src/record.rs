@@ -304,8 +304,19 @@ impl Machine {
 pub struct Provenance {
     /// Hash of the normalised spec.
     pub spec_hash: String,
-    /// Hash of the cell's inputs (data, preprocessing, model, training, seed, fold, code version).
+    /// The scoring key: hash of every input of the record (the training key's inputs, and the
+    /// evaluation and slip settings); a record is reused when it matches.
     pub cell_key: String,
+    /// The training key: hash of what the cell's trained weights depend on (data,
+    /// preprocessing, splits, model and its options, training settings, seed, fold, device).
+    /// Absent in records written before the weight store.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_key: Option<String>,
+    /// The weights the record was scored with (a folder of the weight store, relative to the
+    /// results folder when it lies beside it); absent for a model without trained weights
+    /// and in records written before the weight store (`checkpoints/<cell>/`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<String>,
     /// Hash of the source data.
     pub data_hash: String,
     /// The data source, e.g. a folder or `synthetic(seed=7)`.
@@ -490,6 +501,52 @@ impl Manifest {
             anyhow::anyhow!("{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?", path.display(), dir.display())
         })?;
         serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "run manifest", e))
+    }
+}
+
+/// What a label-sensitivity run (`slip.sweep`) produced: one results folder per label
+/// setting inside its own folder, each a study of its own; `report` renders the sweep's
+/// tables from this and those folders alone.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SweepManifest {
+    /// [`RECORD_SCHEMA`].
+    pub schema: u32,
+    /// The spec's name.
+    pub spec_name: String,
+    /// The spec's description.
+    pub description: String,
+    /// Hash of the normalised spec (with its sweep).
+    pub spec_hash: String,
+    /// The normalised spec itself.
+    pub spec: serde_json::Value,
+    /// The settings in sweep order.
+    pub settings: Vec<SweepSetting>,
+}
+
+/// One label setting of a sweep and where its study lies.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SweepSetting {
+    /// Its results folder, relative to the sweep's folder (the setting's label).
+    pub dir: String,
+    /// CUSUM drift k (metres per frame).
+    pub drift_k: f64,
+    /// CUSUM threshold h (metres).
+    pub threshold_h: f64,
+    /// Reset level (metres).
+    pub reset_level: f64,
+    /// Whether these are the settings of the spec outside its sweep (the defaults).
+    pub is_default: bool,
+}
+
+impl SweepManifest {
+    /// File name of the sweep manifest inside a sweep's folder.
+    pub const FILE: &'static str = "sweep.json";
+
+    /// Reads `dir/sweep.json`, naming the file in errors.
+    pub fn read(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(Self::FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
+        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "sweep manifest", e))
     }
 }
 
