@@ -324,7 +324,8 @@ fn a_study_of_baselines_and_residual_models_compares_each_with_persistence() {
     let ridge = record("ridge-seed1");
     let fit = ridge.training.as_ref().expect("ridge reports its fit");
     assert!(fit["lambda"].as_f64().is_some_and(|l| l > 0.0) && fit["val_windows"].as_u64().unwrap() > 0, "{fit}");
-    assert!(out.dir.join("checkpoints/ridge-seed1/best.safetensors").is_file());
+    let ridge_weights = common::weights_of(&out.dir.parent().unwrap().join("weights"), "ridge-seed1");
+    assert!(ridge_weights.len() == 1 && ridge_weights[0].join("best.safetensors").is_file(), "the fitted ridge in the weight store: {ridge_weights:?}");
 
     let table1 = out.tables.split("Table 2").next().unwrap();
     for name in ["Drift", "Ridge", "MLP (residual)"] {
