@@ -19,7 +19,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
 use tactile_bench::models::cdna::{normalised_kernels, softmax_channels};
-use tactile_bench::models::conv::{apply_kernels, Channels, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d};
+use tactile_bench::models::conv::{
+    apply_kernels, Channels, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d,
+};
 use tactile_bench::models::layers::{Init, ParamStore};
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
 use tactile_bench::train::adam::Adam;
@@ -88,26 +90,44 @@ fn parts(c: &mut Criterion) {
     // ConvLSTMs: (input channels, hidden, side), Finn's state1 .. state7 on 64×64 images.
     let lstms = [(32, 32, 32), (32, 32, 32), (32, 64, 16), (64, 64, 16), (64, 128, 8), (128, 64, 16), (96, 32, 32)];
     for (i, &(cin, hidden, side)) in lstms.iter().enumerate() {
-        let cell = ConvLstm::new(&mut p, &format!("state{}", i + 1), cin, hidden, 5).unwrap().bind(Mode::Train).unwrap();
+        let cell =
+            ConvLstm::new(&mut p, &format!("state{}", i + 1), cin, hidden, 5).unwrap().bind(Mode::Train).unwrap();
         let x = Var::from_tensor(&rand(&[b, cin, side, side])).unwrap();
         let s0 = cell.step(&[Channels::All(&rand(&[b, cin, side, side]))], &ConvLstmState::zero()).unwrap();
-        g.bench_function(format!("state{} convlstm {cin}+{hidden}->{hidden} 5x5 {side}x{side} {}", i + 1, threads()), |bench| {
-            bench.iter(|| {
-                let s = cell.step(&[Channels::All(x.as_tensor())], &s0).unwrap();
-                black_box(fwd_bwd(s.h().unwrap().unwrap()))
-            })
-        });
+        g.bench_function(
+            format!("state{} convlstm {cin}+{hidden}->{hidden} 5x5 {side}x{side} {}", i + 1, threads()),
+            |bench| {
+                bench.iter(|| {
+                    let s = cell.step(&[Channels::All(x.as_tensor())], &s0).unwrap();
+                    black_box(fwd_bwd(s.h().unwrap().unwrap()))
+                })
+            },
+        );
     }
     // Strided convolutions (the input padded as TensorFlow's SAME).
-    for (name, cin, cout, k, side) in [("scale1_conv1", 3, 32, 5, 64), ("conv2", 32, 32, 3, 32), ("conv3", 64, 64, 3, 16)] {
-        let conv = StridedConv2d::new(&mut p, name, ConvShape { in_ch: cin, out_ch: cout, k, stride: 2, padding: 0, output_padding: 0 }, Init::PyTorch).unwrap();
+    for (name, cin, cout, k, side) in
+        [("scale1_conv1", 3, 32, 5, 64), ("conv2", 32, 32, 3, 32), ("conv3", 64, 64, 3, 16)]
+    {
+        let conv = StridedConv2d::new(
+            &mut p,
+            name,
+            ConvShape { in_ch: cin, out_ch: cout, k, stride: 2, padding: 0, output_padding: 0 },
+            Init::PyTorch,
+        )
+        .unwrap();
         let x = Var::from_tensor(&rand(&[b, cin, side + k - 2, side + k - 2])).unwrap();
         g.bench_function(format!("{name} conv {cin}->{cout} {k}x{k}/2 from {side}x{side} {}", threads()), |bench| {
             bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))
         });
     }
     for (name, ch, side) in [("convt1", 128, 8), ("convt2", 96, 16), ("convt3", 64, 32)] {
-        let conv = ConvTranspose2d::new(&mut p, name, ConvShape { in_ch: ch, out_ch: ch, k: 3, stride: 2, padding: 0, output_padding: 0 }, Init::PyTorch).unwrap();
+        let conv = ConvTranspose2d::new(
+            &mut p,
+            name,
+            ConvShape { in_ch: ch, out_ch: ch, k: 3, stride: 2, padding: 0, output_padding: 0 },
+            Init::PyTorch,
+        )
+        .unwrap();
         let x = Var::from_tensor(&rand(&[b, ch, side, side])).unwrap();
         g.bench_function(format!("{name} transposed {ch}->{ch} 3x3/2 from {side}x{side} {}", threads()), |bench| {
             bench.iter(|| black_box(fwd_bwd(conv.forward(x.as_tensor(), Mode::Train).unwrap())))
@@ -122,7 +142,9 @@ fn parts(c: &mut Criterion) {
             let kernels = normalised_kernels(raw.as_tensor(), 10, 3).unwrap();
             let transformed = apply_kernels(image.as_tensor(), &kernels.narrow(1, 0, 9).unwrap()).unwrap();
             let masks = softmax_channels(logits.as_tensor()).unwrap();
-            let candidates = Tensor::cat(&[&image.as_tensor().unsqueeze(1).unwrap(), generated.as_tensor(), &transformed], 1).unwrap();
+            let candidates =
+                Tensor::cat(&[&image.as_tensor().unsqueeze(1).unwrap(), generated.as_tensor(), &transformed], 1)
+                    .unwrap();
             black_box(fwd_bwd(candidates.broadcast_mul(&masks.unsqueeze(2).unwrap()).unwrap().sum(1).unwrap()))
         })
     });

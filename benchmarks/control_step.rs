@@ -33,7 +33,8 @@ fn setup(engine: EnginePath) -> (StreamPredictor, RawTrial, &'static str) {
     let opts = StreamOptions { engine };
     let registry = Registry::builtin();
     if let Some(dir) = std::env::var_os("TACTILE_STREAM_RESULTS") {
-        let data = std::env::var_os("TACTILE_DATA").expect("TACTILE_STREAM_RESULTS needs TACTILE_DATA for the trial's frames");
+        let data =
+            std::env::var_os("TACTILE_DATA").expect("TACTILE_STREAM_RESULTS needs TACTILE_DATA for the trial's frames");
         let t0 = Instant::now();
         let predictor = StreamPredictor::load(dir.as_ref(), Some("actp"), &registry, &opts).unwrap();
         // A cell's model, scaler and forests (their saved trees) load before the first step.
@@ -42,7 +43,12 @@ fn setup(engine: EnginePath) -> (StreamPredictor, RawTrial, &'static str) {
         let trial = raw.into_iter().filter(|t| t.folder == "test").max_by_key(|t| t.ee.len()).unwrap();
         return (predictor, trial, "trained ACTP and forest from TACTILE_STREAM_RESULTS, real test trial");
     }
-    let raw = tactile_bench::data::synthetic::generate(&SyntheticSpec { train_trials: 8, test_trials: 1, frames: 600, seed: 7 });
+    let raw = tactile_bench::data::synthetic::generate(&SyntheticSpec {
+        train_trials: 8,
+        test_trials: 1,
+        frames: 600,
+        seed: 7,
+    });
     let pre = PreprocessSpec::default();
     let trials: Vec<_> = raw.iter().map(|r| prepare(r, &pre)).collect();
     let train: Vec<_> = trials.iter().filter(|t| t.folder == "train").collect();
@@ -58,7 +64,9 @@ fn setup(engine: EnginePath) -> (StreamPredictor, RawTrial, &'static str) {
     }
     let forest = samples.fit(&ForestSpec::default()).unwrap();
     let model = registry.build("actp", &ModelConfig::study()).unwrap();
-    let predictor = StreamPredictor::new(model, &pre, scaler, vec![(10, forest)], SlipFeatures::FrameAndDelta, 10, 10, &opts).unwrap();
+    let predictor =
+        StreamPredictor::new(model, &pre, scaler, vec![(10, forest)], SlipFeatures::FrameAndDelta, 10, 10, &opts)
+            .unwrap();
     let trial = raw.into_iter().find(|t| t.folder == "test").unwrap();
     (predictor, trial, "seeded ACTP, forest on synthetic data, synthetic trial")
 }
@@ -143,7 +151,9 @@ fn fast_steps(c: &mut Criterion) {
             let a = vec![0.5f32; rows * cell.pose_len()];
             let mut s = vec![0f32; rows * cell.state_len()];
             let mut o = vec![0f32; rows * TACTILE_DIM];
-            g.bench_function(format!("hidden{hidden}_windows{rows}"), |b| b.iter(|| cell.step(&x, &a, &a, &mut s, black_box(&mut o))));
+            g.bench_function(format!("hidden{hidden}_windows{rows}"), |b| {
+                b.iter(|| cell.step(&x, &a, &a, &mut s, black_box(&mut o)))
+            });
         }
     }
     g.finish();

@@ -31,7 +31,9 @@ fn data_load(c: &mut Criterion) {
         }
         None => {
             let spec = DataSpec { source: DataSource::Synthetic, ..Default::default() };
-            g.bench_function("synthetic_generate_and_preprocess", |b| b.iter(|| black_box(load_dataset(&spec, &pre).unwrap())));
+            g.bench_function("synthetic_generate_and_preprocess", |b| {
+                b.iter(|| black_box(load_dataset(&spec, &pre).unwrap()))
+            });
         }
     }
     g.finish();

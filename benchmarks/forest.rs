@@ -10,8 +10,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use linfa::prelude::Fit;
 use linfa::Dataset;
 use std::hint::black_box;
-use tactile_bench::slip::synthetic::synthetic_problem;
 use tactile_bench::slip::pipeline::{frame, Samples};
+use tactile_bench::slip::synthetic::synthetic_problem;
 use tactile_bench::slip::{ForestSpec, SlipFeatures, SlipForestParams};
 
 fn forest(c: &mut Criterion) {
@@ -39,7 +39,8 @@ fn train_split(c: &mut Criterion) {
     let Some(dir) = std::env::var_os("TACTILE_DATA") else { return };
     let pre = tactile_bench::spec::PreprocessSpec::default();
     let (raw, _, _) = tactile_bench::data::flat::load_flat(dir.as_ref(), 1).unwrap();
-    let trials: Vec<_> = raw.iter().filter(|r| r.folder == "train").map(|r| tactile_bench::data::preprocess::prepare(r, &pre)).collect();
+    let trials: Vec<_> =
+        raw.iter().filter(|r| r.folder == "train").map(|r| tactile_bench::data::preprocess::prepare(r, &pre)).collect();
     let refs: Vec<_> = trials.iter().collect();
     let scaler = tactile_bench::data::scaler::Scaler::fit(&refs);
     let slip = tactile_bench::slip::SlipSpec::default();
@@ -54,7 +55,9 @@ fn train_split(c: &mut Criterion) {
     let mut group = c.benchmark_group("slip_forest");
     group.sample_size(10).warm_up_time(std::time::Duration::from_secs(1));
     let spec = ForestSpec::default();
-    group.bench_function(format!("fit_train_split_{}x96_100_trees", samples.len()), |b| b.iter(|| black_box(samples.fit(&spec).unwrap())));
+    group.bench_function(format!("fit_train_split_{}x96_100_trees", samples.len()), |b| {
+        b.iter(|| black_box(samples.fit(&spec).unwrap()))
+    });
     group.finish();
 }
 

@@ -71,8 +71,18 @@ fn layers(c: &mut Criterion) {
     let mut g = c.benchmark_group("svg_layers");
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(4));
     let k4 = |in_ch, out_ch, stride, padding| ConvShape { in_ch, out_ch, k: 4, stride, padding, output_padding: 0 };
-    let down = [("encoder c1", k4(3, 32, 2, 1), 32), ("encoder c2", k4(32, 64, 2, 1), 16), ("encoder c3", k4(64, 128, 2, 1), 8), ("encoder c4", k4(128, 256, 1, 0), 4)];
-    let up = [("decoder upc1", k4(256, 256, 1, 0), 1), ("decoder upc2", k4(384, 64, 2, 1), 4), ("decoder upc3", k4(128, 32, 2, 1), 8), ("decoder upc4", k4(64, 3, 2, 1), 16)];
+    let down = [
+        ("encoder c1", k4(3, 32, 2, 1), 32),
+        ("encoder c2", k4(32, 64, 2, 1), 16),
+        ("encoder c3", k4(64, 128, 2, 1), 8),
+        ("encoder c4", k4(128, 256, 1, 0), 4),
+    ];
+    let up = [
+        ("decoder upc1", k4(256, 256, 1, 0), 1),
+        ("decoder upc2", k4(384, 64, 2, 1), 4),
+        ("decoder upc3", k4(128, 32, 2, 1), 8),
+        ("decoder upc4", k4(64, 3, 2, 1), 16),
+    ];
     let all = down.iter().map(|&(l, s, h)| (l, s, h, false)).chain(up.iter().map(|&(l, s, h)| (l, s, h, true)));
     for (label, shape, side, transposed) in all {
         let n = if transposed { 16 * 19 } else { 16 * 20 };
@@ -107,7 +117,9 @@ fn layers(c: &mut Criterion) {
         };
         let impls: [(&str, &dyn Fn(Mode) -> Tensor); 2] = [("ours", &*ours), ("candle", &candle)];
         for (which, run) in impls {
-            g.bench_function(format!("{label} forward {which} {}", threads()), |bench| bench.iter(|| black_box(run(Mode::Eval))));
+            g.bench_function(format!("{label} forward {which} {}", threads()), |bench| {
+                bench.iter(|| black_box(run(Mode::Eval)))
+            });
             g.bench_function(format!("{label} forward+backward {which} {}", threads()), |bench| {
                 bench.iter(|| black_box(run(Mode::Train).sum_all().unwrap().backward().unwrap()))
             });

@@ -115,7 +115,9 @@ pub fn compare(current: &Metrics, baseline: &Metrics, spec: &CheckSpec) -> Vec<C
 /// The comparisons that moved at all, as a table, with the verdict column.
 pub fn render(comparisons: &[Comparison]) -> String {
     let mut table = comfy_table::Table::new();
-    table.load_style(comfy_table::presets::UTF8_FULL).set_header(vec!["model", "metric", "baseline", "current", "change", "verdict"]);
+    table
+        .load_style(comfy_table::presets::UTF8_FULL)
+        .set_header(vec!["model", "metric", "baseline", "current", "change", "verdict"]);
     let fmt = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.6}"));
     let mut moved = 0;
     for c in comparisons.iter().filter(|c| c.regressed || c.baseline != c.current) {
@@ -124,7 +126,13 @@ pub fn render(comparisons: &[Comparison]) -> String {
             (Some(b), Some(a)) => format!("{:+.6}", a - b),
             _ => "—".into(),
         };
-        let verdict = if c.regressed { "REGRESSION" } else if c.baseline.is_none() { "new" } else { "within tolerance" };
+        let verdict = if c.regressed {
+            "REGRESSION"
+        } else if c.baseline.is_none() {
+            "new"
+        } else {
+            "within tolerance"
+        };
         table.add_row(vec![c.model.clone(), c.metric.clone(), fmt(c.baseline), fmt(c.current), change, verdict.into()]);
     }
     if moved == 0 {
@@ -136,7 +144,8 @@ pub fn render(comparisons: &[Comparison]) -> String {
 
 /// Reads a baseline file, naming it in errors.
 pub fn read_baseline(path: &Path) -> anyhow::Result<Baseline> {
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read baseline: {e}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read baseline: {e}", path.display()))?;
     serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a valid baseline: {e}", path.display()))
 }
 

@@ -358,14 +358,18 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             std::fs::create_dir_all(root.join(&spec.name).join("slurm"))?;
             match out {
                 Some(file) => {
-                    crate::record::write_atomic(&file, script.as_bytes()).map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
+                    crate::record::write_atomic(&file, script.as_bytes())
+                        .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
                     eprintln!("wrote {}: `sbatch {0}` (array only) or `bash {0}` (array and merge)", file.display());
                 }
                 None => print!("{script}"),
             }
         }
         Command::Check { dir, baseline, tolerance_scale } => {
-            anyhow::ensure!(tolerance_scale >= 1.0, "--tolerance-scale must be >= 1 (the spec's tolerances or looser), got {tolerance_scale}");
+            anyhow::ensure!(
+                tolerance_scale >= 1.0,
+                "--tolerance-scale must be >= 1 (the spec's tolerances or looser), got {tolerance_scale}"
+            );
             let (report, passed) = crate::check::check(&dir, &baseline, tolerance_scale)?;
             print!("{report}");
             anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
@@ -430,13 +434,25 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 let labels: Vec<_> = ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &slip)).collect();
                 for (t, l) in ds.trials.iter().zip(&labels) {
                     let path = out.join(format!("{}-{}.png", t.folder, t.name));
-                    crate::slip::plots::plot_labels(&path, &format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id), &l.z_filled, &l.statistic, &l.labels)?;
+                    crate::slip::plots::plot_labels(
+                        &path,
+                        &format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id),
+                        &l.z_filled,
+                        &l.statistic,
+                        &l.labels,
+                    )?;
                 }
                 let info: Vec<_> = ds
                     .trials
                     .iter()
                     .zip(&labels)
-                    .map(|(t, l)| crate::slip::TrialLabelInfo { name: &t.name, split: &t.folder, object: t.meta.object_id, dropped: t.meta.dropped, labels: l })
+                    .map(|(t, l)| crate::slip::TrialLabelInfo {
+                        name: &t.name,
+                        split: &t.folder,
+                        object: t.meta.object_id,
+                        dropped: t.meta.dropped,
+                        labels: l,
+                    })
                     .collect();
                 print!("{}", crate::slip::summarize(&info).render());
                 if ds.hash == crate::data::flat::STUDY_DATA_HASH {
@@ -446,7 +462,11 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;
-                let dir = data.path.clone().or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from)).unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_PATH));
+                let dir = data
+                    .path
+                    .clone()
+                    .or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from))
+                    .unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_PATH));
                 crate::data::fetch::fetch(&dir)?;
             }
         },

@@ -6,6 +6,8 @@
 //! (metrics per trial and horizon step) → [`report`] (the study's tables), tied together by
 //! [`runner`] and driven from [`cli`].
 
+#![warn(missing_docs)]
+
 pub mod allocator;
 pub mod check;
 pub mod cli;

@@ -232,7 +232,8 @@ pub struct GroundTruthRecord {
 impl GroundTruthRecord {
     /// Reads a record, naming the file in errors.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
         serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "ground-truth slip record", e))
     }
 }
@@ -296,7 +297,6 @@ impl Machine {
             device: None,
         }
     }
-
 }
 
 /// Where a record's numbers came from.
@@ -412,8 +412,8 @@ impl ResultRecord {
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read result record: {e}", path.display()))?;
-        let rec: ResultRecord = serde_json::from_str(&text)
-            .map_err(|e| crate::recovery::damaged(path, "result record", e))?;
+        let rec: ResultRecord =
+            serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "result record", e))?;
         if rec.schema != RECORD_SCHEMA {
             anyhow::bail!("{}: record schema {} (this build reads {RECORD_SCHEMA})", path.display(), rec.schema);
         }
@@ -498,7 +498,11 @@ impl Manifest {
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join(Self::FILE);
         let text = std::fs::read_to_string(&path).map_err(|e| {
-            anyhow::anyhow!("{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?", path.display(), dir.display())
+            anyhow::anyhow!(
+                "{}: cannot read the run manifest ({e}); is {} a results folder written by `run`?",
+                path.display(),
+                dir.display()
+            )
         })?;
         serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "run manifest", e))
     }
@@ -545,7 +549,8 @@ impl SweepManifest {
     /// Reads `dir/sweep.json`, naming the file in errors.
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join(Self::FILE);
-        let text = std::fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
         serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "sweep manifest", e))
     }
 }

@@ -83,7 +83,8 @@ pub fn spec_of(dir: &Path, name: &str, output_dir: Option<&Path>) -> (String, Op
 pub fn cell_recovery(e: anyhow::Error, dir: &Path, manifest: &Manifest, index: usize) -> anyhow::Error {
     let output_dir = manifest.spec["output"]["dir"].as_str().map(PathBuf::from);
     let (spec, out) = spec_of(dir, &manifest.spec_name, output_dir.as_deref());
-    let stem = manifest.records.get(index).and_then(|r| Path::new(r).file_stem()).and_then(|s| s.to_str()).unwrap_or("?");
+    let stem =
+        manifest.records.get(index).and_then(|r| Path::new(r).file_stem()).and_then(|s| s.to_str()).unwrap_or("?");
     anyhow::anyhow!(
         "{e:#}\nto recover, recompute cell {index} ({stem}): `{}`, then `tactile-bench report {}`{}",
         run_command(&spec, out.as_deref(), Some(index), true),

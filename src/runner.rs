@@ -8,10 +8,12 @@ use crate::data::windows::{build_batch, window_starts};
 use crate::data::{Dataset, ScaledTrial, WindowRef};
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
-use crate::record::{self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore};
+use crate::record::{
+    self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore,
+};
+use crate::report;
 use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
 use crate::slip::SlipForest;
-use crate::report;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
 use candle_core::Device;
@@ -65,7 +67,8 @@ impl Selection {
     pub fn parse_shard(text: &str) -> anyhow::Result<Self> {
         let bad = || anyhow::anyhow!("--shard: expected k/n with 0 <= k < n (e.g. 0/4), got {text:?}");
         let (k, n) = text.split_once('/').ok_or_else(bad)?;
-        let (index, count): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        let (index, count): (usize, usize) =
+            (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
         anyhow::ensure!(index < count, bad());
         Ok(Selection::Shard { index, count })
     }
@@ -81,7 +84,11 @@ impl Selection {
 
     fn check(self, cells: usize) -> anyhow::Result<()> {
         if let Selection::Cell(c) = self {
-            anyhow::ensure!(c < cells, "--cell {c}: the spec has {cells} cells (indices 0..={})", cells.saturating_sub(1));
+            anyhow::ensure!(
+                c < cells,
+                "--cell {c}: the spec has {cells} cells (indices 0..={})",
+                cells.saturating_sub(1)
+            );
         }
         Ok(())
     }
@@ -121,7 +128,11 @@ pub fn load_validated(path: &Path, registry: &Registry) -> anyhow::Result<(Spec,
 
 /// [`load_validated`] with `device` (if given) in place of the spec's `device:`, validated
 /// like it.
-pub fn load_validated_on(path: &Path, registry: &Registry, device: Option<&str>) -> anyhow::Result<(Spec, Vec<String>)> {
+pub fn load_validated_on(
+    path: &Path,
+    registry: &Registry,
+    device: Option<&str>,
+) -> anyhow::Result<(Spec, Vec<String>)> {
     let mut spec = spec::load_spec(path)?;
     if let Some(d) = device {
         spec.device = Some(d.to_string());
@@ -227,7 +238,11 @@ struct ScoreCache(std::sync::Mutex<std::collections::HashMap<String, std::sync::
 
 impl ScoreCache {
     /// The scores under `key`, computing them with `score` the first time.
-    fn get_or(&self, key: String, score: impl FnOnce() -> anyhow::Result<Vec<eval::Scored>>) -> anyhow::Result<std::sync::Arc<Vec<eval::Scored>>> {
+    fn get_or(
+        &self,
+        key: String,
+        score: impl FnOnce() -> anyhow::Result<Vec<eval::Scored>>,
+    ) -> anyhow::Result<std::sync::Arc<Vec<eval::Scored>>> {
         if let Some(hit) = self.0.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
             return Ok(hit.clone());
         }
@@ -238,7 +253,13 @@ impl ScoreCache {
 }
 
 /// Runs the cells of one study (no sweep), sharing evaluated cells through `cache` when given.
-fn run_spec(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions, cache: Option<&ScoreCache>) -> anyhow::Result<RunOutcome> {
+fn run_spec(
+    spec: Spec,
+    path: &Path,
+    registry: &Registry,
+    opts: &RunOptions,
+    cache: Option<&ScoreCache>,
+) -> anyhow::Result<RunOutcome> {
     // Opened first, so that a missing GPU is reported before anything is loaded or trained.
     let device = spec.device()?;
     let device_label = device_label(&spec, &device);
@@ -270,7 +291,19 @@ fn run_spec(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions, cac
         !opts.force && ResultRecord::read(&record_path(c)).is_ok_and(|r| r.provenance.cell_key == key)
     };
     if opts.dry_run {
-        let tables = dry_run::listing(&spec, path, registry, &ds, &dir, &cells, &keys, &training_keys, &cached, opts.select, device_label.as_deref())?;
+        let tables = dry_run::listing(
+            &spec,
+            path,
+            registry,
+            &ds,
+            &dir,
+            &cells,
+            &keys,
+            &training_keys,
+            &cached,
+            opts.select,
+            device_label.as_deref(),
+        )?;
         return Ok(RunOutcome { dir, tables });
     }
     let scaled: Vec<(Scaler, Vec<ScaledTrial>)> = folds.iter().map(|f| scale(&spec, &ds, f)).collect();
@@ -303,7 +336,8 @@ fn run_spec(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions, cac
             let first = cells.iter().position(|c| std::ptr::eq(c.fold, fold));
             if first.is_some_and(|i| opts.select.includes(i)) {
                 let file = ground_truth_file(fold);
-                let path = lock::lock_path(&dir, &Path::new(&file).file_stem().expect("a record file").to_string_lossy());
+                let path =
+                    lock::lock_path(&dir, &Path::new(&file).file_stem().expect("a record file").to_string_lossy());
                 if let Some(h) = lock::run_locked(&path, || ground_truth_slip(&study, fold, trials, opts.force))? {
                     eprintln!("ground-truth slip forest: being computed by {h}; going on");
                     held_folds.push((path, fold, trials));
@@ -342,7 +376,12 @@ fn run_spec(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions, cac
     let held_cells = std::sync::Mutex::new(Vec::new());
     let attempt = |i: usize| -> anyhow::Result<()> {
         if let Some(h) = lock::run_locked(&lock::lock_path(&dir, &cells[i].id.stem()), || compute(i, false))? {
-            eprintln!("[{}/{}] {}: being computed by {h}; going on, its record is picked up when it appears", i + 1, cells.len(), cells[i].id.stem());
+            eprintln!(
+                "[{}/{}] {}: being computed by {h}; going on, its record is picked up when it appears",
+                i + 1,
+                cells.len(),
+                cells[i].id.stem()
+            );
             held_cells.lock().unwrap_or_else(|e| e.into_inner()).push(i);
         }
         Ok(())
@@ -485,7 +524,9 @@ pub fn cell_weights_dir(weights: &Path, stem: &str, training_key: &str) -> PathB
 /// `path` relative to `base` (both made absolute against the working folder), so that a
 /// record names weights beside its results folder by a path that moves with both.
 fn relative_to(path: &Path, base: &Path) -> PathBuf {
-    let (Ok(path), Ok(base)) = (std::path::absolute(path), std::path::absolute(base)) else { return path.to_path_buf() };
+    let (Ok(path), Ok(base)) = (std::path::absolute(path), std::path::absolute(base)) else {
+        return path.to_path_buf();
+    };
     let (p, b): (Vec<_>, Vec<_>) = (path.components().collect(), base.components().collect());
     let common = p.iter().zip(&b).take_while(|(x, y)| x == y).count();
     if common == 0 {
@@ -571,7 +612,13 @@ fn model_config(spec: &Spec, c: &Cell, pose_dim: usize, device: Device) -> Model
 /// Computes cell `c` under its scoring and training keys `(key, training_key)`: trains its
 /// model (or reuses its trained weights from the weight store), scores it and returns its
 /// record.
-fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: &Scaler, trials: &[ScaledTrial]) -> anyhow::Result<ResultRecord> {
+fn run_cell(
+    study: &Study,
+    c: &Cell,
+    (key, training_key): (&str, &str),
+    scaler: &Scaler,
+    trials: &[ScaledTrial],
+) -> anyhow::Result<ResultRecord> {
     let (spec, ds) = (study.spec, study.ds);
     let (context, horizon) = c.model.window(&spec.preprocess);
     let cfg = model_config(spec, c, trials.first().map_or(6, |t| t.pose_dim), study.device.clone());
@@ -603,7 +650,8 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
     let score = || eval::score_trials(model.as_ref(), trials, &jobs, &settings, spec.evaluation.threads);
     let scored = match study.scores {
         Some(cache) => {
-            let key = serde_json::json!({ "training": training_key, "evaluation": evaluation_key(spec), "horizon": eval_h });
+            let key =
+                serde_json::json!({ "training": training_key, "evaluation": evaluation_key(spec), "horizon": eval_h });
             cache.get_or(record::sha256_hex(key.to_string().as_bytes()), score)?
         }
         None => std::sync::Arc::new(score()?),
@@ -611,7 +659,14 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
     for (&(index, role), s) in jobs.iter().zip(scored.iter()) {
         let t = &ds.trials[index];
         if index == traced {
-            trace = Some(make_trace(&t.name, &trials[index], s, (context, eval_h), spec.evaluation.test_stride, &spec.evaluation.table_steps));
+            trace = Some(make_trace(
+                &t.name,
+                &trials[index],
+                s,
+                (context, eval_h),
+                spec.evaluation.test_stride,
+                &spec.evaluation.table_steps,
+            ));
         }
         if !steps.is_empty() {
             let per_step = predicted_samples(&study.labels[index], &trials[index], s, context, eval_h, &steps, kind);
@@ -634,7 +689,10 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
-        let tests = test_trials(study, test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])));
+        let tests = test_trials(
+            study,
+            test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])),
+        );
         let (result, forest) = forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?;
         save_forest(study, c, k, &train_samples[j], &forest)?;
         slip.push(result);
@@ -660,9 +718,7 @@ fn run_cell(study: &Study, c: &Cell, (key, training_key): (&str, &str), scaler: 
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
             crates: record::crate_versions(),
             machine: Machine { device: study.device_label.clone(), ..Machine::current(spec.training.threads) },
-            created_unix: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_secs()),
+            created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
             alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
         },
         timings: Timings { train_s, eval_s },
@@ -770,7 +826,8 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
             .map(|&(i, role)| {
                 let tactile = &trials[i].tactile;
                 let mut samples = Samples::new(kind);
-                let starts = window_starts(trials[i].len(), c, h, spec.evaluation.test_stride, spec.preprocess.window_starts);
+                let starts =
+                    window_starts(trials[i].len(), c, h, spec.evaluation.test_stride, spec.preprocess.window_starts);
                 for &start in &starts {
                     let f = start + c - 1 + k;
                     samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);
@@ -778,7 +835,8 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
                 (i, role, starts.first().map_or(0, |s0| s0 + c - 1), samples)
             })
             .collect();
-        let tests = test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
+        let tests =
+            test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
         slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?.0);
     }
     let rec = GroundTruthRecord {
@@ -823,7 +881,14 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
 
 /// Keeps a trial's predictions at the table steps within the scored horizon `h` (windows
 /// `stride` frames apart).
-fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize, usize), stride: usize, steps: &[usize]) -> Trace {
+fn make_trace(
+    name: &str,
+    trial: &ScaledTrial,
+    s: &eval::Scored,
+    (c, h): (usize, usize),
+    stride: usize,
+    steps: &[usize],
+) -> Trace {
     let d = crate::data::TACTILE_DIM;
     let first = s.starts.first().copied().unwrap_or(0);
     Trace {
@@ -836,7 +901,9 @@ fn make_trace(name: &str, trial: &ScaledTrial, s: &eval::Scored, (c, h): (usize,
                 step: k,
                 first_frame: first + c + k - 1,
                 stride,
-                values: (0..s.windows).flat_map(|w| s.predictions[(w * h + k - 1) * d..(w * h + k) * d].iter().copied()).collect(),
+                values: (0..s.windows)
+                    .flat_map(|w| s.predictions[(w * h + k - 1) * d..(w * h + k) * d].iter().copied())
+                    .collect(),
             })
             .collect(),
     }
@@ -957,14 +1024,19 @@ fn fit_closed_form(
     make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<crate::models::Batch>,
 ) -> anyhow::Result<serde_json::Value> {
     eprintln!("  fitting in closed form on {} windows ({} validation)", train.len(), val.len());
-    let windows = crate::models::FitWindows { train, val, batch_size: settings.batch_size, loss: settings.loss, make_batch };
+    let windows =
+        crate::models::FitWindows { train, val, batch_size: settings.batch_size, loss: settings.loss, make_batch };
     let report = model
         .fit_closed_form(&windows)
         .ok_or_else(|| anyhow::anyhow!("{} has fitted variables but no closed-form fit", model.info().name))??;
     let dir = &settings.checkpoint_dir;
     std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
     let meta = std::collections::HashMap::from([("tag".to_string(), settings.tag.clone())]);
-    train::checkpoint::save_tensors(&dir.join(train::checkpoint::BEST), &train::checkpoint::named_weights(fitted), meta)?;
+    train::checkpoint::save_tensors(
+        &dir.join(train::checkpoint::BEST),
+        &train::checkpoint::named_weights(fitted),
+        meta,
+    )?;
     Ok(report)
 }
 

@@ -22,7 +22,14 @@ fn quote(s: &str) -> String {
 /// The sbatch script of `spec` (read from `spec_path`): results under `results_root`
 /// (absolute), the binary `exe`, working directory `workdir` (relative spec paths such as
 /// `data.path` and `data.cache_dir` resolve there).
-pub fn sbatch_script(spec_path: &Path, spec: &Spec, registry: &Registry, results_root: &Path, exe: &Path, workdir: &Path) -> anyhow::Result<String> {
+pub fn sbatch_script(
+    spec_path: &Path,
+    spec: &Spec,
+    registry: &Registry,
+    results_root: &Path,
+    exe: &Path,
+    workdir: &Path,
+) -> anyhow::Result<String> {
     let cells = crate::runner::cell_ids(spec, registry);
     anyhow::ensure!(!cells.is_empty(), "{}: the spec has no cell to run (no registered model)", spec_path.display());
     let slurm = spec.slurm.clone().unwrap_or_default();
@@ -48,7 +55,11 @@ pub fn sbatch_script(spec_path: &Path, spec: &Spec, registry: &Registry, results
     merge.push("--kill-on-invalid-dep=yes".into());
 
     let mut out = String::from("#!/bin/bash\n");
-    out += &format!("# tactile-bench: spec {:?} ({}) as a Slurm job array, one task per cell.\n", spec.name, spec_path.display());
+    out += &format!(
+        "# tactile-bench: spec {:?} ({}) as a Slurm job array, one task per cell.\n",
+        spec.name,
+        spec_path.display()
+    );
     out += "# Written by `tactile-bench plan SPEC --slurm`.\n#\n";
     out += "#   sbatch THIS_FILE   submits the array; merge afterwards with the `report` line below\n";
     out += "#   bash THIS_FILE     submits the array and a merge job that runs once every task succeeded\n#\n";

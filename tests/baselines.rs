@@ -26,7 +26,8 @@ fn values(t: &Tensor) -> Vec<f32> {
 
 /// A batch of one window whose frame t, channel ch is `f(t, ch)`; poses zero.
 fn window(c: usize, h: usize, f: impl Fn(usize, usize) -> f32) -> Batch {
-    let frames: Vec<f32> = (0..c + h).flat_map(|t| (0..TACTILE_DIM).map(move |ch| (t, ch))).map(|(t, ch)| f(t, ch)).collect();
+    let frames: Vec<f32> =
+        (0..c + h).flat_map(|t| (0..TACTILE_DIM).map(move |ch| (t, ch))).map(|(t, ch)| f(t, ch)).collect();
     Batch {
         frames: Tensor::from_vec(frames, (1, c + h, TACTILE_DIM), &Device::Cpu).unwrap(),
         poses: Tensor::zeros((1, c + h, 6), candle_core::DType::F32, &Device::Cpu).unwrap(),
@@ -68,7 +69,10 @@ fn drift_extrapolates_the_slope_of_the_last_k_frames_and_clamps() {
     // The default k is the whole context, the same as k = c here.
     let default = build("drift", &ModelConfig { context: c, horizon: h, ..ModelConfig::study() });
     let all = build("drift", &ModelConfig { context: c, horizon: h, options: options("k: 5"), ..ModelConfig::study() });
-    assert_eq!(values(&default.forward(&batch, Mode::Eval).unwrap()), values(&all.forward(&batch, Mode::Eval).unwrap()));
+    assert_eq!(
+        values(&default.forward(&batch, Mode::Eval).unwrap()),
+        values(&all.forward(&batch, Mode::Eval).unwrap())
+    );
     for bad in ["k: 1", "k: 6", "slope: 2"] {
         let cfg = ModelConfig { context: c, horizon: h, options: options(bad), ..ModelConfig::study() };
         let err = format!("{:#}", Registry::builtin().build("drift", &cfg).err().unwrap());
@@ -139,7 +143,13 @@ fn gauss_jordan(mut a: Vec<f64>, mut b: Vec<f64>, d: usize, q: usize) -> Vec<f64
 fn ridge_matches_the_closed_form_solution_computed_independently() {
     let (c, h, p, n, lambda) = (3usize, 2usize, 6usize, 300usize, 0.01f64);
     let (frames, poses) = linear_windows(n, c, h, p, 0.003, 5);
-    let cfg = ModelConfig { context: c, horizon: h, pose_dim: p, options: options(&format!("lambdas: [{lambda}]")), ..ModelConfig::study() };
+    let cfg = ModelConfig {
+        context: c,
+        horizon: h,
+        pose_dim: p,
+        options: options(&format!("lambdas: [{lambda}]")),
+        ..ModelConfig::study()
+    };
     let model = build("ridge", &cfg);
     assert_eq!(model.info().parameters, (c * 48 + (h + 1) * p + 1) * h * 48);
     assert!(model.info().features.action_conditioned && model.varmap().is_none() && model.fitted_vars().is_some());
@@ -221,15 +231,30 @@ fn ridge_chooses_lambda_on_the_validation_windows() {
     };
     let refs: Vec<WindowRef> = (0..200).map(|start| WindowRef { trial: 0, start }).collect();
     let (train, val) = refs.split_at(160);
-    let cfg = ModelConfig { context: c, horizon: h, pose_dim: p, options: options("lambdas: [100.0, 0.000001, 1.0]"), ..ModelConfig::study() };
+    let cfg = ModelConfig {
+        context: c,
+        horizon: h,
+        pose_dim: p,
+        options: options("lambdas: [100.0, 0.000001, 1.0]"),
+        ..ModelConfig::study()
+    };
     let model = build("ridge", &cfg);
-    let report = model.fit_closed_form(&FitWindows { train, val, batch_size: 50, loss: LossKind::L1, make_batch: &batch_of }).unwrap().unwrap();
+    let report = model
+        .fit_closed_form(&FitWindows { train, val, batch_size: 50, loss: LossKind::L1, make_batch: &batch_of })
+        .unwrap()
+        .unwrap();
     // Nearly noise-free linear data: the least regularised fit validates best.
     assert_eq!(report["lambda"], 1e-6, "{report}");
     let losses: Vec<f64> = report["losses"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert!(losses[1] < losses[2] && losses[2] < losses[0], "{losses:?}");
     for bad in ["lambdas: []", "lambdas: [0.0]", "lambda: 1.0"] {
-        let err = format!("{:#}", Registry::builtin().build("ridge", &ModelConfig { options: options(bad), ..ModelConfig::study() }).err().unwrap());
+        let err = format!(
+            "{:#}",
+            Registry::builtin()
+                .build("ridge", &ModelConfig { options: options(bad), ..ModelConfig::study() })
+                .err()
+                .unwrap()
+        );
         assert!(err.contains("ridge") && err.contains(bad.split(':').next().unwrap()), "{bad}: {err}");
     }
 }
@@ -247,7 +272,10 @@ fn residual_adds_the_last_frame_to_every_trained_model_and_starts_as_persistence
     for name in registry.names() {
         let plain = registry.build(name, &cfg).unwrap();
         if plain.varmap().is_none() {
-            let err = format!("{:#}", registry.build(name, &residual_cfg).err().unwrap_or_else(|| panic!("{name}: residual accepted")));
+            let err = format!(
+                "{:#}",
+                registry.build(name, &residual_cfg).err().unwrap_or_else(|| panic!("{name}: residual accepted"))
+            );
             assert!(err.contains(name) && err.contains("residual"), "{name}: {err}");
             continue;
         }
@@ -267,12 +295,19 @@ fn residual_adds_the_last_frame_to_every_trained_model_and_starts_as_persistence
                 var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
             }
             let persistence = registry.build("persistence", &cfg).unwrap().forward(&batch, Mode::Eval).unwrap();
-            assert_eq!(values(&residual.forward(&batch, Mode::Eval).unwrap()), values(&persistence), "{name}: zero change is persistence");
+            assert_eq!(
+                values(&residual.forward(&batch, Mode::Eval).unwrap()),
+                values(&persistence),
+                "{name}: zero change is persistence"
+            );
             checked.push(name);
         }
     }
     assert_eq!(checked, ZERO_OUTPUT_AT_ZERO_WEIGHTS, "every zero-output model was checked against persistence");
-    let err = format!("{:#}", registry.build("mlp", &ModelConfig { options: options("residual: yes"), ..cfg.clone() }).err().unwrap());
+    let err = format!(
+        "{:#}",
+        registry.build("mlp", &ModelConfig { options: options("residual: yes"), ..cfg.clone() }).err().unwrap()
+    );
     assert!(err.contains("residual") && err.contains("true or false"), "{err}");
 }
 
@@ -284,10 +319,14 @@ fn residual_training_loss_is_the_loss_of_the_residual_prediction() {
         let batch = common::random_batch(model.as_ref(), &cfg, 3, 8);
         for kind in [LossKind::L1, LossKind::Mse] {
             let loss = model.training_loss(&batch, kind).unwrap().to_scalar::<f32>().unwrap();
-            let direct = tactile_bench::train::loss::horizon_loss(kind, &model.forward(&batch, Mode::Train).unwrap(), &batch.target().unwrap())
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let direct = tactile_bench::train::loss::horizon_loss(
+                kind,
+                &model.forward(&batch, Mode::Train).unwrap(),
+                &batch.target().unwrap(),
+            )
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
             assert!((loss - direct).abs() <= 1e-6 * direct.abs().max(1.0), "{name} {kind:?}: {loss} vs {direct}");
         }
     }
@@ -325,7 +364,10 @@ fn a_study_of_baselines_and_residual_models_compares_each_with_persistence() {
     let fit = ridge.training.as_ref().expect("ridge reports its fit");
     assert!(fit["lambda"].as_f64().is_some_and(|l| l > 0.0) && fit["val_windows"].as_u64().unwrap() > 0, "{fit}");
     let ridge_weights = common::weights_of(&out.dir.parent().unwrap().join("weights"), "ridge-seed1");
-    assert!(ridge_weights.len() == 1 && ridge_weights[0].join("best.safetensors").is_file(), "the fitted ridge in the weight store: {ridge_weights:?}");
+    assert!(
+        ridge_weights.len() == 1 && ridge_weights[0].join("best.safetensors").is_file(),
+        "the fitted ridge in the weight store: {ridge_weights:?}"
+    );
 
     let table1 = out.tables.split("Table 2").next().unwrap();
     for name in ["Drift", "Ridge", "MLP (residual)"] {
@@ -362,7 +404,11 @@ fn a_study_of_baselines_and_residual_models_compares_each_with_persistence() {
             },
         )
         .unwrap();
-        assert!(cells[diff].starts_with(&format!("{:+.3} [", 100.0 * c.mean_diff)), "{name}: {cells:?} vs {}", c.mean_diff);
+        assert!(
+            cells[diff].starts_with(&format!("{:+.3} [", 100.0 * c.mean_diff)),
+            "{name}: {cells:?} vs {}",
+            c.mean_diff
+        );
     }
 
     // `report` writes the same bytes.
@@ -374,13 +420,20 @@ fn a_study_of_baselines_and_residual_models_compares_each_with_persistence() {
     assert_eq!(common::table_files(&out.dir), before);
 
     // The streaming predictor serves the fitted and the residual cells.
-    let served = tactile_bench::stream::StreamPredictor::load(&out.dir, Some("mlp+residual"), &registry, &Default::default()).unwrap();
+    let served =
+        tactile_bench::stream::StreamPredictor::load(&out.dir, Some("mlp+residual"), &registry, &Default::default())
+            .unwrap();
     assert!(served.model().info().residual);
-    let served = tactile_bench::stream::StreamPredictor::load(&out.dir, Some("ridge"), &registry, &Default::default()).unwrap();
+    let served =
+        tactile_bench::stream::StreamPredictor::load(&out.dir, Some("ridge"), &registry, &Default::default()).unwrap();
     let cfg = ModelConfig::study();
     let batch = common::random_batch(served.model(), &cfg, 2, 3);
     let unfitted = build("ridge", &cfg).forward(&batch, Mode::Eval).unwrap();
-    assert_ne!(values(&served.model().forward(&batch, Mode::Eval).unwrap()), values(&unfitted), "the fitted weights were loaded");
+    assert_ne!(
+        values(&served.model().forward(&batch, Mode::Eval).unwrap()),
+        values(&unfitted),
+        "the fitted weights were loaded"
+    );
 
     // A model may appear once in each form.
     let twice = yaml.replace("  - name: drift\n", "  - name: mlp\n    options: { residual: true }\n  - name: drift\n");

@@ -28,7 +28,15 @@ fn tables(dir: &Path) -> BTreeMap<String, Vec<u8>> {
 }
 
 fn spawn(spec: &Path, out: &Path, args: &[&str]) -> Child {
-    Command::new(BIN).arg("run").arg(spec).arg("--out").arg(out).args(args).stderr(std::process::Stdio::null()).spawn().unwrap()
+    Command::new(BIN)
+        .arg("run")
+        .arg(spec)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
 }
 
 fn report(dir: &Path) {
@@ -38,7 +46,8 @@ fn report(dir: &Path) {
 
 /// A plain run of `spec` under `root/plain`; returns its results folder.
 fn plain(spec: &Path, root: &Path) -> PathBuf {
-    let out = run(spec, &Registry::builtin(), &RunOptions { out: Some(root.join("plain")), ..Default::default() }).unwrap();
+    let out =
+        run(spec, &Registry::builtin(), &RunOptions { out: Some(root.join("plain")), ..Default::default() }).unwrap();
     out.dir
 }
 
@@ -72,10 +81,18 @@ fn cells_and_shards_merge_to_the_tables_of_one_run() {
     assert!(spawn(&spec, &partial, &["--cell", "1"]).wait().unwrap().success());
     let o = Command::new(BIN).arg("report").arg(partial.join("cells")).output().unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("persistence-seed1.json"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("persistence-seed1.json"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 
     let o = Command::new(BIN).arg("run").arg(&spec).args(["--cell", "4", "--dry-run"]).output().unwrap();
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--cell 4: the spec has 4 cells (indices 0..=3)"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--cell 4: the spec has 4 cells (indices 0..=3)"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let o = Command::new(BIN).arg("run").arg(&spec).args(["--shard", "2/2"]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("--shard: expected k/n with 0 <= k < n"));
 }

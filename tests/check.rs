@@ -25,7 +25,8 @@ fn directions_and_tolerances() {
     let within = metrics(&[("mae", 0.01005), ("ssim_study", 0.899), ("psnr_study", 69.96)]);
     assert!(compare(&within, &base, &spec).iter().all(|c| !c.regressed));
     let worse = metrics(&[("mae", 0.0110), ("ssim_study", 0.89), ("psnr_study", 69.0)]);
-    let regressed: Vec<_> = compare(&worse, &base, &spec).into_iter().filter(|c| c.regressed).map(|c| c.metric).collect();
+    let regressed: Vec<_> =
+        compare(&worse, &base, &spec).into_iter().filter(|c| c.regressed).map(|c| c.metric).collect();
     assert_eq!(regressed, ["mae", "psnr_study", "ssim_study"]);
     let missing = metrics(&[("mae", 0.0100)]);
     assert_eq!(compare(&missing, &base, &spec).iter().filter(|c| c.regressed).count(), 2);

@@ -135,9 +135,8 @@ fn compare_command_on_a_synthetic_run() {
     let spec = common::write_spec(tmp.path(), &yaml);
     let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
     let bin = env!("CARGO_BIN_EXE_tactile-bench");
-    let compare = |args: &[&str]| {
-        std::process::Command::new(bin).arg("compare").arg(&out.dir).args(args).output().unwrap()
-    };
+    let compare =
+        |args: &[&str]| std::process::Command::new(bin).arg("compare").arg(&out.dir).args(args).output().unwrap();
     let o = compare(&["--a", "persistence", "--b", "mlp", "--format", "json", "--resamples", "500"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

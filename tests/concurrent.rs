@@ -9,7 +9,6 @@ use std::process::{Command, Stdio};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
 
-
 fn start(spec: &Path, out: &Path, log: &Path) -> std::process::Child {
     let log = std::fs::File::create(log).unwrap();
     Command::new(BIN).arg("run").arg(spec).arg("--out").arg(out).stdout(Stdio::null()).stderr(log).spawn().unwrap()
@@ -43,5 +42,8 @@ fn two_concurrent_runs_into_one_folder_train_each_cell_once_and_give_the_tables_
     let trained = logs.iter().map(|l| l.matches("training on").count()).sum::<usize>();
     assert_eq!(trained, 4, "mlp and actp, two seeds each, trained once: {logs:#?}");
     assert_eq!(common::table_files(&shared.join("shared")), common::table_files(&single.join("shared")));
-    assert!(std::fs::read_dir(shared.join("shared/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"), "no lock left behind");
+    assert!(
+        std::fs::read_dir(shared.join("shared/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"),
+        "no lock left behind"
+    );
 }

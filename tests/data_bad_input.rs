@@ -7,16 +7,11 @@ use tactile_bench::data::fetch::fetch;
 use tactile_bench::data::flat::load_flat;
 use tempfile::TempDir;
 
-const META_HEADER: &str =
-    "object_name,object_class,seen,dropped,sensor_type,frequency_hz,start_time,stop_time";
-const META_ROW: &str =
-    "7,box,1,0,xela_2fingers_noglove,41.7,2021-11-24 15:19:09.1,2021-11-24 15:19:34.6";
+const META_HEADER: &str = "object_name,object_class,seen,dropped,sensor_type,frequency_hz,start_time,stop_time";
+const META_ROW: &str = "7,box,1,0,xela_2fingers_noglove,41.7,2021-11-24 15:19:09.1,2021-11-24 15:19:34.6";
 
 fn tactile_header() -> String {
-    (1..=16)
-        .flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}")))
-        .collect::<Vec<_>>()
-        .join(",")
+    (1..=16).flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}"))).collect::<Vec<_>>().join(",")
 }
 
 fn robot_header() -> String {
@@ -75,11 +70,7 @@ impl Fake {
             let t = fake.trial_dir(folder);
             fs::create_dir_all(&t).expect("mkdir");
             fake.write(folder, "meta_data.csv", &format!("{META_HEADER}\n{META_ROW}\n"));
-            fake.write(
-                folder,
-                "xela_sensor1.csv",
-                &csv(&tactile_header(), (0..n).map(tactile_row)),
-            );
+            fake.write(folder, "xela_sensor1.csv", &csv(&tactile_header(), (0..n).map(tactile_row)));
             fake.write(folder, "robot_state.csv", &csv(&robot_header(), (0..n).map(robot_row)));
             fake.write(folder, "marker.csv", &csv(&marker_header(), (0..n).map(marker_row)));
         }
@@ -142,11 +133,7 @@ fn missing_dataset_folder() {
     let e = format!("{:#}", load_flat(&dir.path().join("nope"), 1).expect_err("missing"));
     assert_has(
         &e,
-        &[
-            "nope",
-            "tactile-bench data fetch",
-            "git clone https://github.com/imanlab/tactile_prediction_flat_dataset",
-        ],
+        &["nope", "tactile-bench data fetch", "git clone https://github.com/imanlab/tactile_prediction_flat_dataset"],
     );
 }
 
@@ -191,20 +178,14 @@ fn missing_named_column() {
 fn non_numeric_cell() {
     let f = Fake::new(3);
     f.edit_line("robot_state.csv", 3, &robot_row(1).replace("0.17", "abc"));
-    assert_has(
-        &f.error(),
-        &["robot_state.csv: line 3: column `ee_state_position_z`: expected a number, got `abc`"],
-    );
+    assert_has(&f.error(), &["robot_state.csv: line 3: column `ee_state_position_z`: expected a number, got `abc`"]);
 }
 
 #[test]
 fn empty_cell() {
     let f = Fake::new(3);
     f.edit_line("marker.csv", 2, &marker_row(0).replacen("0.01", "", 1));
-    assert_has(
-        &f.error(),
-        &["marker.csv: line 2: column `marker1_position_x`: expected a number, got ``"],
-    );
+    assert_has(&f.error(), &["marker.csv: line 2: column `marker1_position_x`: expected a number, got ``"]);
 }
 
 #[test]
@@ -214,9 +195,7 @@ fn nan_and_infinite_values() {
         f.edit_line("xela_sensor1.csv", 4, &tactile_row(2).replacen("30002.0", bad, 1));
         assert_has(
             &f.error(),
-            &[&format!(
-                "xela_sensor1.csv: line 4: column `txl1_x`: expected a finite number, got `{bad}`"
-            )],
+            &[&format!("xela_sensor1.csv: line 4: column `txl1_x`: expected a finite number, got `{bad}`")],
         );
     }
 }
@@ -255,12 +234,11 @@ fn meta_invalid_fields() {
         assert_has(&f.error(), &[&format!("meta_data.csv: line 2: {message}")]);
     }
     let f = Fake::new(3);
-    f.write(
-        "train",
-        "meta_data.csv",
-        &format!("{META_HEADER}\n{}\n", META_ROW.replace("41.7", "-3")),
+    f.write("train", "meta_data.csv", &format!("{META_HEADER}\n{}\n", META_ROW.replace("41.7", "-3")));
+    assert_has(
+        &f.error(),
+        &["meta_data.csv: line 2: field `frequency_hz`: expected a positive number of Hz, got `-3`"],
     );
-    assert_has(&f.error(), &["meta_data.csv: line 2: field `frequency_hz`: expected a positive number of Hz, got `-3`"]);
 }
 
 #[test]
@@ -271,26 +249,19 @@ fn meta_record_count() {
     f.write("train", "meta_data.csv", &format!("{META_HEADER}\n{META_ROW}\n{META_ROW}\n"));
     assert_has(&f.error(), &["meta_data.csv: line 3: expected one record after the header"]);
     f.write("train", "meta_data.csv", &format!("{META_HEADER}\n{META_ROW},extra\n"));
-    assert_has(
-        &f.error(),
-        &["meta_data.csv: line 2: expected 8 fields (one per header column), got 9"],
-    );
+    assert_has(&f.error(), &["meta_data.csv: line 2: expected 8 fields (one per header column), got 9"]);
 }
 
 #[test]
 fn meta_notes_with_commas_and_newlines() {
     let f = Fake::new(3);
-    let header =
-        "object_name,object_class,seen,dropped,notes,sensor_type,frequency_hz,start_time,stop_time";
+    let header = "object_name,object_class,seen,dropped,notes,sensor_type,frequency_hz,start_time,stop_time";
     let row = "11,box,0,1,\"Side to Side motion,\nloose grip, high slip\nand drop!\",xela,34.5,a,b";
     f.write("test", "meta_data.csv", &format!("{header}\n{row}\n"));
     let (trials, _, _) = load_flat(f.root(), 1).expect("quoted newlines parse");
     let meta = &trials[1].meta;
     assert_eq!(meta.notes, "Side to Side motion,\nloose grip, high slip\nand drop!");
-    assert_eq!(
-        (meta.object_id, meta.seen, meta.dropped, meta.frequency_hz),
-        (11, false, true, 34.5)
-    );
+    assert_eq!((meta.object_id, meta.seen, meta.dropped, meta.frequency_hz), (11, false, true, 34.5));
     // A second record after the multi-line one is reported at its real line (5).
     f.write("test", "meta_data.csv", &format!("{header}\n{row}\n{row}\n"));
     assert_has(&f.error(), &["meta_data.csv: line 5: expected one record after the header"]);
@@ -306,9 +277,10 @@ fn mismatched_stream_lengths_are_truncated() {
     assert_eq!((t.tactile.len(), t.ee.len(), t.marker_z.len()), (4 * 48, 4, 4));
     let r = t.truncation.expect("truncation recorded");
     assert_eq!((r.tactile_rows, r.robot_rows, r.marker_rows), (6, 5, 4));
-    assert_eq!(notes, vec![
-        "train/data_sample_2021-11-24-15-19-34: xela 6 rows, robot_state 5, marker 4: truncated to 4".to_string(),
-    ]);
+    assert_eq!(
+        notes,
+        vec!["train/data_sample_2021-11-24-15-19-34: xela 6 rows, robot_state 5, marker 4: truncated to 4".to_string(),]
+    );
     assert_eq!(trials[1].truncation, None);
 }
 
@@ -345,11 +317,7 @@ fn fetch_into_a_foreign_folder_explains() {
     let e = format!("{:#}", fetch(dir.path()).expect_err("not a dataset"));
     assert_has(
         &e,
-        &[
-            "git clone https://github.com/imanlab/tactile_prediction_flat_dataset",
-            "TACTILE_DATA",
-            "data.path",
-        ],
+        &["git clone https://github.com/imanlab/tactile_prediction_flat_dataset", "TACTILE_DATA", "data.path"],
     );
 }
 
@@ -377,7 +345,12 @@ fn a_raised_bound_aligns_and_counts_the_dropped_frames() {
     let f = Fake::new(40);
     f.write("train", "marker.csv", &csv(&marker_header(), (0..20).map(marker_row)));
     let cache = tempfile::tempdir().expect("tempdir");
-    let spec = |max| DataSpec { path: Some(f.root().into()), cache_dir: cache.path().into(), max_misalignment: max, ..Default::default() };
+    let spec = |max| DataSpec {
+        path: Some(f.root().into()),
+        cache_dir: cache.path().into(),
+        max_misalignment: max,
+        ..Default::default()
+    };
     let pre = PreprocessSpec { smoothing: false, ..Default::default() };
     let e = format!("{:#}", load_dataset(&spec(2), &pre).expect_err("beyond the default bound"));
     assert_has(&e, &["differ by 20 rows", "marker.csv 20"]);

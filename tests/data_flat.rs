@@ -31,8 +31,7 @@ fn loaded() -> Option<&'static Loaded> {
                 return None;
             };
             let t = Instant::now();
-            let (raw, hash, notes) =
-                load_flat(&dir, 1).expect("TACTILE_DATA must hold the dataset");
+            let (raw, hash, notes) = load_flat(&dir, 1).expect("TACTILE_DATA must hold the dataset");
             eprintln!("parsed the flat dataset in {:.3} s", t.elapsed().as_secs_f64());
             Some(Loaded { dir, raw, hash, notes })
         })
@@ -105,11 +104,8 @@ fn objects() {
     let train: BTreeSet<u32> = in_folder(l, "train").map(|t| t.meta.object_id).collect();
     assert_eq!(train, [4, 5, 7, 10, 12, 13, 14, 16, 17].into_iter().collect());
     assert!(in_folder(l, "train").all(|t| t.meta.seen));
-    for (object, seen, trials, frames) in
-        [(7, true, 7, 3_243), (9, false, 7, 3_332), (11, false, 9, 4_972)]
-    {
-        let of: Vec<&RawTrial> =
-            in_folder(l, "test").filter(|t| t.meta.object_id == object).collect();
+    for (object, seen, trials, frames) in [(7, true, 7, 3_243), (9, false, 7, 3_332), (11, false, 9, 4_972)] {
+        let of: Vec<&RawTrial> = in_folder(l, "test").filter(|t| t.meta.object_id == object).collect();
         assert_eq!(of.len(), trials, "object {object}");
         assert!(of.iter().all(|t| t.meta.seen == seen), "object {object} seen");
         assert_eq!(of.iter().map(|t| raw_rows(t)).sum::<usize>(), frames, "object {object}");
@@ -121,9 +117,7 @@ fn objects() {
 #[test]
 fn meta_notes() {
     let Some(l) = loaded() else { return };
-    let find = |name: &str| {
-        l.raw.iter().find(|t| t.name == format!("data_sample_{name}")).expect("trial present")
-    };
+    let find = |name: &str| l.raw.iter().find(|t| t.name == format!("data_sample_{name}")).expect("trial present");
     let quiet = find("2021-11-25-13-42-05");
     assert!(quiet.meta.notes.contains("zero slip"), "{:?}", quiet.meta.notes);
     let drop = find("2021-11-25-13-12-16");
@@ -160,8 +154,7 @@ fn offset_first_frame_equals_truncated_mean() {
     for raw in &l.raw {
         let t = prepare(raw, &p);
         for axis in 0..3 {
-            let mean: f64 =
-                (0..TAXELS).map(|k| raw.tactile[k * 3 + axis] as f64).sum::<f64>() / TAXELS as f64;
+            let mean: f64 = (0..TAXELS).map(|k| raw.tactile[k * 3 + axis] as f64).sum::<f64>() / TAXELS as f64;
             let first = &t.frame(0)[axis * TAXELS..(axis + 1) * TAXELS];
             assert!(first.iter().all(|&v| v as f64 == mean.trunc()), "{} axis {axis}", raw.name);
         }
@@ -172,8 +165,7 @@ fn offset_first_frame_equals_truncated_mean() {
 fn marker_missing_fraction() {
     let Some(l) = loaded() else { return };
     let frames: usize = l.raw.iter().map(|t| t.marker_z.len()).sum();
-    let missing: usize =
-        l.raw.iter().map(|t| t.marker_z.iter().filter(|z| z.is_none()).count()).sum();
+    let missing: usize = l.raw.iter().map(|t| t.marker_z.iter().filter(|z| z.is_none()).count()).sum();
     let fraction = missing as f64 / frames as f64;
     assert!((0.07..0.11).contains(&fraction), "marker 1 missing in {fraction:.3} of frames");
     assert!(l.raw.iter().flat_map(|t| &t.marker_z).flatten().all(|&z| z != 10.0));
@@ -194,11 +186,7 @@ fn hash_without_parsing_matches() {
 fn cache_miss_hit_and_corrupt() {
     let Some(l) = loaded() else { return };
     let cache = tempfile::tempdir().expect("tempdir");
-    let data = DataSpec {
-        path: Some(l.dir.clone()),
-        cache_dir: cache.path().into(),
-        ..Default::default()
-    };
+    let data = DataSpec { path: Some(l.dir.clone()), cache_dir: cache.path().into(), ..Default::default() };
     let pre = PreprocessSpec::default();
     let t = Instant::now();
     let miss = load_dataset(&data, &pre).expect("miss");
@@ -213,8 +201,7 @@ fn cache_miss_hit_and_corrupt() {
     let expect: Vec<_> = l.raw.iter().map(|r| prepare(r, &pre)).collect();
     assert_eq!(hit.trials, expect);
 
-    let files: Vec<_> =
-        std::fs::read_dir(cache.path()).expect("ls").map(|e| e.expect("entry").path()).collect();
+    let files: Vec<_> = std::fs::read_dir(cache.path()).expect("ls").map(|e| e.expect("entry").path()).collect();
     assert_eq!(files.len(), 1, "one cache file, no temporary left: {files:?}");
     let mut bytes = std::fs::read(&files[0]).expect("read cache");
     let mid = bytes.len() / 2;
@@ -239,8 +226,12 @@ fn the_real_off_by_one_fits_the_default_bound_in_one_line() {
     let spec = DataSpec { path: Some(l.dir.clone()), cache_dir: cache.path().into(), ..Default::default() };
     let ds = load_dataset(&spec, &PreprocessSpec::default()).expect("loads under the default bound");
     assert_eq!(ds.alignment_counts(), (19, 19));
-    assert_eq!(ds.load_messages(false), vec!["19 trials aligned by dropping ≤ 1 row; `data inspect` (or -v) lists them".to_string()]);
+    assert_eq!(
+        ds.load_messages(false),
+        vec!["19 trials aligned by dropping ≤ 1 row; `data inspect` (or -v) lists them".to_string()]
+    );
     assert_eq!(ds.load_messages(true).len(), 20, "the summary and one line per trial");
-    let e = tactile_bench::data::flat::load_flat_aligned(&l.dir, 1, 0).expect_err("a bound of 0 refuses the off-by-one");
+    let e =
+        tactile_bench::data::flat::load_flat_aligned(&l.dir, 1, 0).expect_err("a bound of 0 refuses the off-by-one");
     assert!(format!("{e:#}").contains("differ by 1 rows"), "{e:#}");
 }

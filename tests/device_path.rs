@@ -38,14 +38,25 @@ fn flat(t: &Tensor) -> Vec<f32> {
 fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
     assert_eq!(a.len(), b.len(), "{what}: lengths");
     let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
-    let (k, worst) = a.iter().zip(b).map(|(x, y)| (x - y).abs()).enumerate().fold((0, 0f32), |w, (k, d)| if d > w.1 { (k, d) } else { w });
+    let (k, worst) =
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .enumerate()
+            .fold((0, 0f32), |w, (k, d)| if d > w.1 { (k, d) } else { w });
     assert!(worst <= tol * scale, "{what}: value {k} differs by {worst} (allowed {})", tol * scale);
 }
 
 /// A small configuration of `name`: 3 context and 2 predicted frames, CDNA on 16×16 images.
 fn config(name: &str) -> ModelConfig {
     let options = if name == "cdna" { "{ image_size: 16, schedsamp_k: 5 }" } else { "{}" };
-    ModelConfig { context: 3, horizon: 2, seed: 7, options: serde_yaml_ng::from_str(options).unwrap(), ..ModelConfig::study() }
+    ModelConfig {
+        context: 3,
+        horizon: 2,
+        seed: 7,
+        options: serde_yaml_ng::from_str(options).unwrap(),
+        ..ModelConfig::study()
+    }
 }
 
 /// What one path computes for a model: evaluation predictions, the training loss and the
@@ -65,8 +76,13 @@ fn pass(name: &str, composed: bool) -> Pass {
         let Some(varmap) = model.varmap() else { return Pass { prediction, loss: 0.0, grads: Vec::new() } };
         let loss = model.training_loss(&batch, LossKind::L1).unwrap();
         let store = loss.backward().unwrap();
-        let mut grads: Vec<_> =
-            varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), store.get(v.as_tensor()).map(flat))).collect();
+        let mut grads: Vec<_> = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), store.get(v.as_tensor()).map(flat)))
+            .collect();
         grads.sort_by(|a, b| a.0.cmp(&b.0));
         Pass { prediction, loss: loss.to_scalar::<f32>().unwrap(), grads }
     })
@@ -137,7 +153,8 @@ fn a_study_trains_checkpoints_and_scores_on_the_composed_path() {
     );
     let spec = common::write_spec(tmp.path(), &yaml);
     let registry = Registry::builtin();
-    let run = |composed| on_path(composed, || tactile_bench::runner::run(&spec, &registry, &Default::default()).unwrap());
+    let run =
+        |composed| on_path(composed, || tactile_bench::runner::run(&spec, &registry, &Default::default()).unwrap());
     let record = |dir: &std::path::Path, stem: &str| {
         tactile_bench::record::ResultRecord::read(&dir.join("records").join(format!("{stem}.json"))).unwrap()
     };
@@ -154,7 +171,8 @@ fn a_study_trains_checkpoints_and_scores_on_the_composed_path() {
     // Trained for two epochs on either path, the scores still agree closely.
     for (a, b) in on_composed.trials.iter().zip(&on_kernels.trials) {
         assert_eq!((&a.trial, a.windows), (&b.trial, b.windows));
-        let (ma, mb): (Vec<f32>, Vec<f32>) = (a.taxels.mae.iter().map(|&v| v as f32).collect(), b.taxels.mae.iter().map(|&v| v as f32).collect());
+        let (ma, mb): (Vec<f32>, Vec<f32>) =
+            (a.taxels.mae.iter().map(|&v| v as f32).collect(), b.taxels.mae.iter().map(|&v| v as f32).collect());
         assert_close(&ma, &mb, 1e-3, &format!("PMN test MAE of {}", a.trial));
     }
 }

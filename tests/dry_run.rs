@@ -20,7 +20,13 @@ fn spec(root: &Path, out: &Path, mlp_epochs: usize, seeds: &str) -> std::path::P
 
 /// The windows a record scored on its train trials: with train_stride 1, every training window.
 fn train_windows(record: &serde_json::Value) -> u64 {
-    record["trials"].as_array().unwrap().iter().filter(|t| t["role"] == "train").map(|t| t["windows"].as_u64().unwrap()).sum()
+    record["trials"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|t| t["role"] == "train")
+        .map(|t| t["windows"].as_u64().unwrap())
+        .sum()
 }
 
 /// Sets a record's evaluation time and (for a trained model) its training throughput to
@@ -46,7 +52,10 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let results = tmp.path().join("results");
     let first = spec(tmp.path(), &results, 4, "[1]");
     let listing = dry(&first);
-    assert!(listing.contains("persistence-seed1 to score time unknown: no record of this model build here yet"), "{listing}");
+    assert!(
+        listing.contains("persistence-seed1 to score time unknown: no record of this model build here yet"),
+        "{listing}"
+    );
     assert!(listing.contains("mlp-seed1 to train time unknown"), "{listing}");
     assert!(listing.ends_with("time left: not measured yet for any of the 2 cells to run\n"), "{listing}");
     let out = run(&first, &Registry::builtin(), &RunOptions::default()).unwrap();
@@ -64,7 +73,12 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     std::fs::write(&rescore, std::fs::read_to_string(&rescore).unwrap() + "slip: { forest: { trees: 3 } }\n").unwrap();
     let listing = dry(&rescore);
     assert!(listing.contains("persistence-seed1 to score ≤ 7s (an earlier record of this cell)"), "{listing}");
-    assert!(listing.contains("mlp-seed1 to re-score ≤ 20s (trained weights reused; evaluation from an earlier record of this cell)"), "{listing}");
+    assert!(
+        listing.contains(
+            "mlp-seed1 to re-score ≤ 20s (trained weights reused; evaluation from an earlier record of this cell)"
+        ),
+        "{listing}"
+    );
     assert!(listing.ends_with("time left: ≤ 27s for 2 cells from measured throughput (early stopping can end training sooner): to re-score ≤ 20s (1), to score ≤ 7s (1)\n"), "{listing}");
 
     // Twice the epochs and a second seed: the MLP's own record measured 25 s an epoch and
@@ -87,8 +101,13 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let other = tmp.path().join("other");
     std::fs::create_dir_all(&other).unwrap();
     let probe = spec(&other, &other.join("results"), 8, "[1, 2]");
-    let probed = run(&probe, &Registry::builtin(), &RunOptions { select: Selection::Cell(2), ..Default::default() }).unwrap();
-    let key = tactile_bench::record::ResultRecord::read(&probed.dir.join("records/mlp-seed1.json")).unwrap().provenance.training_key.unwrap();
+    let probed =
+        run(&probe, &Registry::builtin(), &RunOptions { select: Selection::Cell(2), ..Default::default() }).unwrap();
+    let key = tactile_bench::record::ResultRecord::read(&probed.dir.join("records/mlp-seed1.json"))
+        .unwrap()
+        .provenance
+        .training_key
+        .unwrap();
     let weights = tactile_bench::runner::cell_weights_dir(&results.join("weights"), "mlp-seed1", &key);
     let state = TrainState {
         tag: key,
@@ -115,7 +134,8 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
 
     // Killed in its first epoch after a mid-epoch checkpoint: half an epoch's windows in 10 s,
     // so 7.5 epochs of 20 s are left.
-    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.dir.join("records/mlp-seed1.json")).unwrap()).unwrap();
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.dir.join("records/mlp-seed1.json")).unwrap()).unwrap();
     let windows = train_windows(&record) as usize;
     assert_eq!(windows % 2, 0, "the fixture's epoch has an even number of windows");
     let half = windows / 2;

@@ -66,7 +66,9 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
             assert!(t.taxels.ssim_study.is_some() && t.taxels.psnr_standard.is_some());
         }
     }
-    for name in ["tables.txt", "tables.md", "tables.tex", "tables.json", "table1.csv", "table2.csv", "table3.csv", "table4.csv"] {
+    for name in
+        ["tables.txt", "tables.md", "tables.tex", "tables.json", "table1.csv", "table2.csv", "table3.csv", "table4.csv"]
+    {
         assert!(out.dir.join(name).is_file(), "missing {name}");
     }
 
@@ -78,7 +80,8 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
     }
 
     let before = files(&out.dir);
-    let printed = tactile_bench::report::report(&out.dir, &tactile_bench::spec::OutputSpec::default().formats, None).unwrap();
+    let printed =
+        tactile_bench::report::report(&out.dir, &tactile_bench::spec::OutputSpec::default().formats, None).unwrap();
     assert_eq!(printed, out.tables);
     assert_eq!(files(&out.dir), before, "report must re-render the same bytes");
 
@@ -91,7 +94,10 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
 
 /// The record's first test trial score and that trial scaled independently of the runner
 /// (scaler fitted on the train folder).
-fn first_test_trial<'a>(spec_path: &Path, rec: &'a ResultRecord) -> (&'a tactile_bench::record::TrialScore, tactile_bench::data::ScaledTrial) {
+fn first_test_trial<'a>(
+    spec_path: &Path,
+    rec: &'a ResultRecord,
+) -> (&'a tactile_bench::record::TrialScore, tactile_bench::data::ScaledTrial) {
     let spec = tactile_bench::spec::load_spec(spec_path).unwrap();
     let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
     let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();
@@ -125,7 +131,11 @@ fn persistence_scores_equal_an_independent_computation() {
             sum += last.iter().zip(target).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / 48.0;
         }
         let expected = sum / windows as f64;
-        assert!((score.taxels.mae[step] - expected).abs() < 1e-9, "step {step}: {} vs {expected}", score.taxels.mae[step]);
+        assert!(
+            (score.taxels.mae[step] - expected).abs() < 1e-9,
+            "step {step}: {} vs {expected}",
+            score.taxels.mae[step]
+        );
     }
 }
 
@@ -143,8 +153,7 @@ fn a_split_that_selects_nothing_fails_before_writing_anything() {
 #[test]
 fn an_unknown_object_id_is_named() {
     let tmp = tempfile::tempdir().unwrap();
-    let yaml = spec_yaml(tmp.path(), &["persistence"])
-        + "splits:\n  train: { folder: train, objects: [1, 99] }\n";
+    let yaml = spec_yaml(tmp.path(), &["persistence"]) + "splits:\n  train: { folder: train, objects: [1, 99] }\n";
     let spec = common::write_spec(tmp.path(), &yaml);
     let err = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err().to_string();
     assert!(err.contains("splits.train.objects[1]: object 99 does not exist"), "{err}");
@@ -177,7 +186,10 @@ fn test_stride_thins_the_scored_test_windows() {
     let frame = |i: usize| &scaled.tactile[i * 48..(i + 1) * 48];
     let starts: Vec<usize> = (0..scaled.len() - 20 + 1).step_by(3).collect();
     assert_eq!(score.windows, starts.len());
-    let sum: f64 = starts.iter().map(|&s| frame(s + 9).iter().zip(frame(s + 19)).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / 48.0).sum();
+    let sum: f64 = starts
+        .iter()
+        .map(|&s| frame(s + 9).iter().zip(frame(s + 19)).map(|(a, b)| (a - b).abs() as f64).sum::<f64>() / 48.0)
+        .sum();
     assert!((score.taxels.mae[9] - sum / starts.len() as f64).abs() < 1e-9);
     let trace = rec.slip.iter().find_map(|s| s.trace.as_ref()).expect("a slip trace");
     assert_eq!(trace.stride, 3);
@@ -223,7 +235,10 @@ fn leave_one_object_out_folds_run_one_cell_per_held_out_object() {
     let table2 = out.tables.split("Table 2").nth(1).unwrap().split("Table 3").next().unwrap();
     assert!(table2.contains("2 (test)") && table2.contains("4 (test)"), "{table2}");
     let err = run(
-        &common::write_spec(tmp.path(), &(spec_yaml(tmp.path(), &["persistence"]) + "splits:\n  folds: { holdout: [42] }\n")),
+        &common::write_spec(
+            tmp.path(),
+            &(spec_yaml(tmp.path(), &["persistence"]) + "splits:\n  folds: { holdout: [42] }\n"),
+        ),
         &Registry::builtin(),
         &RunOptions::default(),
     )

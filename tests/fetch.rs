@@ -12,7 +12,12 @@ fn public_repo(root: &Path) -> String {
     let work = root.join("dataset-work");
     common::write_fake_dataset(&work, 40);
     let git = |dir: &Path, args: &[&str]| {
-        let ok = Command::new("git").args(["-c", "user.name=t", "-c", "user.email=t@example.com"]).args(args).current_dir(dir).status().expect("git runs");
+        let ok = Command::new("git")
+            .args(["-c", "user.name=t", "-c", "user.email=t@example.com"])
+            .args(args)
+            .current_dir(dir)
+            .status()
+            .expect("git runs");
         assert!(ok.success(), "git {args:?}");
     };
     git(&work, &["init", "-q"]);
@@ -27,7 +32,8 @@ fn fresh_clone(root: &Path) -> PathBuf {
     let dir = root.join("clone");
     std::fs::create_dir_all(dir.join("configs")).unwrap();
     for spec in ["quick.yaml", "synthetic.yaml"] {
-        std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(spec), dir.join("configs").join(spec)).unwrap();
+        std::fs::copy(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(spec), dir.join("configs").join(spec))
+            .unwrap();
     }
     dir
 }
@@ -104,7 +110,11 @@ fn a_folder_the_user_named_is_never_fetched_into() {
     let url = public_repo(root.path());
     let dir = fresh_clone(root.path());
     let named = root.path().join("my-data");
-    std::fs::write(dir.join("spec.yaml"), format!("name: mine\ndata:\n  source: flat\n  path: {}\nmodels:\n  - name: persistence\n", named.display())).unwrap();
+    std::fs::write(
+        dir.join("spec.yaml"),
+        format!("name: mine\ndata:\n  source: flat\n  path: {}\nmodels:\n  - name: persistence\n", named.display()),
+    )
+    .unwrap();
     let out = tactile_bench(&dir, &url, &["run", "spec.yaml", "--dry-run"]);
     assert!(!out.status.success());
     assert!(stderr(&out).contains(&format!("dataset folder {} not found", named.display())), "{}", stderr(&out));

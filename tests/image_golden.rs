@@ -51,10 +51,7 @@ fn sine_image(s: usize) -> Vec<f32> {
 fn assert_close(got: &[f32], want: &[f32], what: &str) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= TOL * w.abs().max(1.0),
-            "{what}[{i}]: {g} vs {w}"
-        );
+        assert!((g - w).abs() <= TOL * w.abs().max(1.0), "{what}[{i}]: {g} vs {w}");
     }
 }
 
@@ -343,11 +340,7 @@ fn check(g: &Golden) {
     let sum: f64 = img.iter().map(|&v| v as f64).sum();
     let sq: f64 = img.iter().map(|&v| (v as f64).powi(2)).sum();
     assert!((sum - g.sum).abs() < 1e-3, "up{s} sum {sum} vs {}", g.sum);
-    assert!(
-        (sq - g.sq).abs() < 1e-3,
-        "up{s} sum of squares {sq} vs {}",
-        g.sq
-    );
+    assert!((sq - g.sq).abs() < 1e-3, "up{s} sum of squares {sq} vs {}", g.sq);
 
     let mut back = [0.0; 48];
     image_to_taxels(&img, s, &mut back);

@@ -55,9 +55,7 @@ use tactile_bench::eval::ssim::{Scratch, Ssim, SsimConvention};
 
 /// `0.5 + 0.4·sin(fx·x + fy·y + ph + 1.3·c)`, CHW, as f64.
 fn smooth(s: usize, fx: f64, fy: f64, ph: f64) -> Vec<f64> {
-    image(s, |c, y, x| {
-        0.5 + 0.4 * (fx * x as f64 + fy * y as f64 + ph + 1.3 * c as f64).sin()
-    })
+    image(s, |c, y, x| 0.5 + 0.4 * (fx * x as f64 + fy * y as f64 + ph + 1.3 * c as f64).sin())
 }
 
 /// `((x·73856093) ^ (y·19349663) ^ (c·83492791)) % 1000 / 1000`, CHW, as f64.
@@ -87,26 +85,12 @@ fn f32s(v: &[f64]) -> Vec<f32> {
 /// The script's pairs, in its order: (name, size, a, b).
 fn pairs() -> Vec<(&'static str, usize, Vec<f32>, Vec<f32>)> {
     let a32 = smooth(32, 0.21, 0.37, 0.0);
-    let noisy: Vec<f64> = a32
-        .iter()
-        .zip(noise(32))
-        .map(|(a, n)| a + 0.1 * n - 0.05)
-        .collect();
+    let noisy: Vec<f64> = a32.iter().zip(noise(32)).map(|(a, n)| a + 0.1 * n - 0.05).collect();
     vec![
-        (
-            "smooth_vs_shifted_32",
-            32,
-            f32s(&a32),
-            f32s(&smooth(32, 0.19, 0.41, 0.3)),
-        ),
+        ("smooth_vs_shifted_32", 32, f32s(&a32), f32s(&smooth(32, 0.19, 0.41, 0.3))),
         ("smooth_vs_noisy_32", 32, f32s(&a32), f32s(&noisy)),
         ("smooth_vs_flat_32", 32, f32s(&a32), vec![0.5; 3 * 32 * 32]),
-        (
-            "noise_vs_smooth_64",
-            64,
-            f32s(&noise(64)),
-            f32s(&smooth(64, 0.11, 0.07, 0.5)),
-        ),
+        ("noise_vs_smooth_64", 64, f32s(&noise(64)), f32s(&smooth(64, 0.11, 0.07, 0.5))),
     ]
 }
 
@@ -155,18 +139,8 @@ fn mae_and_psnr_match_numpy() {
     for ((name, _, a, b), g) in pairs().iter().zip(GOLDEN) {
         assert_eq!(*name, g.0);
         close(mae(a, b), g.1, 1e-12, &format!("{name} MAE"));
-        close(
-            psnr(a, b, PsnrConvention::Standard),
-            g.2,
-            1e-9,
-            &format!("{name} PSNR"),
-        );
-        close(
-            psnr(a, b, PsnrConvention::Study),
-            g.3,
-            1e-9,
-            &format!("{name} study PSNR"),
-        );
+        close(psnr(a, b, PsnrConvention::Standard), g.2, 1e-9, &format!("{name} PSNR"));
+        close(psnr(a, b, PsnrConvention::Study), g.3, 1e-9, &format!("{name} study PSNR"));
     }
 }
 
@@ -174,12 +148,7 @@ fn mae_and_psnr_match_numpy() {
 fn standard_ssim_matches_scikit_image() {
     for ((name, size, a, b), g) in pairs().iter().zip(GOLDEN) {
         let ssim = Ssim::new(SsimConvention::Standard, *size);
-        close(
-            ssim.frame(a, b),
-            g.4,
-            1e-10,
-            &format!("{name} standard SSIM"),
-        );
+        close(ssim.frame(a, b), g.4, 1e-10, &format!("{name} standard SSIM"));
     }
 }
 
@@ -256,10 +225,7 @@ fn ssim_speed() {
                     start.elapsed().as_secs_f64()
                 })
                 .fold(f64::INFINITY, f64::min);
-            println!(
-                "{conv:?} {size}: {:.0} frames/s (best of 3)",
-                frames as f64 / best
-            );
+            println!("{conv:?} {size}: {:.0} frames/s (best of 3)", frames as f64 / best);
         }
     }
 }

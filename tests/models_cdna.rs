@@ -26,8 +26,10 @@ fn stored_parameters(model: &dyn Model) -> usize {
 fn batch(b: usize, cfg: &ModelConfig, size: usize, seed: u64) -> Batch {
     let t = cfg.context + cfg.horizon;
     Batch {
-        frames: Tensor::from_vec(uniform(b * t * 3 * size * size, seed, 0.0, 1.0), (b, t, 3, size, size), &Device::Cpu).unwrap(),
-        poses: Tensor::from_vec(uniform(b * t * cfg.pose_dim, seed + 1, 0.0, 1.0), (b, t, cfg.pose_dim), &Device::Cpu).unwrap(),
+        frames: Tensor::from_vec(uniform(b * t * 3 * size * size, seed, 0.0, 1.0), (b, t, 3, size, size), &Device::Cpu)
+            .unwrap(),
+        poses: Tensor::from_vec(uniform(b * t * cfg.pose_dim, seed + 1, 0.0, 1.0), (b, t, cfg.pose_dim), &Device::Cpu)
+            .unwrap(),
         context: cfg.context,
         horizon: cfg.horizon,
     }
@@ -212,7 +214,11 @@ fn depthwise_kernel_application_matches_plain_loops() {
     for (g, e) in gi.iter().zip(&dimg).chain(gk.iter().zip(&dker)) {
         assert!((g - e).abs() < 1e-4, "{g} vs {e}");
     }
-    assert!(apply_kernels(image.as_tensor(), &Tensor::zeros((b, n, 2, 2), candle_core::DType::F32, &Device::Cpu).unwrap()).is_err());
+    assert!(apply_kernels(
+        image.as_tensor(),
+        &Tensor::zeros((b, n, 2, 2), candle_core::DType::F32, &Device::Cpu).unwrap()
+    )
+    .is_err());
 }
 
 /// The training loss is the frame MSE plus 1e-4 · the state MSE (of states near [0, 1]: a
@@ -224,7 +230,8 @@ fn the_training_loss_adds_the_state_term() {
     let b = batch(2, &cfg, 16, 21);
     m.set_training_step(1_000_000); // closed loop: the train pass equals the eval pass
     let frames = m.forward(&b, Mode::Eval).unwrap();
-    let frame_mse = (frames - b.target().unwrap()).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
+    let frame_mse =
+        (frames - b.target().unwrap()).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
     let loss = m.training_loss(&b, tactile_bench::spec::LossKind::Mse).unwrap().to_scalar::<f32>().unwrap();
     let state_term = loss - frame_mse;
     assert!(state_term > 0.0 && state_term < 1e-4, "state term {state_term}");
@@ -254,7 +261,8 @@ fn five_by_five_convolution_on_planes_smaller_than_the_kernel() {
                             for j in 0..k {
                                 let (sy, sx) = (yy as i64 + i as i64 - r, xx as i64 + j as i64 - r);
                                 if sy >= 0 && sx >= 0 && sy < h as i64 && sx < w as i64 {
-                                    want += wt[((o * cin + c) * k + i) * k + j] * x[(c * h + sy as usize) * w + sx as usize];
+                                    want += wt[((o * cin + c) * k + i) * k + j]
+                                        * x[(c * h + sy as usize) * w + sx as usize];
                                 }
                             }
                         }

@@ -4,10 +4,12 @@
 //! PyTorch code, sizes, shapes, seeded determinism and learning.
 
 use candle_core::{Device, Tensor, Var};
-use std::collections::HashMap;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tactile_bench::models::conv::{conv2d_same, max_pool2, upsample_nearest2, Channels, Conv2d, ConvLstm, ConvLstmState};
+use std::collections::HashMap;
+use tactile_bench::models::conv::{
+    conv2d_same, max_pool2, upsample_nearest2, Channels, Conv2d, ConvLstm, ConvLstmState,
+};
 use tactile_bench::models::layers::ParamStore;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
 use tactile_bench::spec::LossKind;
@@ -75,8 +77,12 @@ fn param<'a>(p: &'a HashMap<String, Vec<f32>>, name: &str) -> &'a [f32] {
     p.get(name).unwrap_or_else(|| panic!("no parameter {name}"))
 }
 
-const IMAGE_MODELS: [(&str, &str, usize); 4] =
-    [("actvp", "ACTVP", 66_123), ("pmn", "PMN", 232_547), ("pmn_ac", "PMN-AC", 246_371), ("pmn_ac_na", "PMN-AC-NA", 246_371)];
+const IMAGE_MODELS: [(&str, &str, usize); 4] = [
+    ("actvp", "ACTVP", 66_123),
+    ("pmn", "PMN", 232_547),
+    ("pmn_ac", "PMN-AC", 246_371),
+    ("pmn_ac_na", "PMN-AC-NA", 246_371),
+];
 
 // ---- Plain-f32 reference implementations ----------------------------------------------------
 
@@ -113,10 +119,26 @@ fn sigmoid(x: f32) -> f32 {
 }
 
 /// One ConvLSTM step on one image, from the PyTorch `ConvLSTMCell.forward`: returns (h, c).
-fn convlstm_ref(p: &HashMap<String, Vec<f32>>, name: &str, x: &[f32], cin: usize, hd: usize, hw: (usize, usize), state: &(Vec<f32>, Vec<f32>)) -> (Vec<f32>, Vec<f32>) {
+fn convlstm_ref(
+    p: &HashMap<String, Vec<f32>>,
+    name: &str,
+    x: &[f32],
+    cin: usize,
+    hd: usize,
+    hw: (usize, usize),
+    state: &(Vec<f32>, Vec<f32>),
+) -> (Vec<f32>, Vec<f32>) {
     let (h, w) = hw;
     let combined: Vec<f32> = x.iter().chain(&state.0).copied().collect();
-    let g = conv_ref(&combined, cin + hd, h, w, param(p, &format!("{name}.conv.weight")), param(p, &format!("{name}.conv.bias")), 3);
+    let g = conv_ref(
+        &combined,
+        cin + hd,
+        h,
+        w,
+        param(p, &format!("{name}.conv.weight")),
+        param(p, &format!("{name}.conv.bias")),
+        3,
+    );
     gates_ref(&g, &state.1)
 }
 
@@ -138,7 +160,13 @@ fn planes_ref(values: &[f32], hw: usize) -> Vec<f32> {
 }
 
 /// ACTVP on one window of `s`×`s` images, written from the study's PyTorch forward.
-fn actvp_ref(model: &HashMap<String, Vec<f32>>, frames: &[Vec<f32>], poses: &[Vec<f32>], c: usize, s: usize) -> Vec<Vec<f32>> {
+fn actvp_ref(
+    model: &HashMap<String, Vec<f32>>,
+    frames: &[Vec<f32>],
+    poses: &[Vec<f32>],
+    c: usize,
+    s: usize,
+) -> Vec<Vec<f32>> {
     let hw = s * s;
     let mut s1 = (vec![0f32; 12 * hw], vec![0f32; 12 * hw]);
     let mut s2 = (vec![0f32; 24 * hw], vec![0f32; 24 * hw]);
@@ -196,7 +224,15 @@ fn up_ref(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
 /// A PMN-family model on one window of `s`×`s` images, written from the study's PyTorch
 /// forward (`AC_PMN.py`): `ac` feeds the [state, action] planes to ConvLSTM2, `add` adds the
 /// motion map to the input frame.
-fn pmn_ref(p: &HashMap<String, Vec<f32>>, frames: &[Vec<f32>], poses: &[Vec<f32>], c: usize, s: usize, ac: bool, add: bool) -> Vec<Vec<f32>> {
+fn pmn_ref(
+    p: &HashMap<String, Vec<f32>>,
+    frames: &[Vec<f32>],
+    poses: &[Vec<f32>],
+    c: usize,
+    s: usize,
+    ac: bool,
+    add: bool,
+) -> Vec<Vec<f32>> {
     let conv = |name: &str, x: &[f32], cin: usize, side: usize| {
         conv_ref(x, cin, side, side, param(p, &format!("{name}.weight")), param(p, &format!("{name}.bias")), 3)
     };
@@ -252,7 +288,9 @@ fn conv_matches_candle_forward_and_gradients() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     // (batch, cin, cout, h, w, k): both thread paths (batch 1 and several), row chunking
     // (48 channels × 32 columns), 5×5 kernels, non-square images, one-channel output.
-    for (b, cin, cout, h, w, k) in [(1, 3, 8, 6, 7, 3), (3, 15, 48, 8, 8, 3), (2, 48, 8, 32, 32, 3), (2, 27, 24, 9, 5, 5), (3, 4, 1, 4, 4, 5)] {
+    for (b, cin, cout, h, w, k) in
+        [(1, 3, 8, 6, 7, 3), (3, 15, 48, 8, 8, 3), (2, 48, 8, 32, 32, 3), (2, 27, 24, 9, 5, 5), (3, 4, 1, 4, 4, 5)]
+    {
         let x = var(&mut rng, &[b, cin, h, w], -1.0, 1.0);
         let bound = 1.0 / ((cin * k * k) as f32).sqrt();
         let wt = var(&mut rng, &[cout, cin, k, k], -bound, bound);
@@ -266,7 +304,10 @@ fn conv_matches_candle_forward_and_gradients() {
         let g_theirs = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
         for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bias)] {
             let (a, c) = (g_ours.get(v.as_tensor()).unwrap(), g_theirs.get(v.as_tensor()).unwrap());
-            assert!(max_abs_diff(a, c) < 1e-4 * (1.0 + flat(c).iter().fold(0f32, |m, x| m.max(x.abs()))), "{what}: d{name}");
+            assert!(
+                max_abs_diff(a, c) < 1e-4 * (1.0 + flat(c).iter().fold(0f32, |m, x| m.max(x.abs()))),
+                "{what}: d{name}"
+            );
         }
     }
 }
@@ -333,16 +374,22 @@ fn multi_group_conv_with_relu_matches_candle() {
     let c = var(&mut rng, &[b, 5, h, w], -1.0, 1.0);
     let probe = tensor(&mut rng, &[b, 8, h, w], -1.0, 1.0);
     let bound = layer.bind(Mode::Train).unwrap();
-    let ours = bound.forward_relu(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())]).unwrap();
+    let ours = bound
+        .forward_relu(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())])
+        .unwrap();
     let input = Tensor::cat(&[&candle_planes(&tile, h, w), a.as_tensor(), c.as_tensor()], 1).unwrap();
     let theirs = candle_conv(&input, &weight, &bias).relu().unwrap();
     assert!(max_abs_diff(&ours, &theirs) < 1e-5, "forward");
     let vars = [a.as_tensor(), c.as_tensor(), &weight, &bias];
     assert_grads_close(&grads_of(&ours, &probe, &vars), &grads_of(&theirs, &probe, &vars), 1e-5, "multi-group conv");
-    let plain = bound.forward(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())]).unwrap();
+    let plain = bound
+        .forward(&[Channels::Constant(&tile), Channels::All(a.as_tensor()), Channels::All(c.as_tensor())])
+        .unwrap();
     assert!(max_abs_diff(&plain, &candle_conv(&input, &weight, &bias)) < 1e-5, "without ReLU");
     // Constant groups must come first, and the channels must add up.
-    assert!(bound.forward(&[Channels::All(a.as_tensor()), Channels::Constant(&tile), Channels::All(c.as_tensor())]).is_err());
+    assert!(bound
+        .forward(&[Channels::All(a.as_tensor()), Channels::Constant(&tile), Channels::All(c.as_tensor())])
+        .is_err());
     assert!(bound.forward(&[Channels::Constant(&tile), Channels::All(c.as_tensor())]).is_err());
 }
 
@@ -372,18 +419,19 @@ fn convlstm_steps_match_composed_candle_ops() {
     }
     let (ours_h, ours_c) = (s2.h().unwrap().unwrap(), s2.c().unwrap().unwrap());
 
-    let cell = |x: &Tensor, state: Option<(Tensor, Tensor)>, wt: &Tensor, bias: &Tensor, hd: usize| -> (Tensor, Tensor) {
-        let (hh, cc) = state.unwrap_or_else(|| {
-            let z = Tensor::zeros((b, hd, h, w), candle_core::DType::F32, &Device::Cpu).unwrap();
-            (z.clone(), z)
-        });
-        let g = candle_conv(&Tensor::cat(&[x, &hh], 1).unwrap(), wt, bias);
-        let part = |k: usize| g.narrow(1, k * hd, hd).unwrap();
-        let sig = |t: Tensor| candle_nn::ops::sigmoid(&t).unwrap();
-        let c_new = ((sig(part(1)) * cc).unwrap() + (sig(part(0)) * part(3).tanh().unwrap()).unwrap()).unwrap();
-        let h_new = (sig(part(2)) * c_new.tanh().unwrap()).unwrap();
-        (h_new, c_new)
-    };
+    let cell =
+        |x: &Tensor, state: Option<(Tensor, Tensor)>, wt: &Tensor, bias: &Tensor, hd: usize| -> (Tensor, Tensor) {
+            let (hh, cc) = state.unwrap_or_else(|| {
+                let z = Tensor::zeros((b, hd, h, w), candle_core::DType::F32, &Device::Cpu).unwrap();
+                (z.clone(), z)
+            });
+            let g = candle_conv(&Tensor::cat(&[x, &hh], 1).unwrap(), wt, bias);
+            let part = |k: usize| g.narrow(1, k * hd, hd).unwrap();
+            let sig = |t: Tensor| candle_nn::ops::sigmoid(&t).unwrap();
+            let c_new = ((sig(part(1)) * cc).unwrap() + (sig(part(0)) * part(3).tanh().unwrap()).unwrap()).unwrap();
+            let h_new = (sig(part(2)) * c_new.tanh().unwrap()).unwrap();
+            (h_new, c_new)
+        };
     let (mut r1, mut r2) = (None::<(Tensor, Tensor)>, None::<(Tensor, Tensor)>);
     for (x, tile) in xs.iter().zip(&tiles) {
         let n1 = cell(x.as_tensor(), r1.take(), &wa, &ba, h1);
@@ -396,10 +444,13 @@ fn convlstm_steps_match_composed_candle_ops() {
 
     let mut vars: Vec<&Tensor> = xs.iter().map(|v| v.as_tensor()).collect();
     vars.extend([&wa, &ba, &wbk, &bb]);
-    let loss = |hh: &Tensor, cc: &Tensor| ((hh * &probe_h).unwrap().sum_all().unwrap() + (cc * &probe_c).unwrap().sum_all().unwrap()).unwrap();
+    let loss = |hh: &Tensor, cc: &Tensor| {
+        ((hh * &probe_h).unwrap().sum_all().unwrap() + (cc * &probe_c).unwrap().sum_all().unwrap()).unwrap()
+    };
     let ga = loss(&ours_h, &ours_c).backward().unwrap();
     let gb = loss(&ref_h, &ref_c).backward().unwrap();
-    let pick = |g: &candle_core::backprop::GradStore| vars.iter().map(|v| g.get(v).unwrap().clone()).collect::<Vec<_>>();
+    let pick =
+        |g: &candle_core::backprop::GradStore| vars.iter().map(|v| g.get(v).unwrap().clone()).collect::<Vec<_>>();
     assert_grads_close(&pick(&ga), &pick(&gb), 1e-5, "ConvLSTM");
 }
 
@@ -421,7 +472,8 @@ fn pooling_and_upsampling_match_candle_and_their_definitions() {
     for plane in 0..b * c {
         for oy in 0..h / 2 {
             for ox in 0..w / 2 {
-                let cells = [(0, 0), (0, 1), (1, 0), (1, 1)].map(|(dy, dx)| (plane * h + 2 * oy + dy) * w + 2 * ox + dx);
+                let cells =
+                    [(0, 0), (0, 1), (1, 0), (1, 1)].map(|(dy, dx)| (plane * h + 2 * oy + dy) * w + 2 * ox + dx);
                 let best = cells.into_iter().fold(cells[0], |m, i| if xs[i] > xs[m] { i } else { m });
                 want[best] = pp[(plane * (h / 2) + oy) * (w / 2) + ox];
             }
@@ -436,7 +488,10 @@ fn pooling_and_upsampling_match_candle_and_their_definitions() {
     let want: Vec<f32> = (0..xs.len())
         .map(|i| {
             let (plane, y, xx) = (i / (h * w), (i / w) % h, i % w);
-            [(0, 0), (0, 1), (1, 0), (1, 1)].iter().map(|(dy, dx)| pu[(plane * 2 * h + 2 * y + dy) * 2 * w + 2 * xx + dx]).sum()
+            [(0, 0), (0, 1), (1, 0), (1, 1)]
+                .iter()
+                .map(|(dy, dx)| pu[(plane * 2 * h + 2 * y + dy) * 2 * w + 2 * xx + dx])
+                .sum()
         })
         .collect();
     assert_close(&flat(grads.get(x.as_tensor()).unwrap()), &want, 1e-6, "upsampling gradient");
@@ -466,7 +521,10 @@ fn convlstm_steps_match_a_plain_cell() {
             assert_close(&flat(&state.c().unwrap().unwrap().get(i).unwrap()), &r.1, 1e-5, &format!("step {step} c"));
         }
     }
-    assert!(bound.step(&[Channels::All(&tensor(&mut rng, &[2, cin + 1, h, w], 0.0, 1.0))], &state).is_err(), "wrong input channels");
+    assert!(
+        bound.step(&[Channels::All(&tensor(&mut rng, &[2, cin + 1, h, w], 0.0, 1.0))], &state).is_err(),
+        "wrong input channels"
+    );
 }
 
 // ---- Models ---------------------------------------------------------------------------------
@@ -493,10 +551,24 @@ fn parameter_counts_names_and_flags() {
     assert_eq!(actvp.info().training.epochs, 50);
     assert!(actvp.info().features.action_conditioned && !actvp.info().features.optical_flow);
     let names: Vec<String> = weights(actvp.as_ref()).into_iter().map(|(k, _)| k).collect();
-    assert_eq!(names, ["conv1.bias", "conv1.weight", "conv2.bias", "conv2.weight", "convlstm1.conv.bias", "convlstm1.conv.weight", "convlstm2.conv.bias", "convlstm2.conv.weight"]);
+    assert_eq!(
+        names,
+        [
+            "conv1.bias",
+            "conv1.weight",
+            "conv2.bias",
+            "conv2.weight",
+            "convlstm1.conv.bias",
+            "convlstm1.conv.weight",
+            "convlstm2.conv.bias",
+            "convlstm2.conv.weight"
+        ]
+    );
     // PyTorch's default bounds, 1/√(in·k·k).
     let p = params(actvp.varmap().unwrap());
-    for (name, fan_in) in [("convlstm1.conv", 15 * 9), ("convlstm2.conv", 48 * 9), ("conv1", 27 * 25), ("conv2", 24 * 25)] {
+    for (name, fan_in) in
+        [("convlstm1.conv", 15 * 9), ("convlstm2.conv", 48 * 9), ("conv1", 27 * 25), ("conv2", 24 * 25)]
+    {
         let bound = 1.0 / (fan_in as f32).sqrt();
         for part in ["weight", "bias"] {
             let w = param(&p, &format!("{name}.{part}"));
@@ -607,7 +679,8 @@ fn conv_ops_do_not_depend_on_the_thread_count() {
                     let loss = model.training_loss(&batch, LossKind::L1).unwrap();
                     let grads = loss.backward().unwrap();
                     let data = model.varmap().unwrap().data().lock().unwrap();
-                    let mut g: Vec<(String, Vec<f32>)> = data.iter().map(|(k, v)| (k.clone(), flat(grads.get(v.as_tensor()).unwrap()))).collect();
+                    let mut g: Vec<(String, Vec<f32>)> =
+                        data.iter().map(|(k, v)| (k.clone(), flat(grads.get(v.as_tensor()).unwrap()))).collect();
                     g.sort_by(|a, b| a.0.cmp(&b.0));
                     (flat(&model.forward(&batch, Mode::Eval).unwrap()), g)
                 })
@@ -618,7 +691,13 @@ fn conv_ops_do_not_depend_on_the_thread_count() {
 }
 
 /// Runs `steps` Adam updates of `name` on one fixed batch; returns the losses.
-fn train_losses(name: &str, cfg: &ModelConfig, batch: &Batch, steps: usize, lr: f64) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
+fn train_losses(
+    name: &str,
+    cfg: &ModelConfig,
+    batch: &Batch,
+    steps: usize,
+    lr: f64,
+) -> (Vec<f32>, Vec<(String, Vec<f32>)>) {
     let model = build(name, cfg);
     let mut adam = Adam::new(model.varmap().unwrap(), lr).unwrap();
     let kind = model.info().training.loss;
@@ -657,8 +736,10 @@ fn training_on_a_tiny_problem_lowers_the_loss() {
     let cfg = ModelConfig { context: 2, horizon: 3, ..ModelConfig::study() };
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let (b, s, t) = (2, 8, 5);
-    let still = tensor(&mut rng, &[b, 1, 3, s, s], 0.2, 0.8).broadcast_as((b, t, 3, s, s)).unwrap().contiguous().unwrap();
-    let batch = Batch { frames: still, poses: tensor(&mut rng, &[b, t, cfg.pose_dim], 0.0, 1.0), context: 2, horizon: 3 };
+    let still =
+        tensor(&mut rng, &[b, 1, 3, s, s], 0.2, 0.8).broadcast_as((b, t, 3, s, s)).unwrap().contiguous().unwrap();
+    let batch =
+        Batch { frames: still, poses: tensor(&mut rng, &[b, t, cfg.pose_dim], 0.0, 1.0), context: 2, horizon: 3 };
     for (name, _, _) in IMAGE_MODELS {
         let (losses, _) = train_losses(name, &cfg, &batch, 40, 3e-3);
         let (first, last) = (losses[0], *losses.last().unwrap());

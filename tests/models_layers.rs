@@ -62,7 +62,20 @@ fn batch_norm_uses_batch_statistics_then_running_ones() {
     let (m0, v0) = (2.5f32, 1.25f32);
     let (m1, v1) = (11.0f32, 3.0f32);
     let n = |v: f32, m: f32, var: f32| (v - m) / (var + 1e-5).sqrt();
-    close(&y, &[n(1., m0, v0), n(2., m0, v0), n(10., m1, v1), n(10., m1, v1), n(3., m0, v0), n(4., m0, v0), n(10., m1, v1), n(14., m1, v1)], 1e-5);
+    close(
+        &y,
+        &[
+            n(1., m0, v0),
+            n(2., m0, v0),
+            n(10., m1, v1),
+            n(10., m1, v1),
+            n(3., m0, v0),
+            n(4., m0, v0),
+            n(10., m1, v1),
+            n(14., m1, v1),
+        ],
+        1e-5,
+    );
     // Running statistics moved by momentum 0.1 towards the mean and the unbiased variance.
     let y = values(&bn.forward(&x, BatchStats::Running, Mode::Eval).unwrap());
     let (rm0, rv0) = (0.1 * m0, 0.9 + 0.1 * v0 * 4.0 / 3.0);
@@ -108,7 +121,11 @@ fn shape(in_ch: usize, out_ch: usize, k: usize, stride: usize, padding: usize) -
 /// A plain-loop `nn.Conv2d` (transposed = false) or `nn.ConvTranspose2d` (true).
 fn reference(x: &[f32], w: &[f32], b: &[f32], (n, h): (usize, usize), s: ConvShape, transposed: bool) -> Vec<f32> {
     let ConvShape { in_ch, out_ch, k, stride, padding, output_padding } = s;
-    let oh = if transposed { (h - 1) * stride + k + output_padding - 2 * padding } else { (h + 2 * padding - k) / stride + 1 };
+    let oh = if transposed {
+        (h - 1) * stride + k + output_padding - 2 * padding
+    } else {
+        (h + 2 * padding - k) / stride + 1
+    };
     let mut y = vec![0f32; n * out_ch * oh * oh];
     for img in 0..n {
         for o in 0..out_ch {
@@ -122,23 +139,35 @@ fn reference(x: &[f32], w: &[f32], b: &[f32], (n, h): (usize, usize), s: ConvSha
             for ki in 0..k {
                 for kj in 0..k {
                     for o in 0..out_ch {
-                        let wv = if transposed { w[((c * out_ch + o) * k + ki) * k + kj] } else { w[((o * in_ch + c) * k + ki) * k + kj] };
+                        let wv = if transposed {
+                            w[((c * out_ch + o) * k + ki) * k + kj]
+                        } else {
+                            w[((o * in_ch + c) * k + ki) * k + kj]
+                        };
                         if transposed {
                             // Input pixel (i, j) adds to output (i·stride + ki − padding, ...).
                             for i in 0..h {
                                 for j in 0..h {
-                                    let (oi, oj) = ((i * stride + ki) as isize - padding as isize, (j * stride + kj) as isize - padding as isize);
+                                    let (oi, oj) = (
+                                        (i * stride + ki) as isize - padding as isize,
+                                        (j * stride + kj) as isize - padding as isize,
+                                    );
                                     if oi >= 0 && oj >= 0 && (oi as usize) < oh && (oj as usize) < oh {
-                                        y[((img * out_ch + o) * oh + oi as usize) * oh + oj as usize] += wv * x[((img * in_ch + c) * h + i) * h + j];
+                                        y[((img * out_ch + o) * oh + oi as usize) * oh + oj as usize] +=
+                                            wv * x[((img * in_ch + c) * h + i) * h + j];
                                     }
                                 }
                             }
                         } else {
                             for i in 0..oh {
                                 for j in 0..oh {
-                                    let (xi, xj) = ((i * stride + ki) as isize - padding as isize, (j * stride + kj) as isize - padding as isize);
+                                    let (xi, xj) = (
+                                        (i * stride + ki) as isize - padding as isize,
+                                        (j * stride + kj) as isize - padding as isize,
+                                    );
                                     if xi >= 0 && xj >= 0 && (xi as usize) < h && (xj as usize) < h {
-                                        y[((img * out_ch + o) * oh + i) * oh + j] += wv * x[((img * in_ch + c) * h + xi as usize) * h + xj as usize];
+                                        y[((img * out_ch + o) * oh + i) * oh + j] +=
+                                            wv * x[((img * in_ch + c) * h + xi as usize) * h + xj as usize];
                                     }
                                 }
                             }
@@ -155,11 +184,7 @@ fn reference(x: &[f32], w: &[f32], b: &[f32], (n, h): (usize, usize), s: ConvSha
 fn strided_and_transposed_convolutions_match_plain_loops() {
     // DCGAN's down (4×4, stride 2, padding 1: 8 → 4) and up (4 → 8) layers, and the 1×1 ↔ 4×4
     // bottleneck layers (4×4, stride 1, padding 0).
-    for (s, h) in [
-        (shape(3, 5, 4, 2, 1), 8),
-        (shape(4, 6, 4, 1, 0), 4),
-        (shape(3, 2, 5, 2, 2), 9),
-    ] {
+    for (s, h) in [(shape(3, 5, 4, 2, 1), 8), (shape(4, 6, 4, 1, 0), 4), (shape(3, 2, 5, 2, 2), 9)] {
         let mut p = store();
         let conv = StridedConv2d::new(&mut p, "c", s, Init::PyTorch).unwrap();
         let x = ramp(&[2, s.in_ch, h, h]);
@@ -171,7 +196,13 @@ fn strided_and_transposed_convolutions_match_plain_loops() {
     }
     // ... and CDNA's 3×3 stride 2 upsampling, without (8 → 15) and with output padding (8 → 16).
     let padded = ConvShape { output_padding: 1, ..shape(3, 2, 3, 2, 1) };
-    for (s, h) in [(shape(5, 3, 4, 2, 1), 4), (shape(6, 4, 4, 1, 0), 1), (shape(3, 2, 3, 2, 1), 8), (padded, 8), (shape(3, 4, 1, 1, 0), 5)] {
+    for (s, h) in [
+        (shape(5, 3, 4, 2, 1), 4),
+        (shape(6, 4, 4, 1, 0), 1),
+        (shape(3, 2, 3, 2, 1), 8),
+        (padded, 8),
+        (shape(3, 4, 1, 1, 0), 5),
+    ] {
         let mut p = store();
         let conv = ConvTranspose2d::new(&mut p, "t", s, Init::Normal { std: 0.02 }).unwrap();
         let x = ramp(&[2, s.in_ch, h, h]);
@@ -236,16 +267,16 @@ fn layer_grads(s: ConvShape, batch: usize, h: usize, transposed: bool, ours: boo
 /// The SVG (DCGAN-32) and CDNA layer shapes, with the input side.
 fn layer_shapes() -> Vec<(ConvShape, usize, bool)> {
     vec![
-        (shape(5, 3, 4, 2, 1), 4, true),  // DCGAN up: 4 → 8
-        (shape(6, 4, 4, 1, 0), 1, true),  // DCGAN bottleneck up: 1 → 4
-        (shape(4, 3, 3, 2, 1), 8, true),  // 8 → 15
+        (shape(5, 3, 4, 2, 1), 4, true),                                    // DCGAN up: 4 → 8
+        (shape(6, 4, 4, 1, 0), 1, true),                                    // DCGAN bottleneck up: 1 → 4
+        (shape(4, 3, 3, 2, 1), 8, true),                                    // 8 → 15
         (ConvShape { output_padding: 1, ..shape(4, 3, 3, 2, 1) }, 8, true), // CDNA: 8 → 16
-        (shape(4, 5, 1, 1, 0), 6, true),  // 1×1
-        (shape(3, 5, 4, 2, 1), 8, false), // DCGAN down: 8 → 4
-        (shape(4, 6, 4, 1, 0), 4, false), // DCGAN bottleneck down: 4 → 1
-        (shape(3, 4, 3, 2, 1), 16, false), // 16 → 8
-        (shape(3, 2, 5, 2, 2), 9, false), // 9 → 5
-        (shape(4, 5, 1, 1, 0), 6, false), // 1×1
+        (shape(4, 5, 1, 1, 0), 6, true),                                    // 1×1
+        (shape(3, 5, 4, 2, 1), 8, false),                                   // DCGAN down: 8 → 4
+        (shape(4, 6, 4, 1, 0), 4, false),                                   // DCGAN bottleneck down: 4 → 1
+        (shape(3, 4, 3, 2, 1), 16, false),                                  // 16 → 8
+        (shape(3, 2, 5, 2, 2), 9, false),                                   // 9 → 5
+        (shape(4, 5, 1, 1, 0), 6, false),                                   // 1×1
     ]
 }
 
@@ -256,7 +287,9 @@ fn strided_and_transposed_gradients_match_candle() {
     for (s, h, transposed) in layer_shapes() {
         let ours = layer_grads(s, 3, h, transposed, true);
         let candle = layer_grads(s, 3, h, transposed, false);
-        for (what, (a, b)) in ["output", "input gradient", "weight gradient", "bias gradient"].iter().zip(ours.iter().zip(&candle)) {
+        for (what, (a, b)) in
+            ["output", "input gradient", "weight gradient", "bias gradient"].iter().zip(ours.iter().zip(&candle))
+        {
             assert_eq!(a.len(), b.len(), "{s:?} transposed {transposed}: {what} sizes");
             let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
             for (i, (x, y)) in a.iter().zip(b).enumerate() {
@@ -273,7 +306,9 @@ fn strided_and_transposed_results_do_not_depend_on_the_thread_count() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| layer_grads(s, 37, h, transposed, true))
     };
-    for (s, h, transposed) in [(shape(16, 8, 4, 2, 1), 4, true), (shape(8, 16, 4, 1, 0), 1, true), (shape(8, 16, 4, 2, 1), 8, false)] {
+    for (s, h, transposed) in
+        [(shape(16, 8, 4, 2, 1), 4, true), (shape(8, 16, 4, 1, 0), 1, true), (shape(8, 16, 4, 2, 1), 8, false)]
+    {
         assert_eq!(run(1, s, h, transposed), run(3, s, h, transposed), "{s:?} transposed {transposed}");
     }
 }
@@ -281,9 +316,13 @@ fn strided_and_transposed_results_do_not_depend_on_the_thread_count() {
 #[test]
 fn bad_convolution_shapes_are_errors() {
     let mut p = store();
-    let err = ConvTranspose2d::new(&mut p, "t", ConvShape { output_padding: 2, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch).err().unwrap().to_string();
+    let err = ConvTranspose2d::new(&mut p, "t", ConvShape { output_padding: 2, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("output_padding") && err.contains('t'), "{err}");
-    assert!(StridedConv2d::new(&mut p, "s", ConvShape { output_padding: 1, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch).is_err());
+    assert!(StridedConv2d::new(&mut p, "s", ConvShape { output_padding: 1, ..shape(2, 2, 3, 2, 1) }, Init::PyTorch)
+        .is_err());
     let conv = StridedConv2d::new(&mut p, "c", shape(2, 2, 5, 1, 0), Init::PyTorch).unwrap();
     assert!(conv.forward(&ramp(&[1, 2, 3, 3]), Mode::Eval).is_err(), "3×3 input, 5×5 kernel, no padding");
     assert!(conv.forward(&ramp(&[1, 3, 8, 8]), Mode::Eval).is_err(), "wrong channel count");

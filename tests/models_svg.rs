@@ -109,7 +109,10 @@ fn initialisation_is_dentons() {
     let (_, std, max) = stats("frame_predictor.lstm.0.weight_ih");
     assert!(max <= 1.0 / 16.0 && (std - (1.0 / 16.0) / 3f64.sqrt()).abs() < 1e-3, "LSTM init: max {max} std {std}");
     let again = Svg::new(&ModelConfig::study()).unwrap();
-    assert_eq!(values(var(&model, "decoder.upc2.main.0.weight").as_tensor()), values(var(&again, "decoder.upc2.main.0.weight").as_tensor()));
+    assert_eq!(
+        values(var(&model, "decoder.upc2.main.0.weight").as_tensor()),
+        values(var(&again, "decoder.upc2.main.0.weight").as_tensor())
+    );
 }
 
 #[test]
@@ -117,7 +120,9 @@ fn kl_matches_hand_computed_values() {
     let t = |v: &[f32]| Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap();
     // KL(N(μ1, σ1²) ‖ N(μ2, σ2²)) = ln(σ2/σ1) + (σ1² + (μ1 − μ2)²)/(2σ2²) − ½.
     // (0, 1) ‖ (0, 1) = 0; (1, 1) ‖ (0, 4) = ln 2 + 2/8 − ½; (0, 4) ‖ (1, 1) = −ln 2 + 5/2 − ½.
-    let kl = values(&gaussian_kl(&t(&[0., 1., 0.]), &t(&[0., 0., 4f32.ln()]), &t(&[0., 0., 1.]), &t(&[0., 4f32.ln(), 0.])).unwrap());
+    let kl = values(
+        &gaussian_kl(&t(&[0., 1., 0.]), &t(&[0., 0., 4f32.ln()]), &t(&[0., 0., 1.]), &t(&[0., 4f32.ln(), 0.])).unwrap(),
+    );
     let want = [0.0, 2f32.ln() + 0.25 - 0.5, -(2f32.ln()) + 2.5 - 0.5];
     for (g, w) in kl.iter().zip(want) {
         assert!((g - w).abs() < 1e-6, "{kl:?} vs {want:?}");
@@ -151,7 +156,8 @@ fn loss_is_every_step_l1_plus_weighted_kl() {
     // Two teacher-forced passes of the same batch draw the same noise.
     let (pred, kl) = model.teacher_forced(&b).unwrap();
     let target = values(&b.frames.narrow(1, 1, 4).unwrap());
-    let l1: f64 = values(&pred).iter().zip(&target).map(|(p, t)| (p - t).abs() as f64).sum::<f64>() / target.len() as f64;
+    let l1: f64 =
+        values(&pred).iter().zip(&target).map(|(p, t)| (p - t).abs() as f64).sum::<f64>() / target.len() as f64;
     let want = 4.0 * l1 + 0.1 * kl.to_scalar::<f32>().unwrap() as f64 / 3.0;
     let got = model.training_loss(&b, LossKind::L1).unwrap().to_scalar::<f32>().unwrap() as f64;
     assert!((got - want).abs() < 1e-4 * want, "{got} vs {want}");
@@ -167,7 +173,13 @@ fn evaluation_never_reads_the_horizon_frames() {
         let noise = Tensor::full(9.0f32, (3, 2, 3, 32, 32), &Device::Cpu).unwrap();
         let poisoned = Batch { frames: Tensor::cat(&[&b.context_frames().unwrap(), &noise], 1).unwrap(), ..b.clone() };
         assert_eq!(max_diff(&pred, &model.forward(&poisoned, Mode::Eval).unwrap()), 0.0, "{opts}");
-        assert_eq!(max_diff(&model.forward_sample(&b, Mode::Eval, 3).unwrap(), &model.forward_sample(&poisoned, Mode::Eval, 3).unwrap()), 0.0);
+        assert_eq!(
+            max_diff(
+                &model.forward_sample(&b, Mode::Eval, 3).unwrap(),
+                &model.forward_sample(&poisoned, Mode::Eval, 3).unwrap()
+            ),
+            0.0
+        );
     }
 }
 
@@ -202,7 +214,11 @@ fn noise_is_seeded_per_window_and_per_sample() {
     let b = batch(3, &cfg, 7);
     let s0 = model.forward_sample(&b, Mode::Eval, 0).unwrap();
     assert_eq!(max_diff(&s0, &model.forward(&b, Mode::Eval).unwrap()), 0.0, "forward is sample 0");
-    assert_eq!(max_diff(&s0, &Svg::new(&cfg).unwrap().forward_sample(&b, Mode::Eval, 0).unwrap()), 0.0, "same seed, same values");
+    assert_eq!(
+        max_diff(&s0, &Svg::new(&cfg).unwrap().forward_sample(&b, Mode::Eval, 0).unwrap()),
+        0.0,
+        "same seed, same values"
+    );
     let s1 = model.forward_sample(&b, Mode::Eval, 1).unwrap();
     assert!(max_diff(&s0, &s1) > 0.0, "samples differ");
     let other_seed = Svg::new(&ModelConfig { seed: 43, ..cfg.clone() }).unwrap();
@@ -232,9 +248,14 @@ fn batch_norm_mode_at_test() {
     let p_run = running.forward(&b, Mode::Eval).unwrap();
     let p_batch = batch_mode.forward(&b, Mode::Eval).unwrap();
     assert!(max_diff(&p_run, &p_batch) > 1e-4, "batch statistics differ from the initial running ones");
-    assert_eq!(before, values(var(&batch_mode, "encoder.c2.main.1.running_mean").as_tensor()), "evaluation leaves the running statistics");
+    assert_eq!(
+        before,
+        values(var(&batch_mode, "encoder.c2.main.1.running_mean").as_tensor()),
+        "evaluation leaves the running statistics"
+    );
     // With batch statistics a window's prediction depends on its batch; with running ones not.
-    let first_two = Batch { frames: b.frames.narrow(0, 0, 2).unwrap(), poses: b.poses.narrow(0, 0, 2).unwrap(), ..b.clone() };
+    let first_two =
+        Batch { frames: b.frames.narrow(0, 0, 2).unwrap(), poses: b.poses.narrow(0, 0, 2).unwrap(), ..b.clone() };
     let head = |t: &Tensor| t.narrow(0, 0, 2).unwrap();
     assert!(max_diff(&head(&p_batch), &batch_mode.forward(&first_two, Mode::Eval).unwrap()) > 0.0);
     assert!(max_diff(&head(&p_run), &running.forward(&first_two, Mode::Eval).unwrap()) < 1e-6);

@@ -41,7 +41,8 @@ fn assert_has(msg: &str, parts: &[&str]) {
 
 /// The recovery the message names: `run SPEC --cell 1 --force`.
 fn recompute_cell_1(spec: &Path) {
-    run(spec, &Registry::builtin(), &RunOptions { force: true, select: Selection::Cell(1), ..Default::default() }).unwrap();
+    run(spec, &Registry::builtin(), &RunOptions { force: true, select: Selection::Cell(1), ..Default::default() })
+        .unwrap();
 }
 
 #[test]
@@ -52,7 +53,10 @@ fn a_damaged_record_names_the_file_and_the_cell_to_recompute() {
     damage(&record);
     let e = format!("{:#}", report(&dir).unwrap_err());
     let cmd = "`tactile-bench run SPEC.yaml --cell 1 --force`";
-    assert_has(&e, &[&record.display().to_string(), "damaged or unreadable result record", "recompute cell 1 (mlp-seed42)", cmd]);
+    assert_has(
+        &e,
+        &[&record.display().to_string(), "damaged or unreadable result record", "recompute cell 1 (mlp-seed42)", cmd],
+    );
     assert_has(&e, &["(SPEC.yaml: the spec named `recover`)"]);
     assert_has(&e, &[&format!("then `tactile-bench report {}`", dir.display())]);
     recompute_cell_1(&spec);
@@ -75,7 +79,11 @@ fn a_damaged_checkpoint_names_the_file_and_force_retrains_the_cell() {
     assert!(best.exists() && dir.join("records/persistence-seed42.json").exists());
     recompute_cell_1(&spec);
     report(&dir).unwrap();
-    assert_eq!(std::fs::read_to_string(dir.join("tables.md")).unwrap(), tables, "retrained from scratch: the same numbers");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("tables.md")).unwrap(),
+        tables,
+        "retrained from scratch: the same numbers"
+    );
 }
 
 #[test]
@@ -85,7 +93,9 @@ fn a_damaged_forest_names_the_file_and_the_cell_to_recompute() {
     let forest = dir.join("forests/mlp-seed42-h5.safetensors");
     damage(&forest);
     let registry = Registry::builtin();
-    let Err(e) = StreamPredictor::load(&dir, Some("mlp"), &registry, &StreamOptions::default()) else { panic!("a damaged forest loaded") };
+    let Err(e) = StreamPredictor::load(&dir, Some("mlp"), &registry, &StreamOptions::default()) else {
+        panic!("a damaged forest loaded")
+    };
     let e = format!("{e:#}");
     assert_has(&e, &[&forest.display().to_string(), "damaged or unreadable slip forest file", "--cell 1 --force"]);
     recompute_cell_1(&spec);
@@ -100,7 +110,10 @@ fn a_damaged_manifest_names_the_file_and_the_run_that_rewrites_it() {
     damage(&manifest);
     let e = format!("{:#}", report(&dir).unwrap_err());
     let cmd = format!("`tactile-bench run SPEC.yaml --out {}`", root.path().join("results").display());
-    assert_has(&e, &[&manifest.display().to_string(), "damaged or unreadable run manifest", &cmd, "finished cells are reused"]);
+    assert_has(
+        &e,
+        &[&manifest.display().to_string(), "damaged or unreadable run manifest", &cmd, "finished cells are reused"],
+    );
     run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
     assert_eq!(std::fs::read_to_string(dir.join("tables.md")).unwrap(), tables);
 }

@@ -23,7 +23,8 @@ fn spec(root: &Path, name: &str, extra: &str) -> PathBuf {
          training: {{ epochs: 3, patience: 0 }}\nseeds: [1]\n{extra}",
         common::synthetic_data_yaml(root)
     );
-    let path = root.join(format!("{name}-{}.yaml", tactile_bench::record::sha256_hex(extra.as_bytes()).get(..8).unwrap()));
+    let path =
+        root.join(format!("{name}-{}.yaml", tactile_bench::record::sha256_hex(extra.as_bytes()).get(..8).unwrap()));
     std::fs::write(&path, yaml).unwrap();
     path
 }
@@ -47,7 +48,9 @@ fn a_changed_slip_or_evaluation_setting_rescores_from_the_trained_weights_with_t
     let shared = root.join("shared");
     let first = run(&spec(root, "s", ""), &shared);
     assert_eq!(count(&first, "training on"), 2, "mlp and actp train: {first}");
-    for (i, extra) in ["slip: { threshold_h: 0.0008 }\n", "evaluation: { test_stride: 2, ssim: false }\n"].into_iter().enumerate() {
+    for (i, extra) in
+        ["slip: { threshold_h: 0.0008 }\n", "evaluation: { test_stride: 2, ssim: false }\n"].into_iter().enumerate()
+    {
         let changed = spec(root, "s", extra);
         let log = run(&changed, &shared);
         assert_eq!(count(&log, "training on"), 0, "{extra}: nothing trains again: {log}");
@@ -90,17 +93,25 @@ fn two_specs_sharing_a_training_key_in_one_folder_share_one_checkpoint_and_the_f
     );
     assert_eq!(ra.provenance.training_key, rb.provenance.training_key);
     assert_ne!(ra.provenance.cell_key, rb.provenance.cell_key);
-    assert_eq!(ra.provenance.weights.as_deref(), Some(format!("../weights/{}", weights[0].file_name().unwrap().to_string_lossy()).as_str()));
+    assert_eq!(
+        ra.provenance.weights.as_deref(),
+        Some(format!("../weights/{}", weights[0].file_name().unwrap().to_string_lossy()).as_str())
+    );
     assert_eq!(ra.provenance.weights, rb.provenance.weights);
     assert_ne!(common::table_files(&out.join("b")), tables_a, "b scored other labels");
 
     // The first spec's records still point at the weights they were scored with: a run of it
     // finds every cell cached, its tables are unchanged, and its cells load for streaming.
-    assert_eq!(std::fs::read(weights[0].join("best.safetensors")).unwrap(), best, "b changed no weight a's records name");
+    assert_eq!(
+        std::fs::read(weights[0].join("best.safetensors")).unwrap(),
+        best,
+        "b changed no weight a's records name"
+    );
     let again = run(&a, &out);
     assert_eq!(count(&again, "-seed1: cached"), 3, "{again}");
     assert_eq!(common::table_files(&out.join("a")), tables_a);
-    StreamPredictor::load(&out.join("a"), Some("mlp"), &Registry::builtin(), &StreamOptions::default()).expect("a's mlp cell loads");
+    StreamPredictor::load(&out.join("a"), Some("mlp"), &Registry::builtin(), &StreamOptions::default())
+        .expect("a's mlp cell loads");
 }
 
 #[test]
@@ -109,7 +120,15 @@ fn two_specs_started_together_that_share_training_keys_train_each_once() {
     let (root, out) = (tmp.path(), tmp.path().join("results"));
     let (a, b) = (spec(root, "a", ""), spec(root, "b", "slip: { threshold_h: 0.0008 }\n"));
     let start = |spec: &Path| {
-        Command::new(BIN).arg("run").arg(spec).arg("--out").arg(&out).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+        Command::new(BIN)
+            .arg("run")
+            .arg(spec)
+            .arg("--out")
+            .arg(&out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
     };
     let runs = [start(&a), start(&b)];
     let logs: Vec<String> = runs
@@ -128,7 +147,10 @@ fn two_specs_started_together_that_share_training_keys_train_each_once() {
     for stem in ["mlp-seed1", "actp-seed1"] {
         assert_eq!(common::weights_of(&out.join("weights"), stem).len(), 1, "{stem}");
     }
-    assert!(std::fs::read_dir(out.join("weights/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"), "no lock left behind");
+    assert!(
+        std::fs::read_dir(out.join("weights/locks")).unwrap().flatten().all(|e| e.file_name() == ".takeover"),
+        "no lock left behind"
+    );
     for (spec, name) in [(&a, "a"), (&b, "b")] {
         let alone = root.join(format!("alone-{name}"));
         run(spec, &alone);

@@ -12,9 +12,16 @@ use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
 
-
 fn start(spec: &Path, out: &Path) -> std::process::Child {
-    Command::new(BIN).arg("run").arg(spec).arg("--out").arg(out).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+    Command::new(BIN)
+        .arg("run")
+        .arg(spec)
+        .arg("--out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
 }
 
 /// Cells whose training checkpoint says "not finished": (cell, epochs done).
@@ -66,7 +73,10 @@ fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
         mid_training |= !unfinished.is_empty();
     }
     assert!(mid_training, "no kill interrupted a training run, so no epoch resume was exercised");
-    assert!(killed_running >= 2, "only {killed_running} of the kills hit a running process (uninterrupted run: {took:?})");
+    assert!(
+        killed_running >= 2,
+        "only {killed_running} of the kills hit a running process (uninterrupted run: {took:?})"
+    );
     let records = std::fs::read_dir(out.join("resume/records"))
         .map_or(0, |d| d.flatten().filter(|e| !e.file_name().to_string_lossy().starts_with('.')).count());
     assert!(records < 7, "the kills left {records} of 6 records and the ground truth: nothing was interrupted");

@@ -8,7 +8,10 @@ use linfa::prelude::{Fit, Predict};
 use linfa::Dataset;
 use ndarray::{s, Array1, Array2, Axis};
 use tactile_bench::slip::synthetic::synthetic_problem;
-use tactile_bench::slip::{frame_features, ClassWeight, FeaturesPerSplit, ForestSpec, SlipFeatures, SlipForest, SlipForestError, SlipForestParams};
+use tactile_bench::slip::{
+    frame_features, ClassWeight, FeaturesPerSplit, ForestSpec, SlipFeatures, SlipForest, SlipForestError,
+    SlipForestParams,
+};
 
 fn small_spec(seed: u64) -> ForestSpec {
     ForestSpec { trees: 20, seed, ..ForestSpec::default() }
@@ -121,7 +124,11 @@ fn scale_and_stack(frames: &[Vec<f64>], range: &(Vec<f64>, Vec<f64>)) -> Array2<
     let parts: Vec<Array2<f64>> = frames
         .iter()
         .map(|f| {
-            let scaled: Vec<f64> = f.iter().enumerate().map(|(i, &v)| (v - range.0[i % 48]) / (range.1[i % 48] - range.0[i % 48]).max(1e-9)).collect();
+            let scaled: Vec<f64> = f
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| (v - range.0[i % 48]) / (range.1[i % 48] - range.0[i % 48]).max(1e-9))
+                .collect();
             frame_features(&scaled, SlipFeatures::FrameAndDelta)
         })
         .collect();
@@ -131,7 +138,14 @@ fn scale_and_stack(frames: &[Vec<f64>], range: &(Vec<f64>, Vec<f64>)) -> Array2<
 
 /// Fits each backend on (x, y), scores it on (xt, yt), prints a markdown table and returns
 /// the accuracies (biosphere, smartcore, linfa-ensemble).
-fn compare(problem: &str, x: &Array2<f64>, y: &Array1<bool>, xt: &Array2<f64>, yt: &Array1<bool>, capped: usize) -> [f64; 3] {
+fn compare(
+    problem: &str,
+    x: &Array2<f64>,
+    y: &Array1<bool>,
+    xt: &Array2<f64>,
+    yt: &Array1<bool>,
+    capped: usize,
+) -> [f64; 3] {
     use std::time::Instant;
     let share = |v: &Array1<bool>| 100.0 * v.iter().filter(|&&b| b).count() as f64 / v.len() as f64;
     eprintln!("{problem}: train {:?} ({:.1} % slip), test {:?} ({:.1} % slip)", x.dim(), share(y), xt.dim(), share(yt));
@@ -156,10 +170,17 @@ fn compare(problem: &str, x: &Array2<f64>, y: &Array1<bool>, xt: &Array2<f64>, y
     eprintln!("{}", rows.last().unwrap());
 
     // smartcore, capped trees, 9 = floor(√96) features per split.
-    let xs = smartcore::linalg::basic::matrix::DenseMatrix::new(x.nrows(), x.ncols(), x.iter().copied().collect(), false).unwrap();
-    let xts = smartcore::linalg::basic::matrix::DenseMatrix::new(xt.nrows(), xt.ncols(), xt.iter().copied().collect(), false).unwrap();
+    let xs =
+        smartcore::linalg::basic::matrix::DenseMatrix::new(x.nrows(), x.ncols(), x.iter().copied().collect(), false)
+            .unwrap();
+    let xts =
+        smartcore::linalg::basic::matrix::DenseMatrix::new(xt.nrows(), xt.ncols(), xt.iter().copied().collect(), false)
+            .unwrap();
     let ys: Vec<u32> = y.iter().map(|&v| u32::from(v)).collect();
-    let params = smartcore::ensemble::random_forest_classifier::RandomForestClassifierParameters::default().with_n_trees(capped as u16).with_m(9).with_seed(42);
+    let params = smartcore::ensemble::random_forest_classifier::RandomForestClassifierParameters::default()
+        .with_n_trees(capped as u16)
+        .with_m(9)
+        .with_seed(42);
     let t0 = Instant::now();
     let sc = smartcore::ensemble::random_forest_classifier::RandomForestClassifier::fit(&xs, &ys, params).unwrap();
     let fit_s = t0.elapsed().as_secs_f64();
@@ -169,7 +190,10 @@ fn compare(problem: &str, x: &Array2<f64>, y: &Array1<bool>, xt: &Array2<f64>, y
     let (acc, f1) = accuracy_f1(&Array1::from_iter(p.iter().map(|&v| v == 1)), yt);
     accs[1] = acc;
     let scale = 100.0 / capped as f64;
-    rows.push(format!("| smartcore 0.4 | {capped} | {fit_s:.1} | ≈ {:.0} | {predict_s:.2} | | {acc:.3} | {f1:.3} |", fit_s * scale));
+    rows.push(format!(
+        "| smartcore 0.4 | {capped} | {fit_s:.1} | ≈ {:.0} | {predict_s:.2} | | {acc:.3} | {f1:.3} |",
+        fit_s * scale
+    ));
     eprintln!("{}", rows.last().unwrap());
 
     // linfa-ensemble, capped trees, 9/96 of the features drawn once per tree.
@@ -187,7 +211,10 @@ fn compare(problem: &str, x: &Array2<f64>, y: &Array1<bool>, xt: &Array2<f64>, y
     let predict_s = t0.elapsed().as_secs_f64();
     let (acc, f1) = accuracy_f1(&p.mapv(|v| v == 1), yt);
     accs[2] = acc;
-    rows.push(format!("| linfa-ensemble 0.8 | {capped} | {fit_s:.1} | ≈ {:.0} | {predict_s:.2} | | {acc:.3} | {f1:.3} |", fit_s * scale));
+    rows.push(format!(
+        "| linfa-ensemble 0.8 | {capped} | {fit_s:.1} | ≈ {:.0} | {predict_s:.2} | | {acc:.3} | {f1:.3} |",
+        fit_s * scale
+    ));
     eprintln!("{}", rows.last().unwrap());
 
     let majority = 1.0 - share(yt) / 100.0;
@@ -224,6 +251,13 @@ fn compare_backends() {
     let xt = scale_and_stack(&test_frames, &range);
     let y = Array1::from_iter(train_labels.concat());
     let yt = Array1::from_iter(test_labels.concat());
-    let [ours, sc, le] = compare("real: train split → test split, raw xela_sensor1 min-max scaled on train, default labels", &x, &y, &xt, &yt, capped);
+    let [ours, sc, le] = compare(
+        "real: train split → test split, raw xela_sensor1 min-max scaled on train, default labels",
+        &x,
+        &y,
+        &xt,
+        &yt,
+        capped,
+    );
     assert!(ours + 0.01 >= sc.max(le), "real: biosphere {ours}, smartcore {sc}, linfa-ensemble {le}");
 }

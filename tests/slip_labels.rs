@@ -4,7 +4,9 @@
 
 mod slip_data;
 
-use tactile_bench::slip::{calibrate, slip_labels, summarize, Sided, SlipDuration, SlipLabels, SlipSpec, TrialLabelInfo};
+use tactile_bench::slip::{
+    calibrate, slip_labels, summarize, Sided, SlipDuration, SlipLabels, SlipSpec, TrialLabelInfo,
+};
 
 fn spec(k: f64, h: f64, reset: f64) -> SlipSpec {
     SlipSpec { drift_k: k, threshold_h: h, reset_level: reset, ..SlipSpec::default() }
@@ -161,7 +163,11 @@ fn anchor_trials_agree_with_their_notes() {
     trials.extend(read_trials(&dir, "test"));
     assert_eq!(trials.len(), 75);
     let labels: Vec<SlipLabels> = trials.iter().map(|t| slip_labels(&t.marker_z, &spec)).collect();
-    let info: Vec<TrialLabelInfo> = trials.iter().zip(&labels).map(|(t, l)| TrialLabelInfo { name: &t.name, split: t.split, object: t.object, dropped: t.dropped, labels: l }).collect();
+    let info: Vec<TrialLabelInfo> = trials
+        .iter()
+        .zip(&labels)
+        .map(|(t, l)| TrialLabelInfo { name: &t.name, split: t.split, object: t.object, dropped: t.dropped, labels: l })
+        .collect();
     eprintln!("{}", summarize(&info).render());
     let of = |name: &str| {
         let i = trials.iter().position(|t| t.name == format!("data_sample_{name}")).unwrap();
@@ -176,7 +182,8 @@ fn anchor_trials_agree_with_their_notes() {
         }
     }
     // The one test trial whose marker was never seen is all no-slip, and says so.
-    let never: Vec<&str> = trials.iter().zip(&labels).filter(|(_, l)| l.never_seen()).map(|(t, _)| t.name.as_str()).collect();
+    let never: Vec<&str> =
+        trials.iter().zip(&labels).filter(|(_, l)| l.never_seen()).map(|(t, _)| t.name.as_str()).collect();
     assert_eq!(never, vec!["data_sample_2021-11-25-13-39-20"]);
 }
 
@@ -188,7 +195,8 @@ fn label_plot_of_an_anchor_trial() {
     let l = slip_labels(&t.marker_z, &SlipSpec::default());
     let out = std::env::temp_dir().join(format!("slip_labels_{}", std::process::id()));
     let path = out.join("labels.png");
-    tactile_bench::slip::plots::plot_labels(&path, &format!("test/{}", t.name), &l.z_filled, &l.statistic, &l.labels).unwrap();
+    tactile_bench::slip::plots::plot_labels(&path, &format!("test/{}", t.name), &l.z_filled, &l.statistic, &l.labels)
+        .unwrap();
     let bytes = std::fs::read(&path).unwrap();
     assert_eq!(&bytes[1..4], b"PNG");
     if std::env::var_os("SLIP_KEEP_PLOTS").is_some() {

@@ -174,7 +174,11 @@ fn score_and_classification_plots_are_written_as_png_and_svg() {
     }
     assert!(std::fs::read_to_string(stem.with_extension("svg")).unwrap().contains("persistence"));
     // No temporary file is left behind.
-    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().starts_with('.')).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .filter(|n| n.to_string_lossy().starts_with('.'))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
     if let Some(keep) = std::env::var_os("SLIP_KEEP_PLOTS") {
         for f in ["slip_scores.png", "nested/trial.png"] {

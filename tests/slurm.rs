@@ -18,7 +18,6 @@ fn installed(tool: &str) -> bool {
     Command::new(tool).arg("--version").output().is_ok_and(|o| o.status.success())
 }
 
-
 /// Every log of the study's Slurm jobs, for a failure message.
 fn logs(dir: &Path) -> String {
     let mut out = String::new();
@@ -40,16 +39,31 @@ fn job_array_on_a_one_node_cluster_merges_to_the_local_tables() {
         common::synthetic_data_yaml(tmp.path())
     );
     let spec = common::write_spec(tmp.path(), &yaml);
-    let local = run(&spec, &Registry::builtin(), &RunOptions { out: Some(tmp.path().join("local")), ..Default::default() }).unwrap();
+    let local =
+        run(&spec, &Registry::builtin(), &RunOptions { out: Some(tmp.path().join("local")), ..Default::default() })
+            .unwrap();
     let reference = common::table_files(&local.dir);
 
     let shared = tmp.path().join("shared");
     let script = tmp.path().join("plan.sh");
-    let o = Command::new(BIN).arg("plan").arg(&spec).arg("--slurm").arg("--out").arg(&script).arg("--results").arg(&shared).output().unwrap();
+    let o = Command::new(BIN)
+        .arg("plan")
+        .arg(&spec)
+        .arg("--slurm")
+        .arg("--out")
+        .arg(&script)
+        .arg("--results")
+        .arg(&shared)
+        .output()
+        .unwrap();
     assert!(o.status.success(), "plan: {}", String::from_utf8_lossy(&o.stderr));
     let o = Command::new("bash").arg(&script).output().unwrap();
     let said = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(o.status.success(), "submission failed (is the cluster up? .ci/slurm-up): {said}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "submission failed (is the cluster up? .ci/slurm-up): {said}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // "submitted array <id> (6 tasks) and merge job <id>; ..."
     let words: Vec<&str> = said.split_whitespace().collect();
     let array = words[2].to_string();

@@ -69,7 +69,10 @@ fn context_zero_is_rejected() {
 #[test]
 fn unregistered_model_lists_the_registered_ones() {
     let msg = validate_err("name: t\nmodels: [{name: persistence}, {name: my_model}]\n");
-    assert!(msg.contains("models[1].name: model \"my_model\" is not registered; registered models: persistence"), "{msg}");
+    assert!(
+        msg.contains("models[1].name: model \"my_model\" is not registered; registered models: persistence"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -88,8 +91,14 @@ fn study_models_missing_from_the_build_are_warnings_not_errors() {
 
 #[test]
 fn every_error_is_reported_at_once() {
-    let msg = validate_err("name: 'bad name'\nmodels: [{name: persistence}]\nseeds: []\nevaluation: {table_steps: [1, 11]}\n");
-    for expected in ["name: must be", "seeds: must list", "evaluation.table_steps[1]: must be in 1..=10 (the shortest model horizon), got 11"] {
+    let msg = validate_err(
+        "name: 'bad name'\nmodels: [{name: persistence}]\nseeds: []\nevaluation: {table_steps: [1, 11]}\n",
+    );
+    for expected in [
+        "name: must be",
+        "seeds: must list",
+        "evaluation.table_steps[1]: must be in 1..=10 (the shortest model horizon), got 11",
+    ] {
         assert!(msg.contains(expected), "missing {expected:?} in {msg}");
     }
 }

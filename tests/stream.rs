@@ -19,7 +19,11 @@ use tactile_bench::stream::{EnginePath, StreamOptions, StreamPredictor, StreamPr
 
 /// Deterministic values in [0, 1).
 fn values(n: usize, seed: u32) -> Vec<f32> {
-    (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed.wrapping_mul(97)) % 10_000) as f32 / 10_000.0).collect()
+    (0..n)
+        .map(|i| {
+            ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed.wrapping_mul(97)) % 10_000) as f32 / 10_000.0
+        })
+        .collect()
 }
 
 fn actp(context: usize, horizon: usize, pose_dim: usize) -> Box<dyn Model> {
@@ -43,7 +47,8 @@ fn fast_actp_step_matches_the_candle_forward() {
     let mut cell = model.fast_recurrent().expect("ACTP has a fast path").unwrap();
     let s = cell.state_len();
     let mut state = vec![0f32; b * s];
-    let (mut x, mut action, mut state_pose, mut out) = (vec![0f32; b * TACTILE_DIM], vec![0f32; b * p], vec![0f32; b * p], vec![0f32; b * TACTILE_DIM]);
+    let (mut x, mut action, mut state_pose, mut out) =
+        (vec![0f32; b * TACTILE_DIM], vec![0f32; b * p], vec![0f32; b * p], vec![0f32; b * TACTILE_DIM]);
     for w in 0..b {
         state_pose[w * p..(w + 1) * p].copy_from_slice(&poses[w * (c + h) * p..w * (c + h) * p + p]);
     }
@@ -167,14 +172,34 @@ fn streaming_predictions_and_slip_equal_batch_evaluation() {
     }
     let forest_spec = ForestSpec { trees: 10, ..Default::default() };
     let scaled_test = vec![scaler.apply(&prepare(&test, &pre))];
-    let settings = EvalSettings { context: c, horizon: h, starts: WindowStarts::All, batch_size: 32, train_stride: 1, test_stride: 1, samples: 1, ssim: false, device: Device::Cpu };
+    let settings = EvalSettings {
+        context: c,
+        horizon: h,
+        starts: WindowStarts::All,
+        batch_size: 32,
+        train_stride: 1,
+        test_stride: 1,
+        samples: 1,
+        ssim: false,
+        device: Device::Cpu,
+    };
     let batch = score_trial(actp(c, h, p).as_ref(), &scaled_test, 0, Role::TestSeen, &settings).unwrap();
     assert!(batch.windows > 20, "enough windows: {}", batch.windows);
     let forest = samples.fit(&forest_spec).unwrap();
     for (engine, tolerance) in [(EnginePath::Auto, 1e-5), (EnginePath::Candle, 1e-5)] {
         let opts = StreamOptions { engine };
         let forests = vec![(h, samples.fit(&forest_spec).unwrap())];
-        let mut predictor = StreamPredictor::new(actp(c, h, p), &pre, scaler.clone(), forests, SlipFeatures::FrameAndDelta, c, h, &opts).unwrap();
+        let mut predictor = StreamPredictor::new(
+            actp(c, h, p),
+            &pre,
+            scaler.clone(),
+            forests,
+            SlipFeatures::FrameAndDelta,
+            c,
+            h,
+            &opts,
+        )
+        .unwrap();
         assert_eq!(predictor.engine_name(), if engine == EnginePath::Auto { "fast" } else { "candle" });
         let streamed = stream_trial(&mut predictor, &test);
         let (mut worst, mut compared, mut flips) = (0f32, 0, 0);
@@ -187,11 +212,16 @@ fn streaming_predictions_and_slip_equal_batch_evaluation() {
             let mut row = Samples::new(SlipFeatures::FrameAndDelta);
             let (k_frame, k_prev) = predicted_pair(&batch.predictions, w, h, h, last_context);
             row.push(k_frame, Some(k_prev), false);
-            let batch_p = forest.predict_proba(&ndarray::Array2::from_shape_vec((1, 96), row.features().to_vec()).unwrap())[0];
+            let batch_p =
+                forest.predict_proba(&ndarray::Array2::from_shape_vec((1, 96), row.features().to_vec()).unwrap())[0];
             if (prob[h - 1] > 0.5) != (batch_p > 0.5) {
                 flips += 1;
             }
-            assert!((prob[h - 1] - batch_p).abs() <= 0.1 + 1e-12, "window {start}: slip probability {} against batch {batch_p}", prob[h - 1]);
+            assert!(
+                (prob[h - 1] - batch_p).abs() <= 0.1 + 1e-12,
+                "window {start}: slip probability {} against batch {batch_p}",
+                prob[h - 1]
+            );
             compared += 1;
         }
         assert_eq!(compared, batch.windows, "{engine:?}: every batch window streamed");
@@ -222,14 +252,19 @@ fn a_results_folder_is_served_back() {
         let record = ResultRecord::read(&out.dir.join(format!("records/{model}-seed42.json"))).unwrap();
         let trace = record.trace.as_ref().unwrap();
         let synthetic = tactile_bench::spec::SyntheticSpec { train_trials: 4, test_trials: 4, frames: 60, seed: 3 };
-        let test = tactile_bench::data::synthetic::generate(&synthetic).into_iter().find(|t| t.name == trace.trial).unwrap();
+        let test =
+            tactile_bench::data::synthetic::generate(&synthetic).into_iter().find(|t| t.name == trace.trial).unwrap();
         let streamed = stream_trial(&mut predictor, &test);
         let c = record.context;
         let mut compared = 0;
         for step in &trace.steps {
             for (start, pred, _) in &streamed {
                 let target = start + c + step.step - 1;
-                let Some(n) = target.checked_sub(step.first_frame).filter(|n| (n + 1) * TACTILE_DIM <= step.values.len()) else { continue };
+                let Some(n) =
+                    target.checked_sub(step.first_frame).filter(|n| (n + 1) * TACTILE_DIM <= step.values.len())
+                else {
+                    continue;
+                };
                 let want = &step.values[n * TACTILE_DIM..(n + 1) * TACTILE_DIM];
                 let got = &pred[(step.step - 1) * TACTILE_DIM..step.step * TACTILE_DIM];
                 let diff = got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
@@ -249,7 +284,12 @@ fn a_results_folder_is_served_back() {
                     agree += usize::from(a == (prob[slip.horizon - 1] > 0.5));
                 }
             }
-            assert!(agree + 1 >= alarms.len() && !alarms.is_empty(), "{model} h{}: {agree} of {} alarms agree", slip.horizon, alarms.len());
+            assert!(
+                agree + 1 >= alarms.len() && !alarms.is_empty(),
+                "{model} h{}: {agree} of {} alarms agree",
+                slip.horizon,
+                alarms.len()
+            );
         }
         assert!(predictor.has_slip() && predictor.delay() == 2);
     }
@@ -267,12 +307,18 @@ fn a_results_folder_is_served_back() {
                 frames.push(frame(&scaled.tactile, f), Some(frame(&scaled.tactile, f - 1)), false);
             }
         }
-        let x = ndarray::Array2::from_shape_vec((frames.len(), SlipFeatures::FrameAndDelta.dim()), frames.features().to_vec()).unwrap();
+        let x = ndarray::Array2::from_shape_vec(
+            (frames.len(), SlipFeatures::FrameAndDelta.dim()),
+            frames.features().to_vec(),
+        )
+        .unwrap();
         for k in [5, 10] {
             let path = tactile_bench::slip::store::forest_path(&out.dir, &format!("{model}-seed42"), k);
             let (saved, _) = tactile_bench::slip::store::load_forest(&path).unwrap();
             let refitted = tactile_bench::slip::store::refit_forest(&path).unwrap();
-            let bits = |f: &tactile_bench::slip::SlipForest| f.predict_proba(&x).iter().map(|p| p.to_bits()).collect::<Vec<u64>>();
+            let bits = |f: &tactile_bench::slip::SlipForest| {
+                f.predict_proba(&x).iter().map(|p| p.to_bits()).collect::<Vec<u64>>()
+            };
             assert_eq!(bits(&saved), bits(&refitted), "{model} h{k}: {} test frames", frames.len());
         }
     }
@@ -283,7 +329,12 @@ fn a_results_folder_is_served_back() {
     let e = tactile_bench::stream::replay::replay(&out.dir, &missing, &registry, &opts).unwrap_err();
     assert!(e.to_string().contains("no-such-trial"), "{e}");
     if let Some(data) = common::real_data() {
-        let trial = std::fs::read_dir(data.join("test")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).min().unwrap();
+        let trial = std::fs::read_dir(data.join("test"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_dir())
+            .min()
+            .unwrap();
         let r = tactile_bench::stream::replay::replay(&out.dir, &trial, &registry, &opts).unwrap();
         assert!(r.report.contains("p50") && r.report.contains("slip at t+10"), "{}", r.report);
         assert_eq!(r.latencies.len(), r.alarms.len());

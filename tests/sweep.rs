@@ -39,7 +39,11 @@ fn a_sweep_trains_once_scores_every_setting_as_a_plain_run_would_and_ranks_the_m
     let sweep = spec(root, "sweep.yaml", "sens", grid);
     let log = log_of(&sweep, &[]);
     assert_eq!(log.matches("training on").count(), 2, "mlp and mlp_ac train once: {log}");
-    assert_eq!(log.matches("re-scoring: trained weights reused").count(), 6, "3 more settings × 2 trained cells: {log}");
+    assert_eq!(
+        log.matches("re-scoring: trained weights reused").count(),
+        6,
+        "3 more settings × 2 trained cells: {log}"
+    );
     let dir = root.join("results/sens");
     let labels = ["k0.20-h0.80-r0.50", "k0.20-h1.00-r0.50", "k0.30-h0.80-r0.50", "k0.30-h1.00-r0.50"];
     for label in labels {
@@ -48,7 +52,8 @@ fn a_sweep_trains_once_scores_every_setting_as_a_plain_run_would_and_ranks_the_m
 
     // A setting's folder holds what a plain run of the spec with that setting writes.
     let plain = spec(root, "plain.yaml", "plain", "{ forest: { trees: 10 }, drift_k: 0.0002, threshold_h: 0.0008 }");
-    let plain_out = run(&plain, &Registry::builtin(), &RunOptions { out: Some(root.join("plain")), ..Default::default() }).unwrap();
+    let plain_out =
+        run(&plain, &Registry::builtin(), &RunOptions { out: Some(root.join("plain")), ..Default::default() }).unwrap();
     assert_eq!(common::table_files(&dir.join(labels[0])), common::table_files(&plain_out.dir));
 
     // The sweep's tables: one row per setting, the spec's own marked; report renders the same.
@@ -72,7 +77,8 @@ fn a_sweep_trains_once_scores_every_setting_as_a_plain_run_would_and_ranks_the_m
     let again = log_of(&sweep, &[]);
     assert_eq!((again.matches(": cached").count(), again.matches("re-scoring").count()), (4 * 4, 0), "{again}");
     let wider = spec(root, "sweep.yaml", "sens", &grid.replace("[0.0008, 0.001]", "[0.0008, 0.001, 0.0012]"));
-    let listing = run(&wider, &Registry::builtin(), &RunOptions { dry_run: true, ..Default::default() }).unwrap().tables;
+    let listing =
+        run(&wider, &Registry::builtin(), &RunOptions { dry_run: true, ..Default::default() }).unwrap().tables;
     assert_eq!(listing.matches(" cached").count(), 12, "{listing}");
     let rescore = listing.lines().filter(|l| l.contains("-seed1") && l.contains("to re-score")).count();
     assert_eq!(rescore, 2 * 2, "2 new settings × 2 trained cells: {listing}");

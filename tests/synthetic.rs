@@ -5,12 +5,7 @@ use tactile_bench::data::{RawTrial, TACTILE_DIM};
 use tactile_bench::spec::SyntheticSpec;
 
 fn spec(seed: u64) -> SyntheticSpec {
-    SyntheticSpec {
-        train_trials: 12,
-        test_trials: 6,
-        frames: 300,
-        seed,
-    }
+    SyntheticSpec { train_trials: 12, test_trials: 6, frames: 300, seed }
 }
 
 /// zyx Euler a1 (degrees) of a quaternion (x, y, z, w): R = Rx(a3)·Ry(a2)·Rz(a1), so
@@ -25,9 +20,7 @@ fn a1(e: &[f64; 7]) -> f64 {
 /// Moving average of the present marker values over `w` samples.
 fn smoothed_marker(t: &RawTrial, w: usize) -> Vec<f64> {
     let z: Vec<f64> = t.marker_z.iter().flatten().copied().collect();
-    z.windows(w)
-        .map(|s| s.iter().sum::<f64>() / w as f64)
-        .collect()
+    z.windows(w).map(|s| s.iter().sum::<f64>() / w as f64).collect()
 }
 
 fn range(v: &[f64]) -> f64 {
@@ -44,10 +37,7 @@ fn same_seed_same_data_other_seed_other_data() {
 
 #[test]
 fn trials_do_not_depend_on_later_ones() {
-    let small = generate(&SyntheticSpec {
-        train_trials: 2,
-        ..spec(3)
-    });
+    let small = generate(&SyntheticSpec { train_trials: 2, ..spec(3) });
     assert_eq!(small[..2], generate(&spec(3))[..2]);
 }
 
@@ -88,12 +78,7 @@ fn objects_seen_and_novel() {
     }
     let ids: std::collections::BTreeSet<_> = test.iter().map(|t| t.meta.object_id).collect();
     assert_eq!(ids.into_iter().collect::<Vec<_>>(), vec![1, 4, 5]);
-    let two = generate(&SyntheticSpec {
-        train_trials: 1,
-        test_trials: 2,
-        frames: 50,
-        seed: 1,
-    });
+    let two = generate(&SyntheticSpec { train_trials: 1, test_trials: 2, frames: 50, seed: 1 });
     assert!(two[1].meta.seen && !two[2].meta.seen);
     for t in &trials {
         assert_eq!(t.meta.object_class, "box");
@@ -122,11 +107,7 @@ fn poses_are_unit_quaternions_pointing_down_with_wrapping_a1() {
 #[test]
 fn tactile_in_sensor_ranges_and_integer_valued() {
     let trials = generate(&spec(9));
-    let ranges = [
-        (47_500.0, 50_500.0),
-        (15_700.0, 17_300.0),
-        (35_700.0, 38_500.0),
-    ];
+    let ranges = [(47_500.0, 50_500.0), (15_700.0, 17_300.0), (35_700.0, 38_500.0)];
     for t in &trials {
         for (i, &v) in t.tactile.iter().enumerate() {
             let (lo, hi) = ranges[i % 3];
@@ -139,12 +120,7 @@ fn tactile_in_sensor_ranges_and_integer_valued() {
 #[test]
 fn grip_raises_the_normal_force() {
     for t in generate(&spec(4)).iter().filter(|t| !t.meta.dropped) {
-        let z_mean = |f: usize| {
-            (0..16)
-                .map(|k| t.tactile[f * TACTILE_DIM + 3 * k + 2] as f64)
-                .sum::<f64>()
-                / 16.0
-        };
+        let z_mean = |f: usize| (0..16).map(|k| t.tactile[f * TACTILE_DIM + 3 * k + 2] as f64).sum::<f64>() / 16.0;
         let n = t.ee.len();
         assert!(z_mean(n / 2) - z_mean(0) > 300.0, "{}", t.name);
     }
@@ -157,12 +133,7 @@ fn shear_follows_the_motion() {
     let (mut xs, mut ys) = (Vec::new(), Vec::new());
     for t in generate(&spec(6)).iter().filter(|t| !t.meta.dropped) {
         let dt = 1.0 / t.meta.frequency_hz;
-        let shear = |f: usize| {
-            (0..16)
-                .map(|k| t.tactile[f * TACTILE_DIM + 3 * k] as f64)
-                .sum::<f64>()
-                / 16.0
-        };
+        let shear = |f: usize| (0..16).map(|k| t.tactile[f * TACTILE_DIM + 3 * k] as f64).sum::<f64>() / 16.0;
         for i in 1..t.ee.len() - 1 {
             let acc = |a: usize| (t.ee[i + 1][a] - 2.0 * t.ee[i][a] + t.ee[i - 1][a]) / (dt * dt);
             let yaw = (180.0 - a1(&t.ee[i])).to_radians();
@@ -186,14 +157,8 @@ fn pearson(a: &[f64], b: &[f64]) -> f64 {
 #[test]
 fn slips_move_the_marker_and_quiet_trials_do_not() {
     let trials = generate(&spec(8));
-    let quiet: Vec<_> = trials
-        .iter()
-        .filter(|t| t.meta.notes.contains("zero slip"))
-        .collect();
-    let slipping: Vec<_> = trials
-        .iter()
-        .filter(|t| !t.meta.notes.contains("zero slip"))
-        .collect();
+    let quiet: Vec<_> = trials.iter().filter(|t| t.meta.notes.contains("zero slip")).collect();
+    let slipping: Vec<_> = trials.iter().filter(|t| !t.meta.notes.contains("zero slip")).collect();
     assert!(!quiet.is_empty() && !slipping.is_empty());
     for t in quiet.iter().filter(|t| !t.meta.dropped) {
         assert!(range(&smoothed_marker(t, 7)) < 0.001, "{}", t.name);
@@ -215,39 +180,21 @@ fn dropped_trials_and_missing_markers() {
     assert_eq!(dropped.len(), 3, "1 in 6 of 18");
     for t in &dropped {
         assert!(t.meta.notes.contains("drop"));
-        assert!(
-            t.marker_z.last().unwrap().is_none(),
-            "box out of view after the drop"
-        );
+        assert!(t.marker_z.last().unwrap().is_none(), "box out of view after the drop");
         let z = smoothed_marker(t, 7);
         assert!(range(&z) > 0.015, "{}: large final slip", t.name);
     }
-    let frames: usize = trials
-        .iter()
-        .filter(|t| !t.meta.dropped)
-        .map(|t| t.ee.len())
-        .sum();
-    let missing: usize = trials
-        .iter()
-        .filter(|t| !t.meta.dropped)
-        .map(|t| t.marker_z.iter().filter(|z| z.is_none()).count())
-        .sum();
+    let frames: usize = trials.iter().filter(|t| !t.meta.dropped).map(|t| t.ee.len()).sum();
+    let missing: usize =
+        trials.iter().filter(|t| !t.meta.dropped).map(|t| t.marker_z.iter().filter(|z| z.is_none()).count()).sum();
     let fraction = missing as f64 / frames as f64;
-    assert!(
-        (0.05..0.14).contains(&fraction),
-        "missing fraction {fraction}"
-    );
+    assert!((0.05..0.14).contains(&fraction), "missing fraction {fraction}");
 }
 
 #[test]
 fn tiny_trials_do_not_panic() {
     for frames in [1, 2, 5, 19, 40] {
-        let t = generate(&SyntheticSpec {
-            train_trials: 6,
-            test_trials: 2,
-            frames,
-            seed: 0,
-        });
+        let t = generate(&SyntheticSpec { train_trials: 6, test_trials: 2, frames, seed: 0 });
         assert!(t.iter().all(|t| !t.ee.is_empty()));
     }
 }

@@ -49,5 +49,9 @@ fn report_prints_for_the_terminal_and_writes_the_file_whole() {
     let printed = String::from_utf8(out.stdout).unwrap();
     assert!(widest(&printed) <= 80, "{printed}");
     let file = std::fs::read(dir.join("tables.txt")).unwrap();
-    assert_eq!(file, std::fs::read(Path::new(QUICK).join("tables.txt")).unwrap(), "the file is the whole tables, as committed");
+    assert_eq!(
+        file,
+        std::fs::read(Path::new(QUICK).join("tables.txt")).unwrap(),
+        "the file is the whole tables, as committed"
+    );
 }

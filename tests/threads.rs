@@ -16,7 +16,12 @@ fn weights_after_steps(name: &str, threads: usize) -> Vec<(String, Vec<u32>)> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     pool.install(|| {
         let options = if name == "cdna" { "{ image_size: 16, schedsamp_k: 5 }" } else { "{}" };
-        let cfg = ModelConfig { context: 4, horizon: 3, options: serde_yaml_ng::from_str(options).unwrap(), ..ModelConfig::study() };
+        let cfg = ModelConfig {
+            context: 4,
+            horizon: 3,
+            options: serde_yaml_ng::from_str(options).unwrap(),
+            ..ModelConfig::study()
+        };
         let model = Registry::builtin().build(name, &cfg).unwrap();
         let batch = common::random_batch(model.as_ref(), &cfg, 6, 5);
         let varmap = model.varmap().unwrap();
@@ -29,7 +34,19 @@ fn weights_after_steps(name: &str, threads: usize) -> Vec<(String, Vec<u32>)> {
             .lock()
             .unwrap()
             .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+            .map(|(k, v)| {
+                (
+                    k.clone(),
+                    v.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.to_bits())
+                        .collect(),
+                )
+            })
             .collect();
         w.sort_by(|a, b| a.0.cmp(&b.0));
         w

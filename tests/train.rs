@@ -161,8 +161,14 @@ fn settings_resolve_by_precedence() {
     let s = TrainSettings::resolve(&defaults, &spec, &none, 5, "ck".into(), "t".into());
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size, s.patience), (LossKind::Mse, 7, 1e-3, 8, 3));
     assert_eq!((s.seed, s.time_budget_s, s.tag.as_str()), (5, 60.0, "t"));
-    let own =
-        TrainingOverrides { epochs: Some(2), learning_rate: Some(0.1), batch_size: Some(4), loss: Some(LossKind::L1), stride: None, time_budget_s: None };
+    let own = TrainingOverrides {
+        epochs: Some(2),
+        learning_rate: Some(0.1),
+        batch_size: Some(4),
+        loss: Some(LossKind::L1),
+        stride: None,
+        time_budget_s: None,
+    };
     let s = TrainSettings::resolve(&defaults, &spec, &own, 5, "ck".into(), "t".into());
     assert_eq!((s.loss, s.epochs, s.learning_rate, s.batch_size), (LossKind::L1, 2, 0.1, 4));
     let s = TrainSettings::resolve(&defaults, &TrainingSpec::default(), &none, 5, "ck".into(), "t".into());
@@ -281,7 +287,8 @@ fn a_resumed_run_equals_an_uninterrupted_one() {
     let mut other = s.clone();
     other.tag = "another".into();
     other.epochs = 1;
-    let fresh = fit(model("actp", "hidden: 8").as_ref(), &other, train, val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
+    let fresh =
+        fit(model("actp", "hidden: 8").as_ref(), &other, train, val, &|w| toy.batch(w), &Progress::quiet()).unwrap();
     assert_eq!((fresh.resumed_from, fresh.epochs_run), (None, 1));
     assert_eq!(fresh.train_loss[0], whole.report.train_loss[0]);
 }
@@ -297,7 +304,9 @@ fn a_run_interrupted_mid_epoch_resumes_from_its_last_batch() {
     let batches = whole.train.len().div_ceil(s.batch_size);
     assert!(batches >= 4, "the toy needs a few batches per epoch, has {batches}");
     let failing = failing_after(&whole.toy, 2 * whole.batches_per_epoch(&s) + 2);
-    assert!(fit(model("actp", "hidden: 8").as_ref(), &s, &whole.train, &whole.val, &failing, &Progress::quiet()).is_err());
+    assert!(
+        fit(model("actp", "hidden: 8").as_ref(), &s, &whole.train, &whole.val, &failing, &Progress::quiet()).is_err()
+    );
     let state = tactile_bench::train::checkpoint::read_state(dir.path()).unwrap().unwrap();
     assert_eq!((state.epochs_done, state.partial.map(|p| p.batches_done)), (2, Some(2)));
 

@@ -160,8 +160,7 @@ impl Enc {
         }
         self.u64(t.raw_frames as u64);
         self.u8(t.truncation.is_some() as u8);
-        let tr =
-            t.truncation.unwrap_or(Truncation { tactile_rows: 0, robot_rows: 0, marker_rows: 0 });
+        let tr = t.truncation.unwrap_or(Truncation { tactile_rows: 0, robot_rows: 0, marker_rows: 0 });
         for v in [tr.tactile_rows, tr.robot_rows, tr.marker_rows] {
             self.u64(v as u64);
         }
@@ -201,10 +200,7 @@ impl<'a> Dec<'a> {
     /// A length or count: must fit in what is left of the input.
     fn len(&mut self) -> Result<usize> {
         let v = self.u64()?;
-        usize::try_from(v)
-            .ok()
-            .filter(|&n| n <= self.0.len())
-            .ok_or_else(|| anyhow!("bad length {v}"))
+        usize::try_from(v).ok().filter(|&n| n <= self.0.len()).ok_or_else(|| anyhow!("bad length {v}"))
     }
     fn f64(&mut self) -> Result<f64> {
         Ok(f64::from_le_bytes(self.array()?))
@@ -245,11 +241,8 @@ impl<'a> Dec<'a> {
         let raw_frames = usize::try_from(self.u64()?)?;
         let truncated = self.flag()?;
         let rows = [self.u64()?, self.u64()?, self.u64()?].map(|v| v as usize);
-        let truncation = truncated.then_some(Truncation {
-            tactile_rows: rows[0],
-            robot_rows: rows[1],
-            marker_rows: rows[2],
-        });
+        let truncation =
+            truncated.then_some(Truncation { tactile_rows: rows[0], robot_rows: rows[1], marker_rows: rows[2] });
         Ok(Trial { name, folder, meta, tactile, pose, pose_dim, marker_z, raw_frames, truncation })
     }
 }

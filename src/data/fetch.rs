@@ -27,8 +27,7 @@ pub fn set_offline(offline: bool) {
 
 /// Whether the automatic fetch is off: `--offline`, or [`OFFLINE_ENV`] set (not to `0`).
 pub fn offline() -> bool {
-    OFFLINE.load(Ordering::Relaxed)
-        || std::env::var_os(OFFLINE_ENV).is_some_and(|v| !v.is_empty() && v != "0")
+    OFFLINE.load(Ordering::Relaxed) || std::env::var_os(OFFLINE_ENV).is_some_and(|v| !v.is_empty() && v != "0")
 }
 
 /// The repository the dataset is cloned from: [`DATA_URL_ENV`] if set, else [`DATASET_URL`].
@@ -50,11 +49,7 @@ pub fn fetch(dir: &Path) -> Result<()> {
         return Ok(());
     }
     if dir.exists() && !is_empty_dir(dir) {
-        bail!(
-            "{} exists but is not the flat dataset (no train/ and test/): {}",
-            dir.display(),
-            advice(dir)
-        );
+        bail!("{} exists but is not the flat dataset (no train/ and test/): {}", dir.display(), advice(dir));
     }
     println!("fetching the dataset: git clone {} {}", dataset_url(), dir.display());
     clone(dir)

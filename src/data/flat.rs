@@ -84,7 +84,11 @@ pub fn load_flat(dir: &Path, sensor: u8) -> Result<(Vec<RawTrial>, String, Vec<S
 /// to the shortest), the data hash (see [`hash_flat`]) and one note per truncated trial.
 /// A trial whose streams differ by more than `max_misalignment` rows is an error
 /// ([`check_alignment`]).
-pub fn load_flat_aligned(dir: &Path, sensor: u8, max_misalignment: usize) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
+pub fn load_flat_aligned(
+    dir: &Path,
+    sensor: u8,
+    max_misalignment: usize,
+) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
     let trials = list_trials(dir, sensor)?;
     let mut hasher = Sha256::new();
     let mut raw = Vec::with_capacity(trials.len());
@@ -124,7 +128,13 @@ pub fn truncation_note(trial: &RawTrial) -> Option<String> {
 /// `max` rows (`data.max_misalignment`); otherwise the error names the trial, its three
 /// files and their row counts. A larger mismatch is damage (a partial copy, a full disk),
 /// not the dataset's off-by-one.
-pub fn check_alignment(dir: &Path, sensor: u8, (folder, name): (&str, &str), rows: &Truncation, max: usize) -> Result<()> {
+pub fn check_alignment(
+    dir: &Path,
+    sensor: u8,
+    (folder, name): (&str, &str),
+    rows: &Truncation,
+    max: usize,
+) -> Result<()> {
     if rows.dropped() <= max {
         return Ok(());
     }
@@ -181,17 +191,17 @@ fn list_trials(dir: &Path, sensor: u8) -> Result<Vec<TrialFiles>> {
 
 /// The trial folder names in `split`, sorted.
 fn trial_names(split: &Path) -> Result<Vec<String>> {
-    let entries =
-        std::fs::read_dir(split).with_context(|| format!("{}: cannot list", split.display()))?;
+    let entries = std::fs::read_dir(split).with_context(|| format!("{}: cannot list", split.display()))?;
     let mut names = Vec::new();
     for entry in entries {
         let entry = entry.with_context(|| format!("{}: cannot list", split.display()))?;
         if !entry.path().is_dir() {
             continue;
         }
-        let name = entry.file_name().into_string().map_err(|n| {
-            anyhow!("{}: trial folder name {n:?} is not valid UTF-8", split.display())
-        })?;
+        let name = entry
+            .file_name()
+            .into_string()
+            .map_err(|n| anyhow!("{}: trial folder name {n:?} is not valid UTF-8", split.display()))?;
         if !name.starts_with('.') {
             names.push(name);
         }
@@ -238,8 +248,7 @@ pub fn read_trial_folder(path: &Path, sensor: u8) -> Result<RawTrial> {
 
 /// Reads a file's bytes and feeds them to the data hash.
 fn read_hashed(file: &TrialFile, hasher: &mut Sha256) -> Result<Vec<u8>> {
-    let bytes = std::fs::read(&file.path)
-        .with_context(|| format!("{}: cannot read", file.path.display()))?;
+    let bytes = std::fs::read(&file.path).with_context(|| format!("{}: cannot read", file.path.display()))?;
     hasher.update(file.rel.as_bytes());
     hasher.update([0u8]);
     hasher.update((bytes.len() as u64).to_le_bytes());
@@ -252,11 +261,8 @@ fn read_trial(files: &TrialFiles, hasher: &mut Sha256) -> Result<RawTrial> {
     let mut tactile = parse_tactile(&files.tactile.path, &read_hashed(&files.tactile, hasher)?)?;
     let mut ee = parse_robot(&files.robot.path, &read_hashed(&files.robot, hasher)?)?;
     let mut marker_z = parse_marker(&files.marker.path, &read_hashed(&files.marker, hasher)?)?;
-    let rows = Truncation {
-        tactile_rows: tactile.len() / TACTILE_DIM,
-        robot_rows: ee.len(),
-        marker_rows: marker_z.len(),
-    };
+    let rows =
+        Truncation { tactile_rows: tactile.len() / TACTILE_DIM, robot_rows: ee.len(), marker_rows: marker_z.len() };
     let n = rows.tactile_rows.min(rows.robot_rows).min(rows.marker_rows);
     let aligned = n == rows.tactile_rows && n == rows.robot_rows && n == rows.marker_rows;
     tactile.truncate(n * TACTILE_DIM);
@@ -284,12 +290,9 @@ impl<'a> CsvFile<'a> {
     /// Opens `bytes` as a CSV file with a header of exactly `columns` columns (any count
     /// when `None`).
     fn open(path: &'a Path, bytes: &'a [u8], columns: Option<usize>) -> Result<Self> {
-        let mut reader =
-            csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(bytes);
+        let mut reader = csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(bytes);
         let mut record = csv::StringRecord::new();
-        let got = reader
-            .read_record(&mut record)
-            .map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?;
+        let got = reader.read_record(&mut record).map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?;
         if !got {
             bail!("{}: empty file: expected a header line", path.display());
         }
@@ -310,17 +313,14 @@ impl<'a> CsvFile<'a> {
 
     /// The index of each named column in the header.
     fn columns(&self, names: &[&str]) -> Result<Vec<usize>> {
-        let index: HashMap<&str, usize> =
-            self.header.iter().enumerate().map(|(i, h)| (h.as_str(), i)).collect();
+        let index: HashMap<&str, usize> = self.header.iter().enumerate().map(|(i, h)| (h.as_str(), i)).collect();
         names
             .iter()
             .map(|name| {
-                index.get(name).copied().ok_or_else(|| {
-                    anyhow!(
-                        "{}: line 1: missing column `{name}` in the header",
-                        self.path.display()
-                    )
-                })
+                index
+                    .get(name)
+                    .copied()
+                    .ok_or_else(|| anyhow!("{}: line 1: missing column `{name}` in the header", self.path.display()))
             })
             .collect()
     }
@@ -385,8 +385,7 @@ fn csv_error(e: &csv::Error) -> String {
 /// Tactile rows, taxel-major as in the file: `txl1_x, txl1_y, txl1_z, txl2_x, ...`.
 fn parse_tactile(path: &Path, bytes: &[u8]) -> Result<Vec<f32>> {
     let mut file = CsvFile::open(path, bytes, Some(TACTILE_DIM))?;
-    let names: Vec<String> =
-        (1..=TAXELS).flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}"))).collect();
+    let names: Vec<String> = (1..=TAXELS).flat_map(|k| ["x", "y", "z"].map(|a| format!("txl{k}_{a}"))).collect();
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     let cols = file.columns(&names)?;
     let mut out = Vec::new();
@@ -422,8 +421,7 @@ fn parse_marker(path: &Path, bytes: &[u8]) -> Result<Vec<Option<f64>>> {
 /// The metadata record. `notes` may be absent (most train trials) and then is empty.
 fn parse_meta(path: &Path, bytes: &[u8]) -> Result<TrialMeta> {
     let mut reader = csv::ReaderBuilder::new().has_headers(true).flexible(true).from_reader(bytes);
-    let header =
-        reader.headers().map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?.clone();
+    let header = reader.headers().map_err(|e| anyhow!("{}: {}", path.display(), csv_error(&e)))?.clone();
     if header.is_empty() {
         bail!("{}: empty file: expected a header line", path.display());
     }
@@ -434,10 +432,7 @@ fn parse_meta(path: &Path, bytes: &[u8]) -> Result<TrialMeta> {
     };
     if let Some(extra) = records.next() {
         let line = extra.ok().and_then(|r| r.position().map(|p| p.line())).unwrap_or(0);
-        bail!(
-            "{}: line {line}: expected one record after the header, found another",
-            path.display()
-        );
+        bail!("{}: line {line}: expected one record after the header, found another", path.display());
     }
     let meta = MetaRecord { path, header: &header, record: &record };
     if record.len() != header.len() {
@@ -477,18 +472,16 @@ impl MetaRecord<'_> {
     }
 
     fn text(&self, name: &str) -> Result<&str> {
-        let col = self.header.iter().position(|h| h.trim() == name).ok_or_else(|| {
-            anyhow!("{}: line 1: missing column `{name}` in the header", self.path.display())
-        })?;
+        let col = self
+            .header
+            .iter()
+            .position(|h| h.trim() == name)
+            .ok_or_else(|| anyhow!("{}: line 1: missing column `{name}` in the header", self.path.display()))?;
         Ok(self.record.get(col).unwrap_or(""))
     }
 
     fn invalid(&self, name: &str, expected: &str, got: &str) -> anyhow::Error {
-        anyhow!(
-            "{}: line {}: field `{name}`: expected {expected}, got `{got}`",
-            self.path.display(),
-            self.line()
-        )
+        anyhow!("{}: line {}: field `{name}`: expected {expected}, got `{got}`", self.path.display(), self.line())
     }
 
     fn parse<T: std::str::FromStr>(&self, name: &str, expected: &str) -> Result<T> {

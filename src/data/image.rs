@@ -80,23 +80,14 @@ impl Bicubic {
     /// If `size` is zero.
     pub fn new(size: usize) -> Self {
         assert!(size > 0, "image size must be positive");
-        Bicubic {
-            size,
-            up: taps(GRID, size),
-            down: taps(size, GRID),
-        }
+        Bicubic { size, up: taps(GRID, size), down: taps(size, GRID) }
     }
 
     /// The shared weights for `size`, built on first use and kept for the process.
     pub fn cached(size: usize) -> &'static Bicubic {
         static CACHE: OnceLock<RwLock<Vec<&'static Bicubic>>> = OnceLock::new();
         let cache = CACHE.get_or_init(Default::default);
-        if let Some(b) = cache
-            .read()
-            .expect("bicubic cache")
-            .iter()
-            .find(|b| b.size == size)
-        {
+        if let Some(b) = cache.read().expect("bicubic cache").iter().find(|b| b.size == size) {
             return b;
         }
         let mut w = cache.write().expect("bicubic cache");
@@ -116,17 +107,8 @@ impl Bicubic {
     /// Upsamples 48 axis-major taxels into a CHW image of `3 × size × size` values.
     pub fn upsample(&self, taxels: &[f32], out: &mut [f32]) {
         let plane = self.size * self.size;
-        assert_eq!(
-            taxels.len(),
-            TACTILE_DIM,
-            "taxels: expected {TACTILE_DIM} values"
-        );
-        assert_eq!(
-            out.len(),
-            CHANNELS * plane,
-            "image: expected 3×{0}×{0} values",
-            self.size
-        );
+        assert_eq!(taxels.len(), TACTILE_DIM, "taxels: expected {TACTILE_DIM} values");
+        assert_eq!(out.len(), CHANNELS * plane, "image: expected 3×{0}×{0} values", self.size);
         ROWS.with(|rows| {
             let mut rows = rows.borrow_mut();
             rows.resize(GRID * self.size, 0.0);
@@ -160,17 +142,8 @@ impl Bicubic {
     /// Downsamples a CHW image of `3 × size × size` values to 48 axis-major taxels.
     pub fn downsample(&self, image: &[f32], out: &mut [f32]) {
         let plane = self.size * self.size;
-        assert_eq!(
-            image.len(),
-            CHANNELS * plane,
-            "image: expected 3×{0}×{0} values",
-            self.size
-        );
-        assert_eq!(
-            out.len(),
-            TACTILE_DIM,
-            "taxels: expected {TACTILE_DIM} values"
-        );
+        assert_eq!(image.len(), CHANNELS * plane, "image: expected 3×{0}×{0} values", self.size);
+        assert_eq!(out.len(), TACTILE_DIM, "taxels: expected {TACTILE_DIM} values");
         for c in 0..CHANNELS {
             let src = &image[c * plane..(c + 1) * plane];
             let dst = &mut out[c * TAXELS..(c + 1) * TAXELS];

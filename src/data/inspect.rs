@@ -7,13 +7,7 @@ use comfy_table::{presets::UTF8_FULL, Table};
 /// Windows cut from a trial of `frames` frames: starts `0 ..= frames - (context + horizon)`
 /// (one fewer for [`WindowStarts::Study`]), keeping every `stride`-th start from 0
 /// (a stride of 0 counts as 1). 0 when the trial is shorter than a window.
-pub fn window_count(
-    frames: usize,
-    context: usize,
-    horizon: usize,
-    stride: usize,
-    starts: WindowStarts,
-) -> usize {
+pub fn window_count(frames: usize, context: usize, horizon: usize, stride: usize, starts: WindowStarts) -> usize {
     let len = context + horizon;
     if frames < len {
         return 0;
@@ -165,12 +159,7 @@ pub fn inspect(
         };
         let folder_counts = count(&|_| true);
         add_counts(&mut total, &folder_counts);
-        rows.push(InspectRow {
-            folder: folder.into(),
-            object: None,
-            seen: None,
-            counts: folder_counts,
-        });
+        rows.push(InspectRow { folder: folder.into(), object: None, seen: None, counts: folder_counts });
         for o in objects {
             let seen = trials.iter().find(|t| t.meta.object_id == o).map(|t| t.meta.seen);
             let counts = count(&|t| t.meta.object_id == o);

@@ -202,7 +202,8 @@ impl Dataset {
     pub fn alignment_summary(&self) -> Option<String> {
         let most = self.trials.iter().filter_map(|t| t.truncation.map(|r| r.dropped())).max()?;
         let (trials, _) = self.alignment_counts();
-        let (trials_word, rows_word) = (if trials == 1 { "trial" } else { "trials" }, if most == 1 { "row" } else { "rows" });
+        let (trials_word, rows_word) =
+            (if trials == 1 { "trial" } else { "trials" }, if most == 1 { "row" } else { "rows" });
         Some(format!("{trials} {trials_word} aligned by dropping ≤ {most} {rows_word}"))
     }
 
@@ -210,7 +211,9 @@ impl Dataset {
     /// trial), then the other notes.
     pub fn load_messages(&self, verbose: bool) -> Vec<String> {
         let alignment = match self.alignment_summary() {
-            Some(s) if verbose => std::iter::once(format!("{s}:")).chain(self.alignment_notes().into_iter().map(|n| format!("  {n}"))).collect(),
+            Some(s) if verbose => std::iter::once(format!("{s}:"))
+                .chain(self.alignment_notes().into_iter().map(|n| format!("  {n}")))
+                .collect(),
             Some(s) => vec![format!("{s}; `data inspect` (or -v) lists them")],
             None => Vec::new(),
         };

@@ -104,13 +104,7 @@ pub fn offsets(tactile: &[f32]) -> [f64; TACTILE_DIM] {
 }
 
 /// Mean over frames `i - lo ..= i + hi` of every channel, for the frames `keep`.
-fn moving_average(
-    x: &[f64],
-    n: usize,
-    lo: usize,
-    hi: usize,
-    keep: std::ops::Range<usize>,
-) -> Vec<f64> {
+fn moving_average(x: &[f64], n: usize, lo: usize, hi: usize, keep: std::ops::Range<usize>) -> Vec<f64> {
     let taps = (lo + hi + 1) as f64;
     let mut out = Vec::with_capacity(keep.len() * TACTILE_DIM);
     for i in keep {
@@ -278,19 +272,10 @@ mod tests {
             [101.26965944586189, 82.08553822598734, -77.31619896368896],
         ),
         ([0.7071, 0.0, 0.7071, 0.0001], [89.99594853773034, 89.99189707548095, 89.99594853773034]),
-        (
-            [1e-09, 0.999, 1e-09, 0.0447],
-            [-179.99999989020642, 5.1239523406381595, -179.99999989020642],
-        ),
+        ([1e-09, 0.999, 1e-09, 0.0447], [-179.99999989020642, 5.1239523406381595, -179.99999989020642]),
         ([2.0, 0.0, 0.0, 2.0], [0.0, 0.0, 90.0]),
-        (
-            [0.01, 0.9999, 0.005, -0.003],
-            [-178.85230767635088, -0.3380349895046482, -179.4236039652394],
-        ),
-        (
-            [0.01, -0.9999, 0.005, 0.003],
-            [178.8523076763509, -0.3380349895046482, 179.42360396523944],
-        ),
+        ([0.01, 0.9999, 0.005, -0.003], [-178.85230767635088, -0.3380349895046482, -179.4236039652394]),
+        ([0.01, -0.9999, 0.005, 0.003], [178.8523076763509, -0.3380349895046482, 179.42360396523944]),
     ];
 
     #[test]
@@ -332,8 +317,7 @@ mod tests {
 
     /// A trial whose file column c at frame i reads `1000 c + i²`, pose rotating about z.
     fn raw(n: usize) -> RawTrial {
-        let tactile =
-            (0..n).flat_map(|i| (0..TACTILE_DIM).map(move |c| (1000 * c + i * i) as f32)).collect();
+        let tactile = (0..n).flat_map(|i| (0..TACTILE_DIM).map(move |c| (1000 * c + i * i) as f32)).collect();
         let ee = (0..n)
             .map(|i| {
                 let half = (170.0 + 5.0 * i as f64).to_radians() / 2.0;
@@ -370,10 +354,7 @@ mod tests {
         assert_eq!(t.frame(0)[16], (1000.0 + mean_sq) as f32);
         assert_eq!(t.frame(0)[1], (3000.0 + mean_sq) as f32, "x of taxel 2 = file column 3");
         assert_eq!(t.pose[0], 3.0, "pose trimmed, not smoothed");
-        assert_eq!(
-            t.marker_z,
-            (3..n - 3).map(|i| (i % 3 != 0).then_some(i as f64)).collect::<Vec<_>>()
-        );
+        assert_eq!(t.marker_z, (3..n - 3).map(|i| (i % 3 != 0).then_some(i as f64)).collect::<Vec<_>>());
 
         let p = PreprocessSpec { smoothing: false, ..Default::default() };
         let t = prepare(&raw(n), &p);
@@ -402,10 +383,7 @@ mod tests {
         let sincos = at(Angles::Sincos);
         assert_eq!(sincos.len(), n * 9);
         let a = 185.0f32.to_radians();
-        assert!(
-            (sincos[3 * 9 + 3] - a.sin()).abs() < 1e-5
-                && (sincos[3 * 9 + 4] - a.cos()).abs() < 1e-5
-        );
+        assert!((sincos[3 * 9 + 3] - a.sin()).abs() < 1e-5 && (sincos[3 * 9 + 4] - a.cos()).abs() < 1e-5);
         assert_eq!(sincos[3 * 9], 3.0);
     }
 

@@ -22,8 +22,7 @@ impl Scaler {
     /// trials, or only empty ones) gets min = max = 0. The pose width is the first trial's.
     pub fn fit(trials: &[&Trial]) -> Scaler {
         let pose_dim = trials.first().map_or(0, |t| t.pose_dim);
-        let (tactile_min, tactile_max) =
-            min_max(trials.iter().map(|t| t.tactile.as_slice()), TACTILE_DIM);
+        let (tactile_min, tactile_max) = min_max(trials.iter().map(|t| t.tactile.as_slice()), TACTILE_DIM);
         let (pose_min, pose_max) = min_max(trials.iter().map(|t| t.pose.as_slice()), pose_dim);
         Scaler { tactile_min, tactile_max, pose_min, pose_max }
     }

@@ -24,10 +24,16 @@ fn resolve_with_env(spec: &DataSpec, env: Option<OsString>) -> Result<PathBuf> {
     let Some(env) = env else { return Ok(PathBuf::from(DEFAULT_DATA_PATH)) };
     let dir = PathBuf::from(env);
     if !dir.is_dir() {
-        bail!("{DATA_ENV} is set to {}, which is not a folder: point it at the flat dataset or unset it", dir.display());
+        bail!(
+            "{DATA_ENV} is set to {}, which is not a folder: point it at the flat dataset or unset it",
+            dir.display()
+        );
     }
     if !dir.join("train").is_dir() {
-        bail!("{DATA_ENV} is set to {}, which has no `train/` folder: point it at the flat dataset or unset it", dir.display());
+        bail!(
+            "{DATA_ENV} is set to {}, which has no `train/` folder: point it at the flat dataset or unset it",
+            dir.display()
+        );
     }
     Ok(dir)
 }
@@ -85,9 +91,7 @@ fn load_flat_cached(dir: &Path, data: &DataSpec, pre: &PreprocessSpec) -> Result
     let (raw, hash, _) = flat::load_flat_aligned(dir, data.sensor, data.max_misalignment)?;
     let trials = prepare_all(&raw, pre);
     let key = cache::cache_key(&hash, data.sensor, pre);
-    if let Err(e) =
-        cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &[])
-    {
+    if let Err(e) = cache::write_cache(&cache::cache_path(&data.cache_dir, &key), &key, &trials, &[]) {
         extra.push(format!("{e:#} (continuing without a cache)"));
     }
     Ok(Dataset { trials, hash, source, notes: extra })

@@ -41,7 +41,10 @@ fn select(sel: &TrialSelector, ds: &Dataset, key: &str) -> anyhow::Result<Vec<us
     }
     for (j, o) in sel.objects.iter().flatten().enumerate() {
         if !objects.contains(o) {
-            anyhow::bail!("splits.{key}.objects[{j}]: object {o} does not exist in the data (objects: {})", list(&objects));
+            anyhow::bail!(
+                "splits.{key}.objects[{j}]: object {o} does not exist in the data (objects: {})",
+                list(&objects)
+            );
         }
     }
     let picked: Vec<usize> = (0..ds.trials.len()).filter(|&i| matches(sel, ds, i)).collect();
@@ -80,7 +83,10 @@ pub fn resolve(spec: &SplitsSpec, ds: &Dataset) -> anyhow::Result<Vec<Fold>> {
                 .enumerate()
                 .map(|(j, &o)| {
                     if !objects.contains(&o) {
-                        anyhow::bail!("splits.folds.holdout[{j}]: object {o} does not exist in the data (objects: {})", list(&objects));
+                        anyhow::bail!(
+                            "splits.folds.holdout[{j}]: object {o} does not exist in the data (objects: {})",
+                            list(&objects)
+                        );
                     }
                     let (test, train): (Vec<usize>, Vec<usize>) =
                         (0..ds.trials.len()).partition(|&i| ds.trials[i].meta.object_id == o);

@@ -183,15 +183,7 @@ impl TrialPlan {
         let drop = self.dropped.then(|| drop_slip(n, rng));
         slips.extend(drop);
         let grip = grip_profile(n, grasp, drop);
-        let tactile = tactile(
-            sensor,
-            &motion,
-            &accel,
-            &grip,
-            &slips,
-            object_mass(self.object),
-            rng,
-        );
+        let tactile = tactile(sensor, &motion, &accel, &grip, &slips, object_mass(self.object), rng);
         let marker_z = marker(n, &slips, drop, rng);
         let ee = poses(&motion);
         let notes = notes(speed, &slips, drop.is_some());
@@ -234,11 +226,8 @@ fn smoother_step(u: f64) -> f64 {
 
 /// The end-effector path: at rest until `start`, then segments between random waypoints.
 fn motion(n: usize, start: usize, speed: Speed, rng: &mut ChaCha8Rng) -> Motion {
-    let home = [
-        0.5 + rng.random_range(-0.02..0.02),
-        rng.random_range(-0.02..0.02),
-        0.3 + rng.random_range(-0.01..0.01),
-    ];
+    let home =
+        [0.5 + rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), 0.3 + rng.random_range(-0.01..0.01)];
     let home_angles = [rng.random_range(-0.2..0.2), 0.0, 0.0];
     let mut pos = vec![home; n];
     let mut angles = vec![home_angles; n];
@@ -246,16 +235,9 @@ fn motion(n: usize, start: usize, speed: Speed, rng: &mut ChaCha8Rng) -> Motion 
     let mut t = start;
     while t < n {
         let len = rng.random_range(speed.segment_frames());
-        let to = [
-            0.5 + rng.random_range(-0.12..0.12),
-            rng.random_range(-0.15..0.15),
-            0.3 + rng.random_range(-0.06..0.06),
-        ];
-        let to_a = [
-            rng.random_range(-0.45..0.45),
-            rng.random_range(-0.05..0.05),
-            rng.random_range(-0.05..0.05),
-        ];
+        let to =
+            [0.5 + rng.random_range(-0.12..0.12), rng.random_range(-0.15..0.15), 0.3 + rng.random_range(-0.06..0.06)];
+        let to_a = [rng.random_range(-0.45..0.45), rng.random_range(-0.05..0.05), rng.random_range(-0.05..0.05)];
         for i in t..(t + len).min(n) {
             let s = smoother_step((i - t) as f64 / len as f64);
             pos[i] = std::array::from_fn(|a| from[a] + s * (to[a] - from[a]));
@@ -294,12 +276,9 @@ fn slips(n: usize, after: usize, accel: &[[f64; 3]], rng: &mut ChaCha8Rng) -> Ve
             .max_by(|&a, &b| horizontal(accel[a]).total_cmp(&horizontal(accel[b])))
             .expect("candidates");
         let len = rng.random_range(5..16);
-        let overlaps = out
-            .iter()
-            .any(|s| start < s.start + s.len + 5 && s.start < start + len + 5);
+        let overlaps = out.iter().any(|s| start < s.start + s.len + 5 && s.start < start + len + 5);
         if !overlaps {
-            let drift =
-                rng.random_range(0.0015..0.005) * if rng.random_bool(0.8) { 1.0 } else { -1.0 };
+            let drift = rng.random_range(0.0015..0.005) * if rng.random_bool(0.8) { 1.0 } else { -1.0 };
             out.push(Slip { start, len, drift });
         }
     }
@@ -314,14 +293,9 @@ fn horizontal(a: [f64; 3]) -> f64 {
 
 /// The final large slip of a dropped trial, in its last 10–25 % of frames.
 fn drop_slip(n: usize, rng: &mut ChaCha8Rng) -> Slip {
-    let start =
-        n.saturating_sub((n as f64 * rng.random_range(0.10..0.25)).round().max(2.0) as usize);
+    let start = n.saturating_sub((n as f64 * rng.random_range(0.10..0.25)).round().max(2.0) as usize);
     let len = n.saturating_sub(start).clamp(1, 12);
-    Slip {
-        start,
-        len,
-        drift: rng.random_range(0.02..0.04),
-    }
+    Slip { start, len, drift: rng.random_range(0.02..0.04) }
 }
 
 /// Grip closure per frame in [0, 1]: rises at the grasp, released after a drop.
@@ -331,9 +305,7 @@ fn grip_profile(n: usize, grasp: usize, drop: Option<Slip>) -> Vec<f64> {
         .map(|i| {
             let closed = smoother_step((i as f64 - grasp as f64) / ramp);
             match drop {
-                Some(d) if i >= d.start => {
-                    closed * (1.0 - smoother_step((i - d.start) as f64 / d.len as f64))
-                }
+                Some(d) if i >= d.start => closed * (1.0 - smoother_step((i - d.start) as f64 / d.len as f64)),
                 _ => closed,
             }
         })
@@ -342,11 +314,7 @@ fn grip_profile(n: usize, grasp: usize, drop: Option<Slip>) -> Vec<f64> {
 
 /// How much of the shear a slip leaves at frame `i` (1 outside slips).
 fn shear_factor(slips: &[Slip], i: usize) -> f64 {
-    slips
-        .iter()
-        .filter(|s| i >= s.start && i < s.start + s.len)
-        .map(|_| 0.3)
-        .fold(1.0, f64::min)
+    slips.iter().filter(|s| i >= s.start && i < s.start + s.len).map(|_| 0.3).fold(1.0, f64::min)
 }
 
 /// Normal-force factor at frame `i`: a slip loosens the contact slightly.
@@ -390,11 +358,7 @@ fn tactile(
         for k in 0..TAXELS {
             for ax in 0..3 {
                 let noise = gaussian(rng) * if ax == 2 { 8.0 } else { 5.0 };
-                let v = REST[ax]
-                    + sensor.bias[k][ax]
-                    + trial_offset[ax]
-                    + sensor.gain[k][ax] * state[ax]
-                    + noise;
+                let v = REST[ax] + sensor.bias[k][ax] + trial_offset[ax] + sensor.gain[k][ax] * state[ax] + noise;
                 out.push(v.round() as f32);
             }
         }
@@ -423,9 +387,7 @@ fn marker(n: usize, slips: &[Slip], drop: Option<Slip>, rng: &mut ChaCha8Rng) ->
         .map(|i| {
             let drift: f64 = slips
                 .iter()
-                .map(|s| {
-                    s.drift * ((i as f64 - s.start as f64 + 1.0) / s.len as f64).clamp(0.0, 1.0)
-                })
+                .map(|s| s.drift * ((i as f64 - s.start as f64 + 1.0) / s.len as f64).clamp(0.0, 1.0))
                 .sum();
             let z = rest + drift + 0.0002 * gaussian(rng);
             if missing_left == 0 && rng.random_bool(0.028) {
@@ -473,21 +435,10 @@ fn poses(motion: &Motion) -> Vec<[f64; 7]> {
         .map(|(p, &[yaw, tilt_y, tilt_x])| {
             let q = quat_mul(
                 axis_angle([0.0, 0.0, 1.0], yaw),
-                quat_mul(
-                    axis_angle([0.0, 1.0, 0.0], tilt_y),
-                    quat_mul(axis_angle([1.0, 0.0, 0.0], tilt_x), down),
-                ),
+                quat_mul(axis_angle([0.0, 1.0, 0.0], tilt_y), quat_mul(axis_angle([1.0, 0.0, 0.0], tilt_x), down)),
             );
             let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-            [
-                p[0],
-                p[1],
-                p[2],
-                q[0] / norm,
-                q[1] / norm,
-                q[2] / norm,
-                q[3] / norm,
-            ]
+            [p[0], p[1], p[2], q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm]
         })
         .collect()
 }
@@ -527,11 +478,7 @@ mod tests {
         let motion = motion(n, 10, Speed::Fast, &mut rng);
         let accel = acceleration(&motion.pos, 1.0 / 40.0);
         let grip = grip_profile(n, 2, None);
-        let slip = Slip {
-            start: 40,
-            len: 30,
-            drift: 0.003,
-        };
+        let slip = Slip { start: 40, len: 30, drift: 0.003 };
         let run = |slips: &[Slip]| {
             let mut rng = ChaCha8Rng::seed_from_u64(2);
             tactile(&sensor, &motion, &accel, &grip, slips, 0.5, &mut rng)
@@ -543,10 +490,7 @@ mod tests {
 
     #[test]
     fn euler_a1_of_the_down_pose_is_180_minus_yaw() {
-        let motion = Motion {
-            pos: vec![[0.5, 0.0, 0.3]],
-            angles: vec![[0.3, 0.0, 0.0]],
-        };
+        let motion = Motion { pos: vec![[0.5, 0.0, 0.3]], angles: vec![[0.3, 0.0, 0.0]] };
         let [_, _, _, x, y, z, w] = poses(&motion)[0];
         let a1 = (-(2.0 * (x * y - z * w))).atan2(1.0 - 2.0 * (y * y + z * z));
         assert!((a1 - (PI - 0.3)).abs() < 1e-12);

@@ -15,13 +15,7 @@ use candle_core::{Device, Result, Tensor};
 ///
 /// # Panics
 /// If `stride` is zero.
-pub fn window_starts(
-    frames: usize,
-    context: usize,
-    horizon: usize,
-    stride: usize,
-    starts: WindowStarts,
-) -> Vec<usize> {
+pub fn window_starts(frames: usize, context: usize, horizon: usize, stride: usize, starts: WindowStarts) -> Vec<usize> {
     assert!(stride > 0, "window stride must be positive");
     let span = context + horizon;
     let slack = match starts {
@@ -85,17 +79,10 @@ pub fn build_batch(
     let b = refs.len();
     let frames = match repr {
         Representation::Taxels => Tensor::from_vec(frames, (b, span, TACTILE_DIM), device)?,
-        Representation::Image { size } => {
-            Tensor::from_vec(frames, (b, span, CHANNELS, size, size), device)?
-        }
+        Representation::Image { size } => Tensor::from_vec(frames, (b, span, CHANNELS, size, size), device)?,
     };
     let poses = Tensor::from_vec(poses, (b, span, pose_dim), device)?;
-    Ok(Batch {
-        frames,
-        poses,
-        context,
-        horizon,
-    })
+    Ok(Batch { frames, poses, context, horizon })
 }
 
 /// Checks every window fits its trial; returns the common pose size (that of the first
@@ -103,9 +90,9 @@ pub fn build_batch(
 fn check_refs(trials: &[ScaledTrial], refs: &[WindowRef], span: usize) -> Result<usize> {
     let mut pose_dim = None;
     for r in refs {
-        let t = trials.get(r.trial).ok_or_else(|| {
-            candle_core::Error::Msg(format!("window {r:?}: only {} trials", trials.len()))
-        })?;
+        let t = trials
+            .get(r.trial)
+            .ok_or_else(|| candle_core::Error::Msg(format!("window {r:?}: only {} trials", trials.len())))?;
         if r.start + span > t.len() {
             return Err(candle_core::Error::Msg(format!(
                 "window {r:?} of {span} frames does not fit trial of {} frames",
@@ -123,10 +110,7 @@ fn check_refs(trials: &[ScaledTrial], refs: &[WindowRef], span: usize) -> Result
         }
         match pose_dim {
             Some(p) if p != t.pose_dim => {
-                return Err(candle_core::Error::Msg(format!(
-                    "trials disagree on pose size: {p} and {}",
-                    t.pose_dim
-                )))
+                return Err(candle_core::Error::Msg(format!("trials disagree on pose size: {p} and {}", t.pose_dim)))
             }
             _ => pose_dim = Some(t.pose_dim),
         }
@@ -141,10 +125,7 @@ fn fill_frames(taxels: &[f32], repr: Representation, dst: &mut [f32]) {
         Representation::Image { size } => {
             let bicubic = Bicubic::cached(size);
             let frame_len = CHANNELS * size * size;
-            for (src, out) in taxels
-                .chunks_exact(TACTILE_DIM)
-                .zip(dst.chunks_exact_mut(frame_len))
-            {
+            for (src, out) in taxels.chunks_exact(TACTILE_DIM).zip(dst.chunks_exact_mut(frame_len)) {
                 bicubic.upsample(src, out);
             }
         }
@@ -161,30 +142,16 @@ mod tests {
         let tactile = (0..frames * TACTILE_DIM)
             .map(|i| (id * 100_000 + (i / TACTILE_DIM) * 100 + i % TACTILE_DIM) as f32)
             .collect();
-        let pose = (0..frames * pose_dim)
-            .map(|i| -((id * 100_000 + (i / pose_dim) * 100 + i % pose_dim) as f32))
-            .collect();
-        ScaledTrial {
-            tactile,
-            pose,
-            pose_dim,
-        }
+        let pose =
+            (0..frames * pose_dim).map(|i| -((id * 100_000 + (i / pose_dim) * 100 + i % pose_dim) as f32)).collect();
+        ScaledTrial { tactile, pose, pose_dim }
     }
 
     #[test]
     fn starts_all_and_study() {
-        assert_eq!(
-            window_starts(25, 10, 10, 1, WindowStarts::All),
-            vec![0, 1, 2, 3, 4, 5]
-        );
-        assert_eq!(
-            window_starts(25, 10, 10, 1, WindowStarts::Study),
-            vec![0, 1, 2, 3, 4]
-        );
-        assert_eq!(
-            window_starts(25, 10, 10, 2, WindowStarts::All),
-            vec![0, 2, 4]
-        );
+        assert_eq!(window_starts(25, 10, 10, 1, WindowStarts::All), vec![0, 1, 2, 3, 4, 5]);
+        assert_eq!(window_starts(25, 10, 10, 1, WindowStarts::Study), vec![0, 1, 2, 3, 4]);
+        assert_eq!(window_starts(25, 10, 10, 2, WindowStarts::All), vec![0, 2, 4]);
         assert_eq!(window_starts(25, 10, 10, 5, WindowStarts::All), vec![0, 5]);
         assert_eq!(window_starts(20, 10, 10, 1, WindowStarts::All), vec![0]);
         assert!(window_starts(20, 10, 10, 1, WindowStarts::Study).is_empty());
@@ -196,18 +163,11 @@ mod tests {
     fn counts_match_the_per_trial_rule() {
         // N - 19 windows per trial of N frames (STUDY §2.5), N - 20 with the study's starts.
         let lens = [132usize, 20, 19, 3785, 200];
-        let trials: Vec<_> = lens
-            .iter()
-            .enumerate()
-            .map(|(i, &n)| trial(i, n, 6))
-            .collect();
+        let trials: Vec<_> = lens.iter().enumerate().map(|(i, &n)| trial(i, n, 6)).collect();
         let all: usize = lens.iter().map(|&n| n.saturating_sub(19)).sum();
         let study: usize = lens.iter().map(|&n| n.saturating_sub(20)).sum();
         assert_eq!(windows(&trials, 10, 10, 1, WindowStarts::All).len(), all);
-        assert_eq!(
-            windows(&trials, 10, 10, 1, WindowStarts::Study).len(),
-            study
-        );
+        assert_eq!(windows(&trials, 10, 10, 1, WindowStarts::Study).len(), study);
     }
 
     #[test]
@@ -227,10 +187,7 @@ mod tests {
     #[test]
     fn taxel_batch_shapes_and_values() -> Result<()> {
         let trials = vec![trial(0, 30, 6), trial(1, 25, 6)];
-        let refs = [
-            WindowRef { trial: 1, start: 5 },
-            WindowRef { trial: 0, start: 0 },
-        ];
+        let refs = [WindowRef { trial: 1, start: 5 }, WindowRef { trial: 0, start: 0 }];
         let b = build_batch(&trials, &refs, 3, 2, Representation::Taxels, &Device::Cpu)?;
         assert_eq!(b.frames.dims(), &[2, 5, 48]);
         assert_eq!(b.poses.dims(), &[2, 5, 6]);
@@ -265,25 +222,9 @@ mod tests {
     fn bad_windows_are_errors() {
         let trials = vec![trial(0, 25, 6)];
         let past_end = [WindowRef { trial: 0, start: 6 }];
-        assert!(build_batch(
-            &trials,
-            &past_end,
-            10,
-            10,
-            Representation::Taxels,
-            &Device::Cpu
-        )
-        .is_err());
+        assert!(build_batch(&trials, &past_end, 10, 10, Representation::Taxels, &Device::Cpu).is_err());
         let no_trial = [WindowRef { trial: 1, start: 0 }];
-        assert!(build_batch(
-            &trials,
-            &no_trial,
-            10,
-            10,
-            Representation::Taxels,
-            &Device::Cpu
-        )
-        .is_err());
+        assert!(build_batch(&trials, &no_trial, 10, 10, Representation::Taxels, &Device::Cpu).is_err());
     }
 
     #[test]
@@ -301,15 +242,8 @@ mod tests {
     #[ignore]
     fn build_batch_speed() -> Result<()> {
         let trials: Vec<_> = (0..4).map(|i| trial(i, 400, 6)).collect();
-        let refs: Vec<_> = windows(&trials, 10, 10, 1, WindowStarts::All)
-            .into_iter()
-            .take(256)
-            .collect();
-        for repr in [
-            Representation::Taxels,
-            Representation::Image { size: 32 },
-            Representation::Image { size: 64 },
-        ] {
+        let refs: Vec<_> = windows(&trials, 10, 10, 1, WindowStarts::All).into_iter().take(256).collect();
+        for repr in [Representation::Taxels, Representation::Image { size: 32 }, Representation::Image { size: 64 }] {
             let reps = 20;
             let start = std::time::Instant::now();
             for _ in 0..reps {

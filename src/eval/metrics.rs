@@ -23,17 +23,9 @@ pub fn mse(pred: &[f32], gt: &[f32]) -> f64 {
 
 /// The mean of `f(pred − gt)` over all values, in f64.
 fn mean_of(pred: &[f32], gt: &[f32], f: impl Fn(f64) -> f64) -> f64 {
-    assert_eq!(
-        pred.len(),
-        gt.len(),
-        "prediction and ground truth differ in length"
-    );
+    assert_eq!(pred.len(), gt.len(), "prediction and ground truth differ in length");
     assert!(!pred.is_empty(), "metric of an empty frame");
-    let sum: f64 = pred
-        .iter()
-        .zip(gt)
-        .map(|(&p, &g)| f(p as f64 - g as f64))
-        .sum();
+    let sum: f64 = pred.iter().zip(gt).map(|(&p, &g)| f(p as f64 - g as f64)).sum();
     sum / pred.len() as f64
 }
 

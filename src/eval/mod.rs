@@ -228,7 +228,10 @@ pub fn score_trial(
     let trial = &trials[index];
     let (c, h) = (s.context, s.horizon);
     let refs: Vec<WindowRef> =
-        window_starts(trial.len(), c, h, if role.is_test() { s.test_stride } else { s.train_stride }, s.starts).into_iter().map(|start| WindowRef { trial: index, start }).collect();
+        window_starts(trial.len(), c, h, if role.is_test() { s.test_stride } else { s.train_stride }, s.starts)
+            .into_iter()
+            .map(|start| WindowRef { trial: index, start })
+            .collect();
     let full = role.is_test();
     let info = model.info();
     let repr = info.representation;
@@ -280,7 +283,10 @@ pub fn score_trial(
                 best.add_taxels(drawn[by_taxels].window_taxels(b, window_taxels), gt);
                 if repr != Representation::Taxels {
                     let by_image = best_sample(drawn.iter().filter_map(|d| d.window_image(b, window_image)), gt_image);
-                    best.add_image(drawn[by_image].window_image(b, window_image).expect("image models draw images"), gt_image);
+                    best.add_image(
+                        drawn[by_image].window_image(b, window_image).expect("image models draw images"),
+                        gt_image,
+                    );
                 }
             }
         }

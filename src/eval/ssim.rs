@@ -80,9 +80,7 @@ thread_local! {
 /// A normalised Gaussian of `width` taps centred at `width / 2` (integer division).
 fn gaussian(width: usize, sigma: f64) -> Vec<f64> {
     let centre = (width / 2) as f64;
-    let g: Vec<f64> = (0..width)
-        .map(|x| (-(x as f64 - centre).powi(2) / (2.0 * sigma * sigma)).exp())
-        .collect();
+    let g: Vec<f64> = (0..width).map(|x| (-(x as f64 - centre).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
     let sum: f64 = g.iter().sum();
     g.into_iter().map(|v| v / sum).collect()
 }
@@ -112,23 +110,13 @@ impl Ssim {
         let (width, pad) = match conv {
             SsimConvention::Study => (STUDY_WINDOW, STUDY_WINDOW / 2),
             SsimConvention::Standard => {
-                assert!(
-                    size >= STANDARD_WINDOW,
-                    "standard SSIM needs images of at least 11×11"
-                );
+                assert!(size >= STANDARD_WINDOW, "standard SSIM needs images of at least 11×11");
                 (STANDARD_WINDOW, 0)
             }
         };
         let map = size + 2 * pad + 1 - width;
         let stride = map.div_ceil(BLOCK) * BLOCK;
-        Ssim {
-            conv,
-            size,
-            window: gaussian(width, SIGMA),
-            pad,
-            map,
-            stride,
-        }
+        Ssim { conv, size, window: gaussian(width, SIGMA), pad, map, stride }
     }
 
     /// The convention.
@@ -161,18 +149,8 @@ impl Ssim {
     /// If either slice is not `3 × size × size` long.
     pub fn frame_with(&self, scratch: &mut Scratch, pred: &[f32], gt: &[f32]) -> f64 {
         let plane = self.size * self.size;
-        assert_eq!(
-            pred.len(),
-            CHANNELS * plane,
-            "prediction: expected 3×{0}×{0}",
-            self.size
-        );
-        assert_eq!(
-            gt.len(),
-            CHANNELS * plane,
-            "ground truth: expected 3×{0}×{0}",
-            self.size
-        );
+        assert_eq!(pred.len(), CHANNELS * plane, "prediction: expected 3×{0}×{0}", self.size);
+        assert_eq!(gt.len(), CHANNELS * plane, "ground truth: expected 3×{0}×{0}", self.size);
         self.reserve(scratch);
         let total: f64 = (0..CHANNELS)
             .map(|c| {
@@ -240,10 +218,7 @@ impl Ssim {
         let k_hi = (n + self.pad).saturating_sub(y).min(self.window.len());
         for q in 0..MAPS {
             let map = &rows[q * n * st..(q + 1) * n * st];
-            for (b, chunk) in out[q * st..(q + 1) * st]
-                .chunks_exact_mut(BLOCK)
-                .enumerate()
-            {
+            for (b, chunk) in out[q * st..(q + 1) * st].chunks_exact_mut(BLOCK).enumerate() {
                 let mut acc = [0.0f64; BLOCK];
                 for k in k_lo..k_hi {
                     let wk = self.window[k];

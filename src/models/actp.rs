@@ -150,7 +150,10 @@ impl ActpFast {
         let tile = lstm2.in_dim().checked_sub(hd).filter(|t| t % (2 * TILE_REPEATS) == 0);
         let Some(tile) = tile else { anyhow::bail!("fast ACTP: lstm2 takes {} inputs, not H + 8·P", lstm2.in_dim()) };
         anyhow::ensure!(
-            lstm1.in_dim() == TACTILE_DIM && lstm2.hidden() == hd && fc1.in_dim() == hd + TACTILE_DIM && fc2.out_dim() == TACTILE_DIM,
+            lstm1.in_dim() == TACTILE_DIM
+                && lstm2.hidden() == hd
+                && fc1.in_dim() == hd + TACTILE_DIM
+                && fc2.out_dim() == TACTILE_DIM,
             "fast ACTP: layer sizes do not fit together"
         );
         let mut fast = ActpFast {

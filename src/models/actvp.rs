@@ -7,7 +7,7 @@
 use super::conv::{BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState};
 use super::layers::{parse_options, ParamStore};
 use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};

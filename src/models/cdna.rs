@@ -75,11 +75,14 @@
 //! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
 //! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
 
-use super::conv::{apply_kernels, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d};
+use super::conv::{
+    apply_kernels, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d,
+    StridedConv2d,
+};
 use super::layers::{parse_options, BoundLinear, Init, Linear, ParamStore};
 use super::norm::LayerNorm;
 use super::rollout::{rollout, rollout_scheduled, RecurrentCell};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{DType, Result, Tensor, D};
@@ -203,9 +206,16 @@ impl Cdna {
             "options of model cdna: image_size must be a positive multiple of 8, got {}",
             o.image_size
         );
-        anyhow::ensure!(o.kernel_size % 2 == 1, "options of model cdna: kernel_size must be odd, got {}", o.kernel_size);
+        anyhow::ensure!(
+            o.kernel_size % 2 == 1,
+            "options of model cdna: kernel_size must be odd, got {}",
+            o.kernel_size
+        );
         anyhow::ensure!(o.kernels >= 1, "options of model cdna: kernels must be at least 1");
-        anyhow::ensure!(o.schedsamp_k.is_finite() && o.schedsamp_k >= 0.0, "options of model cdna: schedsamp_k must be >= 0");
+        anyhow::ensure!(
+            o.schedsamp_k.is_finite() && o.schedsamp_k >= 0.0,
+            "options of model cdna: schedsamp_k must be >= 0"
+        );
         let sa = 2 * cfg.pose_dim;
         let l = LSTM_SIZE;
         let mut p = ParamStore::for_config(cfg);

@@ -62,8 +62,8 @@ use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use kernels::{
-    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks, sum_blocks_in_order,
-    with_scratch, zeroed,
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks,
+    sum_blocks_in_order, with_scratch, zeroed,
 };
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -86,7 +86,6 @@ fn storage_values<'a>(s: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
         _ => candle_core::bail!("the image-model ops run on the CPU only"),
     }
 }
-
 
 // ---- Channel groups -------------------------------------------------------------------------
 
@@ -189,7 +188,13 @@ impl ConvOp {
         for g in &self.groups {
             if let Group::Planes { arg, total, .. } = g {
                 if dims[*arg] != [self.batch, *total, self.h, self.w] {
-                    candle_core::bail!("conv op: input {:?}, expected [{}, {total}, {}, {}]", dims[*arg], self.batch, self.h, self.w);
+                    candle_core::bail!(
+                        "conv op: input {:?}, expected [{}, {total}, {}, {}]",
+                        dims[*arg],
+                        self.batch,
+                        self.h,
+                        self.w
+                    );
                 }
             }
         }
@@ -207,7 +212,9 @@ impl ConvOp {
         self.groups
             .iter()
             .filter_map(|g| match g {
-                Group::Planes { arg, first, count, total } => Some((&args[*arg][(b * total + first) * hw..][..count * hw], *count)),
+                Group::Planes { arg, first, count, total } => {
+                    Some((&args[*arg][(b * total + first) * hw..][..count * hw], *count))
+                }
                 Group::Constant { .. } => None,
             })
             .collect()
@@ -225,7 +232,13 @@ impl ConvOp {
 
     /// The convolution of image b into `out` (`[cout, h·w]`, uninitialised): bias and
     /// constant planes, then the patch-matrix multiply. Returns `out`, initialised.
-    fn convolve_image<'o>(&self, args: &[&[f32]], wb: &[f32], b: usize, out: &'o mut [MaybeUninit<f32>]) -> &'o mut [f32] {
+    fn convolve_image<'o>(
+        &self,
+        args: &[&[f32]],
+        wb: &[f32],
+        b: usize,
+        out: &'o mut [MaybeUninit<f32>],
+    ) -> &'o mut [f32] {
         let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
         let mut constants = Vec::new();
         let mut col = 0;
@@ -269,17 +282,19 @@ impl ConvOp {
             Kind::Lstm { hidden, state } => {
                 let n = hidden * self.pixels();
                 let mut gates: Vec<f32> = Vec::with_capacity(self.batch * 4 * n);
-                images.zip(gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut(4 * n.max(1))).for_each(|((b, out_b), g_b)| {
-                    let g_b = self.convolve_image(args, wb, b, g_b);
-                    let (h_new, c_new) = out_b.split_at_mut(n);
-                    match state {
-                        Some(s) => gates_forward(g_b, &args[s][(2 * b + 1) * n..][..n], h_new, c_new),
-                        None => with_scratch(n, |zeros| {
-                            zeros.fill(0.0);
-                            gates_forward(g_b, zeros, h_new, c_new)
-                        }),
-                    }
-                });
+                images.zip(gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut(4 * n.max(1))).for_each(
+                    |((b, out_b), g_b)| {
+                        let g_b = self.convolve_image(args, wb, b, g_b);
+                        let (h_new, c_new) = out_b.split_at_mut(n);
+                        match state {
+                            Some(s) => gates_forward(g_b, &args[s][(2 * b + 1) * n..][..n], h_new, c_new),
+                            None => with_scratch(n, |zeros| {
+                                zeros.fill(0.0);
+                                gates_forward(g_b, zeros, h_new, c_new)
+                            }),
+                        }
+                    },
+                );
                 // SAFETY: every image's pre-activations were written by `convolve_image`.
                 unsafe { gates.set_len(self.batch * 4 * n) };
                 // An op instance runs forward once; the pre-activations serve its backward.
@@ -307,7 +322,9 @@ impl ConvOp {
             Kind::Conv { .. } => None,
         };
         let gates = match self.kind {
-            Kind::Lstm { .. } => Some(self.gates.get().ok_or_else(|| candle_core::Error::Msg("ConvLSTM backward before forward".into()))?),
+            Kind::Lstm { .. } => Some(
+                self.gates.get().ok_or_else(|| candle_core::Error::Msg("ConvLSTM backward before forward".into()))?,
+            ),
             Kind::Conv { .. } => None,
         };
 
@@ -341,22 +358,30 @@ impl ConvOp {
                 }
                 f
             };
-            InputGrad::Flipped(groups.into_iter().map(|(arg, first, count, col)| (arg, first, count, flip(count, col))).collect())
+            InputGrad::Flipped(
+                groups.into_iter().map(|(arg, first, count, col)| (arg, first, count, flip(count, col))).collect(),
+            )
         };
 
         // Per-image outputs: kernel-matrix partials and input-gradient slices.
         // Zeroed by each image in the parallel loop below.
         let partial_len = self.batch * self.cout * rs;
         let mut partial: Vec<f32> = Vec::with_capacity(partial_len);
-        let mut dx: Vec<Option<Vec<f32>>> = (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
-        let mut images: Vec<Uninit> =
-            partial.spare_capacity_mut()[..partial_len].chunks_mut((self.cout * rs).max(1)).map(|p| Uninit { partial: p, dx: Vec::new() }).collect();
+        let mut dx: Vec<Option<Vec<f32>>> =
+            (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
+        let mut images: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
+            .chunks_mut((self.cout * rs).max(1))
+            .map(|p| Uninit { partial: p, dx: Vec::new() })
+            .collect();
         for (a, buf) in dx.iter_mut().enumerate() {
             match buf {
                 Some(buf) => {
                     let len = args[a].elem_count();
                     let per = (len / self.batch.max(1)).max(1);
-                    images.iter_mut().zip(buf.spare_capacity_mut()[..len].chunks_mut(per)).for_each(|(im, chunk)| im.dx.push(Some(chunk)));
+                    images
+                        .iter_mut()
+                        .zip(buf.spare_capacity_mut()[..len].chunks_mut(per))
+                        .for_each(|(im, chunk)| im.dx.push(Some(chunk)));
                 }
                 None => images.iter_mut().for_each(|im| im.dx.push(None)),
             }
@@ -373,7 +398,10 @@ impl ConvOp {
                     Kind::Conv { relu: false } => &dout[b * per_out..][..dy_len],
                     Kind::Conv { relu: true } => {
                         let (o, d) = (&out[b * per_out..][..dy_len], &dout[b * per_out..][..dy_len]);
-                        dy_buf.iter_mut().zip(o.iter().zip(d)).for_each(|(g, (&o, &d))| *g = if o > 0.0 { d } else { 0.0 });
+                        dy_buf
+                            .iter_mut()
+                            .zip(o.iter().zip(d))
+                            .for_each(|(g, (&o, &d))| *g = if o > 0.0 { d } else { 0.0 });
                         dy_buf
                     }
                     Kind::Lstm { hidden, state } => {
@@ -451,7 +479,16 @@ impl ConvOp {
     /// Image b's backward pass from the gradient `dy` (`[cout, h·w]`) of its convolution
     /// output: bias and kernel gradients into `im.partial`, input gradients into `im.dx`.
     #[allow(clippy::too_many_arguments)]
-    fn image_backward(&self, data: &[&[f32]], wb: &[f32], b: usize, dy: &[f32], im: &mut Image, patch: usize, input_grad: &InputGrad) {
+    fn image_backward(
+        &self,
+        data: &[&[f32]],
+        wb: &[f32],
+        b: usize,
+        dy: &[f32],
+        im: &mut Image,
+        patch: usize,
+        input_grad: &InputGrad,
+    ) {
         let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
         for (o, plane) in dy.chunks(hw).enumerate() {
             im.partial[o * rs + self.k_full] = plane.iter().sum();
@@ -489,7 +526,16 @@ impl ConvOp {
                             let rhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
                             gemm_into(count * kk, n, self.cout, scratch, n, false, lhs, rhs);
                             let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
-                            col2im_rows(scratch, count, self.h, w, self.k, y0, y1, &mut dst[first * hw..(first + count) * hw]);
+                            col2im_rows(
+                                scratch,
+                                count,
+                                self.h,
+                                w,
+                                self.k,
+                                y0,
+                                y1,
+                                &mut dst[first * hw..(first + count) * hw],
+                            );
                         }
                     });
                 }
@@ -557,12 +603,27 @@ impl CustomOp3 for ConvOp {
         ConvOp::name(self)
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         self.check(&[l1.dims(), l2.dims(), l3.dims()])?;
         self.forward(&[cpu_values(s1, l1)?, cpu_values(s2, l2)?, cpu_values(s3, l3)?])
     }
 
-    fn bwd(&self, a1: &Tensor, a2: &Tensor, a3: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        a1: &Tensor,
+        a2: &Tensor,
+        a3: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let mut g = self.backward(&[a1, a2, a3], res, grad)?.into_iter();
         Ok((g.next().flatten(), g.next().flatten(), g.next().flatten()))
     }
@@ -570,7 +631,14 @@ impl CustomOp3 for ConvOp {
 
 /// Runs a convolution (`lstm = None`) or a ConvLSTM step (`lstm = Some((hidden, state))`)
 /// over the channel groups `inputs` with the kernel matrix `wb` (`[cout, in·k·k + 1]`).
-fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(usize, &ConvLstmState)>, relu: bool) -> Result<Tensor> {
+fn run(
+    wb: &Tensor,
+    k: usize,
+    in_ch: usize,
+    inputs: &[Channels],
+    lstm: Option<(usize, &ConvLstmState)>,
+    relu: bool,
+) -> Result<Tensor> {
     if !super::op_path::fast(wb) {
         return composed::run(wb, k, in_ch, inputs, lstm, relu);
     }
@@ -580,7 +648,9 @@ fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(u
     let mut push_planes = |t: &Tensor, count: usize, args: &mut Vec<Tensor>, groups: &mut Vec<Group>| -> Result<()> {
         let (b, total, h, w) = t.dims4()?;
         match image {
-            Some(i) if i != (b, h, w) => candle_core::bail!("conv inputs of different sizes: {:?} and {:?}", i, (b, h, w)),
+            Some(i) if i != (b, h, w) => {
+                candle_core::bail!("conv inputs of different sizes: {:?} and {:?}", i, (b, h, w))
+            }
             _ => image = Some((b, h, w)),
         }
         groups.push(Group::Planes { arg: args.len(), first: 0, count, total });
@@ -592,7 +662,9 @@ fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(u
         match input {
             Channels::All(t) => push_planes(t, t.dims4()?.1, &mut args, &mut groups)?,
             Channels::Hidden(s) => {
-                let t = s.0.as_ref().ok_or_else(|| candle_core::Error::Msg("Channels::Hidden of a zero ConvLSTM state".into()))?;
+                let t =
+                    s.0.as_ref()
+                        .ok_or_else(|| candle_core::Error::Msg("Channels::Hidden of a zero ConvLSTM state".into()))?;
                 push_planes(t, t.dims4()?.1 / 2, &mut args, &mut groups)?
             }
             Channels::Constant(v) => {
@@ -601,7 +673,10 @@ fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(u
                 }
                 let (b, count) = v.dims2()?;
                 constants.push((b, count));
-                groups.push(Group::Constant { count, values: v.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()? });
+                groups.push(Group::Constant {
+                    count,
+                    values: v.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?,
+                });
             }
         }
     }
@@ -625,7 +700,8 @@ fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(u
     if channels != in_ch {
         candle_core::bail!("the inputs have {channels} channels, the layer takes {in_ch}");
     }
-    let op = ConvOp { groups, kind, k, cout: wb.dims2()?.0, batch, h, w, k_full: in_ch * k * k, gates: OnceLock::new() };
+    let op =
+        ConvOp { groups, kind, k, cout: wb.dims2()?.0, batch, h, w, k_full: in_ch * k * k, gates: OnceLock::new() };
     let wb = wb.contiguous()?;
     match args.as_slice() {
         [] => wb.apply_op1(op),
@@ -648,7 +724,11 @@ fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
 pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let (cout, cin, k, k2) = weight.dims4()?;
     if k != k2 || k % 2 == 0 || bias.dims() != [cout] {
-        candle_core::bail!("conv2d_same: weight {:?} and bias {:?} (odd square kernel, [out] bias)", weight.dims(), bias.dims());
+        candle_core::bail!(
+            "conv2d_same: weight {:?} and bias {:?} (odd square kernel, [out] bias)",
+            weight.dims(),
+            bias.dims()
+        );
     }
     run(&kernel_matrix(weight, bias)?, k, cin, &[Channels::All(x)], None, false)
 }
@@ -724,7 +804,14 @@ impl ConvLstm {
     /// (output channels `hidden .. 2·hidden`): TensorFlow's `BasicConvLSTMCell` adds a
     /// constant forget bias (1.0) to f at every step, which with a trainable bias is the same
     /// function and the same Adam trajectory as starting that bias slice `forget_bias` higher.
-    pub fn with_forget_bias(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize, forget_bias: f64) -> Result<Self> {
+    pub fn with_forget_bias(
+        p: &mut ParamStore,
+        name: &str,
+        input: usize,
+        hidden: usize,
+        k: usize,
+        forget_bias: f64,
+    ) -> Result<Self> {
         let cell = ConvLstm::new(p, name, input, hidden, k)?;
         p.shift(&format!("{name}.conv.bias"), hidden..2 * hidden, forget_bias)?;
         Ok(cell)

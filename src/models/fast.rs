@@ -57,7 +57,9 @@ fn transpose(w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f32> {
 /// A weight matrix `[out, in]` of `varmap` (PyTorch layout), transposed to `[in, out]`.
 fn weight_t(varmap: &VarMap, name: &str) -> anyhow::Result<(Vec<f32>, usize, usize)> {
     let (w, dims) = varmap_values(varmap, name)?;
-    let [out_dim, in_dim] = dims[..] else { anyhow::bail!("fast inference: {name} has shape {dims:?}, expected [out, in]") };
+    let [out_dim, in_dim] = dims[..] else {
+        anyhow::bail!("fast inference: {name} has shape {dims:?}, expected [out, in]")
+    };
     Ok((transpose(&w, out_dim, in_dim), in_dim, out_dim))
 }
 
@@ -147,7 +149,10 @@ impl FastLstm {
     pub fn from_varmap(varmap: &VarMap, name: &str) -> anyhow::Result<Self> {
         let (w_ih_t, in_dim, gates) = weight_t(varmap, &format!("{name}.weight_ih_l0"))?;
         let (w_hh_t, hidden, gates_hh) = weight_t(varmap, &format!("{name}.weight_hh_l0"))?;
-        anyhow::ensure!(gates == 4 * hidden && gates_hh == gates, "fast inference: {name} is not an LSTM of {gates} gate rows");
+        anyhow::ensure!(
+            gates == 4 * hidden && gates_hh == gates,
+            "fast inference: {name} is not an LSTM of {gates} gate rows"
+        );
         let bias_ih = vector(varmap, &format!("{name}.bias_ih_l0"), gates)?;
         let bias_hh = vector(varmap, &format!("{name}.bias_hh_l0"), gates)?;
         let bias = bias_ih.iter().zip(&bias_hh).map(|(a, b)| a + b).collect();
@@ -213,7 +218,16 @@ impl FastLstm {
 /// `out[R rows, cols cb..cb+B] += x[R rows, k] · wt[k, cb..cb+B]`, accumulators in registers.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn panel<const R: usize, const B: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], cb: usize) {
+fn panel<const R: usize, const B: usize, const FMA: bool>(
+    x: &[f32],
+    x_stride: usize,
+    row0: usize,
+    k: usize,
+    wt: &[f32],
+    m: usize,
+    out: &mut [f32],
+    cb: usize,
+) {
     let mut acc = [[0f32; B]; R];
     let xs: [&[f32]; R] = std::array::from_fn(|r| &x[(row0 + r) * x_stride..(row0 + r) * x_stride + k]);
     for (r, a) in acc.iter_mut().enumerate() {
@@ -237,7 +251,16 @@ fn panel<const R: usize, const B: usize, const FMA: bool>(x: &[f32], x_stride: u
 /// reverse order when `reverse` (the order of the columns does not change any sum).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: usize, row0: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+fn panels<const R: usize, const W: usize, const FMA: bool>(
+    x: &[f32],
+    x_stride: usize,
+    row0: usize,
+    k: usize,
+    wt: &[f32],
+    m: usize,
+    out: &mut [f32],
+    reverse: bool,
+) {
     let (wide, sixteens) = (m / W, (m % W) / 16);
     let ones = m - wide * W - sixteens * 16;
     let n = wide + sixteens + ones;
@@ -255,7 +278,16 @@ fn panels<const R: usize, const W: usize, const FMA: bool>(x: &[f32], x_stride: 
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+fn matmul_acc_kernel<const FMA: bool>(
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    k: usize,
+    wt: &[f32],
+    m: usize,
+    out: &mut [f32],
+    reverse: bool,
+) {
     // Each block of rows sweeps the columns the other way from the block before (see Sweep).
     let (mut r, mut reverse) = (0, reverse);
     while r + 4 <= rows {
@@ -279,17 +311,44 @@ fn matmul_acc_kernel<const FMA: bool>(x: &[f32], x_stride: usize, rows: usize, k
 /// # Panics
 /// When a slice is too short for the sizes.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+pub fn matmul_acc(
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    k: usize,
+    wt: &[f32],
+    m: usize,
+    out: &mut [f32],
+    reverse: bool,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f,fma")]
         #[allow(clippy::too_many_arguments)]
-        fn wide(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+        fn wide(
+            x: &[f32],
+            x_stride: usize,
+            rows: usize,
+            k: usize,
+            wt: &[f32],
+            m: usize,
+            out: &mut [f32],
+            reverse: bool,
+        ) {
             matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out, reverse)
         }
         #[target_feature(enable = "avx2,fma")]
         #[allow(clippy::too_many_arguments)]
-        fn narrow(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32], m: usize, out: &mut [f32], reverse: bool) {
+        fn narrow(
+            x: &[f32],
+            x_stride: usize,
+            rows: usize,
+            k: usize,
+            wt: &[f32],
+            m: usize,
+            out: &mut [f32],
+            reverse: bool,
+        ) {
             matmul_acc_kernel::<true>(x, x_stride, rows, k, wt, m, out, reverse)
         }
         if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma") {
@@ -308,7 +367,8 @@ pub fn matmul_acc(x: &[f32], x_stride: usize, rows: usize, k: usize, wt: &[f32],
 pub fn fused_multiply_add() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("fma") && (std::arch::is_x86_feature_detected!("avx512f") || std::arch::is_x86_feature_detected!("avx2"))
+        std::arch::is_x86_feature_detected!("fma")
+            && (std::arch::is_x86_feature_detected!("avx512f") || std::arch::is_x86_feature_detected!("avx2"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

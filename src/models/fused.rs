@@ -67,9 +67,18 @@ impl CustomOp3 for BatchNormOp {
         "batch-norm"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (_, c, s) = planes(l1)?;
-        let (x, gamma, beta) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
+        let (x, gamma, beta) =
+            (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
         if gamma.len() != c || beta.len() != c || self.mean.len() != c {
             candle_core::bail!("batch norm: {c} channels, γ {}, β {}", gamma.len(), beta.len());
         }
@@ -85,7 +94,14 @@ impl CustomOp3 for BatchNormOp {
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, gamma: &Tensor, _beta: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        _beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, c, s) = planes(x.layout())?;
         let (dx, dgamma, dbeta) = with_f32([x, gamma, grad], |[x, gamma, dy]| {
             let n = (b * s) as f64;
@@ -110,7 +126,9 @@ impl CustomOp3 for BatchNormOp {
                     let (m, k) = (self.mean[ch], self.inv_std[ch]);
                     let (mean_dy, mean_dot) = ((dbeta[ch] / n) as f32, (dgamma[ch] / n) as f32);
                     let scale = gamma[ch] * k;
-                    for ((o, &d), &v) in dxi[ch * s..(ch + 1) * s].iter_mut().zip(plane(dy, i, ch, c, s)).zip(plane(x, i, ch, c, s)) {
+                    for ((o, &d), &v) in
+                        dxi[ch * s..(ch + 1) * s].iter_mut().zip(plane(dy, i, ch, c, s)).zip(plane(x, i, ch, c, s))
+                    {
                         *o = scale * (d - mean_dy - (v - m) * k * mean_dot);
                     }
                 }
@@ -119,7 +137,11 @@ impl CustomOp3 for BatchNormOp {
             (dx, to_f32(dgamma), to_f32(dbeta))
         })?;
         let dev = x.device();
-        Ok((Some(Tensor::from_vec(dx, x.shape(), dev)?), Some(Tensor::from_vec(dgamma, c, dev)?), Some(Tensor::from_vec(dbeta, c, dev)?)))
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), dev)?),
+            Some(Tensor::from_vec(dgamma, c, dev)?),
+            Some(Tensor::from_vec(dbeta, c, dev)?),
+        ))
     }
 }
 
@@ -140,7 +162,9 @@ impl CustomOp1 for LeakyOp {
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let dx = with_f32([x, grad], |[x, dy]| x.iter().zip(dy).map(|(&v, &d)| if v > 0.0 { d } else { d * self.slope }).collect::<Vec<f32>>())?;
+        let dx = with_f32([x, grad], |[x, dy]| {
+            x.iter().zip(dy).map(|(&v, &d)| if v > 0.0 { d } else { d * self.slope }).collect::<Vec<f32>>()
+        })?;
         Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
     }
 }
@@ -173,8 +197,22 @@ mod tests {
         let mean = xc.mean_keepdim(1).unwrap();
         let var = xc.broadcast_sub(&mean).unwrap().sqr().unwrap().mean_keepdim(1).unwrap();
         let shape = [1, c, 1, 1];
-        let scale = (var + eps).unwrap().sqrt().unwrap().recip().unwrap().reshape(&shape).unwrap().broadcast_mul(&gamma.reshape(&shape).unwrap()).unwrap();
-        x.broadcast_sub(&mean.reshape(&shape).unwrap()).unwrap().broadcast_mul(&scale).unwrap().broadcast_add(&beta.reshape(&shape).unwrap()).unwrap()
+        let scale = (var + eps)
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            .recip()
+            .unwrap()
+            .reshape(&shape)
+            .unwrap()
+            .broadcast_mul(&gamma.reshape(&shape).unwrap())
+            .unwrap();
+        x.broadcast_sub(&mean.reshape(&shape).unwrap())
+            .unwrap()
+            .broadcast_mul(&scale)
+            .unwrap()
+            .broadcast_add(&beta.reshape(&shape).unwrap())
+            .unwrap()
     }
 
     #[test]
@@ -197,7 +235,8 @@ mod tests {
     fn leaky_relu_matches_candles_ops_values_and_gradients() {
         let x = random(&[4, 7, 3], 5);
         let ours = leaky_relu(x.as_tensor(), 0.2).unwrap();
-        let reference = (x.as_tensor().relu().unwrap() - (x.as_tensor().neg().unwrap().relu().unwrap() * 0.2).unwrap()).unwrap();
+        let reference =
+            (x.as_tensor().relu().unwrap() - (x.as_tensor().neg().unwrap().relu().unwrap() * 0.2).unwrap()).unwrap();
         assert_eq!(values(&ours), values(&reference));
         let w = random(&[4, 7, 3], 6);
         let g1 = (&ours * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();

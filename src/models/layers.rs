@@ -159,7 +159,14 @@ pub enum Init {
 impl Init {
     /// Registers `<name>.weight` of `shape` and `<name>.bias` `[shape[0]]` (or `[bias_len]`)
     /// under this initialisation, with `fan_in` for the PyTorch bound.
-    pub fn weight_and_bias(self, p: &mut ParamStore, name: &str, shape: &[usize], bias_len: usize, fan_in: usize) -> Result<(Tensor, Tensor)> {
+    pub fn weight_and_bias(
+        self,
+        p: &mut ParamStore,
+        name: &str,
+        shape: &[usize],
+        bias_len: usize,
+        fan_in: usize,
+    ) -> Result<(Tensor, Tensor)> {
         let (w, b) = (format!("{name}.weight"), format!("{name}.bias"));
         match self {
             Init::PyTorch => {
@@ -371,7 +378,6 @@ pub fn lstm_cell_state(act: &Tensor, c: &Tensor) -> Result<Tensor> {
 pub fn lstm_hidden(act: &Tensor, c: &Tensor) -> Result<Tensor> {
     act.contiguous()?.apply_op2(&c.contiguous()?, Hidden)
 }
-
 
 /// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
 #[inline(always)]

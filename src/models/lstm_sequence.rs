@@ -43,9 +43,18 @@ impl CustomOp3 for Sequence {
         "lstm-sequence"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let (t, b, hd) = dims(l1, l2, l3)?;
-        let (pre, w_hh, bias) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
+        let (pre, w_hh, bias) =
+            (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
         let (g4, row) = (4 * hd, 6 * hd);
         let mut out = vec![0f32; t * b * row];
         let mut gates = vec![vec![0f32; b * hd]; 4]; // gate q of row r at [q][r·H ..]
@@ -55,7 +64,9 @@ impl CustomOp3 for Sequence {
             gates.par_iter_mut().enumerate().for_each(|(q, gate)| {
                 for r in 0..b {
                     let src = &pre[(step * b + r) * g4 + q * hd..][..hd];
-                    for ((o, &p), &bk) in gate[r * hd..(r + 1) * hd].iter_mut().zip(src).zip(&bias[q * hd..(q + 1) * hd]) {
+                    for ((o, &p), &bk) in
+                        gate[r * hd..(r + 1) * hd].iter_mut().zip(src).zip(&bias[q * hd..(q + 1) * hd])
+                    {
                         *o = p + bk;
                     }
                 }
@@ -95,7 +106,14 @@ impl CustomOp3 for Sequence {
         Ok((CpuStorage::F32(out), Shape::from((t, b, row))))
     }
 
-    fn bwd(&self, pre: &Tensor, w_hh: &Tensor, bias: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        pre: &Tensor,
+        w_hh: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (t, b, hd) = dims(pre.layout(), w_hh.layout(), bias.layout())?;
         let (g4, row) = (4 * hd, 6 * hd);
         let (dpre, dw, dbias) = with_f32([w_hh, res, grad], |[w_hh, res, grad]| {
@@ -147,7 +165,11 @@ impl CustomOp3 for Sequence {
             (dpre, dw, dbias)
         })?;
         let dev = pre.device();
-        Ok((Some(Tensor::from_vec(dpre, (t, b, g4), dev)?), Some(Tensor::from_vec(dw, (g4, hd), dev)?), Some(Tensor::from_vec(dbias, g4, dev)?)))
+        Ok((
+            Some(Tensor::from_vec(dpre, (t, b, g4), dev)?),
+            Some(Tensor::from_vec(dw, (g4, hd), dev)?),
+            Some(Tensor::from_vec(dbias, g4, dev)?),
+        ))
     }
 }
 

@@ -93,9 +93,10 @@ impl BatchNorm {
                 }
                 (per_channel(&mean)?, per_channel(&var)?)
             }
-            BatchStats::Running => {
-                (per_channel(&self.running_mean.as_tensor().detach())?, per_channel(&self.running_var.as_tensor().detach())?)
-            }
+            BatchStats::Running => (
+                per_channel(&self.running_mean.as_tensor().detach())?,
+                per_channel(&self.running_var.as_tensor().detach())?,
+            ),
         };
         let gamma = per_channel(&weight_for(&self.weight, mode))?;
         let beta = per_channel(&weight_for(&self.bias, mode))?;

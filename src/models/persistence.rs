@@ -1,7 +1,7 @@
 //! Persistence: predicts the last context frame for every horizon step. No training; the
 //! floor every model must beat.
 
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use candle_core::{Result, Tensor};
 
 /// The persistence baseline.

@@ -8,10 +8,12 @@
 //! map M; the prediction is M + x_i (PMN, PMN-AC) or M alone (PMN-AC-NA). All kernels 3×3.
 //! Driven by the shared [`rollout`](super::rollout::rollout).
 
-use super::conv::{max_pool2, upsample_nearest2, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState};
+use super::conv::{
+    max_pool2, upsample_nearest2, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState,
+};
 use super::layers::{parse_options, ParamStore};
 use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
@@ -114,7 +116,18 @@ impl Pmn {
             training: TrainingDefaults { loss: LossKind::L1, epochs: 25, learning_rate: 1e-3, batch_size: 32 },
             residual: false,
         };
-        Ok(Pmn { info, variant, conv1, conv2, convlstm1, convlstm2, upconv1, upconv2, outconv, varmap: p.into_varmap() })
+        Ok(Pmn {
+            info,
+            variant,
+            conv1,
+            conv2,
+            convlstm1,
+            convlstm2,
+            upconv1,
+            upconv2,
+            outconv,
+            varmap: p.into_varmap(),
+        })
     }
 }
 
@@ -163,7 +176,10 @@ impl Model for Pmn {
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
         if let Some(&size) = batch.frames.dims().last() {
             if size % 4 != 0 {
-                candle_core::bail!("{}: the image side ({size}) must be a multiple of 4 (two 2×2 poolings)", self.info.display_name);
+                candle_core::bail!(
+                    "{}: the image side ({size}) must be a multiple of 4 (two 2×2 poolings)",
+                    self.info.display_name
+                );
             }
         }
         let cell = PmnCell {

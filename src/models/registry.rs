@@ -78,11 +78,9 @@ impl Registry {
     /// `true` wraps a model with trainable variables so that it predicts the change from the
     /// last context frame (`src/models/residual.rs`); a model without them is an error.
     pub fn build(&self, name: &str, cfg: &ModelConfig) -> anyhow::Result<Box<dyn Model>> {
-        let (_, build) = self
-            .entries
-            .iter()
-            .find(|(n, _)| n == name)
-            .ok_or_else(|| anyhow::anyhow!("model {name:?} is not registered; registered: {}", self.names().join(", ")))?;
+        let (_, build) = self.entries.iter().find(|(n, _)| n == name).ok_or_else(|| {
+            anyhow::anyhow!("model {name:?} is not registered; registered: {}", self.names().join(", "))
+        })?;
         let (residual, options) = residual_option(name, &cfg.options)?;
         if !residual {
             return build(&ModelConfig { options, ..cfg.clone() });

@@ -151,7 +151,8 @@ impl Ridge {
                 best = Some((k, loss, solution));
             }
         }
-        let (k, loss, solution) = best.ok_or_else(|| anyhow::anyhow!("ridge: no λ of {:?} gave a finite fit", self.lambdas))?;
+        let (k, loss, solution) =
+            best.ok_or_else(|| anyhow::anyhow!("ridge: no λ of {:?} gave a finite fit", self.lambdas))?;
         self.set_weight(&solution)?;
         Ok(serde_json::json!({
             "method": "closed-form ridge regression",

@@ -41,7 +41,11 @@ pub fn rollout<C: RecurrentCell>(cell: &C, batch: &Batch) -> Result<Tensor> {
 /// training only.
 pub fn rollout_scheduled<C: RecurrentCell>(cell: &C, batch: &Batch, truth: &[Tensor]) -> Result<Tensor> {
     if truth.len() + 1 != batch.horizon {
-        candle_core::bail!("scheduled sampling needs h - 1 = {} masks, got {}", batch.horizon.saturating_sub(1), truth.len());
+        candle_core::bail!(
+            "scheduled sampling needs h - 1 = {} masks, got {}",
+            batch.horizon.saturating_sub(1),
+            truth.len()
+        );
     }
     run(cell, batch, Some(truth))
 }

@@ -56,10 +56,12 @@
 //! uninterrupted one would.
 
 use super::conv::{ConvShape, ConvTranspose2d, StridedConv2d};
-use super::layers::{parse_options, standard_normal, BoundLinear, BoundLstm, Init, Linear, Lstm, LstmState, ParamStore};
+use super::layers::{
+    parse_options, standard_normal, BoundLinear, BoundLstm, Init, Linear, Lstm, LstmState, ParamStore,
+};
 use super::norm::{BatchNorm, BatchStats};
 use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Model, ModelConfig, ModelInfo, Mode, Representation, TrainingDefaults};
+use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
@@ -263,12 +265,17 @@ struct LstmStack {
 impl LstmStack {
     fn new(p: &mut ParamStore, name: &str, input: usize, layers: usize) -> Result<Self> {
         let embed = Linear::with_init(p, &format!("{name}.embed"), input, RNN_SIZE, INIT)?;
-        let cells = (0..layers).map(|k| Lstm::cell(p, &format!("{name}.lstm.{k}"), RNN_SIZE, RNN_SIZE)).collect::<Result<_>>()?;
+        let cells = (0..layers)
+            .map(|k| Lstm::cell(p, &format!("{name}.lstm.{k}"), RNN_SIZE, RNN_SIZE))
+            .collect::<Result<_>>()?;
         Ok(LstmStack { embed, cells })
     }
 
     fn bind(&self, mode: Mode) -> Result<BoundStack> {
-        Ok(BoundStack { embed: self.embed.bind(mode)?, cells: self.cells.iter().map(|c| c.bind(mode)).collect::<Result<_>>()? })
+        Ok(BoundStack {
+            embed: self.embed.bind(mode)?,
+            cells: self.cells.iter().map(|c| c.bind(mode)).collect::<Result<_>>()?,
+        })
     }
 }
 
@@ -388,7 +395,8 @@ impl Svg {
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         let options: SvgOptions = parse_options(cfg, "svg")?;
         let mut p = ParamStore::for_config(cfg);
-        let frame_predictor = LstmStack::new(&mut p, "frame_predictor", G_DIM + Z_DIM + 2 * cfg.pose_dim, PREDICTOR_LAYERS)?;
+        let frame_predictor =
+            LstmStack::new(&mut p, "frame_predictor", G_DIM + Z_DIM + 2 * cfg.pose_dim, PREDICTOR_LAYERS)?;
         let predictor_out = Linear::with_init(&mut p, "frame_predictor.output.0", RNN_SIZE, G_DIM, INIT)?;
         let posterior = GaussianLstm::new(&mut p, "posterior")?;
         let prior = GaussianLstm::new(&mut p, "prior")?;
@@ -398,7 +406,13 @@ impl Svg {
             name: "svg".into(),
             display_name: "SVG".into(),
             representation: Representation::Image { size: IMAGE_SIZE },
-            features: Features { action_conditioned: true, stochastic: true, image: true, encoder_decoder: true, ..Features::default() },
+            features: Features {
+                action_conditioned: true,
+                stochastic: true,
+                image: true,
+                encoder_decoder: true,
+                ..Features::default()
+            },
             parameters: p.parameter_count(),
             extends_horizon: true,
             training: TrainingDefaults { loss: LossKind::L1, epochs: 100, learning_rate: 1e-4, batch_size: 16 },
@@ -450,14 +464,20 @@ impl Svg {
         let state_pose = poses.get(0)?.unsqueeze(0)?.broadcast_as((steps, b, poses.dims()[2]))?;
         let actions = poses.narrow(0, self.action_index(0), steps)?;
         let eps = self.train_noise(batch, steps)?; // [steps, B, z]
-        let (fp, posterior, prior) = (self.frame_predictor.bind(mode)?, self.posterior.bind(mode)?, self.prior.bind(mode)?);
+        let (fp, posterior, prior) =
+            (self.frame_predictor.bind(mode)?, self.posterior.bind(mode)?, self.prior.bind(mode)?);
         let out = self.predictor_out.bind(mode)?;
         let (mu, logvar) = posterior.sequence(&g_next)?;
         let (mu_p, logvar_p) = prior.sequence(&g_in)?;
         let z = reparameterise(&mu, &logvar, &eps)?;
         let h = fp.sequence(&Tensor::cat(&[&g_in, &z, &state_pose.contiguous()?, &actions], 2)?)?;
         // [steps, B, g] → window-major [B·steps, g], like the skips below.
-        let g_pred = out.forward(&h.reshape((steps * b, RNN_SIZE))?)?.tanh()?.reshape((steps, b, G_DIM))?.transpose(0, 1)?.contiguous()?;
+        let g_pred = out
+            .forward(&h.reshape((steps * b, RNN_SIZE))?)?
+            .tanh()?
+            .reshape((steps, b, G_DIM))?
+            .transpose(0, 1)?
+            .contiguous()?;
         let kl = gaussian_kl(&mu, &logvar, &mu_p, &logvar_p)?.sum_all()?;
         // The skips of input frames 0 ..= c+h−2, window-major like the stacked predictions.
         let skips = enc.skips.each_ref().map(|s| {
@@ -611,7 +631,9 @@ impl Model for Svg {
     /// summed over steps and z and averaged over windows.
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
         if kind == LossKind::WeightedL1 {
-            candle_core::bail!("svg: loss weighted_l1 is not defined for SVG's every-step objective; use l1 (the study's) or mse");
+            candle_core::bail!(
+                "svg: loss weighted_l1 is not defined for SVG's every-step objective; use l1 (the study's) or mse"
+            );
         }
         let (pred, kl) = self.teacher_forced(batch)?;
         let t = batch.context + batch.horizon;

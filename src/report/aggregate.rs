@@ -95,11 +95,7 @@ impl<'a> Summary<'a> {
             horizon.insert(r.cell.model.clone(), r.horizon);
             by_model.entry(r.cell.model.clone()).or_default().entry(r.cell.seed).or_default().extend(r.trials.iter());
         }
-        let models = manifest
-            .models
-            .iter()
-            .filter_map(|m| records.iter().find(|r| &r.cell.model == m))
-            .collect();
+        let models = manifest.models.iter().filter_map(|m| records.iter().find(|r| &r.cell.model == m)).collect();
         Summary { by_model, horizon, models }
     }
 

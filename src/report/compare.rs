@@ -147,7 +147,9 @@ pub fn parse_metric(name: &str) -> anyhow::Result<Metric> {
         "psnr_study" => Metric::PsnrStudy,
         "ssim" => Metric::SsimStandard,
         "ssim_study" => Metric::SsimStudy,
-        other => anyhow::bail!("unknown metric {other:?}; expected mae, mae_x, mae_y, mae_z, psnr, psnr_study, ssim or ssim_study"),
+        other => anyhow::bail!(
+            "unknown metric {other:?}; expected mae, mae_x, mae_y, mae_z, psnr, psnr_study, ssim or ssim_study"
+        ),
     })
 }
 
@@ -176,7 +178,11 @@ fn values(records: &[&ResultRecord], o: &CompareOptions) -> anyhow::Result<Value
             let Some(steps) = scores.and_then(|s| o.metric.steps(s)) else { continue };
             let v = match o.step {
                 Some(k) => *steps.get(k - 1).ok_or_else(|| {
-                    anyhow::anyhow!("model {} was scored on {} horizon steps; t+{k} does not exist", r.cell.model, steps.len())
+                    anyhow::anyhow!(
+                        "model {} was scored on {} horizon steps; t+{k} does not exist",
+                        r.cell.model,
+                        steps.len()
+                    )
                 })?,
                 None => {
                     let h = r.horizon.min(steps.len());
@@ -264,8 +270,12 @@ fn verdict(a: &str, b: &str, diff: f64, lower_is_better: bool, boot: &Bootstrap,
     let wilcoxon_sig = w.p < 0.05;
     match (ci_excludes_zero, wilcoxon_sig) {
         (true, true) => format!("{better} better than {worse} (95 % CI excludes 0, Wilcoxon p < 0.05)"),
-        (true, false) => format!("{better} better than {worse} by the bootstrap (CI excludes 0), not by Wilcoxon (p ≥ 0.05)"),
-        (false, true) => format!("{better} better than {worse} by Wilcoxon (p < 0.05), not by the bootstrap (CI contains 0)"),
+        (true, false) => {
+            format!("{better} better than {worse} by the bootstrap (CI excludes 0), not by Wilcoxon (p ≥ 0.05)")
+        }
+        (false, true) => {
+            format!("{better} better than {worse} by Wilcoxon (p < 0.05), not by the bootstrap (CI contains 0)")
+        }
         (false, false) => {
             let side = if lower_is_better { "lower" } else { "higher" };
             format!("no significant difference at 5 % ({better} has the {side} mean)")

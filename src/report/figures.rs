@@ -9,7 +9,12 @@ use std::path::Path;
 
 /// Writes `figures/prediction-<model>.{png,svg}` for every model whose record (first seed)
 /// holds a trace; returns the file stems written.
-pub fn prediction_figures(dir: &Path, manifest: &Manifest, records: &[ResultRecord], figure: &FigureSpec) -> anyhow::Result<Vec<String>> {
+pub fn prediction_figures(
+    dir: &Path,
+    manifest: &Manifest,
+    records: &[ResultRecord],
+    figure: &FigureSpec,
+) -> anyhow::Result<Vec<String>> {
     let channel = figure.axis.index() * TAXELS + figure.taxel - 1;
     let axis = match figure.axis {
         Axis::X => "x",
@@ -30,15 +35,20 @@ pub fn prediction_figures(dir: &Path, manifest: &Manifest, records: &[ResultReco
             let n = step.values.len() / TACTILE_DIM;
             series.push(Series {
                 name: format!("t+{}", step.step),
-                points: (0..n).map(|j| ((step.first_frame + j * step.stride) as f64, step.values[j * TACTILE_DIM + channel] as f64)).collect(),
+                points: (0..n)
+                    .map(|j| {
+                        ((step.first_frame + j * step.stride) as f64, step.values[j * TACTILE_DIM + channel] as f64)
+                    })
+                    .collect(),
                 color: PALETTE[1 + i % (PALETTE.len() - 1)],
             });
         }
         let title = format!("{}: taxel {} {axis}, test trial {}", rec.model.display_name, figure.taxel, trace.trial);
         let stem = format!("figures/prediction-{model}");
         let chart = LineChart { title, x_label: "frame".into(), y_label: "normalised value".into(), series };
-        chart.write(&dir.join(&stem), (1000, 420))
-        .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(&stem).display()))?;
+        chart
+            .write(&dir.join(&stem), (1000, 420))
+            .map_err(|e| anyhow::anyhow!("{}: {e}", dir.join(&stem).display()))?;
         written.push(stem);
     }
     Ok(written)

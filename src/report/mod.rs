@@ -36,7 +36,8 @@ pub struct Table {
 
 /// Builds every table from a manifest, its records and its ground-truth slip records.
 pub fn build_tables(results: &Results) -> Vec<Table> {
-    let mut tables = tables::all(&results.manifest, &Summary::new(&results.manifest, &results.records), &results.records);
+    let mut tables =
+        tables::all(&results.manifest, &Summary::new(&results.manifest, &results.records), &results.records);
     tables.extend(slip::table(&results.manifest, &results.records, &results.ground_truth));
     tables
 }

@@ -21,7 +21,8 @@ pub const PALETTE: [RGBColor; 6] = [
 
 /// Min and max of `v` with a 5 % margin, never an empty range.
 pub fn span(v: &[f64]) -> Range<f64> {
-    let (lo, hi) = v.iter().filter(|x| x.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo, hi) =
+        v.iter().filter(|x| x.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     if !lo.is_finite() {
         return 0.0..1.0;
     }
@@ -38,7 +39,11 @@ pub fn with_ext(stem: &Path, ext: &str) -> PathBuf {
 }
 
 /// Renders a PNG with `draw` to a temporary file beside `path`, then renames it into place.
-pub fn write_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>) -> Result<()> {
+pub fn write_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>,
+) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create folder", dir.display()))?;
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("plot.png");
@@ -60,7 +65,11 @@ pub fn write_png(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<B
 }
 
 /// Renders an SVG with `draw` and writes it atomically.
-pub fn write_svg(path: &Path, size: (u32, u32), draw: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Result<()>) -> Result<()> {
+pub fn write_svg(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Result<()>,
+) -> Result<()> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();

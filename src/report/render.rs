@@ -2,7 +2,10 @@
 
 use super::Table;
 use crate::spec::Format;
-use comfy_table::{presets::{UTF8_FULL, UTF8_FULL_CONDENSED}, ContentArrangement};
+use comfy_table::{
+    presets::{UTF8_FULL, UTF8_FULL_CONDENSED},
+    ContentArrangement,
+};
 
 /// Renders every table in one format (CSV: the tables one after another, blank-line separated).
 pub fn render(tables: &[Table], format: Format) -> anyhow::Result<String> {
@@ -105,7 +108,10 @@ fn boxed(t: &Table, cols: &[usize], width: usize) -> comfy_table::Table {
 fn rendered_width(t: &Table, cols: &[usize]) -> usize {
     let pick = |cells: &[String]| cols.iter().map(|&c| cells.get(c).cloned().unwrap_or_default()).collect::<Vec<_>>();
     let mut table = comfy_table::Table::new();
-    table.load_style(UTF8_FULL_CONDENSED).set_content_arrangement(ContentArrangement::Disabled).set_header(pick(&t.header));
+    table
+        .load_style(UTF8_FULL_CONDENSED)
+        .set_content_arrangement(ContentArrangement::Disabled)
+        .set_header(pick(&t.header));
     for row in &t.rows {
         table.add_row(pick(row));
     }
@@ -136,7 +142,9 @@ fn wrap(text: &str, width: usize) -> String {
 }
 
 fn markdown(t: &Table) -> String {
-    let line = |cells: &[String]| format!("| {} |\n", cells.iter().map(|c| c.replace('|', "\\|")).collect::<Vec<_>>().join(" | "));
+    let line = |cells: &[String]| {
+        format!("| {} |\n", cells.iter().map(|c| c.replace('|', "\\|")).collect::<Vec<_>>().join(" | "))
+    };
     let mut out = format!("### Table {}: {}\n\n", t.id, t.title);
     out += &line(&t.header);
     out += &format!("|{}\n", "---|".repeat(t.header.len()));

@@ -50,12 +50,18 @@ fn row(label: String, horizon: usize, results: &[&SlipResult]) -> Row {
 /// One row per model and slip horizon, then the ground-truth forest's, per horizon.
 pub(super) fn rows(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruthRecord]) -> Vec<Row> {
     let mut out = Vec::new();
-    let horizons: std::collections::BTreeSet<usize> =
-        records.iter().flat_map(|r| r.slip.iter().map(|s| s.horizon)).chain(truth.iter().flat_map(|g| g.slip.iter().map(|s| s.horizon))).collect();
+    let horizons: std::collections::BTreeSet<usize> = records
+        .iter()
+        .flat_map(|r| r.slip.iter().map(|s| s.horizon))
+        .chain(truth.iter().flat_map(|g| g.slip.iter().map(|s| s.horizon)))
+        .collect();
     for &k in &horizons {
         for model in &manifest.models {
-            let results: Vec<&SlipResult> =
-                records.iter().filter(|r| &r.cell.model == model).flat_map(|r| r.slip.iter().filter(|s| s.horizon == k)).collect();
+            let results: Vec<&SlipResult> = records
+                .iter()
+                .filter(|r| &r.cell.model == model)
+                .flat_map(|r| r.slip.iter().filter(|s| s.horizon == k))
+                .collect();
             if let Some(first) = records.iter().find(|r| &r.cell.model == model) {
                 if !results.is_empty() {
                     out.push(row(first.model.display_name.clone(), k, &results));
@@ -90,7 +96,16 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
         .iter()
         .map(|r| {
             let (score, worst, best) = spread(r, 3);
-            vec![r.label.clone(), format!("t+{}", r.horizon), fmt(spread(r, 0).0), fmt(spread(r, 1).0), fmt(spread(r, 2).0), fmt(score), fmt(worst), fmt(best)]
+            vec![
+                r.label.clone(),
+                format!("t+{}", r.horizon),
+                fmt(spread(r, 0).0),
+                fmt(spread(r, 1).0),
+                fmt(spread(r, 2).0),
+                fmt(score),
+                fmt(worst),
+                fmt(best),
+            ]
         })
         .collect();
     // The study's 10.5 % is a fact of its dataset: compared only on that data.
@@ -120,7 +135,12 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
 /// Writes `figures/slip-score-t<k>.{png,svg}` (score per model, best/worst object as error
 /// bars) and `figures/slip-trial-<model>-t<k>.{png,svg}` (the traced trial's labels, the
 /// ground-truth forest and the model's alarms over time).
-pub fn figures(dir: &Path, manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruthRecord]) -> anyhow::Result<()> {
+pub fn figures(
+    dir: &Path,
+    manifest: &Manifest,
+    records: &[ResultRecord],
+    truth: &[GroundTruthRecord],
+) -> anyhow::Result<()> {
     let rows = rows(manifest, records, truth);
     let horizons: std::collections::BTreeSet<usize> = rows.iter().map(|r| r.horizon).collect();
     for k in horizons {
@@ -133,7 +153,8 @@ pub fn figures(dir: &Path, manifest: &Manifest, records: &[ResultRecord], truth:
             })
             .collect();
         crate::slip::plots::plot_slip_scores(&dir.join(format!("figures/slip-score-t{k}")), &bars)?;
-        let gt_trace = truth.first().and_then(|g| g.slip.iter().find(|s| s.horizon == k)).and_then(|s| s.trace.as_ref());
+        let gt_trace =
+            truth.first().and_then(|g| g.slip.iter().find(|s| s.horizon == k)).and_then(|s| s.trace.as_ref());
         for model in &manifest.models {
             let Some(rec) = records.iter().find(|r| &r.cell.model == model) else { continue };
             let Some(trace) = rec.slip.iter().find(|s| s.horizon == k).and_then(|s| s.trace.as_ref()) else { continue };

@@ -61,14 +61,17 @@ fn collect(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<(Vec<String>,
         let fraction = (!fractions.is_empty()).then(|| fractions.iter().sum::<f64>() / fractions.len() as f64);
         per_setting.push((s.clone(), fraction, rows));
     }
-    let horizons: BTreeSet<usize> = per_setting.iter().flat_map(|(_, _, rows)| rows.iter().map(|r| r.horizon)).collect();
+    let horizons: BTreeSet<usize> =
+        per_setting.iter().flat_map(|(_, _, rows)| rows.iter().map(|r| r.horizon)).collect();
     let by_horizon = horizons
         .into_iter()
         .map(|k| {
             let settings = per_setting
                 .iter()
                 .map(|(setting, fraction, rows)| {
-                    let score = |label: &str| rows.iter().find(|r| r.horizon == k && r.label == label).and_then(|r| spread(r, 3).0);
+                    let score = |label: &str| {
+                        rows.iter().find(|r| r.horizon == k && r.label == label).and_then(|r| spread(r, 3).0)
+                    };
                     SettingScores {
                         setting: setting.clone(),
                         fraction: *fraction,
@@ -98,7 +101,8 @@ fn mm(v: f64) -> String {
 
 /// The per-setting table at horizon `k`.
 fn per_setting_table(id: String, k: usize, models: &[String], settings: &[SettingScores]) -> Table {
-    let mut header: Vec<String> = ["#", "k (mm/frame)", "h (mm)", "reset (mm)", "slip frames"].map(String::from).to_vec();
+    let mut header: Vec<String> =
+        ["#", "k (mm/frame)", "h (mm)", "reset (mm)", "slip frames"].map(String::from).to_vec();
     header.extend(models.iter().cloned());
     header.extend([GROUND_TRUTH.to_string(), "Ranking".to_string()]);
     let rows = settings
@@ -166,7 +170,11 @@ fn stability_table(id: String, k: usize, models: &[String], settings: &[SettingS
         .collect();
     let same = default.map(|d| orders.iter().filter(|o| **o == orders[d]).count());
     let held = match (default, same) {
-        (Some(d), Some(n)) => format!(" The ranking at the spec's own setting ({}) holds in {n} of {} settings.", orders[d], settings.len()),
+        (Some(d), Some(n)) => format!(
+            " The ranking at the spec's own setting ({}) holds in {n} of {} settings.",
+            orders[d],
+            settings.len()
+        ),
         _ => String::new(),
     };
     Table {
@@ -192,8 +200,11 @@ fn figures(dir: &Path, k: usize, models: &[String], settings: &[SettingScores]) 
         points: values.into_iter().enumerate().filter_map(|(j, v)| v.map(|v| (x(j), v))).collect(),
         color: PALETTE[i % PALETTE.len()],
     };
-    let mut scores: Vec<Series> =
-        models.iter().enumerate().map(|(m, name)| series(name, m, settings.iter().map(|s| s.scores[m]).collect())).collect();
+    let mut scores: Vec<Series> = models
+        .iter()
+        .enumerate()
+        .map(|(m, name)| series(name, m, settings.iter().map(|s| s.scores[m]).collect()))
+        .collect();
     scores.push(series(GROUND_TRUTH, models.len(), settings.iter().map(|s| s.truth).collect()));
     let all_ranks: Vec<Vec<Option<usize>>> = settings.iter().map(|s| ranks(&s.scores)).collect();
     let rank_series = models

@@ -27,6 +27,7 @@
 //! it counts; a record measured on another machine or under another load is only as good as
 //! that measurement, which is why each estimate names its basis.
 
+use super::throughput::Throughput;
 use super::{evaluated_horizon, model_config, train_windows, Cell, Selection};
 use crate::data::windows::window_starts;
 use crate::data::Dataset;
@@ -34,7 +35,6 @@ use crate::models::{ModelInfo, Registry};
 use crate::record::ResultRecord;
 use crate::spec::Spec;
 use crate::train::{self, checkpoint, format_duration};
-use super::throughput::Throughput;
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
@@ -67,7 +67,15 @@ pub(super) fn listing(
             out += &format!("  {i:>4}  {stem:<32} cached{mark}\n");
             continue;
         }
-        let cell = pending(spec, registry, ds, c, &super::cell_weights_dir(&weights, &stem, training_key), training_key, device)?;
+        let cell = pending(
+            spec,
+            registry,
+            ds,
+            c,
+            &super::cell_weights_dir(&weights, &stem, training_key),
+            training_key,
+            device,
+        )?;
         let work = cell.work();
         let guess = match estimate(dir, &cell, &paces) {
             Some(e) => {
@@ -92,7 +100,9 @@ pub(super) fn listing(
         let kinds: Vec<String> = [Work::Train, Work::Rescore, Work::Score]
             .iter()
             .filter(|&&w| per_kind[w as usize].1 > 0)
-            .map(|&w| format!("{} ≤ {} ({})", w.label(), format_duration(per_kind[w as usize].0), per_kind[w as usize].1))
+            .map(|&w| {
+                format!("{} ≤ {} ({})", w.label(), format_duration(per_kind[w as usize].0), per_kind[w as usize].1)
+            })
             .collect();
         out += &format!(
             "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner): {}",
@@ -170,10 +180,18 @@ fn pending(
     training_key: &str,
     device: Option<&str>,
 ) -> anyhow::Result<PendingCell> {
-    let model = registry.build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
+    let model = registry
+        .build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
     let trains = model.varmap().is_some() && c.model.checkpoint.is_none();
     let max_epochs = if trains {
-        let s = train::TrainSettings::resolve(&model.info().training, &spec.training, &c.model.training, c.id.seed, PathBuf::new(), String::new());
+        let s = train::TrainSettings::resolve(
+            &model.info().training,
+            &spec.training,
+            &c.model.training,
+            c.id.seed,
+            PathBuf::new(),
+            String::new(),
+        );
         s.epochs
     } else {
         0
@@ -232,7 +250,9 @@ struct CellEstimate {
 /// the study folders beside it), else from the folder's throughput measurements `paces`;
 /// `None` when its model was never measured there on this device.
 fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
-    let state = cell.state().filter(|s| s.stop_reason.is_none() && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
+    let state = cell
+        .state()
+        .filter(|s| s.stop_reason.is_none() && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
     let reference = reference_record(dir, cell);
     let eval = reference.as_ref().map(|(r, _)| {
         let scored: usize = r.trials.iter().map(|t| t.windows).sum();
@@ -244,10 +264,15 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
             // of an unfinished one (a mid-epoch checkpoint), at the pace the run measured.
             let partial = s.partial.map_or(0, |p| p.windows);
             let done = s.epochs_done * cell.epoch_windows + partial;
-            let left = if s.stop_reason.is_some() { 0 } else { (cell.max_epochs * cell.epoch_windows).saturating_sub(done) };
+            let left =
+                if s.stop_reason.is_some() { 0 } else { (cell.max_epochs * cell.epoch_windows).saturating_sub(done) };
             let mut basis = format!("its checkpoint: {} of at most {} epochs done", s.epochs_done, cell.max_epochs);
             if let Some(p) = s.partial {
-                basis += &format!(" and {} batch{} of the next", p.batches_done, if p.batches_done == 1 { "" } else { "es" });
+                basis += &format!(
+                    " and {} batch{} of the next",
+                    p.batches_done,
+                    if p.batches_done == 1 { "" } else { "es" }
+                );
             }
             match &reference {
                 Some((_, name)) => basis += &format!("; evaluation from {name}"),
@@ -256,7 +281,9 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
             (left as f64 * s.wall_s / done as f64, basis)
         }
         (None, Some((_, name))) if cell.max_epochs == 0 => (0.0, name.clone()),
-        (None, Some((_, name))) if cell.work() == Work::Rescore => (0.0, format!("trained weights reused; evaluation from {name}")),
+        (None, Some((_, name))) if cell.work() == Work::Rescore => {
+            (0.0, format!("trained weights reused; evaluation from {name}"))
+        }
         (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
         (None, None) => return from_throughput(cell, paces),
     };

@@ -46,7 +46,9 @@ impl Holder {
         }
         let Ok(pid) = libc::pid_t::try_from(self.pid) else { return false };
         // Signal 0 checks existence; EPERM means it exists under another user.
-        pid > 0 && (unsafe { libc::kill(pid, 0) } == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
+        pid > 0
+            && (unsafe { libc::kill(pid, 0) } == 0
+                || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
     }
 }
 

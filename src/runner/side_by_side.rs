@@ -27,7 +27,12 @@ pub(super) fn run(
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
     let first_error: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-    eprintln!("{} cells to compute, {} at a time, {share} thread{} each", todo.len(), jobs.min(todo.len()), if share == 1 { "" } else { "s" });
+    eprintln!(
+        "{} cells to compute, {} at a time, {share} thread{} each",
+        todo.len(),
+        jobs.min(todo.len()),
+        if share == 1 { "" } else { "s" }
+    );
     std::thread::scope(|scope| {
         for _ in 0..jobs.min(todo.len()) {
             scope.spawn(|| {
@@ -35,7 +40,10 @@ pub(super) fn run(
                     Ok(p) => p,
                     Err(e) => {
                         failed.store(true, Ordering::SeqCst);
-                        first_error.lock().expect("error slot").get_or_insert(anyhow::anyhow!("a thread pool for --jobs: {e}"));
+                        first_error
+                            .lock()
+                            .expect("error slot")
+                            .get_or_insert(anyhow::anyhow!("a thread pool for --jobs: {e}"));
                         return;
                     }
                 };

@@ -74,7 +74,10 @@ pub fn read(dir: &Path) -> anyhow::Result<Vec<Throughput>> {
     let path = dir.join(FILE);
     match std::fs::read(&path) {
         Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| {
-            anyhow::anyhow!("{}: not a throughput file ({e}); delete it and run `tactile-bench throughput` again", path.display())
+            anyhow::anyhow!(
+                "{}: not a throughput file ({e}); delete it and run `tactile-bench throughput` again",
+                path.display()
+            )
         }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
         Err(e) => Err(anyhow::anyhow!("reading {}: {e}", path.display())),
@@ -93,7 +96,8 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
     let device = spec.device()?;
     let label = device_label(&spec, &device).unwrap_or_else(|| "cpu".into());
     let ds = crate::data::source::load_dataset(&spec.data, &spec.preprocess)?;
-    let folds = crate::data::splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let folds =
+        crate::data::splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let fold = folds.first().ok_or_else(|| anyhow::anyhow!("{}: the spec resolves to no fold", path.display()))?;
     let (_, trials) = scale(&spec, &ds, fold);
     let mut measured = Vec::new();
@@ -102,7 +106,14 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
         let c = Cell { id: record::CellId { model: m.cell_name(), seed, fold: fold.holdout }, model: m, fold };
         let cfg = model_config(&spec, &c, trials.first().map_or(6, |t| t.pose_dim), device.clone());
         let model = registry.build(&m.name, &cfg)?;
-        let settings = train::TrainSettings::resolve(&model.info().training, &spec.training, &m.training, seed, PathBuf::new(), String::new());
+        let settings = train::TrainSettings::resolve(
+            &model.info().training,
+            &spec.training,
+            &m.training,
+            seed,
+            PathBuf::new(),
+            String::new(),
+        );
         let mut windows = train_windows(&spec, &c, |t| trials[t].len());
         anyhow::ensure!(!windows.is_empty(), "{}: no training windows to time", m.name);
         windows.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
@@ -169,8 +180,16 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
 /// The measurements as a terminal table.
 fn table(rows: &[Throughput]) -> String {
     let mut t = comfy_table::Table::new();
-    t.load_style(comfy_table::presets::UTF8_FULL)
-        .set_header(vec!["model", "device", "batch", "steps", "step (median)", "step (p90)", "train windows/s", "eval windows/s"]);
+    t.load_style(comfy_table::presets::UTF8_FULL).set_header(vec![
+        "model",
+        "device",
+        "batch",
+        "steps",
+        "step (median)",
+        "step (p90)",
+        "train windows/s",
+        "eval windows/s",
+    ]);
     for r in rows {
         let ms = |s: f64| if r.steps == 0 { "—".into() } else { format!("{:.1} ms", s * 1e3) };
         t.add_row(vec![

@@ -152,7 +152,9 @@ impl SlipForest {
     /// When the rows do not have [`Self::n_features`] columns.
     pub fn predict_proba<D: Data<Elem = f64>>(&self, x: &ArrayBase<D, Ix2>) -> Array1<f64> {
         assert_eq!(x.ncols(), self.n_features, "slip forest: fitted on {} features", self.n_features);
-        Array1::from_iter(x.outer_iter().map(|row| self.trees.proba(row.as_standard_layout().as_slice().expect("standard layout"))))
+        Array1::from_iter(
+            x.outer_iter().map(|row| self.trees.proba(row.as_standard_layout().as_slice().expect("standard layout"))),
+        )
     }
 
     /// Slip probability of one sample (the control step's single-frame call).
@@ -213,7 +215,15 @@ mod tests {
 
     #[test]
     fn flat_trees_predict_bit_for_bit_what_the_biosphere_forest_predicts() {
-        for spec in [ForestSpec::default(), ForestSpec { max_depth: Some(4), features_per_split: FeaturesPerSplit::All, class_weight: ClassWeight::Balanced, ..ForestSpec::default() }] {
+        for spec in [
+            ForestSpec::default(),
+            ForestSpec {
+                max_depth: Some(4),
+                features_per_split: FeaturesPerSplit::All,
+                class_weight: ClassWeight::Balanced,
+                ..ForestSpec::default()
+            },
+        ] {
             let params = SlipForestParams(ForestSpec { trees: 30, ..spec });
             let train = dataset(400, 12, 1);
             let backend = params.fit_backend(&train).unwrap();

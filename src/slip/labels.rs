@@ -179,7 +179,8 @@ impl LabelSummary {
         let line = |label: &str, f: &Fraction| {
             format!("{label:<40} {:>7} {:>7} {:>7.1}% {:>7}\n", f.frames, f.slip, 100.0 * f.fraction(), f.missing)
         };
-        let header = |title: &str| format!("{title:<40} {:>7} {:>7} {:>8} {:>7}\n", "frames", "slip", "slip %", "missing");
+        let header =
+            |title: &str| format!("{title:<40} {:>7} {:>7} {:>8} {:>7}\n", "frames", "slip", "slip %", "missing");
         let mut out = header("overall");
         out += &line("all", &self.overall);
         out += "\n";
@@ -193,9 +194,13 @@ impl LabelSummary {
             out += &line(&format!("{s} / {o}"), f);
         }
         out += "\n";
-        out += &format!("{:<40} {:>7} {:>7} {:>8} {:>7} {:>6} {:>9} {:>7}\n", "trial", "frames", "slip", "slip %", "missing", "object", "instances", "dropped");
+        out += &format!(
+            "{:<40} {:>7} {:>7} {:>8} {:>7} {:>6} {:>9} {:>7}\n",
+            "trial", "frames", "slip", "slip %", "missing", "object", "instances", "dropped"
+        );
         for r in &self.per_trial {
-            let never = if r.counts.missing == r.counts.frames && r.counts.frames > 0 { " (marker never seen)" } else { "" };
+            let never =
+                if r.counts.missing == r.counts.frames && r.counts.frames > 0 { " (marker never seen)" } else { "" };
             out += &format!(
                 "{:<40} {:>7} {:>7} {:>7.1}% {:>7} {:>6} {:>9} {:>7}{never}\n",
                 format!("{}/{}", r.split, r.name),

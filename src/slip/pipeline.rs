@@ -3,10 +3,10 @@
 //! the per-trial counts of the score. Alignment as in the module docs of [`crate::slip`].
 
 use super::features::push_features;
-use super::{SlipCounts, SlipFeatures, SlipForest, SlipForestParams, ForestSpec};
+use super::{ForestSpec, SlipCounts, SlipFeatures, SlipForest, SlipForestParams};
 use crate::data::TACTILE_DIM;
-use linfa::prelude::{Fit, Predict};
 use crate::record::{Role, SlipResult, SlipTrace, SlipTrial};
+use linfa::prelude::{Fit, Predict};
 use ndarray::{Array1, Array2};
 
 /// Feature rows and slip targets for fitting a forest.
@@ -144,7 +144,13 @@ pub struct TestTrial<'a> {
 
 /// Fits a forest on `train` and scores it on every test trial at `step` frames ahead; keeps
 /// the alarms of trial `traced` for the figure. Returns the forest beside its result.
-pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &ForestSpec, traced: usize) -> anyhow::Result<(SlipResult, SlipForest)> {
+pub fn forest_result(
+    step: usize,
+    train: &Samples,
+    tests: &[TestTrial],
+    spec: &ForestSpec,
+    traced: usize,
+) -> anyhow::Result<(SlipResult, SlipForest)> {
     let t0 = std::time::Instant::now();
     let forest = train.fit(spec)?;
     let fit_s = t0.elapsed().as_secs_f64();
@@ -159,8 +165,17 @@ pub fn forest_result(step: usize, train: &Samples, tests: &[TestTrial], spec: &F
             counts: count_trial(&alarms, t.labels, t.first_t, t.stride, step),
         });
         if t.index == traced {
-            trace = Some(SlipTrace { trial: t.name.to_string(), first_t: t.first_t, stride: t.stride, alarms, labels: t.labels.to_vec() });
+            trace = Some(SlipTrace {
+                trial: t.name.to_string(),
+                first_t: t.first_t,
+                stride: t.stride,
+                alarms,
+                labels: t.labels.to_vec(),
+            });
         }
     }
-    Ok((SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace }, forest))
+    Ok((
+        SlipResult { horizon: step, samples: train.len(), slip_samples: train.slip_rows(), fit_s, trials, trace },
+        forest,
+    ))
 }

@@ -31,7 +31,14 @@ fn runs(flags: &[bool]) -> Vec<Range<usize>> {
 }
 
 /// One panel: `values` over frames with the slip runs of `labels` shaded.
-fn series_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, caption: &str, y_desc: &str, values: &[f64], labels: &[bool], color: &RGBColor) -> Result<()>
+fn series_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    caption: &str,
+    y_desc: &str,
+    values: &[f64],
+    labels: &[bool],
+    color: &RGBColor,
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -43,9 +50,20 @@ where
         .x_label_area_size(32)
         .y_label_area_size(64)
         .build_cartesian_2d(0f64..n as f64, y.clone())?;
-    chart.configure_mesh().x_desc("frame").x_label_formatter(&|x| format!("{x:.0}")).y_desc(y_desc).light_line_style(WHITE).draw()?;
-    chart.draw_series(runs(labels).into_iter().map(|r| Rectangle::new([(r.start as f64, y.start), (r.end as f64, y.end)], SLIP_SHADE.filled())))?;
-    chart.draw_series(LineSeries::new(values.iter().enumerate().map(|(i, &v)| (i as f64, v)), color.stroke_width(2)))?;
+    chart
+        .configure_mesh()
+        .x_desc("frame")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_desc(y_desc)
+        .light_line_style(WHITE)
+        .draw()?;
+    chart.draw_series(
+        runs(labels)
+            .into_iter()
+            .map(|r| Rectangle::new([(r.start as f64, y.start), (r.end as f64, y.end)], SLIP_SHADE.filled())),
+    )?;
+    chart
+        .draw_series(LineSeries::new(values.iter().enumerate().map(|(i, &v)| (i as f64, v)), color.stroke_width(2)))?;
     Ok(())
 }
 
@@ -91,9 +109,21 @@ where
         })
         .y_desc("score = f1 + 0.1·s1 + 0.2·s2")
         .draw()?;
-    chart.draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 - 0.3, 0.0), (i as f64 + 0.3, r.1)], BLUE.mix(0.5).filled())))?;
-    chart.draw_series(rows.iter().enumerate().map(|(i, r)| ErrorBar::new_vertical(i as f64, r.2, r.1, r.3, BLACK.stroke_width(2), 12)))?;
-    chart.draw_series(rows.iter().enumerate().map(|(i, r)| Text::new(format!("{:.3}", r.1), (i as f64 + 0.05, r.1 + hi * 0.02), ("sans-serif", 14))))?;
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| Rectangle::new([(i as f64 - 0.3, 0.0), (i as f64 + 0.3, r.1)], BLUE.mix(0.5).filled())),
+    )?;
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| ErrorBar::new_vertical(i as f64, r.2, r.1, r.3, BLACK.stroke_width(2), 12)),
+    )?;
+    chart.draw_series(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| Text::new(format!("{:.3}", r.1), (i as f64 + 0.05, r.1 + hi * 0.02), ("sans-serif", 14))),
+    )?;
     Ok(())
 }
 
@@ -106,7 +136,11 @@ pub fn plot_slip_scores(path_stem: &Path, rows: &[(String, f64, f64, f64)]) -> R
 }
 
 /// The three classification lanes of one trial, on frame numbers.
-fn classification_chart<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, lanes: &[(String, Vec<bool>, RGBColor)]) -> Result<()>
+fn classification_chart<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    lanes: &[(String, Vec<bool>, RGBColor)],
+) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
@@ -136,8 +170,15 @@ where
         .draw()?;
     for (j, (_, flags, color)) in lanes.iter().enumerate() {
         let y = (k - 1 - j) as f64;
-        chart.draw_series(runs(flags).into_iter().map(|r| Rectangle::new([(r.start as f64, y - 0.35), (r.end as f64, y + 0.35)], color.filled())))?;
-        chart.draw_series(std::iter::once(PathElement::new(vec![(0.0, y - 0.35), (n as f64, y - 0.35)], BLACK.mix(0.3))))?;
+        chart.draw_series(
+            runs(flags)
+                .into_iter()
+                .map(|r| Rectangle::new([(r.start as f64, y - 0.35), (r.end as f64, y + 0.35)], color.filled())),
+        )?;
+        chart.draw_series(std::iter::once(PathElement::new(
+            vec![(0.0, y - 0.35), (n as f64, y - 0.35)],
+            BLACK.mix(0.3),
+        )))?;
     }
     Ok(())
 }
@@ -146,7 +187,14 @@ where
 /// forest's classification of the frames predicted `horizon` steps ahead, each placed at the
 /// frame it is about (`gt_alarm[f]`, `pred_alarm[f]` for frame f). Writes `path_stem.png`
 /// and `path_stem.svg`.
-pub fn plot_trial_classification(path_stem: &Path, title: &str, labels: &[bool], gt_alarm: &[bool], pred_alarm: &[bool], horizon: usize) -> Result<()> {
+pub fn plot_trial_classification(
+    path_stem: &Path,
+    title: &str,
+    labels: &[bool],
+    gt_alarm: &[bool],
+    pred_alarm: &[bool],
+    horizon: usize,
+) -> Result<()> {
     let lanes = vec![
         ("slip label".to_string(), labels.to_vec(), RGBColor(200, 40, 40)),
         ("forest on ground truth".to_string(), gt_alarm.to_vec(), RGBColor(40, 110, 200)),

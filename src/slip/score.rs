@@ -64,7 +64,14 @@ impl SlipCounts {
     ///
     /// # Panics
     /// When `horizon` or `stride` is 0 or a test time's target frame lies past the labels.
-    pub fn add_trial_strided(&mut self, alarms: &[bool], labels: &[bool], first_t: usize, stride: usize, horizon: usize) {
+    pub fn add_trial_strided(
+        &mut self,
+        alarms: &[bool],
+        labels: &[bool],
+        first_t: usize,
+        stride: usize,
+        horizon: usize,
+    ) {
         assert!(horizon >= 1 && stride >= 1, "slip score: horizon and stride must be >= 1");
         if alarms.is_empty() {
             return;

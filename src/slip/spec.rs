@@ -234,7 +234,11 @@ impl SlipSpec {
         if let Some(sweep) = &self.sweep {
             for (i, g) in sweep.grids().iter().enumerate() {
                 if g.drift_k.is_empty() && g.threshold_h.is_empty() && g.reset_level.is_empty() {
-                    let at = if matches!(sweep, SlipSweep::Grids(_)) { format!("{path}.sweep[{i}]") } else { format!("{path}.sweep") };
+                    let at = if matches!(sweep, SlipSweep::Grids(_)) {
+                        format!("{path}.sweep[{i}]")
+                    } else {
+                        format!("{path}.sweep")
+                    };
                     errors.push(format!("{at}: must list values of drift_k, threshold_h or reset_level"));
                 }
             }
@@ -251,7 +255,10 @@ impl SlipSpec {
                     errors.push(e);
                 }
                 if !labels.insert(s.label()) {
-                    errors.push(format!("{path}.sweep: two settings share the name {} (values closer than 0.01 mm)", s.label()));
+                    errors.push(format!(
+                        "{path}.sweep: two settings share the name {} (values closer than 0.01 mm)",
+                        s.label()
+                    ));
                 }
             }
         }

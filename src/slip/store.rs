@@ -40,7 +40,10 @@ fn write(path: &Path, samples: &Samples, spec: &ForestSpec, forest: Option<&Slip
     let cpu = &Device::Cpu;
     let mut tensors = vec![
         ("features".to_string(), Tensor::from_vec(samples.features().to_vec(), (n, dim), cpu)?),
-        ("targets".to_string(), Tensor::from_vec(samples.targets().iter().map(|&t| t as u8).collect::<Vec<u8>>(), n, cpu)?),
+        (
+            "targets".to_string(),
+            Tensor::from_vec(samples.targets().iter().map(|&t| t as u8).collect::<Vec<u8>>(), n, cpu)?,
+        ),
     ];
     if let Some(forest) = forest {
         let a = forest.trees().to_arrays();
@@ -66,19 +69,37 @@ struct Contents {
 
 fn read(path: &Path) -> anyhow::Result<Contents> {
     let (tensors, meta) = load_tensors_of(path, &Device::Cpu, "slip forest file")?;
-    let field = |name: &str| meta.get(name).with_context(|| format!("{}: no `{name}` metadata (not a slip forest file)", path.display()));
-    let spec: ForestSpec = serde_json::from_str(field("forest")?).with_context(|| format!("{}: metadata `forest`", path.display()))?;
-    let kind: SlipFeatures = serde_json::from_str(field("features")?).with_context(|| format!("{}: metadata `features`", path.display()))?;
+    let field = |name: &str| {
+        meta.get(name).with_context(|| format!("{}: no `{name}` metadata (not a slip forest file)", path.display()))
+    };
+    let spec: ForestSpec =
+        serde_json::from_str(field("forest")?).with_context(|| format!("{}: metadata `forest`", path.display()))?;
+    let kind: SlipFeatures =
+        serde_json::from_str(field("features")?).with_context(|| format!("{}: metadata `features`", path.display()))?;
     let tensor = |name: &str| tensors.get(name).with_context(|| format!("{}: no tensor `{name}`", path.display()));
-    let features = tensor("features")?.flatten_all()?.to_vec1::<f64>().with_context(|| format!("{}: `features` must be f64", path.display()))?;
-    let targets = tensor("targets")?.to_vec1::<u8>().with_context(|| format!("{}: `targets` must be u8 [n]", path.display()))?;
+    let features = tensor("features")?
+        .flatten_all()?
+        .to_vec1::<f64>()
+        .with_context(|| format!("{}: `features` must be f64", path.display()))?;
+    let targets =
+        tensor("targets")?.to_vec1::<u8>().with_context(|| format!("{}: `targets` must be u8 [n]", path.display()))?;
     let samples = Samples::from_parts(kind, features, targets.into_iter().map(|t| t != 0).collect())
         .with_context(|| format!("{}", path.display()))?;
     let trees = if tensors.contains_key("tree_feature") {
-        let u32s = |name: &str| -> anyhow::Result<Vec<u32>> { tensor(name)?.to_vec1::<u32>().with_context(|| format!("{}: `{name}` must be u32 [n]", path.display())) };
-        let value = tensor("tree_value")?.to_vec1::<f64>().with_context(|| format!("{}: `tree_value` must be f64 [nodes]", path.display()))?;
-        let arrays = TreeArrays { feature: u32s("tree_feature")?, value, right: u32s("tree_right")?, roots: u32s("tree_roots")? };
-        let trees = Trees::from_arrays(arrays, kind.dim()).map_err(|e| anyhow::anyhow!("{}: the trees do not fit together: {e}", path.display()))?;
+        let u32s = |name: &str| -> anyhow::Result<Vec<u32>> {
+            tensor(name)?.to_vec1::<u32>().with_context(|| format!("{}: `{name}` must be u32 [n]", path.display()))
+        };
+        let value = tensor("tree_value")?
+            .to_vec1::<f64>()
+            .with_context(|| format!("{}: `tree_value` must be f64 [nodes]", path.display()))?;
+        let arrays = TreeArrays {
+            feature: u32s("tree_feature")?,
+            value,
+            right: u32s("tree_right")?,
+            roots: u32s("tree_roots")?,
+        };
+        let trees = Trees::from_arrays(arrays, kind.dim())
+            .map_err(|e| anyhow::anyhow!("{}: the trees do not fit together: {e}", path.display()))?;
         Some(trees)
     } else {
         None

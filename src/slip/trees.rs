@@ -97,7 +97,11 @@ impl Trees {
         if a.value.len() != n || a.right.len() != n {
             return Err(format!("{n} node features but {} values and {} right children", a.value.len(), a.right.len()));
         }
-        if a.roots.is_empty() || a.roots[0] != 0 || a.roots.windows(2).any(|w| w[0] >= w[1]) || a.roots.last().is_some_and(|&r| r as usize >= n) {
+        if a.roots.is_empty()
+            || a.roots[0] != 0
+            || a.roots.windows(2).any(|w| w[0] >= w[1])
+            || a.roots.last().is_some_and(|&r| r as usize >= n)
+        {
             return Err(format!("tree roots must rise from 0 below the {n} nodes"));
         }
         let mut nodes = Vec::with_capacity(n);
@@ -105,7 +109,10 @@ impl Trees {
             let end = a.roots.get(t + 1).map_or(n, |&r| r as usize);
             for i in root as usize..end {
                 let (feature, right) = (a.feature[i], a.right[i]);
-                let split_ok = (feature as usize) < n_features && i + 1 < end && (right as usize) > i + 1 && (right as usize) < end;
+                let split_ok = (feature as usize) < n_features
+                    && i + 1 < end
+                    && (right as usize) > i + 1
+                    && (right as usize) < end;
                 if feature != LEAF && !split_ok {
                     return Err(format!("node {i} of tree {t}: feature {feature} of {n_features}, right child {right}, tree nodes {root}..{end}"));
                 }
@@ -125,7 +132,11 @@ fn flatten(node: &DecisionTreeNode, out: &mut Vec<Node>) {
     match (node.feature_index, &node.left_child, &node.right_child) {
         (Some(feature), Some(left), Some(right)) => {
             let at = out.len();
-            out.push(Node { value: node.feature_value.expect("a split node has a threshold"), feature: index(feature), right: 0 });
+            out.push(Node {
+                value: node.feature_value.expect("a split node has a threshold"),
+                feature: index(feature),
+                right: 0,
+            });
             flatten(left, out);
             out[at].right = index(out.len());
             flatten(right, out);

@@ -94,7 +94,13 @@ fn default_time() -> String {
 
 impl Default for SlurmSpec {
     fn default() -> Self {
-        SlurmSpec { partition: None, cpus_per_task: default_cpus(), mem: default_mem(), time: default_time(), extra: Vec::new() }
+        SlurmSpec {
+            partition: None,
+            cpus_per_task: default_cpus(),
+            mem: default_mem(),
+            time: default_time(),
+            extra: Vec::new(),
+        }
     }
 }
 
@@ -785,8 +791,7 @@ fn canonical(v: serde_json::Value) -> serde_json::Value {
     use serde_json::Value;
     match v {
         Value::Object(m) => {
-            let sorted: std::collections::BTreeMap<_, _> =
-                m.into_iter().map(|(k, v)| (k, canonical(v))).collect();
+            let sorted: std::collections::BTreeMap<_, _> = m.into_iter().map(|(k, v)| (k, canonical(v))).collect();
             Value::Object(sorted.into_iter().collect())
         }
         Value::Array(a) => Value::Array(a.into_iter().map(canonical).collect()),

@@ -18,7 +18,13 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
         err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
     }
     if spec.name == super::WEIGHTS_DIR && spec.output.weights.is_none() {
-        err("name", format!("{:?} is the weight store's folder under output.dir; choose another name (or set output.weights)", spec.name));
+        err(
+            "name",
+            format!(
+                "{:?} is the weight store's folder under output.dir; choose another name (or set output.weights)",
+                spec.name
+            ),
+        );
     }
     let p = &spec.preprocess;
     for (key, v) in [("context", p.context), ("horizon", p.horizon), ("stride", p.stride)] {
@@ -35,7 +41,15 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.data.source == DataSource::Synthetic {
         let s = &spec.data.synthetic;
         let eval_h = spec.evaluation.horizon.unwrap_or(0);
-        let longest = spec.models.iter().map(|m| { let (c, h) = m.window(p); c + h.max(eval_h) }).max().unwrap_or(0);
+        let longest = spec
+            .models
+            .iter()
+            .map(|m| {
+                let (c, h) = m.window(p);
+                c + h.max(eval_h)
+            })
+            .max()
+            .unwrap_or(0);
         let need = longest + if p.smoothing { p.smoothing_window } else { 0 };
         if s.frames < need {
             err("data.synthetic.frames", format!("must be >= {need} (one window after smoothing), got {}", s.frames));
@@ -80,11 +94,10 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
                     "{path}: model {:?} is not registered in this build ({reason}); its row is left out",
                     m.name
                 )),
-                None => err(&format!("{path}.name"), format!(
-                    "model {:?} is not registered; registered models: {}",
-                    m.name,
-                    registry.names().join(", ")
-                )),
+                None => err(
+                    &format!("{path}.name"),
+                    format!("model {:?} is not registered; registered models: {}", m.name, registry.names().join(", ")),
+                ),
             }
         }
         for (key, v) in [("context", m.context), ("horizon", m.horizon)] {
@@ -97,7 +110,13 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             err(&format!("{path}.options.residual"), format!("{e:#}"));
         }
         if let Some(j) = spec.models[..i].iter().position(|o| o.cell_name() == m.cell_name()) {
-            err(&path, format!("models[{j}] is already {:?}; a model may appear once in each form (plain, residual)", m.cell_name()));
+            err(
+                &path,
+                format!(
+                    "models[{j}] is already {:?}; a model may appear once in each form (plain, residual)",
+                    m.cell_name()
+                ),
+            );
         }
         if let Some(ckpt) = &m.checkpoint {
             if !ckpt.exists() {
@@ -113,7 +132,13 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
         for (i, m) in spec.models.iter().enumerate() {
             let h = m.window(p).1;
             if n < h {
-                err("evaluation.horizon", format!("must be >= every model's trained horizon; models[{i}] ({}) has horizon {h}, got {n}", m.name));
+                err(
+                    "evaluation.horizon",
+                    format!(
+                        "must be >= every model's trained horizon; models[{i}] ({}) has horizon {h}, got {n}",
+                        m.name
+                    ),
+                );
             }
         }
     }
@@ -149,7 +174,10 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     if spec.slip.enabled {
         for (i, &k) in spec.slip.horizons.iter().enumerate() {
             if k > shortest {
-                err(&format!("slip.horizons[{i}]"), format!("must be <= {shortest} (the shortest model horizon), got {k}"));
+                err(
+                    &format!("slip.horizons[{i}]"),
+                    format!("must be <= {shortest} (the shortest model horizon), got {k}"),
+                );
             }
         }
     }

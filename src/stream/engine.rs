@@ -66,7 +66,11 @@ impl Staggered {
     /// An engine for windows of `context` + `horizon` frames over `cell` (taxel frames).
     pub fn new(mut cell: Box<dyn FastRecurrent>, context: usize, horizon: usize) -> anyhow::Result<Self> {
         anyhow::ensure!(context > 0 && horizon > 0, "streaming needs c > 0 and h > 0 (c = {context}, h = {horizon})");
-        anyhow::ensure!(cell.frame_len() == TACTILE_DIM, "the fast path of this model works on {} values per frame, not 48 taxels", cell.frame_len());
+        anyhow::ensure!(
+            cell.frame_len() == TACTILE_DIM,
+            "the fast path of this model works on {} values per frame, not 48 taxels",
+            cell.frame_len()
+        );
         let (f, p, s) = (TACTILE_DIM, cell.pose_len(), cell.state_len());
         let slots = context - 1;
         cell.reserve(slots.max(1));
@@ -164,8 +168,16 @@ impl Engine for Staggered {
 fn check_lengths(frame: &[f32], pose: &[f32], planned: &[f32], out: &[f32], p: usize, h: usize) -> anyhow::Result<()> {
     anyhow::ensure!(frame.len() == TACTILE_DIM, "streaming: a frame has {TACTILE_DIM} values, got {}", frame.len());
     anyhow::ensure!(pose.len() == p, "streaming: a pose has {p} values, got {}", pose.len());
-    anyhow::ensure!(planned.len() == h * p, "streaming: {h} planned poses of {p} values expected, got {} values", planned.len());
-    anyhow::ensure!(out.len() == h * TACTILE_DIM, "streaming: the output holds {h} frames of {TACTILE_DIM}, got {} values", out.len());
+    anyhow::ensure!(
+        planned.len() == h * p,
+        "streaming: {h} planned poses of {p} values expected, got {} values",
+        planned.len()
+    );
+    anyhow::ensure!(
+        out.len() == h * TACTILE_DIM,
+        "streaming: the output holds {h} frames of {TACTILE_DIM}, got {} values",
+        out.len()
+    );
     Ok(())
 }
 
@@ -220,7 +232,8 @@ impl Engine for Windowed {
         poses.extend_from_slice(planned);
         let trial = ScaledTrial { tactile, pose: poses, pose_dim: p };
         let repr = self.model.info().representation;
-        let batch = build_batch(std::slice::from_ref(&trial), &[WindowRef { trial: 0, start: 0 }], c, h, repr, &Device::Cpu)?;
+        let batch =
+            build_batch(std::slice::from_ref(&trial), &[WindowRef { trial: 0, start: 0 }], c, h, repr, &Device::Cpu)?;
         let pred = self.model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
         match repr {
             Representation::Taxels => out.copy_from_slice(&pred),

@@ -139,7 +139,11 @@ impl StreamPredictor {
         };
         let engine: Box<dyn Engine> = match fast {
             Some(cell) => {
-                anyhow::ensure!(cell.pose_len() == p, "model takes poses of {} values, the preprocessing gives {p}", cell.pose_len());
+                anyhow::ensure!(
+                    cell.pose_len() == p,
+                    "model takes poses of {} values, the preprocessing gives {p}",
+                    cell.pose_len()
+                );
                 Box::new(Staggered::new(cell, context, horizon)?)
             }
             None => Box::new(Windowed::new(model.clone(), context, horizon, p)?),
@@ -148,11 +152,17 @@ impl StreamPredictor {
             None
         } else {
             for (k, f) in &forests {
-                anyhow::ensure!(f.n_features() == kind.dim(), "slip forest of horizon {k} takes {} features, not {}", f.n_features(), kind.dim());
+                anyhow::ensure!(
+                    f.n_features() == kind.dim(),
+                    "slip forest of horizon {k} takes {} features, not {}",
+                    f.n_features(),
+                    kind.dim()
+                );
             }
             let mut steps = vec![Vec::new(); forests.len()];
             for step in 1..=horizon {
-                let nearest = forests.iter().enumerate().min_by_key(|(_, (k, _))| (k.abs_diff(step), *k)).expect("a forest");
+                let nearest =
+                    forests.iter().enumerate().min_by_key(|(_, (k, _))| (k.abs_diff(step), *k)).expect("a forest");
                 steps[nearest.0].push(step - 1);
             }
             Some(Forests { kind, forests, steps })
@@ -190,11 +200,22 @@ impl StreamPredictor {
         let candidates: Vec<&String> = manifest
             .records
             .iter()
-            .filter(|r| model.is_none_or(|m| Path::new(r).file_stem().and_then(|s| s.to_str()).is_some_and(|s| s.starts_with(&format!("{m}-seed")))))
+            .filter(|r| {
+                model.is_none_or(|m| {
+                    Path::new(r)
+                        .file_stem()
+                        .and_then(|s| s.to_str())
+                        .is_some_and(|s| s.starts_with(&format!("{m}-seed")))
+                })
+            })
             .collect();
         let record_file = match (candidates.as_slice(), model) {
             ([one], _) => *one,
-            ([], Some(m)) => anyhow::bail!("{}: no cell of model {m:?}; the models are {}", manifest_path.display(), manifest.models.join(", ")),
+            ([], Some(m)) => anyhow::bail!(
+                "{}: no cell of model {m:?}; the models are {}",
+                manifest_path.display(),
+                manifest.models.join(", ")
+            ),
             ([], None) => anyhow::bail!("{}: the run has no cells", manifest_path.display()),
             (many, _) => anyhow::bail!(
                 "{}: {} cells to choose from ({}); name one with --model",
@@ -229,7 +250,11 @@ impl StreamPredictor {
                 None => {
                     // The weight store's folder the record names, else (a record written
                     // before the store) the results folder's own checkpoints.
-                    let weights = record.provenance.weights.as_ref().map_or_else(|| dir.join("checkpoints").join(&stem), |w| dir.join(w));
+                    let weights = record
+                        .provenance
+                        .weights
+                        .as_ref()
+                        .map_or_else(|| dir.join("checkpoints").join(&stem), |w| dir.join(w));
                     let path = weights.join(crate::train::checkpoint::BEST);
                     anyhow::ensure!(
                         path.is_file(),
@@ -295,7 +320,12 @@ impl StreamPredictor {
     /// end-effector pose (position, quaternion x, y, z, w) and the planned raw poses of the
     /// next raw frames (at least h − [`Self::delay`] are read). `None` until the context is
     /// full.
-    pub fn push(&mut self, raw_frame: &[f32], raw_pose: &[f64; 7], planned: &[[f64; 7]]) -> anyhow::Result<Option<Prediction<'_>>> {
+    pub fn push(
+        &mut self,
+        raw_frame: &[f32],
+        raw_pose: &[f64; 7],
+        planned: &[[f64; 7]],
+    ) -> anyhow::Result<Option<Prediction<'_>>> {
         if !self.pre.push(raw_frame, raw_pose, &mut self.frame, &mut self.pose)? {
             return Ok(None);
         }
@@ -311,7 +341,13 @@ impl StreamPredictor {
     /// One control step from an already preprocessed, scaled frame, its pose and the h
     /// planned poses (`[h, P]`, scaled), bypassing [`StreamPreprocessor`]; `index` is the
     /// frame's index, reported back in the prediction.
-    pub fn push_preprocessed(&mut self, index: usize, frame: &[f32], pose: &[f32], planned: &[f32]) -> anyhow::Result<Option<Prediction<'_>>> {
+    pub fn push_preprocessed(
+        &mut self,
+        index: usize,
+        frame: &[f32],
+        pose: &[f32],
+        planned: &[f32],
+    ) -> anyhow::Result<Option<Prediction<'_>>> {
         self.frame.copy_from_slice(frame);
         if !self.engine.push(frame, pose, planned, &mut self.normalised)? {
             return Ok(None);
@@ -335,7 +371,8 @@ impl StreamPredictor {
             self.features.clear();
             for k in 0..self.normalised.len() / TACTILE_DIM {
                 let frame = &self.normalised[k * TACTILE_DIM..(k + 1) * TACTILE_DIM];
-                let previous = if k == 0 { &self.frame[..] } else { &self.normalised[(k - 1) * TACTILE_DIM..k * TACTILE_DIM] };
+                let previous =
+                    if k == 0 { &self.frame[..] } else { &self.normalised[(k - 1) * TACTILE_DIM..k * TACTILE_DIM] };
                 push_features(frame, Some(previous), f.kind, &mut self.features);
             }
             let dim = f.kind.dim();

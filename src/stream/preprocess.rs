@@ -94,10 +94,22 @@ impl StreamPreprocessor {
     /// (position, quaternion x, y, z, w). When a preprocessed frame is complete, writes it
     /// (scaled, axis-major) to `frame` and its scaled pose to `pose` and returns true.
     pub fn push(&mut self, raw: &[f32], ee: &[f64; 7], frame: &mut [f32], pose: &mut [f32]) -> anyhow::Result<bool> {
-        anyhow::ensure!(raw.len() == TACTILE_DIM, "streaming: a raw sensor frame has {TACTILE_DIM} values, got {}", raw.len());
-        anyhow::ensure!(raw.iter().all(|v| v.is_finite()) && ee.iter().all(|v| v.is_finite()), "streaming: raw frame {} is not finite", self.raw_frames);
+        anyhow::ensure!(
+            raw.len() == TACTILE_DIM,
+            "streaming: a raw sensor frame has {TACTILE_DIM} values, got {}",
+            raw.len()
+        );
+        anyhow::ensure!(
+            raw.iter().all(|v| v.is_finite()) && ee.iter().all(|v| v.is_finite()),
+            "streaming: raw frame {} is not finite",
+            self.raw_frames
+        );
         let shift = *self.shift.get_or_insert_with(|| if self.spec.offset { offsets(raw) } else { [0.0; TACTILE_DIM] });
-        let mut row = if self.rows.len() > self.lo + self.hi { self.rows.pop_front().expect("full ring") } else { Vec::with_capacity(TACTILE_DIM) };
+        let mut row = if self.rows.len() > self.lo + self.hi {
+            self.rows.pop_front().expect("full ring")
+        } else {
+            Vec::with_capacity(TACTILE_DIM)
+        };
         row.clear();
         axis_major_row(raw, &shift, &mut row);
         self.rows.push_back(row);

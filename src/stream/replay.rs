@@ -51,8 +51,9 @@ pub fn quantile(sorted: &[Duration], q: f64) -> Duration {
 /// results folder `results`.
 pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOptions) -> anyhow::Result<Replay> {
     let manifest = crate::report::read_manifest(results)?;
-    let spec: Spec = serde_json::from_value(manifest.spec.clone())
-        .with_context(|| format!("{}: the spec in the manifest does not parse", results.join(Manifest::FILE).display()))?;
+    let spec: Spec = serde_json::from_value(manifest.spec.clone()).with_context(|| {
+        format!("{}: the spec in the manifest does not parse", results.join(Manifest::FILE).display())
+    })?;
     let raw = crate::data::flat::read_trial_folder(trial, spec.data.sensor)?;
     let t_load = Instant::now();
     let mut predictor = StreamPredictor::load(results, opts.model.as_deref(), registry, &StreamOptions::default())?;
@@ -61,7 +62,11 @@ pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOp
     let (h, delay) = (predictor.horizon(), predictor.delay());
     let n = raw.ee.len();
     let hz = raw.meta.frequency_hz;
-    anyhow::ensure!(hz > 0.0 || !opts.realtime, "{}: meta_data.csv gives frequency {hz} Hz: cannot replay in real time", trial.display());
+    anyhow::ensure!(
+        hz > 0.0 || !opts.realtime,
+        "{}: meta_data.csv gives frequency {hz} Hz: cannot replay in real time",
+        trial.display()
+    );
     let mut latencies = Vec::with_capacity(n);
     let mut alarms = Vec::with_capacity(n);
     let mut late = 0usize;
@@ -91,10 +96,27 @@ pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOp
     }
     let mut report = String::new();
     let m = predictor.model().info();
-    writeln!(report, "replay of {} ({} frames at {hz} Hz, object {}) through {} ({} path), c = {}, h = {h}", trial.display(), n, raw.meta.object_id, m.display_name, predictor.engine_name(), predictor.context())?;
-    writeln!(report, "loaded in {load_s:.2} s; {} mode{}", if opts.realtime { "real-time" } else { "as-fast-as-possible" }, if opts.realtime { format!(", {late} frames fed late") } else { String::new() })?;
+    writeln!(
+        report,
+        "replay of {} ({} frames at {hz} Hz, object {}) through {} ({} path), c = {}, h = {h}",
+        trial.display(),
+        n,
+        raw.meta.object_id,
+        m.display_name,
+        predictor.engine_name(),
+        predictor.context()
+    )?;
+    writeln!(
+        report,
+        "loaded in {load_s:.2} s; {} mode{}",
+        if opts.realtime { "real-time" } else { "as-fast-as-possible" },
+        if opts.realtime { format!(", {late} frames fed late") } else { String::new() }
+    )?;
     if delay > 0 {
-        writeln!(report, "smoothing is centred: each prediction starts from the frame {delay} raw frames before the newest")?;
+        writeln!(
+            report,
+            "smoothing is centred: each prediction starts from the frame {delay} raw frames before the newest"
+        )?;
     }
     let mut sorted = latencies.clone();
     sorted.sort();
@@ -153,7 +175,13 @@ mod tests {
 
     #[test]
     fn slip_counts_and_timeline() {
-        let alarms = vec![(10, true, Some(true)), (11, true, Some(false)), (12, false, Some(true)), (13, false, Some(false)), (14, true, None)];
+        let alarms = vec![
+            (10, true, Some(true)),
+            (11, true, Some(false)),
+            (12, false, Some(true)),
+            (13, false, Some(false)),
+            (14, true, None),
+        ];
         let s = slip_summary(&alarms, 10);
         assert!(s.contains("TP 1, FP 1, FN 1, TN 1, f1 0.500"), "{s}");
         assert!(s.contains("label(t+10) #.#..") && s.contains("alarm A(t)  ##..#"), "{s}");

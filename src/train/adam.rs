@@ -82,7 +82,9 @@ impl Moments {
     /// The moments as tensors of `shape` on `device`.
     fn tensors(&self, shape: &candle_core::Shape, device: &candle_core::Device) -> Result<(Tensor, Tensor)> {
         match self {
-            Moments::Host { m, v } => Ok((Tensor::from_slice(m, shape, device)?, Tensor::from_slice(v, shape, device)?)),
+            Moments::Host { m, v } => {
+                Ok((Tensor::from_slice(m, shape, device)?, Tensor::from_slice(v, shape, device)?))
+            }
             Moments::Device { m, v } => Ok((m.clone(), v.clone())),
         }
     }
@@ -166,7 +168,11 @@ impl Adam {
                 let key = format!("adam.{kind}.{}", slot.name);
                 let t = tensors.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("checkpoint lacks {key}")))?;
                 if t.elem_count() != slot.var.elem_count() {
-                    candle_core::bail!("checkpoint {key} has {} values, the model {}", t.elem_count(), slot.var.elem_count());
+                    candle_core::bail!(
+                        "checkpoint {key} has {} values, the model {}",
+                        t.elem_count(),
+                        slot.var.elem_count()
+                    );
                 }
                 t.reshape(slot.var.shape())
             });

@@ -360,7 +360,11 @@ fn save_last(
 /// weights of epoch k+1 beside the state of epoch k. An unfinished `prev` that differs from
 /// the state in the weights (same tag) is therefore that case: the weights' state is taken
 /// and `state.json` repaired. Otherwise `prev` is returned unchanged.
-fn newer_state_in_last(dir: &std::path::Path, prev: TrainState, device: &candle_core::Device) -> anyhow::Result<TrainState> {
+fn newer_state_in_last(
+    dir: &std::path::Path,
+    prev: TrainState,
+    device: &candle_core::Device,
+) -> anyhow::Result<TrainState> {
     let path = dir.join(LAST);
     if prev.stop_reason.is_some() || !path.exists() {
         return Ok(prev);

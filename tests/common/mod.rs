@@ -36,7 +36,11 @@ pub fn weights_of(weights: &std::path::Path, stem: &str) -> Vec<PathBuf> {
         .into_iter()
         .flatten()
         .flatten()
-        .filter(|e| e.file_name().to_str().is_some_and(|n| n.strip_prefix(&prefix).is_some_and(|key| key.len() == 16 && key.chars().all(|c| c.is_ascii_hexdigit()))))
+        .filter(|e| {
+            e.file_name().to_str().is_some_and(|n| {
+                n.strip_prefix(&prefix).is_some_and(|key| key.len() == 16 && key.chars().all(|c| c.is_ascii_hexdigit()))
+            })
+        })
         .map(|e| e.path())
         .collect();
     dirs.sort();
@@ -67,7 +71,11 @@ pub fn write_fake_dataset(root: &std::path::Path, frames: usize) {
             pos.into_iter().chain(quat)
         })
         .collect();
-    let trials = [("train", "data_sample_2021-11-24-15-19-34", 7, 1), ("test", "data_sample_2021-11-25-13-00-00", 7, 1), ("test", "data_sample_2021-11-25-13-10-00", 9, 0)];
+    let trials = [
+        ("train", "data_sample_2021-11-24-15-19-34", 7, 1),
+        ("test", "data_sample_2021-11-25-13-00-00", 7, 1),
+        ("test", "data_sample_2021-11-25-13-10-00", 9, 0),
+    ];
     for (folder, name, object, seen) in trials {
         let dir = root.join(folder).join(name);
         std::fs::create_dir_all(&dir).unwrap();
@@ -79,14 +87,27 @@ pub fn write_fake_dataset(root: &std::path::Path, frames: usize) {
             std::fs::write(dir.join(file), text).unwrap();
         };
         file("xela_sensor1.csv", &tactile, &|i| {
-            (0..48).map(|c| format!("{:.1}", 30000.0 + 10.0 * c as f64 + (i as f64 * 0.3 + c as f64).sin() * 40.0)).collect::<Vec<_>>().join(",")
+            (0..48)
+                .map(|c| format!("{:.1}", 30000.0 + 10.0 * c as f64 + (i as f64 * 0.3 + c as f64).sin() * 40.0))
+                .collect::<Vec<_>>()
+                .join(",")
         });
         file("robot_state.csv", &robot, &|i| {
             let mut v = vec!["0.1".to_string(); 15];
-            v.extend([format!("{:.4}", 0.4 + 0.001 * i as f64), "0.0".into(), "0.17".into(), "0.0".into(), "1.0".into(), "0.0".into(), "0.0".into()]);
+            v.extend([
+                format!("{:.4}", 0.4 + 0.001 * i as f64),
+                "0.0".into(),
+                "0.17".into(),
+                "0.0".into(),
+                "1.0".into(),
+                "0.0".into(),
+                "0.0".into(),
+            ]);
             v.join(",")
         });
-        file("marker.csv", &marker, &|i| format!("0.01,0.02,{:.4},0.0,0.0,0.0,1.0,10.0,10.0,10.0,10.0,10.0,10.0,10.0", 0.1 + 0.0001 * i as f64));
+        file("marker.csv", &marker, &|i| {
+            format!("0.01,0.02,{:.4},0.0,0.0,0.0,1.0,10.0,10.0,10.0,10.0,10.0,10.0,10.0", 0.1 + 0.0001 * i as f64)
+        });
         std::fs::write(
             dir.join("meta_data.csv"),
             format!("object_name,object_class,seen,dropped,sensor_type,frequency_hz,start_time,stop_time\n{object},box,{seen},0,xela_2fingers_noglove,41.7,2021-11-24 15:19:09.1,2021-11-24 15:19:34.6\n"),
@@ -97,7 +118,12 @@ pub fn write_fake_dataset(root: &std::path::Path, frames: usize) {
 
 /// A batch of `b` windows of uniform random values in [0, 1) in `model`'s representation
 /// (frames `[b, c + h, ...]`, poses `[b, c + h, P]`), from `seed`.
-pub fn random_batch(model: &dyn tactile_bench::models::Model, cfg: &tactile_bench::models::ModelConfig, b: usize, seed: u64) -> tactile_bench::models::Batch {
+pub fn random_batch(
+    model: &dyn tactile_bench::models::Model,
+    cfg: &tactile_bench::models::ModelConfig,
+    b: usize,
+    seed: u64,
+) -> tactile_bench::models::Batch {
     use rand::{RngExt, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let t = cfg.context + cfg.horizon;

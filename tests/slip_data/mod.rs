@@ -28,12 +28,20 @@ pub fn data_dir() -> Option<PathBuf> {
         eprintln!("TACTILE_DATA is not set: skipping the real-data slip checks");
         return None;
     };
-    assert!(dir.join("train").is_dir() && dir.join("test").is_dir(), "TACTILE_DATA={} has no train/ and test/", dir.display());
+    assert!(
+        dir.join("train").is_dir() && dir.join("test").is_dir(),
+        "TACTILE_DATA={} has no train/ and test/",
+        dir.display()
+    );
     Some(dir)
 }
 
 fn rows(path: &Path) -> Vec<csv::StringRecord> {
-    csv::Reader::from_path(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).records().map(|r| r.unwrap()).collect()
+    csv::Reader::from_path(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .records()
+        .map(|r| r.unwrap())
+        .collect()
 }
 
 fn stream_len(trial: &Path) -> usize {
@@ -67,7 +75,11 @@ pub fn read_tactile(t: &Trial) -> Vec<f64> {
 
 /// The trials of one split, sorted by folder name.
 pub fn read_trials(dir: &Path, split: &'static str) -> Vec<Trial> {
-    let mut names: Vec<String> = std::fs::read_dir(dir.join(split)).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with("data_sample_")).collect();
+    let mut names: Vec<String> = std::fs::read_dir(dir.join(split))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("data_sample_"))
+        .collect();
     names.sort();
     names
         .into_iter()
@@ -78,7 +90,14 @@ pub fn read_trials(dir: &Path, split: &'static str) -> Vec<Trial> {
             let row = meta.records().next().unwrap().unwrap();
             let field = |f: &str| row[header.iter().position(|h| h == f).unwrap()].trim().to_string();
             let n = stream_len(&path);
-            Trial { object: field("object_name").parse().unwrap(), dropped: field("dropped") == "1", marker_z: read_marker_z(&path, n), name, split, path }
+            Trial {
+                object: field("object_name").parse().unwrap(),
+                dropped: field("dropped") == "1",
+                marker_z: read_marker_z(&path, n),
+                name,
+                split,
+                path,
+            }
         })
         .collect()
 }

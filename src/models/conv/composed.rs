@@ -8,14 +8,25 @@ use super::{Channels, ConvLstmState};
 use candle_core::{Result, Tensor};
 
 /// [`super::run`] on candle operations: `wb` is the kernel matrix `[cout, in_ch·k·k + 1]`.
-pub(super) fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm: Option<(usize, &ConvLstmState)>, relu: bool) -> Result<Tensor> {
+pub(super) fn run(
+    wb: &Tensor,
+    k: usize,
+    in_ch: usize,
+    inputs: &[Channels],
+    lstm: Option<(usize, &ConvLstmState)>,
+    relu: bool,
+) -> Result<Tensor> {
     let state = lstm.and_then(|(_, s)| s.0.as_ref());
-    let Some((batch, h, w)) = image_size(inputs, state)? else { candle_core::bail!("a convolution needs an image input") };
+    let Some((batch, h, w)) = image_size(inputs, state)? else {
+        candle_core::bail!("a convolution needs an image input")
+    };
     let mut parts = Vec::with_capacity(inputs.len() + 1);
     for input in inputs {
         parts.push(match input {
             Channels::All(t) => (*t).clone(),
-            Channels::Hidden(s) => s.h()?.ok_or_else(|| candle_core::Error::Msg("Channels::Hidden of a zero ConvLSTM state".into()))?,
+            Channels::Hidden(s) => {
+                s.h()?.ok_or_else(|| candle_core::Error::Msg("Channels::Hidden of a zero ConvLSTM state".into()))?
+            }
             Channels::Constant(v) => {
                 let (b, count) = v.dims2()?;
                 if b != batch {
@@ -39,7 +50,8 @@ pub(super) fn run(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], lstm
         candle_core::bail!("the inputs have {channels} channels, the layer takes {in_ch}");
     }
     let cout = wb.dims2()?.0;
-    let weight = wb.narrow(1, 0, in_ch * k * k)?.reshape((cout, in_ch, k, k))?.narrow(1, 0, in_ch - skipped)?.contiguous()?;
+    let weight =
+        wb.narrow(1, 0, in_ch * k * k)?.reshape((cout, in_ch, k, k))?.narrow(1, 0, in_ch - skipped)?.contiguous()?;
     let bias = wb.narrow(1, in_ch * k * k, 1)?.reshape((1, cout, 1, 1))?;
     let y = x.contiguous()?.conv2d(&weight, k / 2, 1, 1, 1)?.broadcast_add(&bias)?;
     match lstm {
@@ -59,7 +71,9 @@ fn image_size(inputs: &[Channels], state: Option<&Tensor>) -> Result<Option<(usi
     }) {
         let (b, _, h, w) = t.dims4()?;
         match size {
-            Some(s) if s != (b, h, w) => candle_core::bail!("conv inputs of different sizes: {:?} and {:?}", s, (b, h, w)),
+            Some(s) if s != (b, h, w) => {
+                candle_core::bail!("conv inputs of different sizes: {:?} and {:?}", s, (b, h, w))
+            }
             _ => size = Some((b, h, w)),
         }
     }

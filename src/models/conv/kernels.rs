@@ -21,7 +21,16 @@ pub(crate) struct Mat<'a> {
 /// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked, on the
 /// calling thread.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn gemm_into(m: usize, n: usize, k: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, lhs: Mat, rhs: Mat) {
+pub(crate) fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: Mat,
+    rhs: Mat,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -211,7 +220,17 @@ pub(super) fn zeroed(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
 /// its taps are `wb[o·rs + col + c·k·k + t]`). A constant plane's response only depends on
 /// which kernel taps fall inside the image, so this is one write pass, no patch matrix.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn init_planes<'a>(out: &'a mut [MaybeUninit<f32>], wb: &[f32], rs: usize, bias_col: usize, constants: &[(&[f32], usize)], cout: usize, h: usize, w: usize, k: usize) -> &'a mut [f32] {
+pub(super) fn init_planes<'a>(
+    out: &'a mut [MaybeUninit<f32>],
+    wb: &[f32],
+    rs: usize,
+    bias_col: usize,
+    constants: &[(&[f32], usize)],
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+) -> &'a mut [f32] {
     let (kk, hw, pad) = (k * k, h * w, k / 2);
     assert_eq!(out.len(), cout * hw, "init_planes: output size");
     let mut taps = vec![0f32; kk];
@@ -266,7 +285,16 @@ pub(super) fn init_planes<'a>(out: &'a mut [MaybeUninit<f32>], wb: &[f32], rs: u
 /// taps: adds
 /// `values[c] · Σ_{pixels where tap t lands inside} dy[o, pixel]` to `dw[o·rs + c·k·k + t]`.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn constant_planes_weight_grad(dw: &mut [f32], values: &[f32], dy: &[f32], rs: usize, cout: usize, h: usize, w: usize, k: usize) {
+pub(super) fn constant_planes_weight_grad(
+    dw: &mut [f32],
+    values: &[f32],
+    dy: &[f32],
+    rs: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+) {
     let kk = k * k;
     let mut q = vec![0f32; kk];
     let mut per_kx = vec![0f32; k];
@@ -324,7 +352,15 @@ fn gates_forward_kernel(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_
 /// One image's gate backward pass: from the pre-activations `g`, the old and new cells and
 /// the gradients of `h'` and `c'` to the gradients of `g` (`[4, n]`) and of the old cell.
 #[inline(always)]
-fn gates_backward_kernel(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) {
+fn gates_backward_kernel(
+    g: &[f32],
+    c: &[f32],
+    c_new: &[f32],
+    dh: &[f32],
+    dc_new: &[f32],
+    dg: &mut [f32],
+    dc: &mut [f32],
+) {
     let n = c.len();
     let (gi, rest) = g.split_at(n);
     let (gf, rest) = rest.split_at(n);

@@ -71,24 +71,12 @@ impl StridedConv2d {
     /// Registers `<name>.weight` and `<name>.bias` under `init` (PyTorch's bound uses
     /// fan_in = in·k·k).
     pub fn new(p: &mut ParamStore, name: &str, shape: ConvShape, init: Init) -> Result<Self> {
-        let ConvShape {
-            in_ch,
-            out_ch,
-            k,
-            stride,
-            output_padding,
-            ..
-        } = shape;
+        let ConvShape { in_ch, out_ch, k, stride, output_padding, .. } = shape;
         if output_padding != 0 || stride == 0 {
             candle_core::bail!("conv {name}: {shape:?}: a strided convolution takes stride ≥ 1 and no output_padding");
         }
-        let (weight, bias) =
-            init.weight_and_bias(p, name, &[out_ch, in_ch, k, k], out_ch, in_ch * k * k)?;
-        Ok(StridedConv2d {
-            weight,
-            bias,
-            shape,
-        })
+        let (weight, bias) = init.weight_and_bias(p, name, &[out_ch, in_ch, k, k], out_ch, in_ch * k * k)?;
+        Ok(StridedConv2d { weight, bias, shape })
     }
 
     /// `[B, in, H, W]` → `[B, out, H', W']`.
@@ -114,24 +102,12 @@ impl ConvTranspose2d {
     /// Registers `<name>.weight` `[in, out, k, k]` and `<name>.bias` `[out]` under `init`
     /// (PyTorch's bound uses its fan_in of a transposed kernel, out·k·k).
     pub fn new(p: &mut ParamStore, name: &str, shape: ConvShape, init: Init) -> Result<Self> {
-        let ConvShape {
-            in_ch,
-            out_ch,
-            k,
-            stride,
-            output_padding,
-            ..
-        } = shape;
+        let ConvShape { in_ch, out_ch, k, stride, output_padding, .. } = shape;
         if stride == 0 || output_padding >= stride {
             candle_core::bail!("transposed conv {name}: {shape:?}: stride ≥ 1 and output_padding < stride expected");
         }
-        let (weight, bias) =
-            init.weight_and_bias(p, name, &[in_ch, out_ch, k, k], out_ch, out_ch * k * k)?;
-        Ok(ConvTranspose2d {
-            weight,
-            bias,
-            shape,
-        })
+        let (weight, bias) = init.weight_and_bias(p, name, &[in_ch, out_ch, k, k], out_ch, out_ch * k * k)?;
+        Ok(ConvTranspose2d { weight, bias, shape })
     }
 
     /// `[B, in, H, W]` → `[B, out, H', W']`.
@@ -141,9 +117,6 @@ impl ConvTranspose2d {
         if custom(x) {
             return strided_op::run(x, &w, &b, s, true);
         }
-        add_channel_bias(
-            x.conv_transpose2d(&w, s.padding, s.output_padding, s.stride, 1)?,
-            &b,
-        )
+        add_channel_bias(x.conv_transpose2d(&w, s.padding, s.output_padding, s.stride, 1)?, &b)
     }
 }

@@ -65,10 +65,7 @@ impl Geometry {
     /// `i·stride + tap − pad` lies inside `0..size`.
     fn valid(&self, tap: usize, n: usize, size: usize) -> (usize, usize) {
         let lo = self.pad.saturating_sub(tap).div_ceil(self.stride).min(n);
-        let hi = (size + self.pad)
-            .saturating_sub(tap)
-            .div_ceil(self.stride)
-            .min(n);
+        let hi = (size + self.pad).saturating_sub(tap).div_ceil(self.stride).min(n);
         (lo, hi.max(lo))
     }
 
@@ -108,9 +105,7 @@ impl Geometry {
             if s == 1 {
                 dst.copy_from_slice(&l[start..start + dst.len()]);
             } else {
-                dst.iter_mut()
-                    .zip(l[start..].iter().step_by(s))
-                    .for_each(|(d, &v)| *d = v);
+                dst.iter_mut().zip(l[start..].iter().step_by(s)).for_each(|(d, &v)| *d = v);
             }
         });
     }
@@ -122,16 +117,9 @@ impl Geometry {
         self.for_each_tap(|row, i, jlo, jhi, start| {
             let src = &cols[row * ld + col0 + i * ws..][jlo..jhi];
             if s == 1 {
-                l[start..start + src.len()]
-                    .iter_mut()
-                    .zip(src)
-                    .for_each(|(d, &v)| *d += v);
+                l[start..start + src.len()].iter_mut().zip(src).for_each(|(d, &v)| *d += v);
             } else {
-                l[start..]
-                    .iter_mut()
-                    .step_by(s)
-                    .zip(src)
-                    .for_each(|(d, &v)| *d += v);
+                l[start..].iter_mut().step_by(s).zip(src).for_each(|(d, &v)| *d += v);
             }
         });
     }
@@ -163,25 +151,9 @@ impl Geometry {
         let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
             for b in 0..g {
-                self.im2col(
-                    &l[b * self.cl * self.pl()..][..self.cl * self.pl()],
-                    cols,
-                    n,
-                    b * ps,
-                );
+                self.im2col(&l[b * self.cl * self.pl()..][..self.cl * self.pl()], cols, n, b * ps);
             }
-            let (lhs, rhs) = (
-                Mat {
-                    data: wm,
-                    rs: patch,
-                    cs: 1,
-                },
-                Mat {
-                    data: cols,
-                    rs: n,
-                    cs: 1,
-                },
-            );
+            let (lhs, rhs) = (Mat { data: wm, rs: patch, cs: 1 }, Mat { data: cols, rs: n, cs: 1 });
             if g == 1 {
                 gemm_into(self.cs, n, patch, out, n, false, lhs, rhs);
                 return;
@@ -190,8 +162,7 @@ impl Geometry {
                 gemm_into(self.cs, n, patch, res, n, false, lhs, rhs);
                 for b in 0..g {
                     for ch in 0..self.cs {
-                        out[(b * self.cs + ch) * ps..][..ps]
-                            .copy_from_slice(&res[(ch * g + b) * ps..][..ps]);
+                        out[(b * self.cs + ch) * ps..][..ps].copy_from_slice(&res[(ch * g + b) * ps..][..ps]);
                     }
                 }
             });
@@ -204,25 +175,8 @@ impl Geometry {
         let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
             self.as_matrix(s, g, |sm| {
-                let lhs = Mat {
-                    data: wm,
-                    rs: 1,
-                    cs: patch,
-                };
-                gemm_into(
-                    patch,
-                    n,
-                    self.cs,
-                    cols,
-                    n,
-                    false,
-                    lhs,
-                    Mat {
-                        data: sm,
-                        rs: n,
-                        cs: 1,
-                    },
-                );
+                let lhs = Mat { data: wm, rs: 1, cs: patch };
+                gemm_into(patch, n, self.cs, cols, n, false, lhs, Mat { data: sm, rs: n, cs: 1 });
             });
             out.fill(0.0);
             let per = self.cl * self.pl();
@@ -237,26 +191,10 @@ impl Geometry {
         let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
             for b in 0..g {
-                self.im2col(
-                    &l[b * self.cl * self.pl()..][..self.cl * self.pl()],
-                    cols,
-                    n,
-                    b * ps,
-                );
+                self.im2col(&l[b * self.cl * self.pl()..][..self.cl * self.pl()], cols, n, b * ps);
             }
             self.as_matrix(s, g, |sm| {
-                let (lhs, rhs) = (
-                    Mat {
-                        data: sm,
-                        rs: n,
-                        cs: 1,
-                    },
-                    Mat {
-                        data: cols,
-                        rs: 1,
-                        cs: n,
-                    },
-                );
+                let (lhs, rhs) = (Mat { data: sm, rs: n, cs: 1 }, Mat { data: cols, rs: 1, cs: n });
                 gemm_into(self.cs, patch, n, dwm, patch, true, lhs, rhs);
             });
         });
@@ -305,24 +243,18 @@ impl StridedOp {
     /// Applies the layer's linear map forwards (`adjoint = false`: down for a strided conv,
     /// up for a transposed one) or its adjoint to every image of `x` (`[batch, ...]`).
     fn apply(&self, wm: &[f32], x: &[f32], adjoint: bool) -> Vec<f32> {
-        let ((ci, pi), (co, po)) = if adjoint {
-            (self.sides().1, self.sides().0)
-        } else {
-            self.sides()
-        };
+        let ((ci, pi), (co, po)) = if adjoint { (self.sides().1, self.sides().0) } else { self.sides() };
         let g = self.chunk();
         let mut out = vec![0f32; self.batch * co * po];
         let up = self.transposed != adjoint;
-        out.par_chunks_mut((g * co * po).max(1))
-            .zip(x.par_chunks((g * ci * pi).max(1)))
-            .for_each(|(o, xi)| {
-                let n = xi.len() / (ci * pi).max(1);
-                if up {
-                    self.geo.up(wm, xi, n, o)
-                } else {
-                    self.geo.down(wm, xi, n, o)
-                }
-            });
+        out.par_chunks_mut((g * co * po).max(1)).zip(x.par_chunks((g * ci * pi).max(1))).for_each(|(o, xi)| {
+            let n = xi.len() / (ci * pi).max(1);
+            if up {
+                self.geo.up(wm, xi, n, o)
+            } else {
+                self.geo.down(wm, xi, n, o)
+            }
+        });
         out
     }
 
@@ -334,34 +266,29 @@ impl StridedOp {
         let ((ci, pi), (co, po)) = self.sides();
         let wlen = geo.cs * geo.patch();
         let len = wlen + co;
-        let groups = (PARTIAL_BUDGET / len)
-            .clamp(1, MIN_CHUNKS)
-            .min(self.batch.max(1));
+        let groups = (PARTIAL_BUDGET / len).clamp(1, MIN_CHUNKS).min(self.batch.max(1));
         let per_group = self.batch.div_ceil(groups).max(1);
         let step = geo.images_per_matrix(per_group);
         let mut partials = vec![0f32; groups * len];
-        partials
-            .par_chunks_mut(len)
-            .enumerate()
-            .for_each(|(grp, part)| {
-                let (dw, db) = part.split_at_mut(wlen);
-                let end = ((grp + 1) * per_group).min(self.batch);
-                let mut b0 = grp * per_group;
-                while b0 < end {
-                    let n = step.min(end - b0);
-                    let xs = &x[b0 * ci * pi..][..n * ci * pi];
-                    let dys = &dy[b0 * co * po..][..n * co * po];
-                    if self.transposed {
-                        geo.weight_grad(xs, dys, n, dw)
-                    } else {
-                        geo.weight_grad(dys, xs, n, dw)
-                    }
-                    for (plane, d) in dys.chunks(po.max(1)).zip((0..co).cycle()) {
-                        db[d] += plane.iter().sum::<f32>();
-                    }
-                    b0 += n;
+        partials.par_chunks_mut(len).enumerate().for_each(|(grp, part)| {
+            let (dw, db) = part.split_at_mut(wlen);
+            let end = ((grp + 1) * per_group).min(self.batch);
+            let mut b0 = grp * per_group;
+            while b0 < end {
+                let n = step.min(end - b0);
+                let xs = &x[b0 * ci * pi..][..n * ci * pi];
+                let dys = &dy[b0 * co * po..][..n * co * po];
+                if self.transposed {
+                    geo.weight_grad(xs, dys, n, dw)
+                } else {
+                    geo.weight_grad(dys, xs, n, dw)
                 }
-            });
+                for (plane, d) in dys.chunks(po.max(1)).zip((0..co).cycle()) {
+                    db[d] += plane.iter().sum::<f32>();
+                }
+                b0 += n;
+            }
+        });
         sum_blocks_in_order(&partials, len)
     }
 
@@ -369,16 +296,9 @@ impl StridedOp {
     fn check(&self, x: &[usize], w: &[usize], b: &[usize]) -> Result<()> {
         let g = self.geo;
         let ((ci, _), (co, _)) = self.sides();
-        let (hi, wi) = if self.transposed {
-            (g.hs, g.ws)
-        } else {
-            (g.hl, g.wl)
-        };
+        let (hi, wi) = if self.transposed { (g.hs, g.ws) } else { (g.hl, g.wl) };
         if x != [self.batch, ci, hi, wi] || w != [g.cs, g.cl, g.k, g.k] || b != [co] {
-            candle_core::bail!(
-                "{}: input {x:?}, weight {w:?}, bias {b:?} do not fit the layer",
-                self.name()
-            );
+            candle_core::bail!("{}: input {x:?}, weight {w:?}, bias {b:?} do not fit the layer", self.name());
         }
         Ok(())
     }
@@ -407,11 +327,7 @@ impl CustomOp3 for StridedOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         self.check(l1.dims(), l2.dims(), l3.dims())?;
-        let (x, wm, bias) = (
-            cpu_values(s1, l1)?,
-            cpu_values(s2, l2)?,
-            cpu_values(s3, l3)?,
-        );
+        let (x, wm, bias) = (cpu_values(s1, l1)?, cpu_values(s2, l2)?, cpu_values(s3, l3)?);
         let mut y = self.apply(wm, x, false);
         let po = self.sides().1 .1.max(1);
         let co = bias.len();
@@ -433,22 +349,12 @@ impl CustomOp3 for StridedOp {
         values!(dy = grad);
         values!(wm = w);
         values!(xv = x);
-        let dx = if x.track_op() {
-            Some(Tensor::from_vec(
-                self.apply(wm, dy, true),
-                x.shape(),
-                x.device(),
-            )?)
-        } else {
-            None
-        };
+        let dx =
+            if x.track_op() { Some(Tensor::from_vec(self.apply(wm, dy, true), x.shape(), x.device())?) } else { None };
         let (dw, db) = if w.track_op() || b.track_op() {
             let mut all = self.param_grads(xv, dy);
             let db = all.split_off(w.elem_count());
-            (
-                Some(Tensor::from_vec(all, w.shape(), w.device())?),
-                Some(Tensor::from_vec(db, b.shape(), b.device())?),
-            )
+            (Some(Tensor::from_vec(all, w.shape(), w.device())?), Some(Tensor::from_vec(db, b.shape(), b.device())?))
         } else {
             (None, None)
         };
@@ -458,56 +364,18 @@ impl CustomOp3 for StridedOp {
 
 /// Runs the op on (x, weight, bias) of a layer with sizes `shape` (`transposed`: PyTorch's
 /// `conv_transpose2d`, else `conv2d`), f32 CPU tensors.
-pub(super) fn run(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    shape: ConvShape,
-    transposed: bool,
-) -> Result<Tensor> {
+pub(super) fn run(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape, transposed: bool) -> Result<Tensor> {
     let (batch, _, h, w) = x.dims4()?;
-    let ConvShape {
-        in_ch,
-        out_ch,
-        k,
-        stride,
-        padding,
-        ..
-    } = shape;
+    let ConvShape { in_ch, out_ch, k, stride, padding, .. } = shape;
     let geo = if transposed {
         let (hl, wl) = (shape.transposed_side(h)?, shape.transposed_side(w)?);
-        Geometry {
-            cs: in_ch,
-            cl: out_ch,
-            k,
-            stride,
-            pad: padding,
-            hs: h,
-            ws: w,
-            hl,
-            wl,
-        }
+        Geometry { cs: in_ch, cl: out_ch, k, stride, pad: padding, hs: h, ws: w, hl, wl }
     } else {
         let (hs, ws) = (shape.strided_side(h)?, shape.strided_side(w)?);
-        Geometry {
-            cs: out_ch,
-            cl: in_ch,
-            k,
-            stride,
-            pad: padding,
-            hs,
-            ws,
-            hl: h,
-            wl: w,
-        }
+        Geometry { cs: out_ch, cl: in_ch, k, stride, pad: padding, hs, ws, hl: h, wl: w }
     };
-    let op = StridedOp {
-        geo,
-        transposed,
-        batch,
-    };
-    x.contiguous()?
-        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+    let op = StridedOp { geo, transposed, batch };
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
 #[cfg(test)]
@@ -516,25 +384,10 @@ mod tests {
 
     #[test]
     fn valid_ranges_match_the_definition() {
-        for (k, stride, pad, n, size) in [
-            (4, 2, 1, 4, 8),
-            (3, 2, 1, 8, 16),
-            (4, 1, 0, 1, 4),
-            (5, 2, 2, 5, 9),
-            (1, 1, 0, 3, 3),
-            (3, 2, 1, 8, 15),
-        ] {
-            let g = Geometry {
-                cs: 1,
-                cl: 1,
-                k,
-                stride,
-                pad,
-                hs: n,
-                ws: n,
-                hl: size,
-                wl: size,
-            };
+        for (k, stride, pad, n, size) in
+            [(4, 2, 1, 4, 8), (3, 2, 1, 8, 16), (4, 1, 0, 1, 4), (5, 2, 2, 5, 9), (1, 1, 0, 3, 3), (3, 2, 1, 8, 15)]
+        {
+            let g = Geometry { cs: 1, cl: 1, k, stride, pad, hs: n, ws: n, hl: size, wl: size };
             for tap in 0..k {
                 let (lo, hi) = g.valid(tap, n, size);
                 for i in 0..n {
