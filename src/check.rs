@@ -2,7 +2,9 @@
 //! within the spec's tolerances and in each metric's better direction (MAE may not rise,
 //! PSNR and SSIM may not fall).
 
-use crate::record::{Manifest, ResultRecord, Role, TrialScore};
+use crate::data::Role;
+use crate::eval::TrialScore;
+use crate::record::{Manifest, ResultRecord};
 use crate::report::{Metric, Space, Steps, Summary};
 use crate::spec::{CheckSpec, Tolerance};
 use serde::{Deserialize, Serialize};
@@ -175,6 +177,6 @@ pub fn update_baseline(dir: &Path, path: &Path, reason: &str) -> anyhow::Result<
         created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         metrics: headline_metrics(&manifest, &records),
     };
-    crate::record::write_atomic(path, &serde_json::to_vec_pretty(&baseline)?)?;
+    crate::common::write_atomic(path, &serde_json::to_vec_pretty(&baseline)?)?;
     Ok(baseline)
 }

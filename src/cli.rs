@@ -358,7 +358,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             std::fs::create_dir_all(root.join(&spec.name).join("slurm"))?;
             match out {
                 Some(file) => {
-                    crate::record::write_atomic(&file, script.as_bytes())
+                    crate::common::write_atomic(&file, script.as_bytes())
                         .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
                     eprintln!("wrote {}: `sbatch {0}` (array only) or `bash {0}` (array and merge)", file.display());
                 }

@@ -11,6 +11,7 @@
 pub mod allocator;
 pub mod check;
 pub mod cli;
+pub mod common;
 pub mod data;
 pub mod eval;
 pub mod models;

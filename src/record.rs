@@ -1,142 +1,15 @@
 //! Result records: one JSON file per cell with its scores and provenance, written atomically.
 
+use crate::common::write_atomic;
+use crate::eval::TrialScore;
 use crate::models::ModelInfo;
+use crate::slip::SlipResult;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::Path;
 
 /// Version of the record layout; bumped when fields change meaning.
 pub const RECORD_SCHEMA: u32 = 1;
-
-/// SHA-256 of `bytes`, lower-case hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    let d = Sha256::digest(bytes);
-    d.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// Writes `bytes` to `path` so that readers see the old file or the whole new one, never a
-/// part: a temporary file in the same folder, fsync, rename, fsync of the folder.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
-    let tmp = temp_path(dir, name);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
-
-/// This machine's host name (empty when it cannot be read).
-pub fn hostname() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .ok()
-        .or_else(|| std::env::var("HOSTNAME").ok())
-        .map(|h| h.trim().to_string())
-        .unwrap_or_default()
-}
-
-/// A temporary file name in `dir` for writing `name`, unique across the hosts, processes and
-/// threads that may write into one shared folder (Slurm tasks on several nodes):
-/// `.<name>.<host>.<pid>.<n>.tmp`.
-pub fn temp_path(dir: &Path, name: &str) -> std::path::PathBuf {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let host: String = hostname().chars().filter(|c| c.is_ascii_alphanumeric() || *c == '-').collect();
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    dir.join(format!(".{name}.{host}.{}.{n}.tmp", std::process::id()))
-}
-
-/// Which part of a study a trial was scored in.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
-#[serde(rename_all = "snake_case")]
-pub enum Role {
-    /// A training trial (scored for the per-object table only).
-    Train,
-    /// A test trial of an object also in train.
-    TestSeen,
-    /// A test trial of an object not in train.
-    TestNovel,
-}
-
-impl Role {
-    /// Whether the role is one of the test roles.
-    pub fn is_test(self) -> bool {
-        self != Role::Train
-    }
-}
-
-/// Scores of one trial per horizon step (index 0 = t+1); each is the mean over the trial's
-/// windows. Metrics not computed for a role are `None`.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
-pub struct StepScores {
-    /// Mean absolute error.
-    pub mae: Vec<f64>,
-    /// Mean absolute error per force axis (x, y, z).
-    pub mae_axis: Vec<[f64; 3]>,
-    /// PSNR, study convention (peak 255 on [0, 1] data).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub psnr_study: Option<Vec<f64>>,
-    /// PSNR, standard convention (peak 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub psnr_standard: Option<Vec<f64>>,
-    /// SSIM, study convention (window 32, zero padding).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ssim_study: Option<Vec<f64>>,
-    /// SSIM, standard convention (11×11 Gaussian, valid region).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ssim_standard: Option<Vec<f64>>,
-}
-
-/// The scores of one trial in one cell.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct TrialScore {
-    /// Trial folder name.
-    pub trial: String,
-    /// Dataset folder (`train` / `test`).
-    pub folder: String,
-    /// Object id.
-    pub object: u32,
-    /// Role in this cell.
-    pub role: Role,
-    /// Windows scored.
-    pub windows: usize,
-    /// Scores on the 48 taxels (image models: their predictions downsampled to 4×4).
-    pub taxels: StepScores,
-    /// Scores on the model's own images (image models only).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub image: Option<StepScores>,
-    /// Stochastic models scored on several samples per window: `taxels` and `image` are then
-    /// the mean over the samples, and this the best of them.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub best_of: Option<BestOf>,
-}
-
-/// Best-of-N scores of a stochastic model, as video-prediction papers report them: per window
-/// and space, the sample with the lowest whole-horizon MAE (against the ground truth, so an
-/// oracle choice), scored with every metric.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct BestOf {
-    /// Samples drawn per window (N > 1).
-    pub samples: usize,
-    /// On the 48 taxels, the best sample chosen by taxel MAE.
-    pub taxels: StepScores,
-    /// On the model's images, the best sample chosen by image MAE.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub image: Option<StepScores>,
-}
 
 /// Predictions at a few horizon steps over one whole test trial, for the figures.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -157,58 +30,10 @@ pub struct TraceStep {
     /// Frame predicted by the first window.
     pub first_frame: usize,
     /// Frames between the predicted frames (`evaluation.test_stride`; 1 is left out).
-    #[serde(default = "one", skip_serializing_if = "is_one")]
+    #[serde(default = "crate::common::one", skip_serializing_if = "crate::common::is_one")]
     pub stride: usize,
     /// Predicted taxels of the frames `first_frame`, `first_frame + stride`, ..., `n × 48`.
     pub values: Vec<f32>,
-}
-
-/// The slip counts of one test trial.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct SlipTrial {
-    /// Trial folder name.
-    pub trial: String,
-    /// Object id.
-    pub object: u32,
-    /// Role in the cell.
-    pub role: Role,
-    /// TP/FP/FN/TN, instances, predicted instances and distances.
-    pub counts: crate::slip::SlipCounts,
-}
-
-/// Slip prediction at one horizon: a forest on the train predictions (or true frames),
-/// scored on every test trial.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct SlipResult {
-    /// Frames ahead the forest classifies (k in t+k).
-    pub horizon: usize,
-    /// Train samples the forest was fitted on.
-    pub samples: usize,
-    /// Of them, slip-labelled.
-    pub slip_samples: usize,
-    /// Forest fit wall time, seconds.
-    pub fit_s: f64,
-    /// Per test trial counts.
-    pub trials: Vec<SlipTrial>,
-    /// The traced trial's alarms A(t) for its test times.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub trace: Option<SlipTrace>,
-}
-
-/// One trial's alarms over time, for the classification figure.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct SlipTrace {
-    /// Trial folder name.
-    pub trial: String,
-    /// Frame of the first test time.
-    pub first_t: usize,
-    /// Frames between test times (1 is left out).
-    #[serde(default = "one", skip_serializing_if = "is_one")]
-    pub stride: usize,
-    /// A(t) for t = first_t, first_t + stride, ...
-    pub alarms: Vec<bool>,
-    /// The trial's slip labels, every frame.
-    pub labels: Vec<bool>,
 }
 
 /// The forest on ground-truth tactile frames, for one fold: the slip reference row.
@@ -234,7 +59,7 @@ impl GroundTruthRecord {
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text =
             std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
-        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "ground-truth slip record", e))
+        serde_json::from_str(&text).map_err(|e| crate::common::damaged(path, "ground-truth slip record", e))
     }
 }
 
@@ -413,7 +238,7 @@ impl ResultRecord {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read result record: {e}", path.display()))?;
         let rec: ResultRecord =
-            serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(path, "result record", e))?;
+            serde_json::from_str(&text).map_err(|e| crate::common::damaged(path, "result record", e))?;
         if rec.schema != RECORD_SCHEMA {
             anyhow::bail!("{}: record schema {} (this build reads {RECORD_SCHEMA})", path.display(), rec.schema);
         }
@@ -504,7 +329,7 @@ impl Manifest {
                 dir.display()
             )
         })?;
-        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "run manifest", e))
+        serde_json::from_str(&text).map_err(|e| crate::common::damaged(&path, "run manifest", e))
     }
 }
 
@@ -551,14 +376,6 @@ impl SweepManifest {
         let path = dir.join(Self::FILE);
         let text = std::fs::read_to_string(&path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
-        serde_json::from_str(&text).map_err(|e| crate::recovery::damaged(&path, "sweep manifest", e))
+        serde_json::from_str(&text).map_err(|e| crate::common::damaged(&path, "sweep manifest", e))
     }
-}
-
-fn one() -> usize {
-    1
-}
-
-fn is_one(n: &usize) -> bool {
-    *n == 1
 }

@@ -10,35 +10,6 @@
 use crate::record::Manifest;
 use std::path::{Path, PathBuf};
 
-/// A file that could not be read back: which file, what it should have been, and why not.
-#[derive(Debug)]
-pub struct DamagedFile {
-    /// The file.
-    pub path: PathBuf,
-    /// What it holds, e.g. `checkpoint` or `result record`.
-    pub what: &'static str,
-    /// The reader's error.
-    pub cause: String,
-}
-
-impl std::fmt::Display for DamagedFile {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}: damaged or unreadable {} ({})", self.path.display(), self.what, self.cause)
-    }
-}
-
-impl std::error::Error for DamagedFile {}
-
-/// A [`DamagedFile`] error for `path`, holding `what`, from the reader's error `cause`.
-pub fn damaged(path: &Path, what: &'static str, cause: impl std::fmt::Display) -> anyhow::Error {
-    anyhow::Error::new(DamagedFile { path: path.to_path_buf(), what, cause: format!("{cause:#}") })
-}
-
-/// Whether a [`DamagedFile`] is somewhere in the error's chain.
-pub fn is_damaged(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| c.is::<DamagedFile>())
-}
-
 /// The spec in a command when its file is not known.
 const PLACEHOLDER: &str = "SPEC.yaml";
 
@@ -108,11 +79,23 @@ pub fn run_recovery(e: anyhow::Error, dir: &Path, name: &str, output_dir: Option
 /// command that recovers when a file was damaged: `--force` for that cell, which discards a
 /// damaged checkpoint and retrains the cell from scratch. Other errors pass unchanged.
 pub fn during_run(e: anyhow::Error, spec: &Path, out: Option<&Path>, index: usize) -> anyhow::Error {
-    if !is_damaged(&e) {
+    if !crate::common::is_damaged(&e) {
         return e;
     }
     anyhow::anyhow!(
         "{e:#}\nto recover, `{}` recomputes the cell (a damaged checkpoint is discarded and the cell retrained from scratch)",
         run_command(&spec.display().to_string(), out, Some(index), true)
     )
+}
+
+/// Reads the manifest of the results folder `dir`; a damaged one is an error with the
+/// command that rewrites it (the spec is guessed from the folder's name).
+pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
+    Manifest::read(dir).map_err(|e| {
+        if !crate::common::is_damaged(&e) {
+            return e;
+        }
+        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("SPEC");
+        run_recovery(e, dir, name, None)
+    })
 }

@@ -6,10 +6,11 @@ use crate::data::scaler::Scaler;
 use crate::data::splits::{self, Fold};
 use crate::data::windows::{build_batch, window_starts};
 use crate::data::{Dataset, ScaledTrial, WindowRef};
+use crate::eval::TrialScore;
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{
-    self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, TrialScore,
+    self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep,
 };
 use crate::report;
 use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
@@ -138,7 +139,7 @@ pub fn load_validated_on(
         spec.device = Some(d.to_string());
     }
     let file = path.display().to_string();
-    match spec::validate(&spec, registry, &file) {
+    match spec::validate(&spec, &registry.names(), &file) {
         Ok(warnings) => Ok((spec, warnings)),
         Err(errors) => {
             let lines: Vec<String> = errors.iter().map(|e| e.to_string()).collect();
@@ -225,7 +226,7 @@ fn run_sweep(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions) ->
         spec: serde_json::to_value(&spec)?,
         settings: manifest_settings,
     };
-    record::write_atomic(&dir.join(record::SweepManifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    crate::common::write_atomic(&dir.join(record::SweepManifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
     let tables = report::report(&dir, &spec.output.formats, None)?;
     Ok(RunOutcome { dir, tables })
 }
@@ -415,7 +416,7 @@ fn run_spec(
     };
     // The manifest depends on the spec and the build only: every partial run writes the same
     // bytes (atomically), so concurrent cells cannot lose each other's writes.
-    record::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
+    crate::common::write_atomic(&dir.join(Manifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
     if opts.select != Selection::All {
         let ran = (0..cells.len()).filter(|&i| opts.select.includes(i)).count();
         let tables = format!(
@@ -471,7 +472,7 @@ fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "schema": record::RECORD_SCHEMA,
     });
     add_device(spec, &mut inputs);
-    record::sha256_hex(inputs.to_string().as_bytes())
+    crate::common::sha256_hex(inputs.to_string().as_bytes())
 }
 
 /// The training key: hash of what a cell's trained weights depend on — the data, its
@@ -500,7 +501,7 @@ fn training_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         "key": "training",
     });
     add_device(spec, &mut inputs);
-    record::sha256_hex(inputs.to_string().as_bytes())
+    crate::common::sha256_hex(inputs.to_string().as_bytes())
 }
 
 /// Adds where the cell computes to a key's inputs: a device other than the CPU, or the
@@ -643,7 +644,7 @@ fn run_cell(
     let steps = slip_steps(spec, horizon);
     let kind = spec.slip.features;
     let mut train_samples: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
-    let mut test_samples: Vec<(usize, crate::record::Role, usize, Vec<Samples>)> = Vec::new();
+    let mut test_samples: Vec<(usize, crate::data::Role, usize, Vec<Samples>)> = Vec::new();
     let mut scores = Vec::new();
     let mut trace = None;
     let jobs = c.fold.scored();
@@ -652,7 +653,7 @@ fn run_cell(
         Some(cache) => {
             let key =
                 serde_json::json!({ "training": training_key, "evaluation": evaluation_key(spec), "horizon": eval_h });
-            cache.get_or(record::sha256_hex(key.to_string().as_bytes()), score)?
+            cache.get_or(crate::common::sha256_hex(key.to_string().as_bytes()), score)?
         }
         None => std::sync::Arc::new(score()?),
     };
@@ -740,7 +741,7 @@ fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples, forest: &Slip
 /// Test trials for a forest from (trial index, role, first test time, samples).
 fn test_trials<'a>(
     study: &'a Study,
-    rows: impl Iterator<Item = (usize, crate::record::Role, usize, &'a Samples)>,
+    rows: impl Iterator<Item = (usize, crate::data::Role, usize, &'a Samples)>,
 ) -> Vec<TestTrial<'a>> {
     rows.map(|(index, role, first_t, samples)| TestTrial {
         index,
@@ -793,7 +794,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     let spec = study.spec;
     let (c, h) = (spec.preprocess.context, spec.preprocess.horizon);
     let file = ground_truth_file(fold);
-    let key = record::sha256_hex(
+    let key = crate::common::sha256_hex(
         serde_json::json!({
             "data_hash": study.ds.hash, "sensor": spec.data.sensor, "preprocess": spec.preprocess,
             "splits": spec.splits, "slip": spec.slip, "fold": fold.holdout,
@@ -820,7 +821,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     let steps = slip_steps(spec, h);
     let mut slip = Vec::new();
     for &k in &steps {
-        let per_trial: Vec<(usize, crate::record::Role, usize, Samples)> = fold
+        let per_trial: Vec<(usize, crate::data::Role, usize, Samples)> = fold
             .test
             .iter()
             .map(|&(i, role)| {
@@ -847,7 +848,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
         slip,
         train_slip_fraction: train.slip_rows() as f64 / train.len().max(1) as f64,
     };
-    record::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
+    crate::common::write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
     eprintln!("ground-truth slip forest: {} train frames, {:.1} % slip", train.len(), 100.0 * rec.train_slip_fraction);
     Ok(())
 }
@@ -872,7 +873,7 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
         None => Ok(fold
             .test
             .iter()
-            .find(|(_, r)| *r == crate::record::Role::TestNovel)
+            .find(|(_, r)| *r == crate::data::Role::TestNovel)
             .or(fold.test.first())
             .map(|&(i, _)| i)
             .expect("a fold has test trials")),
@@ -956,7 +957,7 @@ fn train_model(
     let mut work = || -> anyhow::Result<()> {
         if study.force {
             match train::checkpoint::probe(&dir) {
-                Err(e) if crate::recovery::is_damaged(&e) => {
+                Err(e) if crate::common::is_damaged(&e) => {
                     progress.note(&format!("{e:#}: --force: discarding the checkpoint, retraining from scratch"));
                     train::checkpoint::discard(&dir)?;
                 }
@@ -983,7 +984,7 @@ fn train_model(
         let value = match trained.map(|_| std::fs::read(&report_path)) {
             Some(Ok(bytes)) => {
                 let mut v: serde_json::Value = serde_json::from_slice(&bytes)
-                    .map_err(|e| crate::recovery::damaged(&report_path, "training report", e))?;
+                    .map_err(|e| crate::common::damaged(&report_path, "training report", e))?;
                 v["weights_reused"] = true.into();
                 v
             }
@@ -994,7 +995,7 @@ fn train_model(
             }
             None => {
                 let v = serde_json::to_value(report)?;
-                record::write_atomic(&report_path, &serde_json::to_vec_pretty(&v)?)?;
+                crate::common::write_atomic(&report_path, &serde_json::to_vec_pretty(&v)?)?;
                 v
             }
         };
@@ -1032,7 +1033,7 @@ fn fit_closed_form(
     let dir = &settings.checkpoint_dir;
     std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
     let meta = std::collections::HashMap::from([("tag".to_string(), settings.tag.clone())]);
-    train::checkpoint::save_tensors(
+    crate::common::tensors::save_tensors(
         &dir.join(train::checkpoint::BEST),
         &train::checkpoint::named_weights(fitted),
         meta,

@@ -5,8 +5,9 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use tactile_bench::data::Role;
 use tactile_bench::models::Registry;
-use tactile_bench::record::{Manifest, ResultRecord, Role};
+use tactile_bench::record::{Manifest, ResultRecord};
 use tactile_bench::runner::{run, RunOptions};
 
 fn spec_yaml(root: &Path, models: &[&str]) -> String {
@@ -97,7 +98,7 @@ fn synthetic_study_writes_records_and_tables_that_report_reproduces() {
 fn first_test_trial<'a>(
     spec_path: &Path,
     rec: &'a ResultRecord,
-) -> (&'a tactile_bench::record::TrialScore, tactile_bench::data::ScaledTrial) {
+) -> (&'a tactile_bench::eval::TrialScore, tactile_bench::data::ScaledTrial) {
     let spec = tactile_bench::spec::load_spec(spec_path).unwrap();
     let ds = tactile_bench::data::source::load_dataset(&spec.data, &spec.preprocess).unwrap();
     let train: Vec<_> = ds.trials.iter().filter(|t| t.folder == "train").collect();

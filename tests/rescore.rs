@@ -24,7 +24,7 @@ fn spec(root: &Path, name: &str, extra: &str) -> PathBuf {
         common::synthetic_data_yaml(root)
     );
     let path =
-        root.join(format!("{name}-{}.yaml", tactile_bench::record::sha256_hex(extra.as_bytes()).get(..8).unwrap()));
+        root.join(format!("{name}-{}.yaml", tactile_bench::common::sha256_hex(extra.as_bytes()).get(..8).unwrap()));
     std::fs::write(&path, yaml).unwrap();
     path
 }

@@ -11,7 +11,7 @@ fn parse_err(yaml: &str) -> String {
 
 fn validate_err(yaml: &str) -> String {
     let spec = parse_spec(yaml, "spec.yaml").expect("parses");
-    let errors = validate(&spec, &Registry::builtin(), "spec.yaml").expect_err("spec must be invalid");
+    let errors = validate(&spec, &Registry::builtin().names(), "spec.yaml").expect_err("spec must be invalid");
     errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n")
 }
 
@@ -22,7 +22,7 @@ fn defaults_reproduce_the_study_windows_with_an_honest_scaler() {
     assert!(spec.preprocess.smoothing && spec.preprocess.offset);
     assert_eq!(spec.preprocess.scaler_fit, ScalerFit::Train);
     assert_eq!(spec.seeds, vec![42]);
-    assert!(validate(&spec, &Registry::builtin(), "spec.yaml").unwrap().is_empty());
+    assert!(validate(&spec, &Registry::builtin().names(), "spec.yaml").unwrap().is_empty());
 }
 
 #[test]
@@ -81,11 +81,11 @@ fn study_models_missing_from_the_build_are_warnings_not_errors() {
     registry.register("persistence", |cfg| Registry::builtin().build("persistence", cfg));
     let spec = parse_spec("name: t\nmodels: [{name: persistence}, {name: svg}]\n", "s").unwrap();
     // A build registering only persistence runs it and warns about the study's SVG.
-    let warnings = validate(&spec, &registry, "s").unwrap();
+    let warnings = validate(&spec, &registry.names(), "s").unwrap();
     assert_eq!(warnings.len(), 1);
     assert!(warnings[0].contains("models[1]: model \"svg\" is not registered in this build"), "{warnings:?}");
     // The built-in registry has every study model.
-    assert!(validate(&spec, &Registry::builtin(), "s").unwrap().is_empty());
+    assert!(validate(&spec, &Registry::builtin().names(), "s").unwrap().is_empty());
     assert_eq!(Registry::builtin().planned().count(), 0);
 }
 
@@ -106,8 +106,8 @@ fn every_error_is_reported_at_once() {
 #[test]
 fn a_wall_clock_budget_is_warned_about() {
     let spec = parse_spec("name: t\nmodels: [{name: mlp, training: {time_budget_s: 60}}]\n", "s").unwrap();
-    let warnings = validate(&spec, &Registry::builtin(), "s").unwrap();
+    let warnings = validate(&spec, &Registry::builtin().names(), "s").unwrap();
     assert!(warnings.iter().any(|w| w.contains("training.time_budget_s") && w.contains("wall-clock")), "{warnings:?}");
     let without = parse_spec("name: t\nmodels: [{name: mlp, training: {epochs: 3}}]\n", "s").unwrap();
-    assert!(validate(&without, &Registry::builtin(), "s").unwrap().is_empty());
+    assert!(validate(&without, &Registry::builtin().names(), "s").unwrap().is_empty());
 }

@@ -30,7 +30,7 @@ pub fn cache_key(data_hash: &str, sensor: u8, p: &PreprocessSpec) -> String {
         "format={};data={data_hash};sensor={sensor};offset={};angles={angles};smoothing={};window={window}",
         MAGIC[7], p.offset, p.smoothing
     );
-    crate::record::sha256_hex(text.as_bytes())
+    crate::common::sha256_hex(text.as_bytes())
 }
 
 /// The cache file for `key` in `dir`.
@@ -54,7 +54,7 @@ pub fn write_cache(path: &Path, key: &str, trials: &[Trial], notes: &[String]) -
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("cache");
-    let tmp = crate::record::temp_path(dir, name);
+    let tmp = crate::common::temp_path(dir, name);
     let result = write_synced(&tmp, &encode_file(key, trials, notes))
         .and_then(|()| std::fs::rename(&tmp, path).map_err(anyhow::Error::from));
     if result.is_err() {

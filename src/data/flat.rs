@@ -69,13 +69,9 @@ impl TrialFiles {
     }
 }
 
-/// The default of `data.max_misalignment`: the public dataset's streams differ by one row
-/// in 19 trials.
-pub const DEFAULT_MAX_MISALIGNMENT: usize = 2;
-
-/// [`load_flat_aligned`] with the default bound, [`DEFAULT_MAX_MISALIGNMENT`].
+/// [`load_flat_aligned`] with the default bound, [`crate::spec::DEFAULT_MAX_MISALIGNMENT`].
 pub fn load_flat(dir: &Path, sensor: u8) -> Result<(Vec<RawTrial>, String, Vec<String>)> {
-    load_flat_aligned(dir, sensor, DEFAULT_MAX_MISALIGNMENT)
+    load_flat_aligned(dir, sensor, crate::spec::DEFAULT_MAX_MISALIGNMENT)
 }
 
 /// Loads every trial of the flat dataset in `dir`, reading `xela_sensor{sensor}.csv`.

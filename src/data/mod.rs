@@ -1,6 +1,7 @@
 //! The tactile data: the public flat dataset or the built-in synthetic one, aligned,
 //! preprocessed (STUDY §1–2), scaled, windowed, and shown to models as taxels or images.
 
+pub mod batch;
 pub mod cache;
 pub mod fetch;
 pub mod flat;
@@ -12,6 +13,9 @@ pub mod source;
 pub mod splits;
 pub mod synthetic;
 pub mod windows;
+
+pub use batch::{Batch, Representation};
+pub use splits::Role;
 
 use serde::{Deserialize, Serialize};
 

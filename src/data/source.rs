@@ -102,7 +102,7 @@ fn load_synthetic(data: &DataSpec, pre: &PreprocessSpec) -> Dataset {
     let settings = serde_json::to_vec(&data.synthetic).expect("synthetic settings serialise");
     Dataset {
         trials: prepare_all(&raw, pre),
-        hash: crate::record::sha256_hex(&settings),
+        hash: crate::common::sha256_hex(&settings),
         source: format!("synthetic(seed={})", data.synthetic.seed),
         notes: Vec::new(),
     }

@@ -3,9 +3,28 @@
 //! naming its key path).
 
 use super::Dataset;
-use crate::record::Role;
 use crate::spec::{SplitsSpec, TrialSelector};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
+
+/// Which part of a study a trial was scored in.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// A training trial (scored for the per-object table only).
+    Train,
+    /// A test trial of an object also in train.
+    TestSeen,
+    /// A test trial of an object not in train.
+    TestNovel,
+}
+
+impl Role {
+    /// Whether the role is one of the test roles.
+    pub fn is_test(self) -> bool {
+        self != Role::Train
+    }
+}
 
 /// One train/test division of the trials.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,9 +1,9 @@
 //! Windowing (STUDY §2.5) and batching: `context + horizon` consecutive frames of one
 //! trial, never crossing a trial boundary, turned into model tensors.
 
+use super::{Batch, Representation};
 use crate::data::image::{Bicubic, CHANNELS};
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM};
-use crate::models::{Batch, Representation};
 use crate::spec::WindowStarts;
 use candle_core::{Device, Result, Tensor};
 

@@ -3,17 +3,20 @@
 //! the trial's windows. Aggregation over trials, objects and seeds happens in [`crate::report`].
 
 pub mod metrics;
+mod scores;
 pub mod ssim;
 
 use crate::data::image::{image_to_taxels, taxels_to_image};
 use crate::data::windows::{build_batch, window_starts};
+use crate::data::Role;
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM, TAXELS};
 use crate::models::{Mode, Model, Representation};
-use crate::record::{BestOf, Role, StepScores};
 use crate::spec::WindowStarts;
 use candle_core::Device;
 use metrics::PsnrConvention;
 use ssim::{Ssim, SsimConvention};
+
+pub use scores::{BestOf, StepScores, TrialScore};
 
 /// Image side on which taxel-space SSIM is computed: both frames are upsampled bicubically
 /// to this size (SSIM needs an image; 32 is the study's image size).

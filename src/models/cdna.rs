@@ -472,7 +472,7 @@ impl Model for Cdna {
     /// states against the true poses p_c .. p_{c+h-1}.
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
         let (frames, states) = self.run(batch, Mode::Train)?;
-        let frame_loss = crate::train::loss::horizon_loss(kind, &frames, &batch.target()?)?;
+        let frame_loss = super::loss::horizon_loss(kind, &frames, &batch.target()?)?;
         let predicted = Cdna::horizon_states(batch, &states)?;
         let truth = batch.poses.narrow(1, batch.context, batch.horizon)?.to_dtype(DType::F32)?;
         let state_loss = (predicted - truth)?.sqr()?.mean_all()?;

@@ -11,6 +11,7 @@ pub mod fast;
 pub mod fastmath;
 pub mod fused;
 pub mod layers;
+pub mod loss;
 pub mod lstm_sequence;
 pub mod mlp;
 pub mod mlp_ac;
@@ -25,34 +26,12 @@ pub mod rollout;
 pub mod svg;
 pub mod torch_import;
 
+pub use crate::data::{Batch, Representation};
 pub use registry::{Constructor, Registry};
 
 use crate::spec::LossKind;
 use candle_core::{Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
-
-/// How a model sees a tactile frame.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case", tag = "kind")]
-pub enum Representation {
-    /// The 48 taxel values (x1..x16, y1..y16, z1..z16): tensors `[B, T, 48]`.
-    Taxels,
-    /// The 4×4×3 grid upsampled bicubically to `size`×`size`: tensors `[B, T, 3, S, S]`.
-    Image {
-        /// Side of the square image.
-        size: usize,
-    },
-}
-
-impl Representation {
-    /// Short label for tables: `taxels` or `image 32`.
-    pub fn label(&self) -> String {
-        match self {
-            Representation::Taxels => "taxels".into(),
-            Representation::Image { size } => format!("image {size}"),
-        }
-    }
-}
 
 /// The feature flags of the study's first table (STUDY §4).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
@@ -120,41 +99,6 @@ pub enum Mode {
     Train,
     /// Evaluation: only the context frames and the poses may be used.
     Eval,
-}
-
-/// A batch of windows in a model's representation.
-#[derive(Debug, Clone)]
-pub struct Batch {
-    /// All `context + horizon` frames: `[B, T, 48]` or `[B, T, 3, S, S]`.
-    pub frames: Tensor,
-    /// All `context + horizon` poses, normalised: `[B, T, P]`.
-    pub poses: Tensor,
-    /// Context frames c.
-    pub context: usize,
-    /// Predicted frames h.
-    pub horizon: usize,
-}
-
-impl Batch {
-    /// Windows in the batch.
-    pub fn len(&self) -> usize {
-        self.frames.dims()[0]
-    }
-
-    /// Whether the batch holds no window.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// The context frames: `[B, c, ...]`.
-    pub fn context_frames(&self) -> Result<Tensor> {
-        self.frames.narrow(1, 0, self.context)
-    }
-
-    /// The frames to be predicted: `[B, h, ...]`.
-    pub fn target(&self) -> Result<Tensor> {
-        self.frames.narrow(1, self.context, self.horizon)
-    }
 }
 
 /// The windows a model fitted in closed form ([`Model::fit_closed_form`]) learns from: the
@@ -243,7 +187,7 @@ pub trait Model: Send + Sync {
     /// predictions of a [`Mode::Train`] forward pass; a model whose objective differs (a KL
     /// term, every rollout step) overrides it.
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
-        crate::train::loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
+        loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
     }
 
     /// Tells the model how many optimiser steps training has taken before the next batch

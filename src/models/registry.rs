@@ -1,16 +1,10 @@
 //! The one place that names concrete models: spec names → constructors.
 
 use super::{Model, ModelConfig};
+use crate::spec::{not_registered_reason, residual_option, STUDY_MODELS};
 
 /// Builds a model for one cell of a study.
 pub type Constructor = Box<dyn Fn(&ModelConfig) -> anyhow::Result<Box<dyn Model>> + Send + Sync>;
-
-/// The spec names of the study's nine models (STUDY §4). A spec naming one that a registry
-/// lacks (a plugin build that registers only some) runs the others and says so.
-pub const STUDY_MODELS: [&str; 9] = ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"];
-
-/// Why a study model is missing from a registry.
-const NOT_REGISTERED: &str = "a model of the study not registered in this build";
 
 /// Spec names mapped to constructors, in registration order.
 pub struct Registry {
@@ -59,13 +53,13 @@ impl Registry {
     }
 
     /// Why a study model ([`STUDY_MODELS`]) is missing from this registry, if `name` is one.
-    pub fn planned_reason(&self, name: &str) -> Option<&str> {
-        (STUDY_MODELS.contains(&name) && !self.contains(name)).then_some(NOT_REGISTERED)
+    pub fn planned_reason(&self, name: &str) -> Option<&'static str> {
+        not_registered_reason(name, &self.names())
     }
 
     /// Study models this registry lacks, with the reason.
     pub fn planned(&self) -> impl Iterator<Item = (&str, &str)> {
-        STUDY_MODELS.into_iter().filter(|n| !self.contains(n)).map(|n| (n, NOT_REGISTERED))
+        STUDY_MODELS.into_iter().filter_map(|n| self.planned_reason(n).map(|r| (n, r)))
     }
 
     /// Registered names, in registration order.
@@ -86,15 +80,5 @@ impl Registry {
             return build(&ModelConfig { options, ..cfg.clone() });
         }
         Ok(Box::new(super::residual::Residual::new(build(&ModelConfig { options, ..cfg.clone() })?)?))
-    }
-}
-
-/// The `residual` option of a model's options (default `false`), and the options without it.
-pub fn residual_option(name: &str, options: &serde_yaml_ng::Mapping) -> anyhow::Result<(bool, serde_yaml_ng::Mapping)> {
-    let mut rest = options.clone();
-    match rest.remove("residual") {
-        None => Ok((false, rest)),
-        Some(serde_yaml_ng::Value::Bool(b)) => Ok((b, rest)),
-        Some(other) => anyhow::bail!("options of model {name}: residual: expected true or false, got {other:?}"),
     }
 }

@@ -93,7 +93,7 @@ impl Ridge {
         for chunk in windows.chunks(w.batch_size.max(1)) {
             let batch = (w.make_batch)(chunk)?;
             let pred = self.forward(&batch, Mode::Eval)?;
-            let loss = crate::train::loss::horizon_loss(w.loss, &pred, &batch.target()?)?.to_scalar::<f32>()?;
+            let loss = super::loss::horizon_loss(w.loss, &pred, &batch.target()?)?.to_scalar::<f32>()?;
             sum += loss as f64 * chunk.len() as f64;
             n += chunk.len();
         }

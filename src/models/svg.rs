@@ -638,7 +638,7 @@ impl Model for Svg {
         let (pred, kl) = self.teacher_forced(batch)?;
         let t = batch.context + batch.horizon;
         let target = batch.frames.narrow(1, 1, t - 1)?;
-        let recon = (crate::train::loss::horizon_loss(kind, &pred, &target)? * (t - 1) as f64)?;
+        let recon = (super::loss::horizon_loss(kind, &pred, &target)? * (t - 1) as f64)?;
         recon + (kl * (BETA / batch.len() as f64))?
     }
 }

@@ -18,7 +18,9 @@
 //! pairs as the units, as a user comparing two models over seeds and trials does.
 
 use super::aggregate::{Metric, Space};
-use crate::record::{ResultRecord, Role, StepScores};
+use crate::data::Role;
+use crate::eval::StepScores;
+use crate::record::ResultRecord;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;

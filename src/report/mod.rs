@@ -55,7 +55,7 @@ pub struct Results {
 /// Reads a results folder's manifest and records. A damaged file is an error naming it and
 /// the command that recovers it ([`crate::recovery`]).
 pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
-    let manifest = read_manifest(dir)?;
+    let manifest = recovery::read_manifest(dir)?;
     let records = manifest
         .records
         .iter()
@@ -72,18 +72,6 @@ pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(Results { manifest, records, ground_truth })
-}
-
-/// Reads the manifest of the results folder `dir`; a damaged one is an error with the
-/// command that rewrites it (the spec is guessed from the folder's name).
-pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
-    Manifest::read(dir).map_err(|e| {
-        if !recovery::is_damaged(&e) {
-            return e;
-        }
-        let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("SPEC");
-        recovery::run_recovery(e, dir, name, None)
-    })
 }
 
 /// Whether `dir` is the folder of a label-sensitivity study (it holds `sweep.json`).
@@ -119,11 +107,11 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
         if format == Format::Csv {
             for t in tables {
                 let path = dir.join(file_name(format, Some(t)));
-                crate::record::write_atomic(&path, render::csv(t)?.as_bytes())?;
+                crate::common::write_atomic(&path, render::csv(t)?.as_bytes())?;
             }
         } else {
             let path = dir.join(file_name(format, None));
-            crate::record::write_atomic(&path, render(tables, format)?.as_bytes())?;
+            crate::common::write_atomic(&path, render(tables, format)?.as_bytes())?;
         }
     }
     match TERMINAL_WIDTH.load(std::sync::atomic::Ordering::Relaxed) {
@@ -135,7 +123,7 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
 /// The table formats the spec of a results folder asks for (`output.formats`), else every
 /// format.
 pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
-    let spec = if is_sweep(dir) { SweepManifest::read(dir)?.spec } else { read_manifest(dir)?.spec };
+    let spec = if is_sweep(dir) { SweepManifest::read(dir)?.spec } else { recovery::read_manifest(dir)?.spec };
     Ok(serde_json::from_value(spec["output"]["formats"].clone())
         .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
 }

@@ -5,8 +5,9 @@
 //! The table shows the mean over test objects and, for the score, the worst and best object.
 
 use super::Table;
-use crate::record::{GroundTruthRecord, Manifest, ResultRecord, SlipResult, SlipTrace};
+use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
 use crate::slip::SlipCounts;
+use crate::slip::{SlipResult, SlipTrace};
 use std::collections::BTreeMap;
 use std::path::Path;
 

@@ -3,7 +3,9 @@
 use super::aggregate::{Draw, Metric, Space, Stat, Steps, Summary};
 use super::compare::{self, CompareOptions, Split};
 use super::Table;
-use crate::record::{Manifest, ResultRecord, Role, TrialScore};
+use crate::data::Role;
+use crate::eval::TrialScore;
+use crate::record::{Manifest, ResultRecord};
 
 /// Formats a statistic: `mean` for one seed, `mean ± std` for several; `—` when absent.
 fn cell(stat: Option<Stat>, scale: f64, decimals: usize) -> String {

@@ -36,12 +36,12 @@ pub struct Holder {
 
 impl Holder {
     fn me() -> Self {
-        Holder { pid: std::process::id(), host: crate::record::hostname(), started_unix: now() }
+        Holder { pid: std::process::id(), host: crate::common::hostname(), started_unix: now() }
     }
 
     /// Whether the holder still runs; a holder on another host is taken to run.
     fn alive(&self) -> bool {
-        if self.host != crate::record::hostname() {
+        if self.host != crate::common::hostname() {
             return true;
         }
         let Ok(pid) = libc::pid_t::try_from(self.pid) else { return false };
@@ -135,7 +135,7 @@ fn create(path: &Path) -> anyhow::Result<Option<CellLock>> {
     let dir = path.parent().expect("a lock file in a folder");
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("cell.lock");
-    let tmp = crate::record::temp_path(dir, name);
+    let tmp = crate::common::temp_path(dir, name);
     std::fs::write(&tmp, serde_json::to_vec(&Holder::me())?).with_context(|| format!("writing {}", tmp.display()))?;
     let linked = std::fs::hard_link(&tmp, path);
     let _ = std::fs::remove_file(&tmp);
@@ -195,7 +195,7 @@ mod tests {
         let mut child = std::process::Command::new("true").spawn().unwrap();
         let dead = child.id();
         child.wait().unwrap();
-        write_holder(&path, &Holder { pid: dead, host: crate::record::hostname(), started_unix: 1 });
+        write_holder(&path, &Holder { pid: dead, host: crate::common::hostname(), started_unix: 1 });
         let Lock::Mine(_lock) = try_lock(&path).unwrap() else { panic!("a stale lock is taken over") };
         assert_eq!(read(&path).unwrap().unwrap().pid, std::process::id());
         let other = lock_path(dir.path(), "pmn-seed42");

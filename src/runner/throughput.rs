@@ -173,7 +173,7 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
     all.retain(|old| !measured.iter().any(|new| new.model == old.model && new.device == old.device));
     all.extend(measured.iter().cloned());
     std::fs::create_dir_all(&dir)?;
-    record::write_atomic(&dir.join(FILE), &serde_json::to_vec_pretty(&all)?)?;
+    crate::common::write_atomic(&dir.join(FILE), &serde_json::to_vec_pretty(&all)?)?;
     Ok(format!("{}written to {}\n", table(&measured), dir.join(FILE).display()))
 }
 

@@ -1,6 +1,6 @@
 //! The CUSUM change detector on frame-to-frame changes, with the slip duration rule.
 
-use super::spec::{Sided, SlipDuration, SlipSpec};
+use crate::spec::{Sided, SlipDuration, SlipSpec};
 
 /// Runs the detector over a gap-free series `z`; returns (labels, statistic) per frame.
 ///

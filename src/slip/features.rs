@@ -1,22 +1,13 @@
 //! Forest inputs per tactile frame: the 48 scaled taxels, optionally with their change from
 //! the previous frame.
 
+use crate::spec::SlipFeatures;
 use ndarray::Array2;
-use serde::{Deserialize, Serialize};
 
 /// Values per tactile frame.
 pub const FRAME_DIM: usize = 48;
 
-/// Which values describe a frame for the forest.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum SlipFeatures {
-    /// The frame and its change from the previous frame (96 values).
-    FrameAndDelta,
-    /// The frame alone (48 values).
-    Frame,
-}
-
+/// The forest's inputs per frame ([`SlipFeatures`] is chosen in the spec).
 impl SlipFeatures {
     /// Values per sample.
     pub fn dim(self) -> usize {

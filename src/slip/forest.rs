@@ -17,8 +17,8 @@ use linfa::traits::{Fit, PredictInplace};
 use ndarray::{Array1, ArrayBase, Data, Ix2};
 use ndarray_biosphere as nd17;
 
-use super::spec::{ClassWeight, FeaturesPerSplit, ForestSpec};
 use super::trees::Trees;
+use crate::spec::{ClassWeight, FeaturesPerSplit, ForestSpec};
 
 /// Errors of fitting or using a [`SlipForest`].
 #[derive(Debug, thiserror::Error)]

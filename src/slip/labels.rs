@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 
 use super::cusum::detect;
-use super::spec::SlipSpec;
+use crate::spec::SlipSpec;
 
 /// The labels of one trial and what they were computed from.
 #[derive(Clone, Debug, PartialEq)]

@@ -39,14 +39,17 @@ pub mod forest;
 pub mod labels;
 pub mod pipeline;
 pub mod plots;
+mod results;
 pub mod score;
-mod spec;
 pub mod store;
 pub mod synthetic;
 pub mod trees;
 
-pub use features::{frame_features, SlipFeatures};
+pub use crate::spec::{
+    ClassWeight, FeaturesPerSplit, ForestSpec, Sided, SlipDuration, SlipFeatures, SlipGrid, SlipSpec, SlipSweep,
+};
+pub use features::frame_features;
 pub use forest::{SlipForest, SlipForestError, SlipForestParams};
 pub use labels::{calibrate, slip_labels, summarize, LabelSummary, SlipLabels, TrialLabelInfo};
+pub use results::{SlipResult, SlipTrace, SlipTrial};
 pub use score::{SlipCounts, SlipScore};
-pub use spec::{ClassWeight, FeaturesPerSplit, ForestSpec, Sided, SlipDuration, SlipGrid, SlipSpec, SlipSweep};

@@ -3,9 +3,9 @@
 //! the per-trial counts of the score. Alignment as in the module docs of [`crate::slip`].
 
 use super::features::push_features;
-use super::{ForestSpec, SlipCounts, SlipFeatures, SlipForest, SlipForestParams};
+use super::{ForestSpec, SlipCounts, SlipFeatures, SlipForest, SlipForestParams, SlipResult, SlipTrace, SlipTrial};
+use crate::data::Role;
 use crate::data::TACTILE_DIM;
-use crate::record::{Role, SlipResult, SlipTrace, SlipTrial};
 use linfa::prelude::{Fit, Predict};
 use ndarray::{Array1, Array2};
 

@@ -9,7 +9,7 @@ use anyhow::Result;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::report::plot::{span, with_ext, write_png, write_svg};
+use crate::common::figure::{span, with_ext, write_png, write_svg};
 
 const SLIP_SHADE: RGBColor = RGBColor(255, 200, 200);
 

@@ -14,7 +14,7 @@
 use super::pipeline::Samples;
 use super::trees::{TreeArrays, Trees};
 use super::{ForestSpec, SlipFeatures, SlipForest};
-use crate::train::checkpoint::{load_tensors_of, save_tensors};
+use crate::common::tensors::{load_tensors_of, save_tensors};
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;

@@ -2,7 +2,7 @@
 
 use ndarray::{Array1, Array2};
 
-use super::features::SlipFeatures;
+use crate::spec::SlipFeatures;
 
 /// xorshift64* uniform numbers in [0, 1): deterministic on every platform.
 struct Uniform(u64);

@@ -5,10 +5,14 @@
 //! [`validate`] checks values and names the key path of anything wrong.
 
 mod load;
+mod slip;
 mod validate;
 
 pub use load::{load_spec, parse_spec, SpecError};
-pub use validate::validate;
+pub use slip::{
+    ClassWeight, FeaturesPerSplit, ForestSpec, Sided, SlipDuration, SlipFeatures, SlipGrid, SlipSpec, SlipSweep,
+};
+pub use validate::{not_registered_reason, residual_option, validate, STUDY_MODELS};
 
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -50,7 +54,7 @@ pub struct Spec {
     pub check: CheckSpec,
     /// Slip labels, forests and the slip score (STUDY §3, §7).
     #[serde(default)]
-    pub slip: crate::slip::SlipSpec,
+    pub slip: SlipSpec,
     /// Where models train and predict: `cpu` (default) or `cuda:N` (GPU N; needs a build
     /// with the `cuda` feature).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -180,11 +184,15 @@ pub struct DataSpec {
     pub max_misalignment: usize,
 }
 
+/// The default of `data.max_misalignment`: the public dataset's streams differ by one row
+/// in 19 trials.
+pub const DEFAULT_MAX_MISALIGNMENT: usize = 2;
+
 fn default_sensor() -> u8 {
     1
 }
 fn default_max_misalignment() -> usize {
-    crate::data::flat::DEFAULT_MAX_MISALIGNMENT
+    DEFAULT_MAX_MISALIGNMENT
 }
 fn is_default_max_misalignment(n: &usize) -> bool {
     *n == default_max_misalignment()
@@ -756,7 +764,7 @@ impl Spec {
             m.remove("slurm");
         }
         let json = serde_json::to_vec(&canonical(value)).expect("json");
-        crate::record::sha256_hex(&json)
+        crate::common::sha256_hex(&json)
     }
 
     /// The device of `device:` (validated by [`validate`]): CPU, or the CUDA GPU it names.

@@ -1,14 +1,35 @@
 //! Value checks on a parsed spec; each error names the key path and what was expected.
 
 use super::{DataSource, Spec, SpecError};
-use crate::models::Registry;
 
-/// Checks every value of `spec` that can be checked without the data.
+/// The spec names of the study's nine models (STUDY §4). A spec naming one that a build does
+/// not register (a plugin build that registers only some) runs the others and says so.
+pub const STUDY_MODELS: [&str; 9] = ["mlp", "mlp_ac", "actp", "actvp", "pmn", "pmn_ac", "pmn_ac_na", "svg", "cdna"];
+
+/// Why `name` is missing from a build that registers `registered`, when it is a study model
+/// ([`STUDY_MODELS`]) the build lacks.
+pub fn not_registered_reason(name: &str, registered: &[&str]) -> Option<&'static str> {
+    (STUDY_MODELS.contains(&name) && !registered.contains(&name))
+        .then_some("a model of the study not registered in this build")
+}
+
+/// The `residual` option of a model's options (default `false`), and the options without it.
+pub fn residual_option(name: &str, options: &serde_yaml_ng::Mapping) -> anyhow::Result<(bool, serde_yaml_ng::Mapping)> {
+    let mut rest = options.clone();
+    match rest.remove("residual") {
+        None => Ok((false, rest)),
+        Some(serde_yaml_ng::Value::Bool(b)) => Ok((b, rest)),
+        Some(other) => anyhow::bail!("options of model {name}: residual: expected true or false, got {other:?}"),
+    }
+}
+
+/// Checks every value of `spec` that can be checked without the data; `registered` are the
+/// model names of this build ([`crate::models::Registry::names`]).
 ///
 /// Returns the warnings (models of the study not registered in this build) or every error
 /// found, each naming its key path. Checks that need the data (a split that selects no
 /// trial, an object id that does not exist) happen when the data is loaded.
-pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<String>, Vec<SpecError>> {
+pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<String>, Vec<SpecError>> {
     let mut errors = Vec::new();
     let mut warnings = Vec::new();
     let mut err = |path: &str, message: String| {
@@ -88,15 +109,15 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
     }
     for (i, m) in spec.models.iter().enumerate() {
         let path = format!("models[{i}]");
-        if !registry.contains(&m.name) {
-            match registry.planned_reason(&m.name) {
+        if !registered.contains(&m.name.as_str()) {
+            match not_registered_reason(&m.name, registered) {
                 Some(reason) => warnings.push(format!(
                     "{path}: model {:?} is not registered in this build ({reason}); its row is left out",
                     m.name
                 )),
                 None => err(
                     &format!("{path}.name"),
-                    format!("model {:?} is not registered; registered models: {}", m.name, registry.names().join(", ")),
+                    format!("model {:?} is not registered; registered models: {}", m.name, registered.join(", ")),
                 ),
             }
         }
@@ -106,7 +127,7 @@ pub fn validate(spec: &Spec, registry: &Registry, file: &str) -> Result<Vec<Stri
             }
         }
         check_overrides(&mut err, &format!("{path}.training"), &m.training);
-        if let Err(e) = crate::models::registry::residual_option(&m.name, &m.options) {
+        if let Err(e) = residual_option(&m.name, &m.options) {
             err(&format!("{path}.options.residual"), format!("{e:#}"));
         }
         if let Some(j) = spec.models[..i].iter().position(|o| o.cell_name() == m.cell_name()) {

@@ -193,7 +193,7 @@ impl StreamPredictor {
     /// record, its forests from `forests/` (their saved trees: milliseconds), the preprocessing from the
     /// manifest's spec.
     pub fn load(dir: &Path, model: Option<&str>, registry: &Registry, opts: &StreamOptions) -> anyhow::Result<Self> {
-        let manifest = crate::report::read_manifest(dir)?;
+        let manifest = crate::recovery::read_manifest(dir)?;
         let manifest_path = dir.join(Manifest::FILE);
         let spec: Spec = serde_json::from_value(manifest.spec.clone())
             .with_context(|| format!("{}: the spec in the manifest does not parse", manifest_path.display()))?;

@@ -50,7 +50,7 @@ pub fn quantile(sorted: &[Duration], q: f64) -> Duration {
 /// Replays the trial folder `trial` (of the flat dataset) through cell `opts.model` of the
 /// results folder `results`.
 pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOptions) -> anyhow::Result<Replay> {
-    let manifest = crate::report::read_manifest(results)?;
+    let manifest = crate::recovery::read_manifest(results)?;
     let spec: Spec = serde_json::from_value(manifest.spec.clone()).with_context(|| {
         format!("{}: the spec in the manifest does not parse", results.join(Manifest::FILE).display())
     })?;

@@ -6,6 +6,7 @@
 //! - `last.safetensors`: the weights after the last finished epoch and Adam's moments.
 //! - `state.json`: [`TrainState`], written last: it is what a resume trusts.
 
+use crate::common::tensors::TensorFile;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
@@ -60,10 +61,10 @@ pub struct PartialEpoch {
     pub windows: usize,
 }
 
-/// Writes `bytes` to `path` atomically ([`crate::record::write_atomic`]), naming the file in
+/// Writes `bytes` to `path` atomically ([`crate::common::write_atomic`]), naming the file in
 /// errors.
 fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    crate::record::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
+    crate::common::write_atomic(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// The variables of `varmap` as named tensors, in name order.
@@ -79,34 +80,10 @@ pub fn named_weights(varmap: &VarMap) -> Vec<(String, Tensor)> {
     v
 }
 
-/// Writes `tensors` with string `metadata` as a safetensors file, atomically.
-pub fn save_tensors(
-    path: &Path,
-    tensors: &[(String, Tensor)],
-    metadata: HashMap<String, String>,
-) -> anyhow::Result<()> {
-    let bytes = safetensors::tensor::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(metadata))
-        .with_context(|| format!("serialising {}", path.display()))?;
-    write_atomic(path, &bytes)
-}
-
-/// Tensors and string metadata of a safetensors file.
-pub type TensorFile = (HashMap<String, Tensor>, HashMap<String, String>);
-
 /// Reads a checkpoint's safetensors file: its tensors and its metadata. A file that cannot
-/// be read or parsed is a [`crate::recovery::DamagedFile`].
+/// be read or parsed is a [`crate::common::DamagedFile`].
 pub fn load_tensors(path: &Path, device: &Device) -> anyhow::Result<TensorFile> {
-    load_tensors_of(path, device, "checkpoint")
-}
-
-/// [`load_tensors`] for a file holding `what` (named in the error when it is damaged).
-pub fn load_tensors_of(path: &Path, device: &Device, what: &'static str) -> anyhow::Result<TensorFile> {
-    let damaged = |e: &dyn std::fmt::Display| crate::recovery::damaged(path, what, e);
-    let bytes = std::fs::read(path).map_err(|e| damaged(&e))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| damaged(&e))?;
-    let metadata = meta.metadata().clone().unwrap_or_default();
-    let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| damaged(&e))?;
-    Ok((tensors, metadata))
+    crate::common::tensors::load_tensors_of(path, device, "checkpoint")
 }
 
 /// Sets every variable of `varmap` from `tensors` (extra tensors, such as optimiser moments,
@@ -126,14 +103,14 @@ pub fn read_state(dir: &Path) -> anyhow::Result<Option<TrainState>> {
     if !path.exists() {
         return Ok(None);
     }
-    let damaged = |e: &dyn std::fmt::Display| crate::recovery::damaged(&path, "training state", e);
+    let damaged = |e: &dyn std::fmt::Display| crate::common::damaged(&path, "training state", e);
     let text = std::fs::read_to_string(&path).map_err(|e| damaged(&e))?;
     let state = serde_json::from_str(&text).map_err(|e| damaged(&e))?;
     Ok(Some(state))
 }
 
 /// Reads every checkpoint file of `dir` that exists (state, last and best weights): an error
-/// ([`crate::recovery::DamagedFile`]) when one does not parse.
+/// ([`crate::common::DamagedFile`]) when one does not parse.
 pub fn probe(dir: &Path) -> anyhow::Result<()> {
     read_state(dir)?;
     for name in [LAST, BEST] {

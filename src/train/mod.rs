@@ -7,7 +7,6 @@
 
 pub mod adam;
 pub mod checkpoint;
-pub mod loss;
 mod progress;
 
 pub use progress::Progress;
@@ -289,7 +288,7 @@ pub fn fit(
                 ("tag".to_string(), settings.tag.clone()),
                 ("epoch".to_string(), (epoch + 1).to_string()),
             ]);
-            checkpoint::save_tensors(&dir.join(BEST), &checkpoint::named_weights(varmap), meta)?;
+            crate::common::tensors::save_tensors(&dir.join(BEST), &checkpoint::named_weights(varmap), meta)?;
         }
         state.wall_s = wall_before + started.elapsed().as_secs_f64();
         if settings.patience > 0 && state.rises >= settings.patience {
@@ -351,7 +350,7 @@ fn save_last(
         ("state".to_string(), serde_json::to_string(state)?),
     ]);
     let dir = &settings.checkpoint_dir;
-    checkpoint::save_tensors(&dir.join(LAST), &tensors, meta)?;
+    crate::common::tensors::save_tensors(&dir.join(LAST), &tensors, meta)?;
     checkpoint::write_state(dir, state)
 }
 
@@ -422,7 +421,7 @@ pub fn validation_loss(
     for chunk in windows.chunks(batch_size) {
         let batch = make_batch(chunk)?;
         let pred = model.forward(&batch, Mode::Eval)?;
-        let loss = loss::horizon_loss(kind, &pred, &batch.target()?)?;
+        let loss = crate::models::loss::horizon_loss(kind, &pred, &batch.target()?)?;
         sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
         n += chunk.len();
     }

@@ -2,11 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::features::SlipFeatures;
-
 /// Slip labelling, forest and scoring settings (STUDY §3, §7).
 ///
-/// The CUSUM defaults were calibrated on the train split only ([`super::labels::calibrate`]
+/// The CUSUM defaults were calibrated on the train split only ([`crate::slip::labels::calibrate`]
 /// in `tests/slip_labels.rs`): over one- and two-sided detectors, k ∈ {0.1 .. 0.5} mm/frame,
 /// h ∈ {1 .. 10} mm and reset level h/2, the setting whose pooled train slip fraction is
 /// closest to the study's 10.5 % is one-sided, k = 0.3 mm/frame (about 2.6 × the median
@@ -305,4 +303,14 @@ impl SlipSpec {
         }
         errors
     }
+}
+
+/// Which values describe a frame for the forest.
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SlipFeatures {
+    /// The frame and its change from the previous frame (96 values).
+    FrameAndDelta,
+    /// The frame alone (48 values).
+    Frame,
 }
