@@ -457,21 +457,10 @@ fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
 /// training key and the evaluation and slip settings. Its inputs are those of the cell key
 /// before the weight store, so records written then are still reused.
 fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
-    let mut inputs = serde_json::json!({
-        "data_hash": ds.hash,
-        "sensor": spec.data.sensor,
-        "preprocess": spec.preprocess,
-        "splits": spec.splits,
-        "model": c.model,
-        "training": spec.training,
-        "evaluation": evaluation_key(spec),
-        "slip": spec.slip,
-        "seed": c.id.seed,
-        "fold": c.id.fold,
-        "code": env!("CARGO_PKG_VERSION"),
-        "schema": record::RECORD_SCHEMA,
-    });
-    add_device(spec, &mut inputs);
+    let mut inputs = key_inputs(spec, ds, c);
+    inputs["training"] = serde_json::to_value(&spec.training).expect("the training settings serialise");
+    inputs["evaluation"] = evaluation_key(spec);
+    inputs["slip"] = serde_json::to_value(&spec.slip).expect("the slip settings serialise");
     crate::common::sha256_hex(inputs.to_string().as_bytes())
 }
 
@@ -487,21 +476,30 @@ fn training_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
         t.remove("threads");
         t.remove("checkpoint_every_s");
     }
+    let mut inputs = key_inputs(spec, ds, c);
+    inputs["training"] = training;
+    inputs["key"] = "training".into();
+    crate::common::sha256_hex(inputs.to_string().as_bytes())
+}
+
+/// What both keys hash: the data, its preprocessing and splits, the model with its options,
+/// the seed, the fold, the code and record versions, and where the cell computes
+/// ([`add_device`]). The object's keys are sorted when it is written, so the order of
+/// insertion changes no key.
+fn key_inputs(spec: &Spec, ds: &Dataset, c: &Cell) -> serde_json::Value {
     let mut inputs = serde_json::json!({
         "data_hash": ds.hash,
         "sensor": spec.data.sensor,
         "preprocess": spec.preprocess,
         "splits": spec.splits,
         "model": c.model,
-        "training": training,
         "seed": c.id.seed,
         "fold": c.id.fold,
         "code": env!("CARGO_PKG_VERSION"),
         "schema": record::RECORD_SCHEMA,
-        "key": "training",
     });
     add_device(spec, &mut inputs);
-    crate::common::sha256_hex(inputs.to_string().as_bytes())
+    inputs
 }
 
 /// Adds where the cell computes to a key's inputs: a device other than the CPU, or the
