@@ -462,12 +462,7 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             }
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;
-                let dir = data
-                    .path
-                    .clone()
-                    .or_else(|| std::env::var_os("TACTILE_DATA").map(PathBuf::from))
-                    .unwrap_or_else(|| PathBuf::from(crate::data::source::DEFAULT_DATA_PATH));
-                crate::data::fetch::fetch(&dir)?;
+                crate::data::fetch::fetch(&crate::data::source::fetch_target(&data))?;
             }
         },
     }

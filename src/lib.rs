@@ -15,6 +15,7 @@ pub mod common;
 pub mod data;
 pub mod eval;
 pub mod models;
+pub mod plugin;
 pub mod record;
 pub mod recovery;
 pub mod report;

@@ -627,17 +627,7 @@ fn run_cell(
     let train_s = t_train.elapsed().as_secs_f64();
     let t_eval = Instant::now();
     let eval_h = evaluated_horizon(spec, horizon, model.info().extends_horizon);
-    let settings = EvalSettings {
-        context,
-        horizon: eval_h,
-        starts: spec.preprocess.window_starts,
-        batch_size: spec.evaluation.batch_size,
-        train_stride: spec.evaluation.train_stride,
-        test_stride: spec.evaluation.test_stride,
-        ssim: spec.evaluation.ssim,
-        samples: spec.evaluation.samples,
-        device: cfg.device.clone(),
-    };
+    let settings = EvalSettings::of(spec, context, eval_h, cfg.device.clone());
     let traced = trace_trial(spec, ds, c.fold)?;
     let steps = slip_steps(spec, horizon);
     let kind = spec.slip.features;
@@ -825,8 +815,7 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
             .map(|&(i, role)| {
                 let tactile = &trials[i].tactile;
                 let mut samples = Samples::new(kind);
-                let starts =
-                    window_starts(trials[i].len(), c, h, spec.evaluation.test_stride, spec.preprocess.window_starts);
+                let starts = EvalSettings::of(spec, c, h, Device::Cpu).window_starts(trials[i].len(), role);
                 for &start in &starts {
                     let f = start + c - 1 + k;
                     samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);

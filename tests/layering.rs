@@ -21,6 +21,7 @@ const FLOORS: &[&[&str]] = &[
     &["runner"],
     &["slurm"],
     &["cli"],
+    &["plugin"],
 ];
 
 fn floor(module: &str) -> Option<usize> {

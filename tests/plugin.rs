@@ -6,7 +6,7 @@ mod common;
 #[path = "../examples/custom_model/correction.rs"]
 mod correction;
 
-use tactile_bench::models::Registry;
+use tactile_bench::models::{ModelConfig, Registry};
 use tactile_bench::record::ResultRecord;
 use tactile_bench::runner::{run, RunOptions};
 
@@ -32,4 +32,20 @@ fn an_outside_model_runs_from_yaml_through_train_eval_and_tables() {
     // The built-in registry alone rejects the outside model's name.
     let err = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err().to_string();
     assert!(err.contains("model \"correction\" is not registered"), "{err}");
+}
+
+#[test]
+fn a_model_registered_under_another_name_than_its_own_is_an_error() {
+    let mut registry = Registry::builtin();
+    registry.register("corr", |cfg| Ok(Box::new(correction::Correction::new(cfg)?)));
+    let err = registry.build("corr", &ModelConfig::study()).err().expect("a name mismatch").to_string();
+    assert!(err.contains("registered as \"corr\" calls itself \"correction\""), "{err}");
+}
+
+#[test]
+fn the_outside_model_rejects_options_it_does_not_take() {
+    let mut cfg = ModelConfig::study();
+    cfg.options.insert("hiden".into(), 32.into());
+    let err = correction::Correction::new(&cfg).err().expect("an unknown option").to_string();
+    assert_eq!(err, "options of model correction: unknown option `hiden`: correction takes no options");
 }

@@ -5,10 +5,7 @@
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
-use tactile_bench::data::TACTILE_DIM;
-use tactile_bench::models::layers::{Linear, ParamStore};
-use tactile_bench::models::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
-use tactile_bench::spec::LossKind;
+use tactile_bench::plugin::*;
 
 /// The correction model.
 pub struct Correction {
@@ -20,6 +17,7 @@ pub struct Correction {
 impl Correction {
     /// Builds the model for `cfg`, weights drawn from `cfg.seed`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
+        cfg.no_options("correction")?;
         anyhow::ensure!(cfg.context >= 2, "correction needs at least 2 context frames");
         let mut p = ParamStore::for_config(cfg);
         let correction = Linear::new(&mut p, "correction", TACTILE_DIM + cfg.pose_dim, TACTILE_DIM)?;

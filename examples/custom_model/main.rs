@@ -5,8 +5,10 @@
 
 mod correction;
 
+use tactile_bench::plugin::{main_with, Registry};
+
 fn main() -> std::process::ExitCode {
-    let mut registry = tactile_bench::models::Registry::builtin();
+    let mut registry = Registry::builtin();
     registry.register("correction", |cfg| Ok(Box::new(correction::Correction::new(cfg)?)));
-    tactile_bench::cli::main_with(registry)
+    main_with(registry)
 }

@@ -17,12 +17,26 @@ pub fn resolve_data_path(spec: &DataSpec) -> Result<PathBuf> {
     resolve_with_env(spec, std::env::var_os(DATA_ENV))
 }
 
-fn resolve_with_env(spec: &DataSpec, env: Option<OsString>) -> Result<PathBuf> {
-    if let Some(p) = &spec.path {
-        return Ok(p.clone());
+/// The folder `data fetch` fills: the one [`resolve_data_path`] reads, which need not exist yet.
+pub fn fetch_target(spec: &DataSpec) -> PathBuf {
+    locate(spec, std::env::var_os(DATA_ENV)).0
+}
+
+/// `spec.path`, else the folder of `env` (`$TACTILE_DATA`), else [`DEFAULT_DATA_PATH`]; and
+/// whether it is the environment's.
+fn locate(spec: &DataSpec, env: Option<OsString>) -> (PathBuf, bool) {
+    match (&spec.path, env) {
+        (Some(p), _) => (p.clone(), false),
+        (None, Some(env)) => (PathBuf::from(env), true),
+        (None, None) => (PathBuf::from(DEFAULT_DATA_PATH), false),
     }
-    let Some(env) = env else { return Ok(PathBuf::from(DEFAULT_DATA_PATH)) };
-    let dir = PathBuf::from(env);
+}
+
+fn resolve_with_env(spec: &DataSpec, env: Option<OsString>) -> Result<PathBuf> {
+    let (dir, from_env) = locate(spec, env);
+    if !from_env {
+        return Ok(dir);
+    }
     if !dir.is_dir() {
         bail!(
             "{DATA_ENV} is set to {}, which is not a folder: point it at the flat dataset or unset it",

@@ -11,7 +11,7 @@ use crate::data::windows::{build_batch, window_starts};
 use crate::data::Role;
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM, TAXELS};
 use crate::models::{Mode, Model, Representation};
-use crate::spec::WindowStarts;
+use crate::spec::{Spec, WindowStarts};
 use candle_core::Device;
 use metrics::PsnrConvention;
 use ssim::{Ssim, SsimConvention};
@@ -44,6 +44,33 @@ pub struct EvalSettings {
     pub samples: usize,
     /// Device of the model.
     pub device: Device,
+}
+
+impl EvalSettings {
+    /// The settings `spec` gives a model of context `context` evaluated over `horizon` steps
+    /// on `device`.
+    pub fn of(spec: &Spec, context: usize, horizon: usize, device: Device) -> Self {
+        let e = &spec.evaluation;
+        EvalSettings {
+            context,
+            horizon,
+            starts: spec.preprocess.window_starts,
+            batch_size: e.batch_size,
+            train_stride: e.train_stride,
+            test_stride: e.test_stride,
+            ssim: e.ssim,
+            samples: e.samples,
+            device,
+        }
+    }
+
+    /// The starts of the windows scored on a trial of `frames` frames in `role`: every
+    /// `test_stride`-th window of a test trial, every `train_stride`-th of a train trial.
+    /// Scoring, the slip forests' test samples and the dry run's window counts all use it.
+    pub fn window_starts(&self, frames: usize, role: Role) -> Vec<usize> {
+        let stride = if role.is_test() { self.test_stride } else { self.train_stride };
+        window_starts(frames, self.context, self.horizon, stride, self.starts)
+    }
 }
 
 /// Per-step sums of every metric over the frames of one trial.
@@ -231,10 +258,7 @@ pub fn score_trial(
     let trial = &trials[index];
     let (c, h) = (s.context, s.horizon);
     let refs: Vec<WindowRef> =
-        window_starts(trial.len(), c, h, if role.is_test() { s.test_stride } else { s.train_stride }, s.starts)
-            .into_iter()
-            .map(|start| WindowRef { trial: index, start })
-            .collect();
+        s.window_starts(trial.len(), role).into_iter().map(|start| WindowRef { trial: index, start }).collect();
     let full = role.is_test();
     let info = model.info();
     let repr = info.representation;

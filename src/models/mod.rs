@@ -134,6 +134,14 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
+    /// An error naming `model` and the option when the spec gives options to a model that
+    /// takes none (a misspelt or misplaced key is never silently ignored).
+    pub fn no_options(&self, model: &str) -> anyhow::Result<()> {
+        let Some(key) = self.options.keys().next() else { return Ok(()) };
+        let key = key.as_str().map_or_else(|| format!("{key:?}"), str::to_string);
+        anyhow::bail!("options of model {model}: unknown option `{key}`: {model} takes no options")
+    }
+
     /// The study's configuration: c = 10, h = 10, 6-D poses, seed 42, CPU.
     pub fn study() -> Self {
         ModelConfig {

@@ -76,9 +76,16 @@ impl Registry {
             anyhow::anyhow!("model {name:?} is not registered; registered: {}", self.names().join(", "))
         })?;
         let (residual, options) = residual_option(name, &cfg.options)?;
+        let model = build(&ModelConfig { options, ..cfg.clone() })?;
+        anyhow::ensure!(
+            model.info().name == name,
+            "model registered as {name:?} calls itself {:?} in its info(): the two names must be the same \
+             (records, tables and specs name a model by it)",
+            model.info().name
+        );
         if !residual {
-            return build(&ModelConfig { options, ..cfg.clone() });
+            return Ok(model);
         }
-        Ok(Box::new(super::residual::Residual::new(build(&ModelConfig { options, ..cfg.clone() })?)?))
+        Ok(Box::new(super::residual::Residual::new(model)?))
     }
 }

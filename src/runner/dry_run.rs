@@ -29,8 +29,8 @@
 
 use super::throughput::Throughput;
 use super::{evaluated_horizon, model_config, train_windows, Cell, Selection};
-use crate::data::windows::window_starts;
 use crate::data::Dataset;
+use crate::eval::EvalSettings;
 use crate::models::{ModelInfo, Registry};
 use crate::record::ResultRecord;
 use crate::spec::Spec;
@@ -198,16 +198,9 @@ fn pending(
     };
     let (context, horizon) = c.model.window(&spec.preprocess);
     let h = evaluated_horizon(spec, horizon, model.info().extends_horizon);
-    let e = &spec.evaluation;
-    let scored_windows = c
-        .fold
-        .scored()
-        .iter()
-        .map(|&(t, role)| {
-            let stride = if role.is_test() { e.test_stride } else { e.train_stride };
-            window_starts(ds.trials[t].len(), context, h, stride, spec.preprocess.window_starts).len()
-        })
-        .sum();
+    let settings = EvalSettings::of(spec, context, h, Device::Cpu);
+    let scored_windows =
+        c.fold.scored().iter().map(|&(t, role)| settings.window_starts(ds.trials[t].len(), role).len()).sum();
     Ok(PendingCell {
         stem: c.id.stem(),
         model: model.info().clone(),
