@@ -156,7 +156,7 @@ pub fn read_baseline(path: &Path) -> anyhow::Result<Baseline> {
 /// whether it passed.
 pub fn check(dir: &Path, baseline: &Path, scale: f64) -> anyhow::Result<(String, bool)> {
     let crate::report::Results { manifest, records, .. } = crate::report::load_results(dir)?;
-    let spec: CheckSpec = serde_json::from_value(manifest.spec["check"].clone()).unwrap_or_default();
+    let spec = &manifest.spec.check;
     let scaled = |t: &Tolerance| Tolerance { abs: t.abs * scale, rel: t.rel * scale };
     let spec = CheckSpec { mae: scaled(&spec.mae), psnr: scaled(&spec.psnr), ssim: scaled(&spec.ssim) };
     let base = read_baseline(baseline)?;

@@ -1,9 +1,11 @@
 //! Result records: one JSON file per cell with its scores and provenance, written atomically.
 
 use crate::common::write_atomic;
+use crate::data::scaler::Scaler;
 use crate::eval::TrialScore;
 use crate::models::ModelInfo;
 use crate::slip::SlipResult;
+use crate::spec::Spec;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -213,7 +215,7 @@ pub struct ResultRecord {
     /// Wall times.
     pub timings: Timings,
     /// The min-max scaler the cell's data was normalised with.
-    pub scaler: serde_json::Value,
+    pub scaler: Scaler,
     /// Training report (loss curves, epochs), for trained models.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub training: Option<serde_json::Value>,
@@ -300,8 +302,8 @@ pub struct Manifest {
     pub description: String,
     /// Hash of the normalised spec.
     pub spec_hash: String,
-    /// The normalised spec itself.
-    pub spec: serde_json::Value,
+    /// The normalised spec itself (a manifest whose spec does not read as one is damaged).
+    pub spec: Spec,
     /// Models in table order (registered ones).
     pub models: Vec<String>,
     /// Models of the spec not registered in the build that ran it, with the reason.
@@ -347,7 +349,7 @@ pub struct SweepManifest {
     /// Hash of the normalised spec (with its sweep).
     pub spec_hash: String,
     /// The normalised spec itself.
-    pub spec: serde_json::Value,
+    pub spec: Spec,
     /// The settings in sweep order.
     pub settings: Vec<SweepSetting>,
 }

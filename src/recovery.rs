@@ -52,8 +52,7 @@ pub fn spec_of(dir: &Path, name: &str, output_dir: Option<&Path>) -> (String, Op
 /// The error `e` about cell `index` of the results folder `dir` (with `manifest`), with the
 /// command that recomputes the cell: `run SPEC --cell I --force`, then `report DIR`.
 pub fn cell_recovery(e: anyhow::Error, dir: &Path, manifest: &Manifest, index: usize) -> anyhow::Error {
-    let output_dir = manifest.spec["output"]["dir"].as_str().map(PathBuf::from);
-    let (spec, out) = spec_of(dir, &manifest.spec_name, output_dir.as_deref());
+    let (spec, out) = spec_of(dir, &manifest.spec_name, Some(&manifest.spec.output.dir));
     let stem =
         manifest.records.get(index).and_then(|r| Path::new(r).file_stem()).and_then(|s| s.to_str()).unwrap_or("?");
     anyhow::anyhow!(

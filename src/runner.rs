@@ -223,7 +223,7 @@ fn run_sweep(spec: Spec, path: &Path, registry: &Registry, opts: &RunOptions) ->
         spec_name: spec.name.clone(),
         description: spec.description.clone(),
         spec_hash: spec.hash(),
-        spec: serde_json::to_value(&spec)?,
+        spec: spec.clone(),
         settings: manifest_settings,
     };
     crate::common::write_atomic(&dir.join(record::SweepManifest::FILE), &serde_json::to_vec_pretty(&manifest)?)?;
@@ -403,7 +403,7 @@ fn run_spec(
         spec_name: spec.name.clone(),
         description: spec.description.clone(),
         spec_hash: study.spec_hash.clone(),
-        spec: serde_json::to_value(&spec)?,
+        spec: spec.clone(),
         models: models.iter().map(|m| m.cell_name()).collect(),
         not_registered: spec
             .models
@@ -711,7 +711,7 @@ fn run_cell(
             alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
         },
         timings: Timings { train_s, eval_s },
-        scaler: serde_json::to_value(scaler)?,
+        scaler: scaler.clone(),
         training,
         trials: scores,
         trace,

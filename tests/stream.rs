@@ -300,7 +300,7 @@ fn a_results_folder_is_served_back() {
     let synthetic = tactile_bench::spec::SyntheticSpec { train_trials: 4, test_trials: 4, frames: 60, seed: 3 };
     for model in ["actp", "mlp"] {
         let record = ResultRecord::read(&out.dir.join(format!("records/{model}-seed42.json"))).unwrap();
-        let scaler: Scaler = serde_json::from_value(record.scaler.clone()).unwrap();
+        let scaler: Scaler = record.scaler.clone();
         let mut frames = Samples::new(SlipFeatures::FrameAndDelta);
         for raw in tactile_bench::data::synthetic::generate(&synthetic).iter().filter(|t| t.folder == "test") {
             let scaled = scaler.apply(&prepare(raw, &spec.preprocess));

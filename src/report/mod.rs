@@ -62,7 +62,7 @@ pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
         .enumerate()
         .map(|(i, r)| ResultRecord::read(&dir.join(r)).map_err(|e| recovery::cell_recovery(e, dir, &manifest, i)))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let output_dir = manifest.spec["output"]["dir"].as_str().map(std::path::PathBuf::from);
+    let output_dir = Some(manifest.spec.output.dir.clone());
     let ground_truth = manifest
         .ground_truth
         .iter()
@@ -120,12 +120,10 @@ pub fn write_tables(dir: &Path, tables: &[Table], formats: &[Format]) -> anyhow:
     }
 }
 
-/// The table formats the spec of a results folder asks for (`output.formats`), else every
-/// format.
+/// The table formats the spec of a results folder asks for (`output.formats`).
 pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
     let spec = if is_sweep(dir) { SweepManifest::read(dir)?.spec } else { recovery::read_manifest(dir)?.spec };
-    Ok(serde_json::from_value(spec["output"]["formats"].clone())
-        .unwrap_or_else(|_| crate::spec::OutputSpec::default().formats))
+    Ok(spec.output.formats)
 }
 
 /// Re-renders the tables and figures of a results folder from its saved records (no
@@ -140,9 +138,8 @@ pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> an
         return write_tables(dir, &sweep::tables_and_figures(dir, &manifest)?, formats);
     }
     let results = load_results(dir)?;
-    let spec_figure: FigureSpec =
-        serde_json::from_value(results.manifest.spec["evaluation"]["figure"].clone()).unwrap_or_default();
-    figures::prediction_figures(dir, &results.manifest, &results.records, figure.unwrap_or(&spec_figure))?;
+    let spec_figure = &results.manifest.spec.evaluation.figure;
+    figures::prediction_figures(dir, &results.manifest, &results.records, figure.unwrap_or(spec_figure))?;
     slip::figures(dir, &results.manifest, &results.records, &results.ground_truth)?;
     write_tables(dir, &build_tables(&results), formats)
 }

@@ -60,7 +60,7 @@ pub fn all(manifest: &Manifest, s: &Summary, records: &[ResultRecord]) -> Vec<Ta
 /// The caption sentence for a run whose test windows were thinned (`evaluation.test_stride`),
 /// else nothing.
 pub fn test_stride_note(manifest: &Manifest) -> String {
-    match manifest.spec["evaluation"]["test_stride"].as_u64().unwrap_or(1) {
+    match manifest.spec.evaluation.test_stride {
         1 => String::new(),
         s => format!(" Test trials are scored on one window in {s} (evaluation.test_stride = {s}; the study scores every window)."),
     }

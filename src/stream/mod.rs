@@ -38,7 +38,7 @@ use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{Manifest, ResultRecord};
 use crate::slip::features::push_features;
 use crate::slip::{SlipFeatures, SlipForest};
-use crate::spec::{PreprocessSpec, Spec};
+use crate::spec::PreprocessSpec;
 use anyhow::Context;
 use candle_core::Device;
 use std::path::Path;
@@ -195,8 +195,7 @@ impl StreamPredictor {
     pub fn load(dir: &Path, model: Option<&str>, registry: &Registry, opts: &StreamOptions) -> anyhow::Result<Self> {
         let manifest = crate::recovery::read_manifest(dir)?;
         let manifest_path = dir.join(Manifest::FILE);
-        let spec: Spec = serde_json::from_value(manifest.spec.clone())
-            .with_context(|| format!("{}: the spec in the manifest does not parse", manifest_path.display()))?;
+        let spec = &manifest.spec;
         let candidates: Vec<&String> = manifest
             .records
             .iter()
@@ -266,8 +265,7 @@ impl StreamPredictor {
                 }
             }
         }
-        let scaler: Scaler = serde_json::from_value(record.scaler.clone())
-            .with_context(|| format!("{}: field `scaler` is not a scaler", dir.join(record_file).display()))?;
+        let scaler = record.scaler.clone();
         let mut forests = Vec::new();
         let mut kind = spec.slip.features;
         for slip in &record.slip {

@@ -6,10 +6,7 @@ use super::{StreamOptions, StreamPredictor};
 use crate::data::preprocess::prepare;
 use crate::data::TACTILE_DIM;
 use crate::models::Registry;
-use crate::record::Manifest;
 use crate::slip::SlipCounts;
-use crate::spec::Spec;
-use anyhow::Context;
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -51,9 +48,7 @@ pub fn quantile(sorted: &[Duration], q: f64) -> Duration {
 /// results folder `results`.
 pub fn replay(results: &Path, trial: &Path, registry: &Registry, opts: &ReplayOptions) -> anyhow::Result<Replay> {
     let manifest = crate::recovery::read_manifest(results)?;
-    let spec: Spec = serde_json::from_value(manifest.spec.clone()).with_context(|| {
-        format!("{}: the spec in the manifest does not parse", results.join(Manifest::FILE).display())
-    })?;
+    let spec = manifest.spec;
     let raw = crate::data::flat::read_trial_folder(trial, spec.data.sensor)?;
     let t_load = Instant::now();
     let mut predictor = StreamPredictor::load(results, opts.model.as_deref(), registry, &StreamOptions::default())?;
