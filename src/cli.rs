@@ -5,7 +5,7 @@ use crate::models::{ModelConfig, Registry};
 use crate::runner::{self, RunOptions};
 use crate::spec::{Axis, DataSpec, Format, PreprocessSpec};
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// tactile-bench: reproducible benchmarks of action-conditioned tactile prediction.
@@ -278,6 +278,25 @@ impl From<FormatArg> for Format {
     }
 }
 
+impl From<SpaceArg> for crate::report::Space {
+    fn from(s: SpaceArg) -> Self {
+        match s {
+            SpaceArg::Taxels => crate::report::Space::Taxels,
+            SpaceArg::Image => crate::report::Space::Image,
+        }
+    }
+}
+
+impl From<SplitArg> for crate::report::compare::Split {
+    fn from(s: SplitArg) -> Self {
+        match s {
+            SplitArg::Test => crate::report::compare::Split::Test,
+            SplitArg::Seen => crate::report::compare::Split::Seen,
+            SplitArg::Novel => crate::report::compare::Split::Novel,
+        }
+    }
+}
+
 /// Runs the CLI with `registry`: the binary passes the built-in one; a library user passes
 /// their own, extended with [`Registry::register`].
 pub fn main_with(registry: Registry) -> ExitCode {
@@ -315,95 +334,26 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             let opts = runner::throughput::ThroughputOptions { steps, warmup, max_seconds, device, out };
             print!("{}", runner::throughput::measure(&spec, registry, &opts)?);
         }
-        Command::Report { dir, format, taxel, axis } => {
-            let formats: Vec<Format> = if format.is_empty() {
-                crate::report::spec_formats(&dir)?
-            } else {
-                format.into_iter().map(Format::from).collect()
-            };
-            let figure = (taxel.is_some() || axis.is_some()).then(|| {
-                let default = crate::spec::FigureSpec::default();
-                crate::spec::FigureSpec {
-                    taxel: taxel.map_or(default.taxel, usize::from),
-                    axis: match axis {
-                        Some(AxisArg::X) => Axis::X,
-                        Some(AxisArg::Y) => Axis::Y,
-                        Some(AxisArg::Z) | None => default.axis,
-                    },
-                }
-            });
-            print!("{}", crate::report::report(&dir, &formats, figure.as_ref())?);
-        }
-        Command::Plan { spec: path, slurm, out, results } => {
-            let (spec, _) = runner::load_validated(&path, registry)?;
-            anyhow::ensure!(
-                spec.slip.sweep.is_none(),
-                "{}: slip.sweep: a label-sensitivity study runs as one `run` (its settings share the cells' training); `plan` is for studies without a sweep",
-                path.display()
-            );
-            if !slurm {
-                let cells = runner::cell_ids(&spec, registry);
-                println!("{} cells for spec {} ({}):", cells.len(), spec.name, path.display());
-                for (i, c) in cells.iter().enumerate() {
-                    println!("  {i:>4}  {}", c.stem());
-                }
-                return Ok(());
-            }
-            let cwd = std::env::current_dir()?;
-            let absolute = |p: &std::path::Path| if p.is_absolute() { p.to_path_buf() } else { cwd.join(p) };
-            let root = absolute(&results.unwrap_or_else(|| spec.output.dir.clone()));
-            let exe = std::env::current_exe()?;
-            let script = crate::slurm::sbatch_script(&absolute(&path), &spec, registry, &root, &exe, &cwd)?;
-            // Slurm opens the tasks' log files before they start: the folder must exist.
-            std::fs::create_dir_all(root.join(&spec.name).join("slurm"))?;
-            match out {
-                Some(file) => {
-                    crate::common::write_atomic(&file, script.as_bytes())
-                        .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
-                    eprintln!("wrote {}: `sbatch {0}` (array only) or `bash {0}` (array and merge)", file.display());
-                }
-                None => print!("{script}"),
-            }
-        }
-        Command::Check { dir, baseline, tolerance_scale } => {
-            anyhow::ensure!(
-                tolerance_scale >= 1.0,
-                "--tolerance-scale must be >= 1 (the spec's tolerances or looser), got {tolerance_scale}"
-            );
-            let (report, passed) = crate::check::check(&dir, &baseline, tolerance_scale)?;
-            print!("{report}");
-            anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
-            println!("check passed against {}", baseline.display());
-        }
+        Command::Report { dir, format, taxel, axis } => report(&dir, format, taxel, axis)?,
+        Command::Plan { spec, slurm, out, results } => plan(&spec, slurm, out, results, registry)?,
+        Command::Check { dir, baseline, tolerance_scale } => check(&dir, &baseline, tolerance_scale)?,
         Command::Baseline { dir, out, reason } => {
             let path = out.unwrap_or_else(|| dir.join("baseline.json"));
             let b = crate::check::update_baseline(&dir, &path, &reason)?;
             println!("wrote {} ({} models) for spec {}: {reason}", path.display(), b.metrics.len(), b.spec_name);
         }
         Command::Compare { dir, a, b, metric, space, split, step, resamples, seed, format } => {
-            use crate::report::compare;
-            let opts = compare::CompareOptions {
+            let opts = crate::report::compare::CompareOptions {
                 a,
                 b,
-                metric: compare::parse_metric(&metric)?,
-                space: match space {
-                    SpaceArg::Taxels => crate::report::Space::Taxels,
-                    SpaceArg::Image => crate::report::Space::Image,
-                },
-                split: match split {
-                    SplitArg::Test => compare::Split::Test,
-                    SplitArg::Seen => compare::Split::Seen,
-                    SplitArg::Novel => compare::Split::Novel,
-                },
+                metric: crate::report::compare::parse_metric(&metric)?,
+                space: space.into(),
+                split: split.into(),
                 step,
                 resamples,
                 seed,
             };
-            let c = compare::compare_dir(&dir, &opts)?;
-            match format {
-                CompareFormat::Text => print!("{}", compare::render(&c)),
-                CompareFormat::Json => println!("{}", serde_json::to_string_pretty(&c)?),
-            }
+            compare(&dir, &opts, format)?;
         }
         Command::Replay { results, trial, model, realtime } => {
             let opts = crate::stream::replay::ReplayOptions { model, realtime };
@@ -411,61 +361,152 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
         }
         Command::List => print!("{}", list(registry)?),
         Command::Data { command } => match command {
-            DataCommand::Inspect { spec } => {
-                let (data, pre) = data_options(spec, registry)?;
-                let ds = crate::data::source::load_dataset(&data, &pre)?;
-                let inspection =
-                    crate::data::inspect::inspect(&ds, true, pre.context, pre.horizon, pre.stride, pre.window_starts);
-                println!("{} ({} trials)", ds.source, ds.trials.len());
-                for line in ds.load_messages(true) {
-                    println!("note: {line}");
-                }
-                print!("{}", inspection.render());
-            }
-            DataCommand::Labels { spec, out } => {
-                let (data, pre, slip) = match spec {
-                    Some(path) => {
-                        let (spec, _) = runner::load_validated(&path, registry)?;
-                        (spec.data, spec.preprocess, spec.slip)
-                    }
-                    None => (DataSpec::default(), PreprocessSpec::default(), crate::slip::SlipSpec::default()),
-                };
-                let ds = crate::data::source::load_dataset(&data, &pre)?;
-                let labels: Vec<_> = ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &slip)).collect();
-                for (t, l) in ds.trials.iter().zip(&labels) {
-                    let path = out.join(format!("{}-{}.png", t.folder, t.name));
-                    crate::slip::plots::plot_labels(
-                        &path,
-                        &format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id),
-                        &l.z_filled,
-                        &l.statistic,
-                        &l.labels,
-                    )?;
-                }
-                let info: Vec<_> = ds
-                    .trials
-                    .iter()
-                    .zip(&labels)
-                    .map(|(t, l)| crate::slip::TrialLabelInfo {
-                        name: &t.name,
-                        split: &t.folder,
-                        object: t.meta.object_id,
-                        dropped: t.meta.dropped,
-                        labels: l,
-                    })
-                    .collect();
-                print!("{}", crate::slip::summarize(&info).render());
-                if ds.hash == crate::data::flat::STUDY_DATA_HASH {
-                    println!("study: 10.5 % of frames labelled slip");
-                }
-                println!("plots per trial in {}", out.display());
-            }
+            DataCommand::Inspect { spec } => data_inspect(spec, registry)?,
+            DataCommand::Labels { spec, out } => data_labels(spec, &out, registry)?,
             DataCommand::Fetch { spec } => {
                 let (data, _) = data_options(spec, registry)?;
                 crate::data::fetch::fetch(&crate::data::source::fetch_target(&data))?;
             }
         },
     }
+    Ok(())
+}
+
+/// `report DIR`: re-renders the tables (in `format`, else the spec's formats) and figures
+/// (of `taxel` / `axis`, else the spec's choice).
+fn report(dir: &Path, format: Vec<FormatArg>, taxel: Option<u8>, axis: Option<AxisArg>) -> anyhow::Result<()> {
+    let formats: Vec<Format> = if format.is_empty() {
+        crate::report::spec_formats(dir)?
+    } else {
+        format.into_iter().map(Format::from).collect()
+    };
+    let figure = (taxel.is_some() || axis.is_some()).then(|| {
+        let default = crate::spec::FigureSpec::default();
+        crate::spec::FigureSpec {
+            taxel: taxel.map_or(default.taxel, usize::from),
+            axis: match axis {
+                Some(AxisArg::X) => Axis::X,
+                Some(AxisArg::Y) => Axis::Y,
+                Some(AxisArg::Z) | None => default.axis,
+            },
+        }
+    });
+    print!("{}", crate::report::report(dir, &formats, figure.as_ref())?);
+    Ok(())
+}
+
+/// `plan SPEC`: lists the cells, or with `slurm` writes the sbatch script (to `out`, else
+/// stdout) whose results go under `results` (else the spec's `output.dir`).
+fn plan(
+    path: &Path,
+    slurm: bool,
+    out: Option<PathBuf>,
+    results: Option<PathBuf>,
+    registry: &Registry,
+) -> anyhow::Result<()> {
+    let (spec, _) = runner::load_validated(path, registry)?;
+    anyhow::ensure!(
+        spec.slip.sweep.is_none(),
+        "{}: slip.sweep: a label-sensitivity study runs as one `run` (its settings share the cells' training); `plan` is for studies without a sweep",
+        path.display()
+    );
+    if !slurm {
+        let cells = runner::cell_ids(&spec, registry);
+        println!("{} cells for spec {} ({}):", cells.len(), spec.name, path.display());
+        for (i, c) in cells.iter().enumerate() {
+            println!("  {i:>4}  {}", c.stem());
+        }
+        return Ok(());
+    }
+    let cwd = std::env::current_dir()?;
+    let absolute = |p: &Path| if p.is_absolute() { p.to_path_buf() } else { cwd.join(p) };
+    let root = absolute(&results.unwrap_or_else(|| spec.output.dir.clone()));
+    let exe = std::env::current_exe()?;
+    let script = crate::slurm::sbatch_script(&absolute(path), &spec, registry, &root, &exe, &cwd)?;
+    // Slurm opens the tasks' log files before they start: the folder must exist.
+    std::fs::create_dir_all(root.join(&spec.name).join("slurm"))?;
+    match out {
+        Some(file) => {
+            crate::common::write_atomic(&file, script.as_bytes())
+                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", file.display()))?;
+            eprintln!("wrote {}: `sbatch {0}` (array only) or `bash {0}` (array and merge)", file.display());
+        }
+        None => print!("{script}"),
+    }
+    Ok(())
+}
+
+/// `check DIR --baseline FILE`: the regression gate; an error when a metric regressed.
+fn check(dir: &Path, baseline: &Path, tolerance_scale: f64) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        tolerance_scale >= 1.0,
+        "--tolerance-scale must be >= 1 (the spec's tolerances or looser), got {tolerance_scale}"
+    );
+    let (report, passed) = crate::check::check(dir, baseline, tolerance_scale)?;
+    print!("{report}");
+    anyhow::ensure!(passed, "metrics regressed against {}", baseline.display());
+    println!("check passed against {}", baseline.display());
+    Ok(())
+}
+
+/// `compare DIR A B`: the paired comparison of two models, as text or JSON.
+fn compare(dir: &Path, opts: &crate::report::compare::CompareOptions, format: CompareFormat) -> anyhow::Result<()> {
+    let c = crate::report::compare::compare_dir(dir, opts)?;
+    match format {
+        CompareFormat::Text => print!("{}", crate::report::compare::render(&c)),
+        CompareFormat::Json => println!("{}", serde_json::to_string_pretty(&c)?),
+    }
+    Ok(())
+}
+
+/// `data inspect [SPEC]`: trials, frames and windows of the dataset the spec (else the
+/// defaults) loads.
+fn data_inspect(spec: Option<PathBuf>, registry: &Registry) -> anyhow::Result<()> {
+    let (data, pre) = data_options(spec, registry)?;
+    let ds = crate::data::source::load_dataset(&data, &pre)?;
+    let inspection = crate::data::inspect::inspect(&ds, true, pre.context, pre.horizon, pre.stride, pre.window_starts);
+    println!("{} ({} trials)", ds.source, ds.trials.len());
+    for line in ds.load_messages(true) {
+        println!("note: {line}");
+    }
+    print!("{}", inspection.render());
+    Ok(())
+}
+
+/// `data labels [SPEC] --out DIR`: the slip labels of every trial, summarised, with a plot
+/// per trial in `out`.
+fn data_labels(spec: Option<PathBuf>, out: &Path, registry: &Registry) -> anyhow::Result<()> {
+    let (data, pre, slip) = match spec {
+        Some(path) => {
+            let (spec, _) = runner::load_validated(&path, registry)?;
+            (spec.data, spec.preprocess, spec.slip)
+        }
+        None => (DataSpec::default(), PreprocessSpec::default(), crate::slip::SlipSpec::default()),
+    };
+    let ds = crate::data::source::load_dataset(&data, &pre)?;
+    let labels: Vec<_> = ds.trials.iter().map(|t| crate::slip::slip_labels(&t.marker_z, &slip)).collect();
+    for (t, l) in ds.trials.iter().zip(&labels) {
+        let path = out.join(format!("{}-{}.png", t.folder, t.name));
+        let title = format!("{}/{} (object {})", t.folder, t.name, t.meta.object_id);
+        crate::slip::plots::plot_labels(&path, &title, &l.z_filled, &l.statistic, &l.labels)?;
+    }
+    let info: Vec<_> = ds
+        .trials
+        .iter()
+        .zip(&labels)
+        .map(|(t, l)| crate::slip::TrialLabelInfo {
+            name: &t.name,
+            split: &t.folder,
+            object: t.meta.object_id,
+            dropped: t.meta.dropped,
+            labels: l,
+        })
+        .collect();
+    print!("{}", crate::slip::summarize(&info).render());
+    if ds.hash == crate::data::flat::STUDY_DATA_HASH {
+        println!("study: {:.1} % of frames labelled slip", crate::slip::labels::STUDY_SLIP_PERCENT);
+    }
+    println!("plots per trial in {}", out.display());
     Ok(())
 }
 

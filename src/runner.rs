@@ -13,7 +13,9 @@ use crate::record::{
     self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep,
 };
 use crate::report;
-use crate::slip::pipeline::{forest_result, frame, predicted_pair, Samples, TestTrial};
+use crate::slip::pipeline::{
+    first_test_time, forest_result, frame, predicted_samples, true_samples, Samples, TestSamples, TestTrial,
+};
 use crate::slip::SlipForest;
 use crate::spec::{self, ModelSpec, ScalerFit, Spec};
 use crate::train;
@@ -632,7 +634,7 @@ fn run_cell(
     let steps = slip_steps(spec, horizon);
     let kind = spec.slip.features;
     let mut train_samples: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
-    let mut test_samples: Vec<(usize, crate::data::Role, usize, Vec<Samples>)> = Vec::new();
+    let mut test_samples: Vec<TestSamples> = Vec::new();
     let mut scores = Vec::new();
     let mut trace = None;
     let jobs = c.fold.scored();
@@ -658,9 +660,10 @@ fn run_cell(
             ));
         }
         if !steps.is_empty() {
-            let per_step = predicted_samples(&study.labels[index], &trials[index], s, context, eval_h, &steps, kind);
+            let labels = &study.labels[index];
+            let per_step = predicted_samples(labels, &trials[index].tactile, s, (context, eval_h), &steps, kind);
             if role.is_test() {
-                test_samples.push((index, role, s.starts.first().map_or(0, |s0| s0 + context - 1), per_step));
+                test_samples.push(TestSamples { index, role, first_t: first_test_time(&s.starts, context), per_step });
             } else {
                 train_samples.iter_mut().zip(per_step).for_each(|(all, one)| all.append(one));
             }
@@ -678,10 +681,7 @@ fn run_cell(
     }
     let mut slip = Vec::new();
     for (j, &k) in steps.iter().enumerate() {
-        let tests = test_trials(
-            study,
-            test_samples.iter().map(|(i, role, first_t, per_step)| (*i, *role, *first_t, &per_step[j])),
-        );
+        let tests = test_trials(study, &test_samples, j);
         let (result, forest) = forest_result(k, &train_samples[j], &tests, &spec.slip.forest, traced)?;
         save_forest(study, c, k, &train_samples[j], &forest)?;
         slip.push(result);
@@ -726,22 +726,21 @@ fn save_forest(study: &Study, c: &Cell, k: usize, train: &Samples, forest: &Slip
     crate::slip::store::save_forest(&path, train, &study.spec.slip.forest, forest)
 }
 
-/// Test trials for a forest from (trial index, role, first test time, samples).
-fn test_trials<'a>(
-    study: &'a Study,
-    rows: impl Iterator<Item = (usize, crate::data::Role, usize, &'a Samples)>,
-) -> Vec<TestTrial<'a>> {
-    rows.map(|(index, role, first_t, samples)| TestTrial {
-        index,
-        name: &study.ds.trials[index].name,
-        object: study.ds.trials[index].meta.object_id,
-        role,
-        first_t,
-        stride: study.spec.evaluation.test_stride,
-        samples,
-        labels: &study.labels[index],
-    })
-    .collect()
+/// The test trials of a forest at slip horizon number `step` (of [`slip_steps`]).
+fn test_trials<'a>(study: &'a Study, samples: &'a [TestSamples], step: usize) -> Vec<TestTrial<'a>> {
+    samples
+        .iter()
+        .map(|t| TestTrial {
+            index: t.index,
+            name: &study.ds.trials[t.index].name,
+            object: study.ds.trials[t.index].meta.object_id,
+            role: t.role,
+            first_t: t.first_t,
+            stride: study.spec.evaluation.test_stride,
+            samples: &t.per_step[step],
+            labels: &study.labels[t.index],
+        })
+        .collect()
 }
 
 /// The slip horizons scored for a model of horizon `horizon`.
@@ -751,28 +750,6 @@ fn slip_steps(spec: &Spec, horizon: usize) -> Vec<usize> {
     } else {
         Vec::new()
     }
-}
-
-/// Forest samples of one trial from a model's predictions: per slip horizon k, one row per
-/// window (the predicted frame t+k and its predecessor), labelled with the slip of t+k.
-fn predicted_samples(
-    labels: &[bool],
-    trial: &ScaledTrial,
-    s: &eval::Scored,
-    context: usize,
-    horizon: usize,
-    steps: &[usize],
-    kind: crate::slip::SlipFeatures,
-) -> Vec<Samples> {
-    let mut per_step: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
-    for (w, &start) in s.starts.iter().enumerate() {
-        let t = start + context - 1;
-        for (samples, &k) in per_step.iter_mut().zip(steps) {
-            let (predicted, previous) = predicted_pair(&s.predictions, w, horizon, k, frame(&trial.tactile, t));
-            samples.push(predicted, Some(previous), labels[t + k]);
-        }
-    }
-    per_step
 }
 
 /// The forest on ground-truth frames for one fold (the reference row of table 5): fitted on
@@ -808,23 +785,19 @@ fn ground_truth_slip(study: &Study, fold: &Fold, trials: &[ScaledTrial], force: 
     let traced = trace_trial(spec, study.ds, fold)?;
     let steps = slip_steps(spec, h);
     let mut slip = Vec::new();
-    for &k in &steps {
-        let per_trial: Vec<(usize, crate::data::Role, usize, Samples)> = fold
-            .test
-            .iter()
-            .map(|&(i, role)| {
-                let tactile = &trials[i].tactile;
-                let mut samples = Samples::new(kind);
-                let starts = EvalSettings::of(spec, c, h, Device::Cpu).window_starts(trials[i].len(), role);
-                for &start in &starts {
-                    let f = start + c - 1 + k;
-                    samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), study.labels[i][f]);
-                }
-                (i, role, starts.first().map_or(0, |s0| s0 + c - 1), samples)
-            })
-            .collect();
-        let tests =
-            test_trials(study, per_trial.iter().map(|(i, role, first_t, samples)| (*i, *role, *first_t, samples)));
+    let settings = EvalSettings::of(spec, c, h, Device::Cpu);
+    let test_samples: Vec<TestSamples> = fold
+        .test
+        .iter()
+        .map(|&(index, role)| {
+            let starts = settings.window_starts(trials[index].len(), role);
+            let (labels, tactile) = (&study.labels[index], &trials[index].tactile);
+            let per_step = steps.iter().map(|&k| true_samples(labels, tactile, &starts, c, k, kind)).collect();
+            TestSamples { index, role, first_t: first_test_time(&starts, c), per_step }
+        })
+        .collect();
+    for (j, &k) in steps.iter().enumerate() {
+        let tests = test_trials(study, &test_samples, j);
         slip.push(forest_result(k, &train, &tests, &spec.slip.forest, traced)?.0);
     }
     let rec = GroundTruthRecord {

@@ -109,10 +109,14 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
             ]
         })
         .collect();
-    // The study's 10.5 % is a fact of its dataset: compared only on that data.
+    // The study's fraction is a fact of its dataset: compared only on that data.
     let study_data = records.iter().all(|r| r.provenance.data_hash == crate::data::flat::STUDY_DATA_HASH);
     let fraction = truth.first().map_or(String::new(), |g| {
-        let study = if study_data { " (the study reports 10.5 %)" } else { "" };
+        let study = if study_data {
+            format!(" (the study reports {:.1} %)", crate::slip::labels::STUDY_SLIP_PERCENT)
+        } else {
+            String::new()
+        };
         format!(" Slip labels: {:.1} % of train frames{study}.", 100.0 * g.train_slip_fraction)
     });
     Some(Table {

@@ -217,6 +217,10 @@ impl LabelSummary {
     }
 }
 
+/// The percentage of frames the study labels slip on its dataset (STUDY §3), shown beside
+/// ours when the data is the study's.
+pub const STUDY_SLIP_PERCENT: f64 = 10.5;
+
 /// Pooled slip fraction of `trials` under each candidate setting, and the index of the
 /// candidate closest to `target` (the first, on ties). Use it on the train split only.
 pub fn calibrate(trials: &[Vec<Option<f64>>], candidates: &[SlipSpec], target: f64) -> (Option<usize>, Vec<f64>) {

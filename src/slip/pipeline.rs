@@ -4,8 +4,8 @@
 
 use super::features::push_features;
 use super::{ForestSpec, SlipCounts, SlipFeatures, SlipForest, SlipForestParams, SlipResult, SlipTrace, SlipTrial};
-use crate::data::Role;
-use crate::data::TACTILE_DIM;
+use crate::data::{Role, TACTILE_DIM};
+use crate::eval::Scored;
 use linfa::prelude::{Fit, Predict};
 use ndarray::{Array1, Array2};
 
@@ -140,6 +140,64 @@ pub struct TestTrial<'a> {
     pub samples: &'a Samples,
     /// The trial's slip labels, every frame.
     pub labels: &'a [bool],
+}
+
+/// The forest samples of one test trial: one set of rows per slip horizon, at its test times.
+pub struct TestSamples {
+    /// Index of the trial in the dataset.
+    pub index: usize,
+    /// Role in the cell.
+    pub role: Role,
+    /// Frame of the first test time ([`first_test_time`]).
+    pub first_t: usize,
+    /// The rows at each slip horizon, in the order of the horizons.
+    pub per_step: Vec<Samples>,
+}
+
+/// The frame of a trial's first test time: the last context frame of its first window
+/// (0 when no window fits).
+pub fn first_test_time(starts: &[usize], context: usize) -> usize {
+    starts.first().map_or(0, |s0| s0 + context - 1)
+}
+
+/// Forest samples of one trial from a model's predictions `s` (of windows `(context,
+/// horizon)`): per slip horizon k of `steps`, one row per window (the predicted frame t+k and
+/// its predecessor), labelled with the slip of t+k.
+pub fn predicted_samples(
+    labels: &[bool],
+    tactile: &[f32],
+    s: &Scored,
+    (context, horizon): (usize, usize),
+    steps: &[usize],
+    kind: SlipFeatures,
+) -> Vec<Samples> {
+    let mut per_step: Vec<Samples> = steps.iter().map(|_| Samples::new(kind)).collect();
+    for (w, &start) in s.starts.iter().enumerate() {
+        let t = start + context - 1;
+        for (samples, &k) in per_step.iter_mut().zip(steps) {
+            let (predicted, previous) = predicted_pair(&s.predictions, w, horizon, k, frame(tactile, t));
+            samples.push(predicted, Some(previous), labels[t + k]);
+        }
+    }
+    per_step
+}
+
+/// The ground-truth forest's samples of one test trial at slip horizon `k`: one row per
+/// window start (the true frame t+k and its predecessor), labelled with the slip of t+k.
+pub fn true_samples(
+    labels: &[bool],
+    tactile: &[f32],
+    starts: &[usize],
+    context: usize,
+    k: usize,
+    kind: SlipFeatures,
+) -> Samples {
+    let mut samples = Samples::new(kind);
+    for &start in starts {
+        let f = start + context - 1 + k;
+        samples.push(frame(tactile, f), Some(frame(tactile, f - 1)), labels[f]);
+    }
+    samples
 }
 
 /// Fits a forest on `train` and scores it on every test trial at `step` frames ahead; keeps

@@ -30,16 +30,41 @@ pub fn residual_option(name: &str, options: &serde_yaml_ng::Mapping) -> anyhow::
 /// found, each naming its key path. Checks that need the data (a split that selects no
 /// trial, an object id that does not exist) happen when the data is loaded.
 pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<String>, Vec<SpecError>> {
-    let mut errors = Vec::new();
-    let mut warnings = Vec::new();
-    let mut err = |path: &str, message: String| {
-        errors.push(SpecError { file: file.to_string(), path: path.to_string(), message })
-    };
+    let mut f = Findings { file, errors: Vec::new(), warnings: Vec::new() };
+    check_name(spec, &mut f);
+    check_data(spec, &mut f);
+    check_training(spec, &mut f);
+    check_models(spec, registered, &mut f);
+    check_evaluation(spec, &mut f);
+    check_device_and_output(spec, &mut f);
+    if f.errors.is_empty() {
+        Ok(f.warnings)
+    } else {
+        Err(f.errors)
+    }
+}
+
+/// What [`validate`] found so far: errors, each naming the key path, and warnings.
+struct Findings<'a> {
+    file: &'a str,
+    errors: Vec<SpecError>,
+    warnings: Vec<String>,
+}
+
+impl Findings<'_> {
+    /// An error at the key path `path`.
+    fn err(&mut self, path: &str, message: String) {
+        self.errors.push(SpecError { file: self.file.to_string(), path: path.to_string(), message });
+    }
+}
+
+/// The study's name: a folder name, not the weight store's.
+fn check_name(spec: &Spec, f: &mut Findings) {
     if spec.name.is_empty() || !spec.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
-        err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
+        f.err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
     }
     if spec.name == super::WEIGHTS_DIR && spec.output.weights.is_none() {
-        err(
+        f.err(
             "name",
             format!(
                 "{:?} is the weight store's folder under output.dir; choose another name (or set output.weights)",
@@ -47,17 +72,21 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
             ),
         );
     }
+}
+
+/// The data, its preprocessing and splits, and that there are models.
+fn check_data(spec: &Spec, f: &mut Findings) {
     let p = &spec.preprocess;
     for (key, v) in [("context", p.context), ("horizon", p.horizon), ("stride", p.stride)] {
         if v < 1 {
-            err(&format!("preprocess.{key}"), format!("must be >= 1, got {v}"));
+            f.err(&format!("preprocess.{key}"), format!("must be >= 1, got {v}"));
         }
     }
     if p.smoothing && p.smoothing_window < 2 {
-        err("preprocess.smoothing_window", format!("must be >= 2 when smoothing is on, got {}", p.smoothing_window));
+        f.err("preprocess.smoothing_window", format!("must be >= 2 when smoothing is on, got {}", p.smoothing_window));
     }
     if !(1..=2).contains(&spec.data.sensor) {
-        err("data.sensor", format!("must be 1 or 2, got {}", spec.data.sensor));
+        f.err("data.sensor", format!("must be 1 or 2, got {}", spec.data.sensor));
     }
     if spec.data.source == DataSource::Synthetic {
         let s = &spec.data.synthetic;
@@ -73,49 +102,58 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
             .unwrap_or(0);
         let need = longest + if p.smoothing { p.smoothing_window } else { 0 };
         if s.frames < need {
-            err("data.synthetic.frames", format!("must be >= {need} (one window after smoothing), got {}", s.frames));
+            f.err("data.synthetic.frames", format!("must be >= {need} (one window after smoothing), got {}", s.frames));
         }
         if s.train_trials < 1 {
-            err("data.synthetic.train_trials", format!("must be >= 1, got {}", s.train_trials));
+            f.err("data.synthetic.train_trials", format!("must be >= 1, got {}", s.train_trials));
         }
         if s.test_trials < 1 {
-            err("data.synthetic.test_trials", format!("must be >= 1, got {}", s.test_trials));
+            f.err("data.synthetic.test_trials", format!("must be >= 1, got {}", s.test_trials));
         }
     }
     if let Some(folds) = &spec.splits.folds {
         if folds.holdout.is_empty() {
-            err("splits.folds.holdout", "must list at least one object id".into());
+            f.err("splits.folds.holdout", "must list at least one object id".into());
         }
     }
     if spec.models.is_empty() {
-        err("models", "must list at least one model".into());
+        f.err("models", "must list at least one model".into());
     }
+}
+
+/// The training settings (and the warning of a wall-clock budget).
+fn check_training(spec: &Spec, f: &mut Findings) {
     let t = &spec.training;
     if !(0.0..1.0).contains(&t.validation_fraction) {
-        err("training.validation_fraction", format!("must be in [0, 1), got {}", t.validation_fraction));
+        f.err("training.validation_fraction", format!("must be in [0, 1), got {}", t.validation_fraction));
     }
     if t.time_budget_s < 0.0 {
-        err("training.time_budget_s", format!("must be >= 0, got {}", t.time_budget_s));
+        f.err("training.time_budget_s", format!("must be >= 0, got {}", t.time_budget_s));
     }
-    check_overrides(&mut err, "training", &t.overrides());
+    check_overrides(&mut |path, message| f.err(path, message), "training", &t.overrides());
     let budgets = std::iter::once(t.time_budget_s).chain(spec.models.iter().filter_map(|m| m.training.time_budget_s));
     if budgets.into_iter().any(|b| b > 0.0) {
-        warnings.push(
+        f.warnings.push(
             "training.time_budget_s: training stops on wall-clock time, so how many epochs a budget-limited \
              model trains depends on the machine's speed and load; for numbers that repeat to the bit, \
              bound training by epochs (the records give each cell's epochs_run)"
                 .to_string(),
         );
     }
+}
+
+/// Every model: registered (a study model this build lacks is a warning), its window, its
+/// training overrides and options, each form once; and the seeds.
+fn check_models(spec: &Spec, registered: &[&str], f: &mut Findings) {
     for (i, m) in spec.models.iter().enumerate() {
         let path = format!("models[{i}]");
         if !registered.contains(&m.name.as_str()) {
             match not_registered_reason(&m.name, registered) {
-                Some(reason) => warnings.push(format!(
+                Some(reason) => f.warnings.push(format!(
                     "{path}: model {:?} is not registered in this build ({reason}); its row is left out",
                     m.name
                 )),
-                None => err(
+                None => f.err(
                     &format!("{path}.name"),
                     format!("model {:?} is not registered; registered models: {}", m.name, registered.join(", ")),
                 ),
@@ -123,15 +161,15 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
         }
         for (key, v) in [("context", m.context), ("horizon", m.horizon)] {
             if let Some(v) = v.filter(|v| *v < 1) {
-                err(&format!("{path}.{key}"), format!("must be >= 1, got {v}"));
+                f.err(&format!("{path}.{key}"), format!("must be >= 1, got {v}"));
             }
         }
-        check_overrides(&mut err, &format!("{path}.training"), &m.training);
+        check_overrides(&mut |path, message| f.err(path, message), &format!("{path}.training"), &m.training);
         if let Err(e) = residual_option(&m.name, &m.options) {
-            err(&format!("{path}.options.residual"), format!("{e:#}"));
+            f.err(&format!("{path}.options.residual"), format!("{e:#}"));
         }
         if let Some(j) = spec.models[..i].iter().position(|o| o.cell_name() == m.cell_name()) {
-            err(
+            f.err(
                 &path,
                 format!(
                     "models[{j}] is already {:?}; a model may appear once in each form (plain, residual)",
@@ -141,19 +179,25 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
         }
         if let Some(ckpt) = &m.checkpoint {
             if !ckpt.exists() {
-                err(&format!("{path}.checkpoint"), format!("file {} does not exist", ckpt.display()));
+                f.err(&format!("{path}.checkpoint"), format!("file {} does not exist", ckpt.display()));
             }
         }
     }
     if spec.seeds.is_empty() {
-        err("seeds", "must list at least one seed".into());
+        f.err("seeds", "must list at least one seed".into());
     }
+}
+
+/// The evaluation horizon and steps, strides, samples and figure; the slip settings and
+/// horizons.
+fn check_evaluation(spec: &Spec, f: &mut Findings) {
+    let p = &spec.preprocess;
     let shortest = spec.models.iter().map(|m| m.window(p).1).min().unwrap_or(p.horizon);
     if let Some(n) = spec.evaluation.horizon {
         for (i, m) in spec.models.iter().enumerate() {
             let h = m.window(p).1;
             if n < h {
-                err(
+                f.err(
                     "evaluation.horizon",
                     format!(
                         "must be >= every model's trained horizon; models[{i}] ({}) has horizon {h}, got {n}",
@@ -169,43 +213,47 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
     };
     for (i, s) in spec.evaluation.table_steps.iter().enumerate() {
         if *s < 1 || *s > max_step {
-            err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={max_step} ({what}), got {s}"));
+            f.err(&format!("evaluation.table_steps[{i}]"), format!("must be in 1..={max_step} ({what}), got {s}"));
         }
     }
     if spec.evaluation.train_stride < 1 {
-        err("evaluation.train_stride", "must be >= 1, got 0".into());
+        f.err("evaluation.train_stride", "must be >= 1, got 0".into());
     }
     if spec.evaluation.test_stride < 1 {
-        err("evaluation.test_stride", "must be >= 1, got 0".into());
+        f.err("evaluation.test_stride", "must be >= 1, got 0".into());
     }
     if spec.evaluation.samples < 1 {
-        err("evaluation.samples", "must be >= 1 (samples per window for stochastic models), got 0".into());
+        f.err("evaluation.samples", "must be >= 1 (samples per window for stochastic models), got 0".into());
     }
     if spec.evaluation.batch_size < 1 {
-        err("evaluation.batch_size", "must be >= 1, got 0".into());
+        f.err("evaluation.batch_size", "must be >= 1, got 0".into());
     }
     let taxel = spec.evaluation.figure.taxel;
     if !(1..=16).contains(&taxel) {
-        err("evaluation.figure.taxel", format!("must be in 1..=16, got {taxel}"));
+        f.err("evaluation.figure.taxel", format!("must be in 1..=16, got {taxel}"));
     }
     for message in spec.slip.validate("slip") {
         let (path, message) = message.split_once(": ").unwrap_or(("slip", &message));
-        err(path, message.to_string());
+        f.err(path, message.to_string());
     }
     if spec.slip.enabled {
         for (i, &k) in spec.slip.horizons.iter().enumerate() {
             if k > shortest {
-                err(
+                f.err(
                     &format!("slip.horizons[{i}]"),
                     format!("must be <= {shortest} (the shortest model horizon), got {k}"),
                 );
             }
         }
     }
+}
+
+/// The device, the Slurm settings and the output formats.
+fn check_device_and_output(spec: &Spec, f: &mut Findings) {
     if let Some(device) = &spec.device {
         match super::parse_device(device) {
-            Err(message) => err("device", message),
-            Ok(Some(n)) if !cfg!(feature = "cuda") => err(
+            Err(message) => f.err("device", message),
+            Ok(Some(n)) if !cfg!(feature = "cuda") => f.err(
                 "device",
                 format!("cuda:{n} needs a build with the `cuda` feature (cargo build --release --features cuda); this build runs on the CPU only"),
             ),
@@ -214,29 +262,28 @@ pub fn validate(spec: &Spec, registered: &[&str], file: &str) -> Result<Vec<Stri
     }
     if let Some(slurm) = &spec.slurm {
         if slurm.cpus_per_task < 1 {
-            err("slurm.cpus_per_task", "must be >= 1, got 0".into());
+            f.err("slurm.cpus_per_task", "must be >= 1, got 0".into());
         }
         for (key, v) in [("mem", &slurm.mem), ("time", &slurm.time)] {
             if v.trim().is_empty() || v.contains(char::is_whitespace) {
-                err(&format!("slurm.{key}"), format!("must be one word (e.g. 8G, 04:00:00), got {v:?}"));
+                f.err(&format!("slurm.{key}"), format!("must be one word (e.g. 8G, 04:00:00), got {v:?}"));
             }
         }
         for (i, line) in slurm.extra.iter().enumerate() {
             if !line.starts_with("--") || line.contains('\n') {
-                err(&format!("slurm.extra[{i}]"), format!("must be one sbatch option starting with --, got {line:?}"));
+                f.err(
+                    &format!("slurm.extra[{i}]"),
+                    format!("must be one sbatch option starting with --, got {line:?}"),
+                );
             }
         }
     }
     if spec.output.formats.is_empty() {
-        err("output.formats", "must list at least one format".into());
-    }
-    if errors.is_empty() {
-        Ok(warnings)
-    } else {
-        Err(errors)
+        f.err("output.formats", "must list at least one format".into());
     }
 }
 
+/// Training overrides at `path` (`training` or a model's `training`).
 fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::TrainingOverrides) {
     if let Some(e) = o.epochs {
         if e < 1 {

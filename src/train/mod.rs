@@ -164,98 +164,27 @@ pub fn fit(
     let device =
         varmap.all_vars().first().map(|v| v.device().clone()).context("the model's varmap holds no variable")?;
     let mut adam = Adam::new(varmap, settings.learning_rate)?;
-
-    let mut state = TrainState {
-        tag: settings.tag.clone(),
-        epochs_done: 0,
-        train_loss: Vec::new(),
-        val_loss: Vec::new(),
-        best_epoch: 0,
-        best_loss: None,
-        rises: 0,
-        adam_steps: 0,
-        wall_s: 0.0,
-        stop_reason: None,
-        partial: None,
+    let (mut state, resumed_from) = match resume(varmap, &mut adam, settings, &device, progress)? {
+        Resumed::Finished(report) => return Ok(report),
+        Resumed::At(state, resumed_from) => (state, resumed_from),
     };
-    let mut resumed_from = None;
-    match checkpoint::read_state(dir)?.map(|prev| newer_state_in_last(dir, prev, &device)).transpose()? {
-        Some(prev) if prev.tag == settings.tag => {
-            if prev.stop_reason.is_some() {
-                progress.note(&format!(
-                    "training already finished after epoch {}; loading its best weights",
-                    prev.epochs_done
-                ));
-                load_best(varmap, &prev, dir, &device)?;
-                return Ok(report(&prev, Some(prev.epochs_done), 0.0));
-            }
-            if prev.epochs_done > 0 || prev.partial.is_some() {
-                let path = dir.join(LAST);
-                let (tensors, meta) = checkpoint::load_tensors(&path, &device)?;
-                let at = |key: &str| meta.get(key).and_then(|e| e.parse::<usize>().ok()).unwrap_or(0);
-                let batches_done = prev.partial.map_or(0, |p| p.batches_done);
-                anyhow::ensure!(
-                    (at("epochs_done"), at("batches_done")) == (prev.epochs_done, batches_done),
-                    "{} is from epoch {} batch {} but {} says epoch {} batch {batches_done}",
-                    path.display(),
-                    at("epochs_done"),
-                    at("batches_done"),
-                    STATE,
-                    prev.epochs_done
-                );
-                checkpoint::set_weights(varmap, &tensors, &path)?;
-                adam.load_state(&tensors, prev.adam_steps)?;
-                resumed_from = Some(prev.epochs_done);
-                progress.note(&match batches_done {
-                    0 => format!("resuming after epoch {}", prev.epochs_done),
-                    b => format!("resuming epoch {} after batch {b}", prev.epochs_done + 1),
-                });
-            }
-            state = prev;
-        }
-        other => {
-            if let Some(prev) = other {
-                progress.note(&format!("discarding the checkpoint of another run (tag {:?})", prev.tag));
-            }
-            checkpoint::discard(dir)?;
-        }
-    }
 
-    let started = Instant::now();
-    let wall_before = state.wall_s;
+    let clock = Clock { started: Instant::now(), wall_before: state.wall_s };
     let (mut trained_windows, mut train_secs) = (0usize, 0.0f64);
     let batches = train.len().div_ceil(settings.batch_size);
     while state.stop_reason.is_none() {
         let epoch = state.epochs_done;
         if epoch >= settings.epochs {
             state.stop_reason = Some(reached_max_epochs(settings.epochs));
-            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            state.wall_s = clock.wall_s();
             checkpoint::write_state(dir, &state)?;
             break;
         }
-        let mut order = train.to_vec();
-        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
-        rng.set_stream(epoch as u64);
-        order.shuffle(&mut rng);
-
         let resumed = state.partial.take().unwrap_or(PartialEpoch { batches_done: 0, loss_sum: 0.0, windows: 0 });
         let bar = progress.epoch(epoch + 1, settings.epochs, batches, resumed.batches_done);
         let t0 = Instant::now();
-        let mut last_save = Instant::now();
-        let (mut sum, mut n) = (resumed.loss_sum, resumed.windows);
-        for (b, chunk) in order.chunks(settings.batch_size).enumerate().skip(resumed.batches_done) {
-            let loss = train_step(model, &mut adam, &make_batch(chunk)?, settings.loss)?;
-            sum += loss as f64 * chunk.len() as f64;
-            n += chunk.len();
-            bar.batch(sum / n as f64, (n - resumed.windows) as f64 / t0.elapsed().as_secs_f64());
-            let every = settings.checkpoint_every_s;
-            if every > 0.0 && b + 1 < batches && last_save.elapsed().as_secs_f64() >= every {
-                let partial = PartialEpoch { batches_done: b + 1, loss_sum: sum, windows: n };
-                state.wall_s = wall_before + started.elapsed().as_secs_f64();
-                save_last(varmap, &adam, settings, &mut state, Some(partial))?;
-                last_save = Instant::now();
-            }
-        }
+        let epoch_run = EpochRun { model, varmap, settings, clock };
+        let (sum, n) = epoch_run.train(&mut adam, &mut state, train, make_batch, resumed, &bar)?;
         let secs = t0.elapsed().as_secs_f64();
         train_secs += secs;
         trained_windows += n - resumed.windows;
@@ -268,46 +197,21 @@ pub fn fit(
         let selection = val_loss.unwrap_or(train_loss);
         if !train_loss.is_finite() || !selection.is_finite() {
             state.stop_reason = Some(format!("the loss is not finite in epoch {}", epoch + 1));
-            state.wall_s = wall_before + started.elapsed().as_secs_f64();
+            state.wall_s = clock.wall_s();
             checkpoint::write_state(dir, &state)?;
             bar.finish(&format!("epoch {}: the loss is not finite; stopping", epoch + 1));
             break;
         }
-
-        if let (Some(v), Some(&prev)) = (val_loss, state.val_loss.last()) {
-            state.rises = if v > prev { state.rises + 1 } else { 0 };
-        }
-        state.train_loss.push(train_loss);
-        state.val_loss.extend(val_loss);
-        state.epochs_done = epoch + 1;
-        state.adam_steps = adam.steps();
-        if state.best_loss.is_none_or(|b| selection < b) {
-            state.best_loss = Some(selection);
-            state.best_epoch = epoch + 1;
-            let meta = HashMap::from([
-                ("tag".to_string(), settings.tag.clone()),
-                ("epoch".to_string(), (epoch + 1).to_string()),
-            ]);
-            crate::common::tensors::save_tensors(&dir.join(BEST), &checkpoint::named_weights(varmap), meta)?;
-        }
-        state.wall_s = wall_before + started.elapsed().as_secs_f64();
-        if settings.patience > 0 && state.rises >= settings.patience {
-            state.stop_reason =
-                Some(format!("early stopping: the validation loss rose in {} consecutive epochs", state.rises));
-        } else if state.epochs_done >= settings.epochs {
-            state.stop_reason = Some(reached_max_epochs(settings.epochs));
-        } else if settings.time_budget_s > 0.0 && state.wall_s >= settings.time_budget_s {
-            state.stop_reason = Some(format!("time budget of {} s spent", settings.time_budget_s));
-        }
-
+        record_epoch(&mut state, varmap, &adam, settings, (train_loss, val_loss))?;
+        state.wall_s = clock.wall_s();
+        state.stop_reason = stop_reason(settings, &state);
         save_last(varmap, &adam, settings, &mut state, None)?;
 
-        let remaining = settings.epochs - state.epochs_done;
         let eta = if state.stop_reason.is_some() {
             0.0
         } else {
-            remaining as f64
-                * (started.elapsed().as_secs_f64() / (state.epochs_done - resumed_from.unwrap_or(0)) as f64)
+            (settings.epochs - state.epochs_done) as f64
+                * (clock.started.elapsed().as_secs_f64() / (state.epochs_done - resumed_from.unwrap_or(0)) as f64)
         };
         let val_text = val_loss.map_or("-".to_string(), |v| format!("{v:.6}"));
         bar.finish(&format!(
@@ -325,6 +229,182 @@ pub fn fit(
     load_best(varmap, &state, dir, &device)?;
     let windows_per_s = if train_secs > 0.0 { trained_windows as f64 / train_secs } else { 0.0 };
     Ok(report(&state, resumed_from, windows_per_s))
+}
+
+/// Where [`fit`] starts: a finished training's report, or the state to go on from and the
+/// epochs already done when it is a resume.
+enum Resumed {
+    Finished(TrainReport),
+    At(TrainState, Option<usize>),
+}
+
+/// Reads the checkpoint folder: a finished training of the same tag loads its best weights;
+/// an unfinished one loads its last weights and Adam's moments; one of another tag is
+/// discarded, as is nothing, and training starts from the model's initial weights.
+fn resume(
+    varmap: &candle_nn::VarMap,
+    adam: &mut Adam,
+    settings: &TrainSettings,
+    device: &candle_core::Device,
+    progress: &Progress,
+) -> anyhow::Result<Resumed> {
+    let dir = &settings.checkpoint_dir;
+    let fresh = TrainState {
+        tag: settings.tag.clone(),
+        epochs_done: 0,
+        train_loss: Vec::new(),
+        val_loss: Vec::new(),
+        best_epoch: 0,
+        best_loss: None,
+        rises: 0,
+        adam_steps: 0,
+        wall_s: 0.0,
+        stop_reason: None,
+        partial: None,
+    };
+    let prev = match checkpoint::read_state(dir)?.map(|prev| newer_state_in_last(dir, prev, device)).transpose()? {
+        Some(prev) if prev.tag == settings.tag => prev,
+        other => {
+            if let Some(prev) = other {
+                progress.note(&format!("discarding the checkpoint of another run (tag {:?})", prev.tag));
+            }
+            checkpoint::discard(dir)?;
+            return Ok(Resumed::At(fresh, None));
+        }
+    };
+    if prev.stop_reason.is_some() {
+        progress.note(&format!("training already finished after epoch {}; loading its best weights", prev.epochs_done));
+        load_best(varmap, &prev, dir, device)?;
+        return Ok(Resumed::Finished(report(&prev, Some(prev.epochs_done), 0.0)));
+    }
+    if prev.epochs_done == 0 && prev.partial.is_none() {
+        return Ok(Resumed::At(prev, None));
+    }
+    let path = dir.join(LAST);
+    let (tensors, meta) = checkpoint::load_tensors(&path, device)?;
+    let at = |key: &str| meta.get(key).and_then(|e| e.parse::<usize>().ok()).unwrap_or(0);
+    let batches_done = prev.partial.map_or(0, |p| p.batches_done);
+    anyhow::ensure!(
+        (at("epochs_done"), at("batches_done")) == (prev.epochs_done, batches_done),
+        "{} is from epoch {} batch {} but {} says epoch {} batch {batches_done}",
+        path.display(),
+        at("epochs_done"),
+        at("batches_done"),
+        STATE,
+        prev.epochs_done
+    );
+    checkpoint::set_weights(varmap, &tensors, &path)?;
+    adam.load_state(&tensors, prev.adam_steps)?;
+    progress.note(&match batches_done {
+        0 => format!("resuming after epoch {}", prev.epochs_done),
+        b => format!("resuming epoch {} after batch {b}", prev.epochs_done + 1),
+    });
+    let epochs_done = prev.epochs_done;
+    Ok(Resumed::At(prev, Some(epochs_done)))
+}
+
+/// Training wall time across sessions: this session's start and the time before it.
+#[derive(Clone, Copy)]
+struct Clock {
+    started: Instant,
+    wall_before: f64,
+}
+
+impl Clock {
+    /// Wall time so far, all sessions together.
+    fn wall_s(&self) -> f64 {
+        self.wall_before + self.started.elapsed().as_secs_f64()
+    }
+}
+
+/// One epoch's batches of one training run.
+struct EpochRun<'a> {
+    model: &'a dyn Model,
+    varmap: &'a candle_nn::VarMap,
+    settings: &'a TrainSettings,
+    clock: Clock,
+}
+
+impl EpochRun<'_> {
+    /// Trains epoch `state.epochs_done + 1` from where `resumed` left it, in the order its
+    /// seed gives, checkpointing mid-epoch every `checkpoint_every_s`; returns the sum of
+    /// the batch losses weighted by their windows, and the windows.
+    fn train(
+        &self,
+        adam: &mut Adam,
+        state: &mut TrainState,
+        train: &[WindowRef],
+        make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<Batch>,
+        resumed: PartialEpoch,
+        bar: &progress::EpochProgress,
+    ) -> anyhow::Result<(f64, usize)> {
+        let settings = self.settings;
+        let mut order = train.to_vec();
+        let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
+        rng.set_stream(state.epochs_done as u64);
+        order.shuffle(&mut rng);
+        let batches = train.len().div_ceil(settings.batch_size);
+        let t0 = Instant::now();
+        let mut last_save = Instant::now();
+        let (mut sum, mut n) = (resumed.loss_sum, resumed.windows);
+        for (b, chunk) in order.chunks(settings.batch_size).enumerate().skip(resumed.batches_done) {
+            let loss = train_step(self.model, adam, &make_batch(chunk)?, settings.loss)?;
+            sum += loss as f64 * chunk.len() as f64;
+            n += chunk.len();
+            bar.batch(sum / n as f64, (n - resumed.windows) as f64 / t0.elapsed().as_secs_f64());
+            let every = settings.checkpoint_every_s;
+            if every > 0.0 && b + 1 < batches && last_save.elapsed().as_secs_f64() >= every {
+                let partial = PartialEpoch { batches_done: b + 1, loss_sum: sum, windows: n };
+                state.wall_s = self.clock.wall_s();
+                save_last(self.varmap, adam, settings, state, Some(partial))?;
+                last_save = Instant::now();
+            }
+        }
+        Ok((sum, n))
+    }
+}
+
+/// Adds a finished epoch's `(train, validation)` losses to `state`: the count of rises of
+/// the validation loss, and the best weights (`best.safetensors`) when its selection loss
+/// (validation, else train) is the lowest so far.
+fn record_epoch(
+    state: &mut TrainState,
+    varmap: &candle_nn::VarMap,
+    adam: &Adam,
+    settings: &TrainSettings,
+    (train_loss, val_loss): (f64, Option<f64>),
+) -> anyhow::Result<()> {
+    if let (Some(v), Some(&prev)) = (val_loss, state.val_loss.last()) {
+        state.rises = if v > prev { state.rises + 1 } else { 0 };
+    }
+    let epoch = state.epochs_done + 1;
+    state.train_loss.push(train_loss);
+    state.val_loss.extend(val_loss);
+    state.epochs_done = epoch;
+    state.adam_steps = adam.steps();
+    let selection = val_loss.unwrap_or(train_loss);
+    if state.best_loss.is_none_or(|b| selection < b) {
+        state.best_loss = Some(selection);
+        state.best_epoch = epoch;
+        let meta = HashMap::from([("tag".to_string(), settings.tag.clone()), ("epoch".to_string(), epoch.to_string())]);
+        let path = settings.checkpoint_dir.join(BEST);
+        crate::common::tensors::save_tensors(&path, &checkpoint::named_weights(varmap), meta)?;
+    }
+    Ok(())
+}
+
+/// Why training ends after the epoch `state` has just recorded, if it does: early stopping,
+/// the epoch limit or the time budget.
+fn stop_reason(settings: &TrainSettings, state: &TrainState) -> Option<String> {
+    if settings.patience > 0 && state.rises >= settings.patience {
+        Some(format!("early stopping: the validation loss rose in {} consecutive epochs", state.rises))
+    } else if state.epochs_done >= settings.epochs {
+        Some(reached_max_epochs(settings.epochs))
+    } else if settings.time_budget_s > 0.0 && state.wall_s >= settings.time_budget_s {
+        Some(format!("time budget of {} s spent", settings.time_budget_s))
+    } else {
+        None
+    }
 }
 
 /// Saves the weights and Adam's state as `last.safetensors`, then `state` (with `partial`, the
