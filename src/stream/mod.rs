@@ -260,8 +260,7 @@ impl StreamPredictor {
                         "{}: missing: the trained weights of cell {stem} (the weight store is not committed; re-run `run` on the spec to train them)",
                         path.display()
                     );
-                    let (tensors, _) = crate::train::checkpoint::load_tensors(&path, &Device::Cpu).map_err(recover)?;
-                    crate::train::checkpoint::set_weights(varmap, &tensors, &path)?;
+                    crate::train::checkpoint::load_weights(varmap, &path, &Device::Cpu).map_err(recover)?;
                 }
             }
         }

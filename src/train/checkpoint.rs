@@ -86,6 +86,13 @@ pub fn load_tensors(path: &Path, device: &Device) -> anyhow::Result<TensorFile> 
     crate::common::tensors::load_tensors_of(path, device, "checkpoint")
 }
 
+/// Loads the weights of the safetensors file `path` into `varmap` (a training's best
+/// weights, or the ones the streaming predictor serves).
+pub fn load_weights(varmap: &VarMap, path: &Path, device: &Device) -> anyhow::Result<()> {
+    let (tensors, _) = load_tensors(path, device)?;
+    set_weights(varmap, &tensors, path)
+}
+
 /// Sets every variable of `varmap` from `tensors` (extra tensors, such as optimiser moments,
 /// are ignored; a missing or misshapen variable is an error).
 pub fn set_weights(varmap: &VarMap, tensors: &HashMap<String, Tensor>, source: &Path) -> anyhow::Result<()> {

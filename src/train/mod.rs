@@ -467,9 +467,7 @@ fn load_best(
     device: &candle_core::Device,
 ) -> anyhow::Result<()> {
     if state.best_epoch > 0 {
-        let path = dir.join(BEST);
-        let (tensors, _) = checkpoint::load_tensors(&path, device)?;
-        checkpoint::set_weights(varmap, &tensors, &path)?;
+        checkpoint::load_weights(varmap, &dir.join(BEST), device)?;
     }
     Ok(())
 }
