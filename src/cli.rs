@@ -97,7 +97,7 @@ pub enum Command {
     Baseline {
         /// A results folder written by `run`.
         dir: PathBuf,
-        /// Where the baseline goes (default: <dir>/baseline.json).
+        /// Where the baseline goes (default: `<dir>/baseline.json`).
         #[arg(long)]
         out: Option<PathBuf>,
         /// Why the baseline changes (recorded in the file).

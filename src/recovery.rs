@@ -2,10 +2,10 @@
 //! parse (a full disk, a partial copy) is an error that names the file and the command that
 //! recovers it.
 //!
-//! Readers raise [`DamagedFile`]; whoever knows the cell adds the command ([`cell_recovery`],
-//! [`run_recovery`]). `run` never deletes a good file to recover: a damaged checkpoint is
-//! discarded (and its cell retrained from scratch) only under `--force`, and a damaged record
-//! or ground-truth record is simply recomputed, as a missing one would be.
+//! Readers raise [`DamagedFile`](crate::common::DamagedFile); whoever knows the cell adds the
+//! command ([`cell_recovery`], [`run_recovery`]). `run` never deletes a good file to recover: a
+//! damaged checkpoint is discarded (and its cell retrained from scratch) only under `--force`,
+//! and a damaged record or ground-truth record is simply recomputed, as a missing one would be.
 
 use crate::record::Manifest;
 use std::path::{Path, PathBuf};

@@ -8,7 +8,7 @@ use candle_core::{Result, Tensor};
 /// - `Mse`: mean of (pred − gt)² over every element.
 /// - `L1`: mean of |pred − gt| over every element.
 /// - `WeightedL1`: (1/h)·Σ_t γ_t·L1(pred_t, gt_t), L1 per horizon step t as the mean over the
-///   batch and the frame, γ = linspace(0, 1, h) (γ_0 = 0, γ_{h-1} = 1; with h = 1, γ = [0],
+///   batch and the frame, γ = linspace(0, 1, h) (γ_0 = 0, γ_{h-1} = 1; with h = 1, γ = `[0]`,
 ///   as numpy and torch give, so the loss is 0).
 pub fn horizon_loss(kind: LossKind, pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     if pred.dims() != target.dims() {
