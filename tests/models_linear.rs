@@ -317,3 +317,11 @@ fn fused_lstm_gates_match_composed_operations() {
         close(g_f.get(v.as_tensor()).unwrap(), g_c.get(v.as_tensor()).unwrap(), what);
     }
 }
+
+#[test]
+fn a_model_without_options_rejects_one() {
+    let mut cfg = ModelConfig::study();
+    cfg.options.insert("hidden".into(), 64.into());
+    let err = Registry::builtin().build("mlp", &cfg).err().expect("an unknown option").to_string();
+    assert_eq!(err, "options of model mlp: unknown option `hidden`: mlp takes no options");
+}

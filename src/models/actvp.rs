@@ -5,14 +5,13 @@
 //! activations. Driven by the shared [`rollout`](super::rollout::rollout).
 
 use super::conv::{BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState};
-use super::layers::{parse_options, ParamStore};
+use super::layers::ParamStore;
 use super::rollout::{rollout, RecurrentCell};
 use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
-use serde::Deserialize;
 
 /// Side of ACTVP's tactile images.
 pub const IMAGE_SIZE: usize = 32;
@@ -24,11 +23,6 @@ const HIDDEN2: usize = 24;
 const LSTM_KERNEL: usize = 3;
 /// Kernel size of the output convolutions.
 const OUT_KERNEL: usize = 5;
-
-/// Options of `actvp` (none).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ActvpOptions {}
 
 /// The ACTVP model. Parameter names follow the PyTorch module: `convlstm1.conv.*`,
 /// `convlstm2.conv.*`, `conv1.*`, `conv2.*`.
@@ -45,7 +39,7 @@ impl Actvp {
     /// Builds the model for `cfg.pose_dim` (tile of 2·P planes), weights drawn from `cfg.seed`
     /// in the order convlstm1, convlstm2, conv1, conv2.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
-        let _: ActvpOptions = parse_options(cfg, "actvp")?;
+        cfg.no_options("actvp")?;
         let tile = 2 * cfg.pose_dim;
         let mut p = ParamStore::for_config(cfg);
         let convlstm1 = ConvLstm::new(&mut p, "convlstm1", CHANNELS, HIDDEN1, LSTM_KERNEL)?;

@@ -1,18 +1,12 @@
 //! MLP (STUDY §4): the c context frames flattened time-major → Linear(c·48 → h·48) → tanh,
 //! all h frames at once. Not action-conditioned.
 
-use super::layers::{parse_options, HorizonHead, ParamStore};
+use super::layers::{HorizonHead, ParamStore};
 use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
-use serde::Deserialize;
-
-/// Options of `mlp` (none).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MlpOptions {}
 
 /// The MLP baseline.
 pub struct Mlp {
@@ -24,7 +18,7 @@ pub struct Mlp {
 impl Mlp {
     /// Builds the model for `cfg.context` and `cfg.horizon`, weights drawn from `cfg.seed`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
-        let _: MlpOptions = parse_options(cfg, "mlp")?;
+        cfg.no_options("mlp")?;
         let mut p = ParamStore::for_config(cfg);
         let head = HorizonHead::new(&mut p, cfg.context * TACTILE_DIM, cfg.horizon, TACTILE_DIM)?;
         let info = ModelInfo {

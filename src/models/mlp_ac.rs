@@ -1,18 +1,12 @@
 //! MLP-AC (STUDY §4): concat(all c+h poses flattened, the c context frames flattened
 //! time-major) → Linear((c+h)·P + c·48 → h·48) → tanh, all h frames at once.
 
-use super::layers::{parse_options, HorizonHead, ParamStore};
+use super::layers::{HorizonHead, ParamStore};
 use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
-use serde::Deserialize;
-
-/// Options of `mlp_ac` (none).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MlpAcOptions {}
 
 /// The action-conditioned MLP baseline.
 pub struct MlpAc {
@@ -26,7 +20,7 @@ impl MlpAc {
     /// Builds the model for `cfg.context`, `cfg.horizon` and `cfg.pose_dim`, weights drawn
     /// from `cfg.seed`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
-        let _: MlpAcOptions = parse_options(cfg, "mlp_ac")?;
+        cfg.no_options("mlp_ac")?;
         let poses = cfg.context + cfg.horizon;
         let mut p = ParamStore::for_config(cfg);
         let in_dim = poses * cfg.pose_dim + cfg.context * TACTILE_DIM;

@@ -11,14 +11,13 @@
 use super::conv::{
     max_pool2, upsample_nearest2, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState,
 };
-use super::layers::{parse_options, ParamStore};
+use super::layers::ParamStore;
 use super::rollout::{rollout, RecurrentCell};
 use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
-use serde::Deserialize;
 
 /// Side of the PMN family's tactile images.
 pub const IMAGE_SIZE: usize = 32;
@@ -67,11 +66,6 @@ impl PmnVariant {
     }
 }
 
-/// Options of the PMN family (none).
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct PmnOptions {}
-
 /// A PMN-family model. Parameter names follow the PyTorch module: `conv1`, `conv2`,
 /// `convlstm1.conv`, `convlstm2.conv`, `upconv1`, `upconv2`, `outconv` (`.weight`, `.bias`).
 pub struct Pmn {
@@ -91,7 +85,7 @@ impl Pmn {
     /// Builds `variant` for `cfg.pose_dim` (2·P tile planes in the action-conditioned
     /// variants), weights drawn from `cfg.seed` in the order of the PyTorch constructor.
     pub fn new(cfg: &ModelConfig, variant: PmnVariant) -> anyhow::Result<Self> {
-        let _: PmnOptions = parse_options(cfg, variant.name())?;
+        cfg.no_options(variant.name())?;
         let tile = if variant.action_conditioned() { 2 * cfg.pose_dim } else { 0 };
         let mut p = ParamStore::for_config(cfg);
         let conv1 = Conv2d::new(&mut p, "conv1", CHANNELS, 32, KERNEL)?;
