@@ -9,7 +9,7 @@ mod common;
 use rand::{RngExt, SeedableRng};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 use tactile_bench::models::Registry;
 use tactile_bench::record::ResultRecord;
 use tactile_bench::stream::{StreamOptions, StreamPredictor};
@@ -189,7 +189,7 @@ fn a_rescoring_run_killed_three_times_resumes_without_training_to_the_tables_of_
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path();
     // Several cells with forests large enough that re-scoring takes a while; each kill comes
-    // after 12–22 % of the uninterrupted re-scoring, so that together they land before its end.
+    // soon after the restarted run has re-scored one more cell, so the kills land before its end.
     let yaml = |name: &str, threshold: &str| {
         format!(
             "name: {name}\n{}preprocess: {{ stride: 2 }}\nmodels: [{{name: persistence}}, {{name: mlp}}, {{name: mlp_ac}}]\n\
@@ -218,7 +218,6 @@ fn a_rescoring_run_killed_three_times_resumes_without_training_to_the_tables_of_
     let (mut killed_running, mut partial) = (0, false);
     let mut logs = String::new();
     for _ in 0..3 {
-        let fraction: f64 = rng.random_range(0.12..0.22);
         let log_path = root.join("kill.log");
         let mut child = Command::new(BIN)
             .arg("run")
@@ -229,15 +228,13 @@ fn a_rescoring_run_killed_three_times_resumes_without_training_to_the_tables_of_
             .stderr(std::fs::File::create(&log_path).unwrap())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_secs_f64(took.as_secs_f64() * fraction));
-        if child.try_wait().unwrap().is_none() {
-            child.kill().unwrap(); // SIGKILL
-            killed_running += 1;
-        }
-        child.wait().unwrap();
+        // After one more cell is re-scored, a seeded delay of up to one cell's average time.
+        let extra = took.mul_f64(rng.random_range(0.0..1.0) / 9.0);
+        let progress = || rescored(&killed.join("k"), &whole.join("k"));
+        killed_running += usize::from(common::kill_after_progress(&mut child, progress, extra));
         logs += &std::fs::read_to_string(&log_path).unwrap();
-        let done = rescored(&killed.join("k"), &whole.join("k"));
-        eprintln!("killed after {:.0} % of {took:?}: {done} of 9 cells re-scored", fraction * 100.0);
+        let done = progress();
+        eprintln!("killed {extra:?} after a cell was re-scored (uninterrupted: {took:?}): {done} of 9 cells re-scored");
         partial |= (1..9).contains(&done);
     }
     assert!(killed_running >= 2, "only {killed_running} of the kills hit a running process (uninterrupted: {took:?})");

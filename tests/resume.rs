@@ -1,14 +1,14 @@
 //! Kill and restart: a `run` (the spawned binary, on a small synthetic study) is killed with
-//! SIGKILL at three seeded random points and restarted each time; the final tables must equal
-//! those of an uninterrupted run byte for byte (finished cells are reused, the running cell
-//! resumes after its last finished epoch).
+//! SIGKILL three times, each a seeded random delay after it finished an epoch, and restarted
+//! each time; the final tables must equal those of an uninterrupted run byte for byte
+//! (finished cells are reused, the running cell resumes after its last finished epoch).
 
 mod common;
 
 use rand::{RngExt, SeedableRng};
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
 
@@ -37,6 +37,17 @@ fn unfinished_training(dir: &Path) -> Vec<(String, u64)> {
     out
 }
 
+/// Epochs finished over all training checkpoints of the weight store `dir`.
+fn epochs_done(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path().join("state.json")).ok())
+        .filter_map(|text| serde_json::from_str::<serde_json::Value>(&text).ok()?["epochs_done"].as_u64())
+        .sum()
+}
+
 #[test]
 fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
@@ -53,23 +64,19 @@ fn killed_three_times_and_restarted_gives_the_tables_of_an_uninterrupted_run() {
     let reference = common::table_files(&whole.join("resume"));
     assert!(reference.contains_key("tables.txt"));
 
-    // Three kills, each after a seeded fraction (15–30 %) of the uninterrupted wall time, so
-    // that together they land before the end.
+    // Three kills, each a seeded delay (up to 5 % of the uninterrupted wall time) after the
+    // restarted run has finished one more epoch, so that together they land before the end.
     let out = tmp.path().join("killed");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut killed_running = 0;
     let mut mid_training = false;
     for _ in 0..3 {
-        let fraction: f64 = rng.random_range(0.15..0.30);
+        let extra = took.mul_f64(rng.random_range(0.0..0.05));
         let mut child = start(&spec, &out);
-        std::thread::sleep(Duration::from_secs_f64(took.as_secs_f64() * fraction));
-        if child.try_wait().unwrap().is_none() {
-            child.kill().unwrap(); // SIGKILL
-            killed_running += 1;
-        }
-        child.wait().unwrap();
+        let epochs = || epochs_done(&out.join("weights"));
+        killed_running += usize::from(common::kill_after_progress(&mut child, epochs, extra));
         let unfinished = unfinished_training(&out.join("weights"));
-        eprintln!("killed after {:.0} % of {took:?}; unfinished training: {unfinished:?}", fraction * 100.0);
+        eprintln!("killed {extra:?} after an epoch (uninterrupted run: {took:?}); unfinished training: {unfinished:?}");
         mid_training |= !unfinished.is_empty();
     }
     assert!(mid_training, "no kill interrupted a training run, so no epoch resume was exercised");

@@ -150,3 +150,25 @@ pub fn table_files(dir: &std::path::Path) -> std::collections::BTreeMap<String, 
         .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
         .collect()
 }
+
+/// Kills `child` with SIGKILL once it has made progress: waits until `progress()` differs
+/// from its value at the call, then `extra` more. Returns whether the child was still running
+/// when killed. Kills that follow progress, not a fixed share of a wall time, land mid-run
+/// however slow or loaded the machine is.
+pub fn kill_after_progress<T: PartialEq>(
+    child: &mut std::process::Child,
+    progress: impl Fn() -> T,
+    extra: std::time::Duration,
+) -> bool {
+    let start = progress();
+    while child.try_wait().unwrap().is_none() && progress() == start {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    std::thread::sleep(extra);
+    let running = child.try_wait().unwrap().is_none();
+    if running {
+        child.kill().unwrap();
+    }
+    child.wait().unwrap();
+    running
+}
