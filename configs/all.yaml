@@ -44,7 +44,7 @@ training:
   validation: tail      # the last 10 % of train windows in trial order, as the study
   validation_fraction: 0.1
   patience: 4
-  threads: 1
+  threads: 0            # all cores; the thread count changes no number (tests/threads.rs)
 evaluation:
   ssim: true
   table_steps: [1, 5, 10]

@@ -40,7 +40,7 @@ training:
   validation: tail
   validation_fraction: 0.1
   patience: 4
-  threads: 1
+  threads: 0            # all cores; the thread count changes no number (tests/threads.rs)
 evaluation:
   ssim: true
   table_steps: [1, 5, 10]

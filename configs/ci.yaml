@@ -34,7 +34,7 @@ models:
     training: { stride: 4096, epochs: 1 }
 training:
   epochs: 2
-  threads: 1
+  threads: 0            # all cores; the thread count changes no number (tests/threads.rs)
 evaluation:
   ssim: true
   train_stride: 128

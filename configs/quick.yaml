@@ -49,7 +49,7 @@ models:
     training: { stride: 250, epochs: 1 }
 training:
   epochs: 10
-  threads: 1
+  threads: 0            # all cores; the thread count changes no number (tests/threads.rs)
 evaluation:
   ssim: true
   train_stride: 32

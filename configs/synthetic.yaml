@@ -19,5 +19,5 @@ models:
   - name: actp
 training:
   epochs: 5
-  threads: 1
+  threads: 0            # all cores; the thread count changes no number (tests/threads.rs)
 seeds: [42]

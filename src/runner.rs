@@ -457,10 +457,13 @@ fn scale(spec: &Spec, ds: &Dataset, fold: &Fold) -> (Scaler, Vec<ScaledTrial>) {
 
 /// The scoring key: hash of everything that affects a cell's record, the inputs of its
 /// training key and the evaluation and slip settings. Its inputs are those of the cell key
-/// before the weight store, so records written then are still reused.
+/// before the weight store, so records written then are still reused; `training.threads`
+/// enters as 1 whatever the spec says (the thread count changes no number, and records
+/// written when the key took it as given, at the default of 1, keep their key).
 fn cell_key(spec: &Spec, ds: &Dataset, c: &Cell) -> String {
     let mut inputs = key_inputs(spec, ds, c);
     inputs["training"] = serde_json::to_value(&spec.training).expect("the training settings serialise");
+    inputs["training"]["threads"] = 1.into();
     inputs["evaluation"] = evaluation_key(spec);
     inputs["slip"] = serde_json::to_value(&spec.slip).expect("the slip settings serialise");
     crate::common::sha256_hex(inputs.to_string().as_bytes())

@@ -482,8 +482,9 @@ pub struct TrainingSpec {
     /// Epochs of rising validation loss before stopping.
     #[serde(default = "default_patience")]
     pub patience: usize,
-    /// CPU threads for training and evaluation (0: all cores).
-    #[serde(default = "default_one")]
+    /// CPU threads for training and evaluation (0, the default: all cores). The thread count
+    /// changes no number: every kernel splits its work the same way at any count.
+    #[serde(default)]
     pub threads: usize,
     /// Wall-clock budget per model in seconds (0: none). Training stops after the epoch that
     /// crosses it, and the record says so.
@@ -529,7 +530,7 @@ impl Default for TrainingSpec {
             validation_fraction: 0.1,
             validation: Validation::Tail,
             patience: 4,
-            threads: 1,
+            threads: 0,
             time_budget_s: 0.0,
             epochs: None,
             batch_size: None,
