@@ -94,7 +94,8 @@ pub struct Machine {
     pub cpu: String,
     /// Logical cores available.
     pub cores: usize,
-    /// Threads the run used.
+    /// Threads the cell computed on: its thread pool's size (`training.threads` with 0
+    /// resolved to the cores, or the cell's share under `run --jobs`).
     pub threads: usize,
     /// Operating system and architecture.
     pub os: String,
@@ -105,8 +106,8 @@ pub struct Machine {
 }
 
 impl Machine {
-    /// Reads this machine's facts; `threads` is the thread count the run uses.
-    pub fn current(threads: usize) -> Self {
+    /// Reads this machine's facts, and the size of the thread pool the caller runs on.
+    pub fn current() -> Self {
         let cpu = std::fs::read_to_string("/proc/cpuinfo")
             .ok()
             .and_then(|s| {
@@ -119,7 +120,7 @@ impl Machine {
         Machine {
             cpu,
             cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
-            threads,
+            threads: rayon::current_num_threads(),
             os: format!("{}-{}", std::env::consts::OS, std::env::consts::ARCH),
             device: None,
         }

@@ -709,7 +709,7 @@ fn run_cell(
             git_commit: record::git_commit(),
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
             crates: record::crate_versions(),
-            machine: Machine { device: study.device_label.clone(), ..Machine::current(spec.training.threads) },
+            machine: Machine { device: study.device_label.clone(), ..Machine::current() },
             created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
             alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
         },

@@ -163,7 +163,7 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
             step_s_p90: quantile(0.9),
             train_windows_per_s: if median > 0.0 { settings.batch_size as f64 / median } else { 0.0 },
             eval_windows_per_s,
-            machine: Machine::current(spec.training.threads),
+            machine: Machine::current(),
             git_commit: record::git_commit(),
             created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         });
