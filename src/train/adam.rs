@@ -4,15 +4,14 @@
 //! amsgrad), in f32: m ← β₁m + (1−β₁)g; v ← β₂v + (1−β₂)g²;
 //! θ ← θ − (lr / (1−β₁ᵗ))·m / (√v / √(1−β₂ᵗ) + ε).
 //!
-//! On the CPU the update is one loop over plain f32 buffers (in chunks spread over the
-//! threads; each element's update is the same at any thread count); on another device (or with the
+//! On the CPU the update is one loop over plain f32 buffers, on the calling thread (spread
+//! over 2 threads it made ACTP's step slower, 58.7 → 77–92 ms); on another device (or with the
 //! composed path forced, [`crate::models::op_path`]) the moments stay on the device and the
 //! same formulas run as tensor operations, so a GPU step copies nothing to the host.
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
 use candle_nn::VarMap;
-use rayon::prelude::*;
 use std::collections::HashMap;
 
 /// First-moment decay β₁.
@@ -45,13 +44,9 @@ struct Coefficients {
     eps: f32,
 }
 
-/// Elements of a host update per task: large variables spread over the threads, small ones
-/// stay one task.
-const HOST_CHUNK: usize = 1 << 16;
-
 impl Coefficients {
-    /// The update of one slice of parameters `theta` with their moments `m`, `v` and
-    /// gradients `g` (all of one length).
+    /// The update of the parameters `theta` with their moments `m`, `v` and gradients `g`
+    /// (all of one length), as one zipped loop (no bounds checks, so it vectorises).
     fn update(&self, theta: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
         for (((theta, m), v), &g) in theta.iter_mut().zip(m).zip(v).zip(g) {
             *m += (g - *m) * (1.0 - self.b1);
@@ -79,13 +74,7 @@ impl Moments {
             Moments::Host { m, v } => {
                 let g = grad.flatten_all()?.to_vec1::<f32>()?;
                 let mut theta = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                // Element by element, so the chunks (spread over the threads) change no value.
-                theta
-                    .par_chunks_mut(HOST_CHUNK)
-                    .zip(m.par_chunks_mut(HOST_CHUNK))
-                    .zip(v.par_chunks_mut(HOST_CHUNK))
-                    .zip(g.par_chunks(HOST_CHUNK))
-                    .for_each(|(((theta, m), v), g)| c.update(theta, m, v, g));
+                c.update(&mut theta, m, v, &g);
                 var.set(&Tensor::from_vec(theta, var.shape().clone(), var.device())?)
             }
             Moments::Device { m, v } => {
