@@ -24,28 +24,28 @@ fn start(spec: &Path, out: &Path) -> std::process::Child {
         .unwrap()
 }
 
-/// Cells whose training checkpoint says "not finished": (cell, epochs done).
-fn unfinished_training(dir: &Path) -> Vec<(String, u64)> {
+/// The training checkpoints (`state.json`) of the weight store `dir`: (cell folder, state).
+fn training_states(dir: &Path) -> Vec<(String, serde_json::Value)> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let Ok(text) = std::fs::read_to_string(e.path().join("state.json")) else { continue };
-        let state: serde_json::Value = serde_json::from_str(&text).unwrap();
-        if state["stop_reason"].is_null() {
-            out.push((e.file_name().to_string_lossy().into_owned(), state["epochs_done"].as_u64().unwrap()));
-        }
+        out.push((e.file_name().to_string_lossy().into_owned(), serde_json::from_str(&text).unwrap()));
     }
     out
 }
 
+/// Cells whose training checkpoint says "not finished": (cell, epochs done).
+fn unfinished_training(dir: &Path) -> Vec<(String, u64)> {
+    training_states(dir)
+        .into_iter()
+        .filter(|(_, state)| state["stop_reason"].is_null())
+        .map(|(cell, state)| (cell, state["epochs_done"].as_u64().unwrap()))
+        .collect()
+}
+
 /// Epochs finished over all training checkpoints of the weight store `dir`.
 fn epochs_done(dir: &Path) -> u64 {
-    std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter_map(|e| std::fs::read_to_string(e.path().join("state.json")).ok())
-        .filter_map(|text| serde_json::from_str::<serde_json::Value>(&text).ok()?["epochs_done"].as_u64())
-        .sum()
+    training_states(dir).iter().filter_map(|(_, state)| state["epochs_done"].as_u64()).sum()
 }
 
 #[test]
