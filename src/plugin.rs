@@ -7,5 +7,7 @@ pub use crate::cli::main_with;
 pub use crate::data::{Batch, Representation, TACTILE_DIM};
 pub use crate::models::layers::{parse_options, Linear, Lstm, LstmState, ParamStore};
 pub use crate::models::rollout::{rollout, RecurrentCell};
-pub use crate::models::{Features, Mode, Model, ModelConfig, ModelInfo, Registry, TrainingDefaults};
+pub use crate::models::{
+    ClosedFormFit, Features, FitWindows, Mode, Model, ModelConfig, ModelInfo, Registry, TrainingDefaults,
+};
 pub use crate::spec::LossKind;

@@ -3,9 +3,10 @@
 use crate::common::write_atomic;
 use crate::data::scaler::Scaler;
 use crate::eval::TrialScore;
-use crate::models::ModelInfo;
+use crate::models::{ClosedFormFit, ModelInfo};
 use crate::slip::SlipResult;
 use crate::spec::Spec;
+use crate::train::TrainReport;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -217,9 +218,9 @@ pub struct ResultRecord {
     pub timings: Timings,
     /// The min-max scaler the cell's data was normalised with.
     pub scaler: Scaler,
-    /// Training report (loss curves, epochs), for trained models.
+    /// How the model got its weights; absent for a model without any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub training: Option<serde_json::Value>,
+    pub training: Option<Training>,
     /// Per-trial scores.
     pub trials: Vec<TrialScore>,
     /// Predictions over one test trial, for the figures.
@@ -228,6 +229,38 @@ pub struct ResultRecord {
     /// Slip prediction from this model's predicted frames, per slip horizon.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub slip: Vec<SlipResult>,
+}
+
+/// How a cell's model got its weights, as its record tells it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Training {
+    /// Trained by gradient steps: the report of the run that trained the weights.
+    Trained {
+        /// Epochs, loss curves, stop reason, wall time and throughput of that run.
+        #[serde(flatten)]
+        report: TrainReport,
+        /// The weights were taken from the weight store, trained by an earlier run.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        weights_reused: bool,
+    },
+    /// Loaded from a PyTorch checkpoint (`checkpoint:` in the spec), not trained.
+    Imported {
+        /// The checkpoint file.
+        checkpoint: std::path::PathBuf,
+    },
+    /// Fitted in closed form ([`crate::models::Model::fit_closed_form`]).
+    ClosedForm(ClosedFormFit),
+}
+
+impl Training {
+    /// The training run's report, for a model trained by gradient steps.
+    pub fn report(&self) -> Option<&TrainReport> {
+        match self {
+            Training::Trained { report, .. } => Some(report),
+            _ => None,
+        }
+    }
 }
 
 impl ResultRecord {
@@ -380,5 +413,42 @@ impl SweepManifest {
         let text = std::fs::read_to_string(&path)
             .map_err(|e| anyhow::anyhow!("{}: cannot read the sweep manifest: {e}", path.display()))?;
         serde_json::from_str(&text).map_err(|e| crate::common::damaged(&path, "sweep manifest", e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Training;
+
+    fn parse(json: &str) -> serde_json::Result<Training> {
+        serde_json::from_str(json)
+    }
+
+    #[test]
+    fn each_way_to_weights_reads_as_its_own_variant() {
+        let trained = r#"{"epochs_run": 3, "best_epoch": 2, "train_loss": [0.3, 0.2, 0.1], "val_loss": [],
+            "stop_reason": "max epochs", "resumed_from": null, "wall_s": 1.5, "windows_per_s": 40.0,
+            "weights_reused": true}"#;
+        let Training::Trained { report, weights_reused } = parse(trained).unwrap() else { panic!() };
+        assert!(weights_reused && report.epochs_run == 3 && report.train_loss.len() == 3);
+        let imported = parse(r#"{"checkpoint": "actp_h8.pt"}"#).unwrap();
+        assert_eq!(imported, Training::Imported { checkpoint: "actp_h8.pt".into() });
+        let Training::ClosedForm(fit) = parse(r#"{"method": "ridge", "lambda": 1e-6}"#).unwrap() else { panic!() };
+        assert_eq!((fit.method.as_str(), fit.details["lambda"].as_f64()), ("ridge", Some(1e-6)));
+        // Written and read back, each is the same.
+        for t in [parse(trained).unwrap(), imported, Training::ClosedForm(fit)] {
+            assert_eq!(parse(&serde_json::to_string(&t).unwrap()).unwrap(), t);
+        }
+    }
+
+    #[test]
+    fn a_report_that_fits_no_way_is_an_error_not_a_default() {
+        // A trained report whose epochs are text, and one with no fields at all.
+        assert!(parse(
+            r#"{"epochs_run": "three", "best_epoch": 2, "train_loss": [], "val_loss": [],
+            "stop_reason": "max epochs", "wall_s": 1.5}"#
+        )
+        .is_err());
+        assert!(parse("{}").is_err());
     }
 }

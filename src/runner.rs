@@ -10,7 +10,7 @@ use crate::eval::TrialScore;
 use crate::eval::{self, EvalSettings};
 use crate::models::{Model, ModelConfig, Registry};
 use crate::record::{
-    self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep,
+    self, CellId, GroundTruthRecord, Machine, Manifest, Provenance, ResultRecord, Timings, Trace, TraceStep, Training,
 };
 use crate::report;
 use crate::slip::pipeline::{
@@ -883,13 +883,13 @@ fn train_model(
     training_key: &str,
     model: &dyn Model,
     trials: &[ScaledTrial],
-) -> anyhow::Result<(Option<serde_json::Value>, Option<PathBuf>)> {
+) -> anyhow::Result<(Option<Training>, Option<PathBuf>)> {
     if model.varmap().is_none() && model.fitted_vars().is_none() {
         return Ok((None, None));
     }
     if let Some(path) = &c.model.checkpoint {
         crate::models::torch_import::load_state_dict(model, path)?;
-        return Ok((Some(serde_json::json!({ "checkpoint": path })), None));
+        return Ok((Some(Training::Imported { checkpoint: path.clone() }), None));
     }
     let spec = study.spec;
     let (context, horizon) = c.model.window(&spec.preprocess);
@@ -911,7 +911,7 @@ fn train_model(
         // A closed-form fit takes seconds: it is redone rather than reused, into the same
         // folder of the weight store (the same values for the same training key).
         let report = fit_closed_form(model, fitted, &settings, &train, &val, &make_batch)?;
-        return Ok((Some(report), Some(dir)));
+        return Ok((Some(Training::ClosedForm(report)), Some(dir)));
     }
     let progress = train::Progress::auto(c.id.stem());
     let lock_name = dir.file_name().expect("a weights folder").to_string_lossy().into_owned();
@@ -945,21 +945,15 @@ fn train_model(
         // The report of the run that trained the weights; a reuse records it (its epochs,
         // losses and throughput), marked as reused.
         let value = match trained.map(|_| std::fs::read(&report_path)) {
-            Some(Ok(bytes)) => {
-                let mut v: serde_json::Value = serde_json::from_slice(&bytes)
-                    .map_err(|e| crate::common::damaged(&report_path, "training report", e))?;
-                v["weights_reused"] = true.into();
-                v
-            }
-            Some(Err(_)) => {
-                let mut v = serde_json::to_value(report)?;
-                v["weights_reused"] = true.into();
-                v
-            }
+            Some(Ok(bytes)) => Training::Trained {
+                report: serde_json::from_slice(&bytes)
+                    .map_err(|e| crate::common::damaged(&report_path, "training report", e))?,
+                weights_reused: true,
+            },
+            Some(Err(_)) => Training::Trained { report, weights_reused: true },
             None => {
-                let v = serde_json::to_value(report)?;
-                crate::common::write_atomic(&report_path, &serde_json::to_vec_pretty(&v)?)?;
-                v
+                crate::common::write_atomic(&report_path, &serde_json::to_vec_pretty(&report)?)?;
+                Training::Trained { report, weights_reused: false }
             }
         };
         out = Some(value);
@@ -986,7 +980,7 @@ fn fit_closed_form(
     train: &[WindowRef],
     val: &[WindowRef],
     make_batch: &dyn Fn(&[WindowRef]) -> candle_core::Result<crate::models::Batch>,
-) -> anyhow::Result<serde_json::Value> {
+) -> anyhow::Result<crate::models::ClosedFormFit> {
     eprintln!("  fitting in closed form on {} windows ({} validation)", train.len(), val.len());
     let windows =
         crate::models::FitWindows { train, val, batch_size: settings.batch_size, loss: settings.loss, make_batch };

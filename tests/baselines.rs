@@ -8,7 +8,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use tactile_bench::data::{WindowRef, TACTILE_DIM};
 use tactile_bench::models::{Batch, FitWindows, Mode, Model, ModelConfig, Registry};
-use tactile_bench::record::{Manifest, ResultRecord};
+use tactile_bench::record::{Manifest, ResultRecord, Training};
 use tactile_bench::runner::{run, RunOptions};
 use tactile_bench::spec::LossKind;
 
@@ -168,8 +168,8 @@ fn ridge_matches_the_closed_form_solution_computed_independently() {
         .fit_closed_form(&FitWindows { train, val, batch_size: 64, loss: LossKind::Mse, make_batch: &batch_of })
         .unwrap()
         .unwrap();
-    assert_eq!(report["lambda"], lambda);
-    assert_eq!(report["train_windows"], 250);
+    assert_eq!(report.details["lambda"], lambda);
+    assert_eq!(report.details["train_windows"], 250);
 
     // The same regression, written out: features [x_{c-1}, x_i − x_{i−1}, p_{c-1..c+h-1}, 1].
     let f = values(&frames);
@@ -244,8 +244,8 @@ fn ridge_chooses_lambda_on_the_validation_windows() {
         .unwrap()
         .unwrap();
     // Nearly noise-free linear data: the least regularised fit validates best.
-    assert_eq!(report["lambda"], 1e-6, "{report}");
-    let losses: Vec<f64> = report["losses"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(report.details["lambda"], 1e-6, "{report:?}");
+    let losses: Vec<f64> = report.details["losses"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     assert!(losses[1] < losses[2] && losses[2] < losses[0], "{losses:?}");
     for bad in ["lambdas: []", "lambdas: [0.0]", "lambda: 1.0"] {
         let err = format!(
@@ -361,8 +361,12 @@ fn a_study_of_baselines_and_residual_models_compares_each_with_persistence() {
     assert!(residual.model.residual && !plain.model.residual);
     assert_ne!(plain.provenance.cell_key, residual.provenance.cell_key);
     let ridge = record("ridge-seed1");
-    let fit = ridge.training.as_ref().expect("ridge reports its fit");
-    assert!(fit["lambda"].as_f64().is_some_and(|l| l > 0.0) && fit["val_windows"].as_u64().unwrap() > 0, "{fit}");
+    let Some(Training::ClosedForm(fit)) = &ridge.training else {
+        panic!("ridge reports its fit: {:?}", ridge.training)
+    };
+    assert_eq!(fit.method, "closed-form ridge regression");
+    let detail = |k: &str| fit.details[k].as_f64().unwrap();
+    assert!(detail("lambda") > 0.0 && detail("val_windows") > 0.0, "{fit:?}");
     let ridge_weights = common::weights_of(&out.dir.parent().unwrap().join("weights"), "ridge-seed1");
     assert!(
         ridge_weights.len() == 1 && ridge_weights[0].join("best.safetensors").is_file(),

@@ -108,7 +108,7 @@ fn cells_side_by_side_give_the_tables_of_one_after_the_other() {
     // The records' scores and training curves too (their times and spec hash differ).
     let numbers = |p: PathBuf| {
         let r = tactile_bench::record::ResultRecord::read(&p).unwrap();
-        let curves = r.training.map(|t| (t["train_loss"].clone(), t["val_loss"].clone()));
+        let curves = r.training.as_ref().and_then(|t| t.report()).map(|t| (t.train_loss.clone(), t.val_loss.clone()));
         serde_json::to_string(&(r.trials, curves, r.provenance.cell_key)).unwrap()
     };
     for stem in ["mlp-seed1-fold2", "persistence-seed2-fold4", "mlp-seed2-fold4"] {

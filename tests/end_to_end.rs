@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use tactile_bench::data::Role;
 use tactile_bench::models::Registry;
-use tactile_bench::record::{Manifest, ResultRecord};
+use tactile_bench::record::{Manifest, ResultRecord, Training};
 use tactile_bench::runner::{run, RunOptions};
 
 fn spec_yaml(root: &Path, models: &[&str]) -> String {
@@ -259,8 +259,9 @@ fn a_pytorch_checkpoint_is_evaluated_without_training() {
     let spec = common::write_spec(tmp.path(), &yaml);
     let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
     let rec = ResultRecord::read(&out.dir.join("records/actp-seed42.json")).unwrap();
-    let training = rec.training.expect("a checkpoint is recorded");
-    assert!(training["checkpoint"].as_str().unwrap().ends_with("actp_h8.pt"), "{training}");
-    assert!(training.get("epochs_run").is_none(), "no training may run");
+    let Some(Training::Imported { checkpoint }) = rec.training else {
+        panic!("a checkpoint is recorded: {:?}", rec.training)
+    };
+    assert!(checkpoint.ends_with("actp_h8.pt"), "{checkpoint:?}: no training may run");
     assert!(!out.dir.join("checkpoints").exists() && !tmp.path().join("results/weights").exists());
 }

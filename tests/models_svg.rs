@@ -315,7 +315,9 @@ fn a_seeded_svg_run_is_reproducible_and_reports_the_best_of_n() {
         .collect();
     let (a, b) = (&runs[0].0, &runs[1].0);
     assert_eq!(a.trials, b.trials, "two seeded runs must score identically");
-    assert_eq!(a.training.as_ref().map(|t| &t["train_loss"]), b.training.as_ref().map(|t| &t["train_loss"]));
+    let curve = |r: &ResultRecord| r.training.as_ref().and_then(|t| t.report()).map(|t| t.train_loss.clone());
+    assert!(curve(a).is_some());
+    assert_eq!(curve(a), curve(b));
     assert_eq!(runs[0].1, runs[1].1, "same tables");
     assert!(runs[0].1.contains("SVG (best of 3)"), "{}", runs[0].1);
     for t in a.trials.iter().filter(|t| t.role.is_test()) {

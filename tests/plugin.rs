@@ -24,8 +24,8 @@ fn an_outside_model_runs_from_yaml_through_train_eval_and_tables() {
     let out = run(&spec, &registry, &RunOptions::default()).unwrap();
     let rec = ResultRecord::read(&out.dir.join("records/correction-seed42.json")).unwrap();
     assert_eq!(rec.model.parameters, (48 + 6) * 48 + 48);
-    let training = rec.training.expect("correction was trained");
-    assert_eq!(training["epochs_run"], 2);
+    let report = rec.training.as_ref().and_then(|t| t.report()).expect("correction was trained");
+    assert_eq!(report.epochs_run, 2);
     let table3 = out.tables.split("Table 3").nth(1).unwrap();
     assert!(table3.contains("Correction") && table3.contains("Persistence"), "{table3}");
 

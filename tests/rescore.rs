@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 use tactile_bench::models::Registry;
-use tactile_bench::record::ResultRecord;
+use tactile_bench::record::{ResultRecord, Training};
 use tactile_bench::stream::{StreamOptions, StreamPredictor};
 
 const BIN: &str = env!("CARGO_BIN_EXE_tactile-bench");
@@ -68,8 +68,9 @@ fn a_changed_slip_or_evaluation_setting_rescores_from_the_trained_weights_with_t
     }
     assert!(common::weights_of(&shared.join("weights"), "persistence-seed1").is_empty(), "persistence has no weights");
     let rec = ResultRecord::read(&shared.join("s/records/mlp-seed1.json")).unwrap();
-    assert_eq!(rec.training.as_ref().unwrap()["weights_reused"], true, "the record says its weights were reused");
-    assert_eq!(rec.training.unwrap()["epochs_run"], 3, "and keeps the report of the training that made them");
+    let Some(Training::Trained { report, weights_reused }) = rec.training else { panic!("{:?}", rec.training) };
+    assert!(weights_reused, "the record says its weights were reused");
+    assert_eq!(report.epochs_run, 3, "and keeps the report of the training that made them");
 }
 
 #[test]

@@ -116,6 +116,16 @@ pub struct FitWindows<'a> {
     pub make_batch: &'a dyn Fn(&[crate::data::WindowRef]) -> Result<Batch>,
 }
 
+/// What a closed-form fit ([`Model::fit_closed_form`]) did, for the record's `training`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClosedFormFit {
+    /// The method, in words (e.g. "closed-form ridge regression").
+    pub method: String,
+    /// Whatever else the model reports of its fit (chosen hyperparameters, losses, sizes).
+    #[serde(flatten)]
+    pub details: serde_json::Map<String, serde_json::Value>,
+}
+
 /// Everything a constructor needs to build a model for one cell.
 #[derive(Debug, Clone)]
 pub struct ModelConfig {
@@ -180,7 +190,7 @@ pub trait Model: Send + Sync {
     /// Fits a model that learns without gradient steps (a closed-form solution) on
     /// `windows`; returns what it did, for the record (`training`). `None` (the default): the
     /// model is not fitted so. The fitted values live in [`Model::fitted_vars`].
-    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<serde_json::Value>> {
+    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<ClosedFormFit>> {
         let _ = windows;
         None
     }

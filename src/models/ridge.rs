@@ -13,7 +13,9 @@
 //! Prediction: x_{c−1} + (features · W) per horizon step. Before fitting W = 0: persistence.
 
 use super::layers::parse_options;
-use super::{Batch, Features, FitWindows, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::{
+    Batch, ClosedFormFit, Features, FitWindows, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults,
+};
 use crate::data::TACTILE_DIM;
 use crate::spec::LossKind;
 use candle_core::{DType, Result, Tensor, Var};
@@ -100,7 +102,7 @@ impl Ridge {
         Ok(sum / n.max(1) as f64)
     }
 
-    fn fit(&self, w: &FitWindows) -> anyhow::Result<serde_json::Value> {
+    fn fit(&self, w: &FitWindows) -> anyhow::Result<ClosedFormFit> {
         anyhow::ensure!(!w.train.is_empty(), "no train windows to fit ridge");
         let t0 = Instant::now();
         let (d, q) = (self.features, self.horizon * TACTILE_DIM);
@@ -154,8 +156,7 @@ impl Ridge {
         let (k, loss, solution) =
             best.ok_or_else(|| anyhow::anyhow!("ridge: no λ of {:?} gave a finite fit", self.lambdas))?;
         self.set_weight(&solution)?;
-        Ok(serde_json::json!({
-            "method": "closed-form ridge regression",
+        let details = serde_json::json!({
             "lambda": self.lambdas[k],
             "lambdas": self.lambdas,
             "selected_on": if w.val.is_empty() { "train windows (no validation windows)" } else { "validation windows" },
@@ -166,7 +167,9 @@ impl Ridge {
             "val_windows": w.val.len(),
             "features": d,
             "wall_s": t0.elapsed().as_secs_f64(),
-        }))
+        });
+        let serde_json::Value::Object(details) = details else { unreachable!("a JSON object literal") };
+        Ok(ClosedFormFit { method: "closed-form ridge regression".into(), details })
     }
 }
 
@@ -255,7 +258,7 @@ impl Model for Ridge {
         change.broadcast_add(&batch.frames.narrow(1, batch.context - 1, 1)?)
     }
 
-    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<serde_json::Value>> {
+    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<ClosedFormFit>> {
         Some(self.fit(windows))
     }
 

@@ -307,15 +307,14 @@ fn from_throughput(cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstim
     Some(CellEstimate { seconds: train + eval, basis })
 }
 
-/// Seconds an epoch of `windows` windows takes at the record's training throughput, else (an
-/// older record without it) at the record's seconds per epoch; `None` if it trained nothing.
+/// Seconds an epoch of `windows` windows takes at the record's training throughput, else (a
+/// report without one) at the record's seconds per epoch; `None` if it trained nothing.
 fn epoch_seconds(r: &ResultRecord, windows: usize) -> Option<f64> {
-    let t = r.training.as_ref()?;
-    let rate = t.get("windows_per_s").and_then(|v| v.as_f64()).unwrap_or(0.0);
-    if rate > 0.0 {
-        return Some(windows as f64 / rate);
+    let t = r.training.as_ref()?.report()?;
+    if t.windows_per_s > 0.0 {
+        return Some(windows as f64 / t.windows_per_s);
     }
-    let epochs = t.get("epochs_run").and_then(|e| e.as_u64()).filter(|&e| e > 0)?;
+    let epochs = Some(t.epochs_run).filter(|&e| e > 0)?;
     Some(r.timings.train_s / epochs as f64)
 }
 

@@ -117,7 +117,9 @@ pub struct TrainReport {
     pub resumed_from: Option<usize>,
     /// Training wall time, all sessions together.
     pub wall_s: f64,
-    /// Train windows per second in this call's training batches (0 if it trained none).
+    /// Train windows per second in this call's training batches (0 if it trained none, or
+    /// in a report written before it was recorded).
+    #[serde(default)]
     pub windows_per_s: f64,
 }
 
