@@ -1,7 +1,8 @@
-//! ACTP at the study size: one training step (forward + backward + Adam) on a batch of 32
-//! windows of 20 frames, and inference of a 10 + 10 window at batch 1 and 32 — the figures of
-//! the PyTorch peer (`shared/peer/pytorch_models_bench.py`). Group `linear`: the same training
-//! step for the other taxel models (MLP, MLP-AC); the image models are in `conv.rs`.
+//! ACTP at the study size: one training step (the trainer's `train_step`: forward, backward
+//! and Adam) on a batch of 32 windows of 20 frames, and inference of a 10 + 10 window at batch
+//! 1 and 32 — the figures of the PyTorch peer (`shared/peer/pytorch_models_bench.py`). Group
+//! `linear`: the same training step for the other taxel models (MLP, MLP-AC); the image models
+//! are in `conv.rs`.
 //!
 //! candle's thread count is process-wide and read from `RAYON_NUM_THREADS`, so run the bench
 //! once per thread count; the count is part of each benchmark's name:
@@ -15,7 +16,7 @@ use std::hint::black_box;
 use std::time::Duration;
 use tactile_bench::models::{Batch, Mode, ModelConfig, Registry};
 use tactile_bench::spec::LossKind;
-use tactile_bench::train::adam::Adam;
+use tactile_bench::train::{adam::Adam, train_step};
 
 fn batch(b: usize) -> Batch {
     Batch {
@@ -35,11 +36,7 @@ fn actp(c: &mut Criterion) {
     let mut group = c.benchmark_group(format!("actp_threads_{threads}"));
     group.sample_size(20).warm_up_time(Duration::from_secs(2)).measurement_time(Duration::from_secs(6));
     group.bench_function("train_step_b32", |b| {
-        b.iter(|| {
-            let loss = model.training_loss(&b32, LossKind::Mse).unwrap();
-            let grads = loss.backward().unwrap();
-            adam.step(&grads).unwrap();
-        })
+        b.iter(|| train_step(model.as_ref(), &mut adam, &b32, LossKind::Mse).unwrap())
     });
     group.bench_function("inference_b1", |b| b.iter(|| black_box(model.forward(&b1, Mode::Eval).unwrap())));
     group.bench_function("inference_b32", |b| b.iter(|| black_box(model.forward(&b32, Mode::Eval).unwrap())));
@@ -56,10 +53,7 @@ fn linear(c: &mut Criterion) {
         let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
         let kind = model.info().training.loss;
         group.bench_function(format!("{name}_train_step_b32"), |b| {
-            b.iter(|| {
-                let loss = model.training_loss(&b32, kind).unwrap();
-                adam.step(&loss.backward().unwrap()).unwrap();
-            })
+            b.iter(|| train_step(model.as_ref(), &mut adam, &b32, kind).unwrap())
         });
     }
     group.finish();
