@@ -435,6 +435,9 @@ mod tests {
         assert_eq!(imported, Training::Imported { checkpoint: "actp_h8.pt".into() });
         let Training::ClosedForm(fit) = parse(r#"{"method": "ridge", "lambda": 1e-6}"#).unwrap() else { panic!() };
         assert_eq!((fit.method.as_str(), fit.details["lambda"].as_f64()), ("ridge", Some(1e-6)));
+        // A report from before the throughput was recorded reads with none (0).
+        let older = trained.replace(r#""windows_per_s": 40.0,"#, "");
+        assert_eq!(parse(&older).unwrap().report().map(|r| r.windows_per_s), Some(0.0));
         // Written and read back, each is the same.
         for t in [parse(trained).unwrap(), imported, Training::ClosedForm(fit)] {
             assert_eq!(parse(&serde_json::to_string(&t).unwrap()).unwrap(), t);
