@@ -2,11 +2,17 @@
 //! LSTM1 48 → H on the input frame; tile = [action, state] repeated 4× (8·P values);
 //! LSTM2 (H + 8·P) → H on concat(LSTM1 out, tile); concat(LSTM2 out, input frame) →
 //! FC (H + 48) → H, tanh → FC H → 48, tanh. H = 200 in the study (option `hidden`).
-//! Driven by the shared [`rollout`](super::rollout::rollout); [`Model::fast_recurrent`] gives
-//! the same step on plain f32 buffers ([`ActpFast`]) for the streaming predictor.
+//! Driven by the shared [`rollout`](super::rollout::rollout) on a GPU; on the CPU the whole
+//! rollout is one operation with a hand-written gradient ([`rollout_op`]), which spreads a
+//! training step over every core. [`Model::fast_recurrent`] gives the same step on plain f32
+//! buffers ([`ActpFast`]) for the streaming predictor.
+
+pub mod rollout_op;
 
 use super::fast::{FastLinear, FastLstm, FastRecurrent};
-use super::layers::{parse_options, tanh_in_place, BoundLinear, BoundLstm, Linear, Lstm, LstmState, ParamStore};
+use super::layers::{
+    parse_options, tanh_in_place, weight_for, BoundLinear, BoundLstm, Linear, Lstm, LstmState, ParamStore,
+};
 use super::rollout::{rollout, RecurrentCell};
 use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
 use crate::data::TACTILE_DIM;
@@ -105,6 +111,14 @@ impl Model for Actp {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
+        if super::op_path::fast(&batch.frames) {
+            let [a, b, c, d] = self.lstm1.parameters();
+            let [e, f, g, h] = self.lstm2.parameters();
+            let ([i, j], [k, l]) = (self.fc1.parameters(), self.fc2.parameters());
+            let params = [a, b, c, d, e, f, g, h, i, j, k, l].map(|t| weight_for(t, mode));
+            let params = params.each_ref();
+            return rollout_op::actp_rollout(&params, batch);
+        }
         let cell = ActpCell {
             lstm1: self.lstm1.bind(mode)?,
             lstm2: self.lstm2.bind(mode)?,

@@ -212,6 +212,11 @@ impl Linear {
         Ok(Linear { weight, bias })
     }
 
+    /// The weight and the bias, as registered.
+    pub fn parameters(&self) -> [&Tensor; 2] {
+        [&self.weight, &self.bias]
+    }
+
     /// The layer as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundLinear> {
         Ok(BoundLinear { weight_t: weight_for(&self.weight, mode).t()?, bias: weight_for(&self.bias, mode) })
@@ -265,6 +270,11 @@ impl Lstm {
             bias_hh: p.uniform(&format!("{name}.bias_hh{suffix}"), &[4 * hidden], bound)?,
             hidden,
         })
+    }
+
+    /// weight_ih, weight_hh, bias_ih and bias_hh, as registered.
+    pub fn parameters(&self) -> [&Tensor; 4] {
+        [&self.weight_ih, &self.weight_hh, &self.bias_ih, &self.bias_hh]
     }
 
     /// The layer as used in one forward pass.

@@ -52,14 +52,8 @@ pub fn rollout_scheduled<C: RecurrentCell>(cell: &C, batch: &Batch, truth: &[Ten
 
 /// The rollout, with ground truth mixed into the inputs of steps ≥ c where `truth` says.
 fn run<C: RecurrentCell>(cell: &C, batch: &Batch, truth: Option<&[Tensor]>) -> Result<Tensor> {
+    check(batch)?;
     let (c, h) = (batch.context, batch.horizon);
-    if c == 0 || h == 0 {
-        candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
-    }
-    let pose_frames = batch.poses.dims()[1];
-    if pose_frames < c + h {
-        candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
-    }
     // Time-major copies so that every step takes a contiguous [B, ...] slice; the horizon
     // frames only when scheduled sampling reads them.
     let seen = if truth.is_some() { c + h - 1 } else { c };
@@ -83,6 +77,20 @@ fn run<C: RecurrentCell>(cell: &C, batch: &Batch, truth: Option<&[Tensor]>) -> R
         previous = Some(y);
     }
     Tensor::stack(&outputs, 1)
+}
+
+/// Checks that `batch` can be rolled out: at least one context and one horizon frame, and
+/// c + h poses per window. A model's own rollout operation checks the same.
+pub fn check(batch: &Batch) -> Result<()> {
+    let (c, h) = (batch.context, batch.horizon);
+    if c == 0 || h == 0 {
+        candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
+    }
+    let pose_frames = batch.poses.dims()[1];
+    if pose_frames < c + h {
+        candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
+    }
+    Ok(())
 }
 
 /// own·(1 − m) + truth·m per window, `m` `[B]` broadcast over the frame.

@@ -1,0 +1,612 @@
+//! ACTP's closed-loop rollout as one CPU operation with a hand-written gradient
+//! (backpropagation through time), so that a training step uses every core.
+//!
+//! Step by step in candle, each of the 19 steps adds its own weight gradients into the
+//! running sums (a product over only B rows per weight and step), and the work cannot be
+//! spread: slicing the batch made every slice write full-size weight gradients per step
+//! (`results/performance.md`, 2026-12-20). Here the windows are cut into fixed slices of
+//! [`SLICE`] windows; each slice runs its forward pass and its backward pass through time
+//! on its own (windows are independent, and these passes compute no weight gradient), and
+//! then every weight gradient is one product over all T rows of a slice's windows, added
+//! slice by slice, split over fixed blocks of its output rows. Nothing depends on the
+//! thread count, so the numbers do not either.
+//!
+//! The layers and their order are [`super::ActpCell::step`]'s; `tests` checks values and
+//! gradients against it.
+
+use super::super::conv::{gemm_into, Mat};
+use super::super::layers::{cpu_f32, sigmoid_in_place, tanh_in_place, with_f32};
+use super::super::Batch;
+use super::TILE_REPEATS;
+use crate::data::TACTILE_DIM;
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+use std::sync::OnceLock;
+
+/// Windows per slice: the unit of parallel work in both passes (a fixed size, so that the
+/// thread count changes no number).
+const SLICE: usize = 16;
+/// Output rows per block of a weight-gradient product.
+const GRAD_ROWS: usize = 100;
+
+/// The predictions `[B, h, 48]` of ACTP's rollout over `batch` (as
+/// [`rollout`](super::super::rollout::rollout): only the context frames and the first c + h
+/// poses are read), with the parameters in the order lstm1 (weight_ih, weight_hh, bias_ih,
+/// bias_hh), lstm2 (the same), fc1 (weight, bias), fc2 (weight, bias). CPU f32 only (see
+/// [`super::super::op_path`]).
+pub fn actp_rollout(params: &[&Tensor; 12], batch: &Batch) -> Result<Tensor> {
+    super::super::rollout::check(batch)?;
+    let (context, horizon) = (batch.context, batch.horizon);
+    let (b, hd, p) = (batch.len(), params[1].dims2()?.1, batch.poses.dims()[2]);
+    let dims = Dims { b, c: context, h: horizon, t: context + horizon - 1, d: TACTILE_DIM, hd, p };
+    let sizes = dims.param_sizes();
+    for (t, &n) in params.iter().zip(&sizes) {
+        if t.elem_count() != n {
+            candle_core::bail!("ACTP rollout: a parameter of shape {:?} does not fit hidden size {hd}", t.dims());
+        }
+    }
+    let flat: Vec<Tensor> = params.iter().map(|t| t.flatten_all()).collect::<Result<_>>()?;
+    let theta = Tensor::cat(&flat, 0)?;
+    let frames = batch.frames.narrow(1, 0, context)?.flatten_all()?.to_vec1::<f32>()?;
+    let poses = batch.poses.narrow(1, 0, context + horizon)?.flatten_all()?.to_vec1::<f32>()?;
+    theta.apply_op1(Rollout { dims, frames, poses, saved: OnceLock::new() })
+}
+
+/// Sizes of one rollout: batch, context, horizon, steps T = c + h − 1, frame, hidden, pose.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    c: usize,
+    h: usize,
+    t: usize,
+    d: usize,
+    hd: usize,
+    p: usize,
+}
+
+impl Dims {
+    /// Values of [action, state] × 4 fed to LSTM2 beside h1.
+    fn tile(&self) -> usize {
+        TILE_REPEATS * 2 * self.p
+    }
+
+    /// Width of LSTM2's input [h1, tile].
+    fn in2(&self) -> usize {
+        self.hd + self.tile()
+    }
+
+    /// Width of FC1's input [h2, x].
+    fn in3(&self) -> usize {
+        self.hd + self.d
+    }
+
+    /// Element counts of the twelve parameters, in [`actp_rollout`]'s order.
+    fn param_sizes(&self) -> [usize; 12] {
+        let (g, hd, d) = (4 * self.hd, self.hd, self.d);
+        [g * d, g * hd, g, g, g * self.in2(), g * hd, g, g, hd * self.in3(), hd, d * hd, d]
+    }
+
+    /// The slices' (first window, windows).
+    fn slices(&self) -> Vec<(usize, usize)> {
+        (0..self.b).step_by(SLICE).map(|r0| (r0, SLICE.min(self.b - r0))).collect()
+    }
+}
+
+/// The parameters as slices of the packed vector, and the summed biases of each LSTM.
+struct Params<'a> {
+    w_ih1: &'a [f32],
+    w_hh1: &'a [f32],
+    w_ih2: &'a [f32],
+    w_hh2: &'a [f32],
+    fc1_w: &'a [f32],
+    fc1_b: &'a [f32],
+    fc2_w: &'a [f32],
+    fc2_b: &'a [f32],
+    /// bias_ih + bias_hh of each LSTM.
+    b1: Vec<f32>,
+    b2: Vec<f32>,
+}
+
+impl<'a> Params<'a> {
+    fn new(theta: &'a [f32], dims: &Dims) -> Self {
+        let mut rest = theta;
+        let mut next = |n: usize| {
+            let (head, tail) = rest.split_at(n);
+            rest = tail;
+            head
+        };
+        let [w_ih1, w_hh1, b_ih1, b_hh1, w_ih2, w_hh2, b_ih2, b_hh2, fc1_w, fc1_b, fc2_w, fc2_b] =
+            dims.param_sizes().map(&mut next);
+        let sum = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x + y).collect();
+        let (b1, b2) = (sum(b_ih1, b_hh1), sum(b_ih2, b_hh2));
+        Params { w_ih1, w_hh1, w_ih2, w_hh2, fc1_w, fc1_b, fc2_w, fc2_b, b1, b2 }
+    }
+}
+
+/// The weights transposed to `[in, out]`, which the forward pass's products read as they
+/// are: lstm1 (ih, hh), lstm2 (ih, hh), fc1, fc2.
+struct Transposed {
+    ih1: Vec<f32>,
+    hh1: Vec<f32>,
+    ih2: Vec<f32>,
+    hh2: Vec<f32>,
+    fc1: Vec<f32>,
+    fc2: Vec<f32>,
+}
+
+impl Transposed {
+    fn new(w: &Params, dims: &Dims) -> Self {
+        let (hd, w2, w3) = (dims.hd, dims.in2(), dims.in3());
+        let jobs = [(w.w_ih1, dims.d), (w.w_hh1, hd), (w.w_ih2, w2), (w.w_hh2, hd), (w.fc1_w, w3), (w.fc2_w, hd)];
+        let mut t: Vec<Vec<f32>> = jobs.into_par_iter().map(|(m, cols)| transposed(m, cols)).collect();
+        let mut take = || t.remove(0);
+        Transposed { ih1: take(), hh1: take(), ih2: take(), hh2: take(), fc1: take(), fc2: take() }
+    }
+}
+
+/// The transpose `[cols, rows]` of row-major `w` with `cols` values per row.
+fn transposed(w: &[f32], cols: usize) -> Vec<f32> {
+    let rows = w.len() / cols.max(1);
+    let mut t = vec![0f32; w.len()];
+    for (r, row) in w.chunks_exact(cols).enumerate() {
+        for (c, &v) in row.iter().enumerate() {
+            t[c * rows + r] = v;
+        }
+    }
+    t
+}
+
+/// What the forward pass keeps of one slice for the backward pass, per row (step,
+/// window): LSTM1's activated gates and cell state, LSTM2's input [h1, tile], LSTM2's gates
+/// and cell state, FC1's input [h2, x], FC1's output z and the predicted frame y.
+struct Saved {
+    act1: Vec<f32>,
+    c1: Vec<f32>,
+    in2: Vec<f32>,
+    act2: Vec<f32>,
+    c2: Vec<f32>,
+    in3: Vec<f32>,
+    z: Vec<f32>,
+    y: Vec<f32>,
+}
+
+/// The gradients of one slice's pre-activations, per row as in [`Saved`]: LSTM1's and
+/// LSTM2's gates, FC1's and FC2's outputs.
+struct Deltas {
+    act1: Vec<f32>,
+    act2: Vec<f32>,
+    z: Vec<f32>,
+    y: Vec<f32>,
+}
+
+/// The operation behind [`actp_rollout`].
+struct Rollout {
+    dims: Dims,
+    /// The context frames `[B, c, 48]` and poses `[B, c + h, P]`.
+    frames: Vec<f32>,
+    poses: Vec<f32>,
+    /// Per slice, in order.
+    saved: OnceLock<Vec<Saved>>,
+}
+
+impl CustomOp1 for Rollout {
+    fn name(&self) -> &'static str {
+        "actp-rollout"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let k = self.dims;
+        let w = Params::new(cpu_f32(s, l, self.name())?, &k);
+        let t = Transposed::new(&w, &k);
+        let slices: Vec<(Saved, Vec<f32>)> =
+            k.slices().into_par_iter().map(|(r0, n)| self.forward_slice(&w, &t, r0, n)).collect();
+        let mut out = Vec::with_capacity(k.b * k.h * k.d);
+        let mut saved = Vec::with_capacity(slices.len());
+        for (s, o) in slices {
+            out.extend_from_slice(&o);
+            saved.push(s);
+        }
+        let _ = self.saved.set(saved);
+        Ok((CpuStorage::F32(out), Shape::from((k.b, k.h, k.d))))
+    }
+
+    fn bwd(&self, theta: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let k = self.dims;
+        let saved =
+            self.saved.get().ok_or_else(|| candle_core::Error::Msg("ACTP rollout: backward before forward".into()))?;
+        let dtheta = with_f32([theta, grad], |[theta, grad]| {
+            let w = Params::new(theta, &k);
+            let deltas: Vec<Deltas> =
+                saved.par_iter().zip(k.slices()).map(|(s, (r0, n))| self.backward_slice(&w, s, grad, r0, n)).collect();
+            weight_gradients(&k, saved, &deltas)
+        })?;
+        Ok(Some(Tensor::from_vec(dtheta, theta.dims(), theta.device())?))
+    }
+}
+
+/// `m` rows of `width` values, row stride `rs`, from `data` at `at`.
+fn mat(data: &[f32], at: usize, rs: usize) -> Mat<'_> {
+    Mat { data: &data[at..], rs, cs: 1 }
+}
+
+/// The LSTM cell update of `n` rows: activates `act` (`[n, 4H]` pre-activations + `bias` in,
+/// σ(i), σ(f), tanh(g), σ(o) out), then c = f·c_prev + i·g into `c` and h = o·tanh(c) into
+/// `h` (row stride `h_rs`). `c_prev` `None`: the zero state.
+fn cell_forward(act: &mut [f32], bias: &[f32], c_prev: Option<&[f32]>, c: &mut [f32], h: &mut [f32], h_rs: usize) {
+    let hd = bias.len() / 4;
+    for (r, a) in act.chunks_exact_mut(4 * hd).enumerate() {
+        a.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+        sigmoid_in_place(&mut a[..2 * hd]);
+        tanh_in_place(&mut a[2 * hd..3 * hd]);
+        sigmoid_in_place(&mut a[3 * hd..]);
+        let cr = &mut c[r * hd..(r + 1) * hd];
+        for j in 0..hd {
+            let keep = c_prev.map_or(0.0, |p| a[hd + j] * p[r * hd + j]);
+            cr[j] = keep + a[j] * a[2 * hd + j];
+        }
+        let hr = &mut h[r * h_rs..r * h_rs + hd];
+        hr.copy_from_slice(cr);
+        tanh_in_place(hr);
+        hr.iter_mut().zip(&a[3 * hd..]).for_each(|(v, o)| *v *= o);
+    }
+}
+
+/// The LSTM cell's backward pass over `n` rows: from the gradient `dh` of h and `dc` of c
+/// (the later step's, updated in place to the gradient of c_prev) to the pre-activation
+/// gradients `dpre` (`[n, 4H]`).
+fn cell_backward(
+    hd: usize,
+    act: &[f32],
+    c_prev: Option<&[f32]>,
+    c: &[f32],
+    dh: &[f32],
+    dc: &mut [f32],
+    dpre: &mut [f32],
+) {
+    let mut tc = vec![0f32; hd];
+    for (r, (a, d)) in act.chunks_exact(4 * hd).zip(dpre.chunks_exact_mut(4 * hd)).enumerate() {
+        let row = r * hd..(r + 1) * hd;
+        tc.copy_from_slice(&c[row.clone()]);
+        tanh_in_place(&mut tc);
+        let (dh, dc) = (&dh[row.clone()], &mut dc[row.clone()]);
+        for j in 0..hd {
+            let (i, f, g, o) = (a[j], a[hd + j], a[2 * hd + j], a[3 * hd + j]);
+            let dcj = dh[j] * o * (1.0 - tc[j] * tc[j]) + dc[j];
+            let prev = c_prev.map_or(0.0, |p| p[r * hd + j]);
+            d[j] = dcj * g * i * (1.0 - i);
+            d[hd + j] = dcj * prev * f * (1.0 - f);
+            d[2 * hd + j] = dcj * i * (1.0 - g * g);
+            d[3 * hd + j] = dh[j] * tc[j] * o * (1.0 - o);
+            dc[j] = dcj * f;
+        }
+    }
+}
+
+impl Rollout {
+    /// The forward pass of windows `r0 .. r0 + n`: what it keeps, and the predictions
+    /// `[n, h, 48]`.
+    fn forward_slice(&self, w: &Params, t: &Transposed, r0: usize, n: usize) -> (Saved, Vec<f32>) {
+        let k = self.dims;
+        let (d, hd, p, g) = (k.d, k.hd, k.p, 4 * k.hd);
+        let (w2, w3) = (k.in2(), k.in3());
+        let rows = k.t * n;
+        let mut s = Saved {
+            act1: vec![0.0; rows * g],
+            c1: vec![0.0; rows * hd],
+            in2: vec![0.0; rows * w2],
+            act2: vec![0.0; rows * g],
+            c2: vec![0.0; rows * hd],
+            in3: vec![0.0; rows * w3],
+            z: vec![0.0; rows * hd],
+            y: vec![0.0; rows * d],
+        };
+        let mut out = vec![0f32; n * k.h * d];
+        for i in 0..k.t {
+            // x_i: the context frame, or the previous prediction; into in3's last 48 columns.
+            for r in 0..n {
+                let x = &mut s.in3[(i * n + r) * w3 + hd..(i * n + r + 1) * w3];
+                if i < k.c {
+                    x.copy_from_slice(&self.frames[((r0 + r) * k.c + i) * d..][..d]);
+                } else {
+                    x.copy_from_slice(&s.y[((i - 1) * n + r) * d..][..d]);
+                }
+            }
+            // LSTM1 on x_i.
+            let act1 = &mut s.act1[i * n * g..(i + 1) * n * g];
+            gemm_into(n, g, d, act1, g, false, mat(&s.in3, i * n * w3 + hd, w3), mat(&t.ih1, 0, g));
+            if i > 0 {
+                gemm_into(n, g, hd, act1, g, true, mat(&s.in2, (i - 1) * n * w2, w2), mat(&t.hh1, 0, g));
+            }
+            let (c_done, c_now) = s.c1.split_at_mut(i * n * hd);
+            let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
+            cell_forward(act1, &w.b1, c_prev, &mut c_now[..n * hd], &mut s.in2[i * n * w2..], w2);
+            // The tile [action p_{i+1}, state p_0] × 4 beside h1.
+            for r in 0..n {
+                let pose = |f: usize| &self.poses[((r0 + r) * (k.c + k.h) + f) * p..][..p];
+                let row = &mut s.in2[(i * n + r) * w2 + hd..(i * n + r + 1) * w2];
+                for rep in row.chunks_exact_mut(2 * p) {
+                    rep[..p].copy_from_slice(pose(i + 1));
+                    rep[p..].copy_from_slice(pose(0));
+                }
+            }
+            // LSTM2 on [h1, tile]; h2 into in3's first H columns.
+            let act2 = &mut s.act2[i * n * g..(i + 1) * n * g];
+            gemm_into(n, g, w2, act2, g, false, mat(&s.in2, i * n * w2, w2), mat(&t.ih2, 0, g));
+            if i > 0 {
+                gemm_into(n, g, hd, act2, g, true, mat(&s.in3, (i - 1) * n * w3, w3), mat(&t.hh2, 0, g));
+            }
+            let (c_done, c_now) = s.c2.split_at_mut(i * n * hd);
+            let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
+            cell_forward(act2, &w.b2, c_prev, &mut c_now[..n * hd], &mut s.in3[i * n * w3..], w3);
+            // z = tanh(FC1 [h2, x]), y = tanh(FC2 z).
+            let z = &mut s.z[i * n * hd..(i + 1) * n * hd];
+            gemm_into(n, hd, w3, z, hd, false, mat(&s.in3, i * n * w3, w3), mat(&t.fc1, 0, hd));
+            add_rows(z, w.fc1_b);
+            tanh_in_place(z);
+            let y = &mut s.y[i * n * d..(i + 1) * n * d];
+            gemm_into(n, d, hd, y, d, false, mat(&s.z, i * n * hd, hd), mat(&t.fc2, 0, d));
+            add_rows(y, w.fc2_b);
+            tanh_in_place(y);
+            if i + 1 >= k.c {
+                let j = i + 1 - k.c;
+                for r in 0..n {
+                    out[(r * k.h + j) * d..][..d].copy_from_slice(&y[r * d..(r + 1) * d]);
+                }
+            }
+        }
+        (s, out)
+    }
+
+    /// The backward pass through time of windows `r0 .. r0 + n` (saved as `s`), from the
+    /// gradient of the predictions `grad` (`[B, h, 48]`).
+    fn backward_slice<'a>(&self, w: &Params, s: &'a Saved, grad: &[f32], r0: usize, n: usize) -> Deltas {
+        let k = self.dims;
+        let (d, hd, g, w3) = (k.d, k.hd, 4 * k.hd, k.in3());
+        let rows = k.t * n;
+        let mut deltas = Deltas {
+            act1: vec![0.0; rows * g],
+            act2: vec![0.0; rows * g],
+            z: vec![0.0; rows * hd],
+            y: vec![0.0; rows * d],
+        };
+        let Deltas { act1: dp1, act2: dp2, z: dpz, y: dpy } = &mut deltas;
+        let (act1, c1, act2, c2, z, y) = (&s.act1, &s.c1, &s.act2, &s.c2, &s.z, &s.y);
+        let (dh1_next, dc1) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * hd]);
+        let (dh2_next, dc2) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * hd]);
+        let (dh, din3, dx_next) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * w3], &mut vec![0f32; n * d]);
+        for i in (0..k.t).rev() {
+            // Step i's rows of a saved array of `width` values per row, and step i − 1's.
+            let step = |v: &'a [f32], width: usize| &v[i * n * width..(i + 1) * n * width];
+            let prev = |v: &'a [f32], width: usize| (i > 0).then(|| &v[(i - 1) * n * width..i * n * width]);
+            // dy: the prediction's own gradient, plus what the next step's input sends back.
+            let dpy_i = &mut dpy[i * n * d..(i + 1) * n * d];
+            dpy_i.fill(0.0);
+            if i + 1 >= k.c {
+                let j = i + 1 - k.c;
+                for r in 0..n {
+                    dpy_i[r * d..(r + 1) * d].copy_from_slice(&grad[((r0 + r) * k.h + j) * d..][..d]);
+                }
+            }
+            if i + 1 < k.t && i + 1 >= k.c {
+                dpy_i.iter_mut().zip(dx_next.iter()).for_each(|(a, b)| *a += b);
+            }
+            dpy_i.iter_mut().zip(step(y, d)).for_each(|(v, y)| *v *= 1.0 - y * y);
+            // Through FC2 and FC1.
+            let dpz_i = &mut dpz[i * n * hd..(i + 1) * n * hd];
+            gemm_into(n, hd, d, dpz_i, hd, false, mat(dpy, i * n * d, d), mat(w.fc2_w, 0, hd));
+            dpz_i.iter_mut().zip(step(z, hd)).for_each(|(v, z)| *v *= 1.0 - z * z);
+            gemm_into(n, w3, hd, din3, w3, false, mat(dpz, i * n * hd, hd), mat(w.fc1_w, 0, w3));
+            // LSTM2: dh2 = FC1's share + the next step's recurrence.
+            for r in 0..n {
+                for j in 0..hd {
+                    dh[r * hd + j] = din3[r * w3 + j] + dh2_next[r * hd + j];
+                }
+            }
+            let dp2_i = &mut dp2[i * n * g..(i + 1) * n * g];
+            cell_backward(hd, step(act2, g), prev(c2, hd), step(c2, hd), dh, dc2, dp2_i);
+            if i > 0 {
+                gemm_into(n, hd, g, dh2_next, hd, false, mat(dp2, i * n * g, g), mat(w.w_hh2, 0, hd));
+            }
+            // LSTM1: dh1 = LSTM2's input gradient (its h1 columns) + the next step's recurrence.
+            gemm_into(n, hd, g, dh, hd, false, mat(dp2, i * n * g, g), mat(w.w_ih2, 0, k.in2()));
+            dh.iter_mut().zip(dh1_next.iter()).for_each(|(a, b)| *a += b);
+            let dp1_i = &mut dp1[i * n * g..(i + 1) * n * g];
+            cell_backward(hd, step(act1, g), prev(c1, hd), step(c1, hd), dh, dc1, dp1_i);
+            if i > 0 {
+                gemm_into(n, hd, g, dh1_next, hd, false, mat(dp1, i * n * g, g), mat(w.w_hh1, 0, hd));
+            }
+            // x_i was the previous prediction: its gradient through FC1 and LSTM1.
+            if i >= k.c {
+                for r in 0..n {
+                    dx_next[r * d..(r + 1) * d].copy_from_slice(&din3[r * w3 + hd..(r + 1) * w3]);
+                }
+                gemm_into(n, d, g, dx_next, d, true, mat(dp1, i * n * g, g), mat(w.w_ih1, 0, d));
+            }
+        }
+        deltas
+    }
+}
+
+/// Adds `bias` to every row of `rows`.
+fn add_rows(rows: &mut [f32], bias: &[f32]) {
+    for row in rows.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    }
+}
+
+/// One weight's gradient Σ_rows δᵀ·input, over every slice's rows.
+#[derive(Clone, Copy)]
+struct Product {
+    /// The slice's δ rows, and their width (the weight's output rows).
+    delta: fn(&Deltas) -> &[f32],
+    delta_width: usize,
+    /// The slice's input rows, the input's first column and row stride.
+    input: fn(&Saved) -> &[f32],
+    at: usize,
+    rs: usize,
+    /// Whether the input is a recurrent state: step i's δ meets step i − 1's output.
+    recurrent: bool,
+}
+
+/// Every parameter's gradient, packed as the parameters are. Each weight's is a product over
+/// the rows of every slice (the recurrent weights' over the rows of steps ≥ 1), accumulated
+/// slice by slice, split over fixed blocks of its output rows; each bias's is the sum of its
+/// δ rows, slice by slice.
+fn weight_gradients(k: &Dims, saved: &[Saved], deltas: &[Deltas]) -> Vec<f32> {
+    let (d, hd, g, w2, w3) = (k.d, k.hd, 4 * k.hd, k.in2(), k.in3());
+    let sizes = k.param_sizes();
+    let mut out = vec![0f32; sizes.iter().sum()];
+    let mut parts: Vec<&mut [f32]> = Vec::with_capacity(sizes.len());
+    let mut rest = out.as_mut_slice();
+    for n in sizes {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
+        parts.push(head);
+        rest = tail;
+    }
+    let [w_ih1, w_hh1, b_ih1, b_hh1, w_ih2, w_hh2, b_ih2, b_hh2, fc1_w, fc1_b, fc2_w, fc2_b]: [&mut [f32]; 12] =
+        parts.try_into().expect("twelve parameters");
+    let product =
+        |delta, delta_width, input, at, rs, recurrent| Product { delta, delta_width, input, at, rs, recurrent };
+    let weights: [(&mut [f32], usize, Product); 6] = [
+        (w_ih1, d, product(|l| &l.act1, g, |s| &s.in3, hd, w3, false)),
+        (w_hh1, hd, product(|l| &l.act1, g, |s| &s.in2, 0, w2, true)),
+        (w_ih2, w2, product(|l| &l.act2, g, |s| &s.in2, 0, w2, false)),
+        (w_hh2, hd, product(|l| &l.act2, g, |s| &s.in3, 0, w3, true)),
+        (fc1_w, w3, product(|l| &l.z, hd, |s| &s.in3, 0, w3, false)),
+        (fc2_w, hd, product(|l| &l.y, d, |s| &s.z, 0, hd, false)),
+    ];
+    let mut blocks = Vec::new();
+    for (dst, width, p) in weights {
+        for (q, block) in dst.chunks_mut(GRAD_ROWS * width).enumerate() {
+            blocks.push((block, q * GRAD_ROWS, width, p));
+        }
+    }
+    blocks.into_par_iter().for_each(|(block, first, width, p)| {
+        let m = block.len() / width;
+        for (s, ((_, n), (saved, delta))) in k.slices().into_iter().zip(saved.iter().zip(deltas)).enumerate() {
+            let (delta, input) = ((p.delta)(delta), (p.input)(saved));
+            // Recurrent: step i ≥ 1's δ against step i − 1's state.
+            let (skip, rows) = if p.recurrent { (n, (k.t - 1) * n) } else { (0, k.t * n) };
+            let lhs = Mat { data: &delta[skip * p.delta_width + first..], rs: 1, cs: p.delta_width };
+            gemm_into(m, width, rows, block, width, s > 0, lhs, mat(input, p.at, p.rs));
+        }
+    });
+    for (dst, delta) in [
+        (&mut *b_ih1, (|l| &l.act1) as fn(&Deltas) -> &[f32]),
+        (&mut *b_ih2, |l| &l.act2),
+        (fc1_b, |l| &l.z),
+        (fc2_b, |l| &l.y),
+    ] {
+        let width = dst.len();
+        for row in deltas.iter().flat_map(|l| delta(l).chunks_exact(width)) {
+            dst.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+        }
+    }
+    // The two biases of an LSTM are summed before use: the same gradient.
+    b_hh1.copy_from_slice(b_ih1);
+    b_hh2.copy_from_slice(b_ih2);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Actp, ActpCell};
+    use crate::models::layers::ParamStore;
+    use crate::models::rollout::rollout;
+    use crate::models::{Batch, Mode, Model, ModelConfig};
+    use candle_core::{Device, Tensor};
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// The largest difference between `a` and `b`, relative to the largest magnitude of `b`.
+    fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let (a, b) = (values(a), values(b));
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max) / scale
+    }
+
+    /// ACTP with hidden size 12, and `b` random windows of 4 + 3 frames with weights for a
+    /// loss Σ w·ŷ.
+    fn setup(b: usize) -> (Actp, Batch, Tensor) {
+        let cfg = ModelConfig {
+            context: 4,
+            horizon: 3,
+            options: serde_yaml_ng::from_str("{ hidden: 12 }").unwrap(),
+            ..ModelConfig::study()
+        };
+        let model = Actp::new(&cfg).unwrap();
+        let mut p = ParamStore::new(5, &Device::Cpu);
+        let frames = p.normal("frames", &[b, 7, 48], 0.0, 0.5).unwrap();
+        let poses = p.normal("poses", &[b, 7, 6], 0.0, 0.5).unwrap();
+        let w = p.normal("w", &[b, 3, 48], 0.0, 1.0).unwrap();
+        (model, Batch { frames, poses, context: 4, horizon: 3 }, w)
+    }
+
+    /// The operation against the step-by-step rollout of [`ActpCell`] (candle's matrix
+    /// products and the fused gate operations), over two slices of windows (16 + 4):
+    /// predictions and the gradient of every parameter.
+    #[test]
+    fn the_operation_equals_the_step_by_step_rollout() {
+        let (model, batch, w) = setup(20);
+        let fused = model.forward(&batch, Mode::Train).unwrap();
+        let cell = ActpCell {
+            lstm1: model.lstm1.bind(Mode::Train).unwrap(),
+            lstm2: model.lstm2.bind(Mode::Train).unwrap(),
+            fc1: model.fc1.bind(Mode::Train).unwrap(),
+            fc2: model.fc2.bind(Mode::Train).unwrap(),
+        };
+        let steps = rollout(&cell, &batch).unwrap();
+        assert_eq!(fused.dims(), &[20, 3, 48]);
+        assert!(relative_diff(&fused, &steps) < 1e-5, "predictions differ by {}", relative_diff(&fused, &steps));
+        let g1 = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&steps * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let data = model.varmap.data().lock().unwrap();
+        for (name, v) in data.iter() {
+            let (a, b) = (g1.get(v.as_tensor()).expect("gradient"), g2.get(v.as_tensor()).expect("gradient"));
+            assert!(relative_diff(a, b) < 1e-4, "gradient of {name} differs by {}", relative_diff(a, b));
+        }
+        assert_eq!(data.len(), 12, "every parameter checked");
+    }
+
+    /// Predictions and gradients over three slices (16 + 16 + 8) are the same bits at 1 and
+    /// at 2 threads.
+    #[test]
+    fn the_thread_count_changes_no_bit() {
+        let (model, batch, w) = setup(40);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let y = model.forward(&batch, Mode::Train).unwrap();
+                let grads = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                let data = model.varmap.data().lock().unwrap();
+                let mut bits: Vec<u32> = values(&y).iter().map(|v| v.to_bits()).collect();
+                for v in data.values() {
+                    bits.extend(values(grads.get(v.as_tensor()).unwrap()).iter().map(|v| v.to_bits()));
+                }
+                bits
+            })
+        };
+        assert_eq!(run(1), run(2));
+    }
+
+    /// In evaluation the operation reads only the context frames, as the rollout does.
+    #[test]
+    fn evaluation_reads_only_the_context_frames() {
+        let (model, batch, _) = setup(3);
+        let blanked = Batch {
+            frames: Tensor::cat(
+                &[
+                    batch.frames.narrow(1, 0, 4).unwrap(),
+                    Tensor::zeros((3, 3, 48), candle_core::DType::F32, &Device::Cpu).unwrap(),
+                ],
+                1,
+            )
+            .unwrap(),
+            ..batch.clone()
+        };
+        let (a, b) = (model.forward(&batch, Mode::Eval).unwrap(), model.forward(&blanked, Mode::Eval).unwrap());
+        assert_eq!(values(&a), values(&b));
+    }
+}
