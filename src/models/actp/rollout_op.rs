@@ -224,7 +224,8 @@ impl CustomOp1 for Rollout {
     }
 }
 
-/// `m` rows of `width` values, row stride `rs`, from `data` at `at`.
+/// The row-major matrix at `data[at..]` with row stride `rs` (a product reads as many rows
+/// and columns as it needs).
 fn mat(data: &[f32], at: usize, rs: usize) -> Mat<'_> {
     Mat { data: &data[at..], rs, cs: 1 }
 }
