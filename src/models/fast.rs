@@ -9,7 +9,7 @@
 //! weight layout and gate order (i, f, g, o), the two LSTM biases summed, and the same
 //! activation formulas as the fused CPU LSTM operations.
 
-use super::layers::{sigmoid_in_place, tanh_in_place};
+use super::layers::{activate_gates, update_cell};
 use anyhow::Context;
 use candle_nn::VarMap;
 
@@ -44,7 +44,7 @@ pub fn varmap_values(varmap: &VarMap, name: &str) -> anyhow::Result<(Vec<f32>, V
 }
 
 /// `[out, in]` row-major → `[in, out]` row-major.
-fn transpose(w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f32> {
+pub(super) fn transpose(w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f32> {
     let mut t = vec![0f32; w.len()];
     for o in 0..out_dim {
         for i in 0..in_dim {
@@ -192,25 +192,17 @@ impl FastLstm {
         matmul_acc(&state[h_at..], state_stride, rows, hd, &self.w_hh_t, 4 * hd, gates, reverse);
         let tanh_c = &mut tanh_c[..hd];
         for (r, act) in gates.chunks_exact_mut(4 * hd).enumerate() {
-            for (a, &b) in act.iter_mut().zip(&self.bias) {
-                *a += b;
-            }
-            let (input_forget, rest) = act.split_at_mut(2 * hd);
-            let (g, o) = rest.split_at_mut(hd);
-            sigmoid_in_place(input_forget);
-            tanh_in_place(g);
-            sigmoid_in_place(o);
+            activate_gates(act, &self.bias);
             let row = &mut state[r * state_stride..];
-            let c = &mut row[c_at..c_at + hd];
-            for k in 0..hd {
-                c[k] = input_forget[hd + k] * c[k] + input_forget[k] * g[k];
-            }
-            tanh_c.copy_from_slice(c);
-            tanh_in_place(tanh_c);
-            let h = &mut row[h_at..h_at + hd];
-            for k in 0..hd {
-                h[k] = tanh_c[k] * o[k];
-            }
+            // h and c are disjoint ranges of the row, in either order.
+            let (c, h) = if c_at < h_at {
+                let (head, tail) = row.split_at_mut(h_at);
+                (&mut head[c_at..c_at + hd], &mut tail[..hd])
+            } else {
+                let (head, tail) = row.split_at_mut(c_at);
+                (&mut tail[..hd], &mut head[h_at..h_at + hd])
+            };
+            update_cell(act, c, h, tanh_c);
         }
     }
 }

@@ -406,6 +406,35 @@ pub(crate) fn tanh_in_place(v: &mut [f32]) {
     }
 }
 
+/// One row of LSTM gates, in place: `row` (`[4H]` pre-activations, gates i, f, g, o) plus
+/// `bias`, then σ(i), σ(f), tanh(g), σ(o).
+#[inline(always)]
+pub(crate) fn activate_gates(row: &mut [f32], bias: &[f32]) {
+    let hd = row.len() / 4;
+    row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+    let (input_forget, rest) = row.split_at_mut(2 * hd);
+    let (g, o) = rest.split_at_mut(hd);
+    sigmoid_in_place(input_forget);
+    tanh_in_place(g);
+    sigmoid_in_place(o);
+}
+
+/// One row's LSTM state update from activated gates `act` (`[4H]`): `c` (the old cell
+/// state; zeros for the zero state) becomes c' = f·c + i·g, and `h` becomes o·tanh(c')
+/// (`tanh_c`: H values of scratch).
+#[inline(always)]
+pub(crate) fn update_cell(act: &[f32], c: &mut [f32], h: &mut [f32], tanh_c: &mut [f32]) {
+    let hd = c.len();
+    for k in 0..hd {
+        c[k] = act[hd + k] * c[k] + act[k] * act[2 * hd + k];
+    }
+    tanh_c.copy_from_slice(c);
+    tanh_in_place(tanh_c);
+    for k in 0..hd {
+        h[k] = tanh_c[k] * act[3 * hd + k];
+    }
+}
+
 /// The f32 values of a contiguous CPU storage.
 pub(super) fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensors only") };
@@ -450,14 +479,8 @@ impl CustomOp2 for Activations {
         let (pre, bias) = (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
         let mut out = vec![0f32; b * 4 * hd];
         for (row, orow) in pre.chunks_exact(4 * hd).zip(out.chunks_exact_mut(4 * hd)) {
-            for ((o, &p), &bk) in orow.iter_mut().zip(row).zip(bias) {
-                *o = p + bk;
-            }
-            let (input_forget, rest) = orow.split_at_mut(2 * hd);
-            let (g, o) = rest.split_at_mut(hd);
-            sigmoid_in_place(input_forget);
-            tanh_in_place(g);
-            sigmoid_in_place(o);
+            orow.copy_from_slice(row);
+            activate_gates(orow, bias);
         }
         Ok((CpuStorage::F32(out), Shape::from((b, 4 * hd))))
     }

@@ -15,7 +15,8 @@
 //! gradients against it.
 
 use super::super::conv::{gemm_into, Mat};
-use super::super::layers::{cpu_f32, sigmoid_in_place, tanh_in_place, with_f32};
+use super::super::fast::transpose;
+use super::super::layers::{activate_gates, cpu_f32, tanh_in_place, update_cell, with_f32};
 use super::super::Batch;
 use super::TILE_REPEATS;
 use crate::data::TACTILE_DIM;
@@ -136,24 +137,19 @@ struct Transposed {
 
 impl Transposed {
     fn new(w: &Params, dims: &Dims) -> Self {
-        let (hd, w2, w3) = (dims.hd, dims.in2(), dims.in3());
-        let jobs = [(w.w_ih1, dims.d), (w.w_hh1, hd), (w.w_ih2, w2), (w.w_hh2, hd), (w.fc1_w, w3), (w.fc2_w, hd)];
-        let mut t: Vec<Vec<f32>> = jobs.into_par_iter().map(|(m, cols)| transposed(m, cols)).collect();
+        let (g, hd, w2, w3) = (4 * dims.hd, dims.hd, dims.in2(), dims.in3());
+        let jobs = [
+            (w.w_ih1, g, dims.d),
+            (w.w_hh1, g, hd),
+            (w.w_ih2, g, w2),
+            (w.w_hh2, g, hd),
+            (w.fc1_w, hd, w3),
+            (w.fc2_w, dims.d, hd),
+        ];
+        let mut t: Vec<Vec<f32>> = jobs.into_par_iter().map(|(m, out, inp)| transpose(m, out, inp)).collect();
         let mut take = || t.remove(0);
         Transposed { ih1: take(), hh1: take(), ih2: take(), hh2: take(), fc1: take(), fc2: take() }
     }
-}
-
-/// The transpose `[cols, rows]` of row-major `w` with `cols` values per row.
-fn transposed(w: &[f32], cols: usize) -> Vec<f32> {
-    let rows = w.len() / cols.max(1);
-    let mut t = vec![0f32; w.len()];
-    for (r, row) in w.chunks_exact(cols).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            t[c * rows + r] = v;
-        }
-    }
-    t
 }
 
 /// What the forward pass keeps of one slice for the backward pass, per row (step,
@@ -230,45 +226,44 @@ fn mat(data: &[f32], at: usize, rs: usize) -> Mat<'_> {
     Mat { data: &data[at..], rs, cs: 1 }
 }
 
-/// The LSTM cell update of `n` rows: activates `act` (`[n, 4H]` pre-activations + `bias` in,
-/// σ(i), σ(f), tanh(g), σ(o) out), then c = f·c_prev + i·g into `c` and h = o·tanh(c) into
-/// `h` (row stride `h_rs`). `c_prev` `None`: the zero state.
-fn cell_forward(act: &mut [f32], bias: &[f32], c_prev: Option<&[f32]>, c: &mut [f32], h: &mut [f32], h_rs: usize) {
+/// The LSTM cell update of `n` rows: activates `act` (`[n, 4H]` pre-activations in, gates
+/// out, with `bias`), then c = f·c_prev + i·g into `c` and h = o·tanh(c) into `h` (row stride
+/// `h_rs`). `c_prev` `None`: the zero state. `tanh_c`: H values of scratch.
+fn cell_forward(
+    act: &mut [f32],
+    bias: &[f32],
+    c_prev: Option<&[f32]>,
+    c: &mut [f32],
+    (h, h_rs): (&mut [f32], usize),
+    tanh_c: &mut [f32],
+) {
     let hd = bias.len() / 4;
-    for (r, a) in act.chunks_exact_mut(4 * hd).enumerate() {
-        a.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
-        sigmoid_in_place(&mut a[..2 * hd]);
-        tanh_in_place(&mut a[2 * hd..3 * hd]);
-        sigmoid_in_place(&mut a[3 * hd..]);
-        let cr = &mut c[r * hd..(r + 1) * hd];
-        for j in 0..hd {
-            let keep = c_prev.map_or(0.0, |p| a[hd + j] * p[r * hd + j]);
-            cr[j] = keep + a[j] * a[2 * hd + j];
-        }
-        let hr = &mut h[r * h_rs..r * h_rs + hd];
-        hr.copy_from_slice(cr);
-        tanh_in_place(hr);
-        hr.iter_mut().zip(&a[3 * hd..]).for_each(|(v, o)| *v *= o);
+    match c_prev {
+        Some(p) => c.copy_from_slice(&p[..c.len()]),
+        None => c.fill(0.0),
+    }
+    for (r, (a, cr)) in act.chunks_exact_mut(4 * hd).zip(c.chunks_exact_mut(hd)).enumerate() {
+        activate_gates(a, bias);
+        update_cell(a, cr, &mut h[r * h_rs..r * h_rs + hd], tanh_c);
     }
 }
 
 /// The LSTM cell's backward pass over `n` rows: from the gradient `dh` of h and `dc` of c
 /// (the later step's, updated in place to the gradient of c_prev) to the pre-activation
-/// gradients `dpre` (`[n, 4H]`).
+/// gradients `dpre` (`[n, 4H]`). `tc`: H values of scratch.
 fn cell_backward(
-    hd: usize,
     act: &[f32],
     c_prev: Option<&[f32]>,
     c: &[f32],
-    dh: &[f32],
-    dc: &mut [f32],
+    (dh, dc): (&[f32], &mut [f32]),
     dpre: &mut [f32],
+    tc: &mut [f32],
 ) {
-    let mut tc = vec![0f32; hd];
+    let hd = tc.len();
     for (r, (a, d)) in act.chunks_exact(4 * hd).zip(dpre.chunks_exact_mut(4 * hd)).enumerate() {
         let row = r * hd..(r + 1) * hd;
         tc.copy_from_slice(&c[row.clone()]);
-        tanh_in_place(&mut tc);
+        tanh_in_place(tc);
         let (dh, dc) = (&dh[row.clone()], &mut dc[row.clone()]);
         for j in 0..hd {
             let (i, f, g, o) = (a[j], a[hd + j], a[2 * hd + j], a[3 * hd + j]);
@@ -302,6 +297,7 @@ impl Rollout {
             y: vec![0.0; rows * d],
         };
         let mut out = vec![0f32; n * k.h * d];
+        let tanh_c = &mut vec![0f32; hd];
         for i in 0..k.t {
             // x_i: the context frame, or the previous prediction; into in3's last 48 columns.
             for r in 0..n {
@@ -320,7 +316,7 @@ impl Rollout {
             }
             let (c_done, c_now) = s.c1.split_at_mut(i * n * hd);
             let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
-            cell_forward(act1, &w.b1, c_prev, &mut c_now[..n * hd], &mut s.in2[i * n * w2..], w2);
+            cell_forward(act1, &w.b1, c_prev, &mut c_now[..n * hd], (&mut s.in2[i * n * w2..], w2), tanh_c);
             // The tile [action p_{i+1}, state p_0] × 4 beside h1.
             for r in 0..n {
                 let pose = |f: usize| &self.poses[((r0 + r) * (k.c + k.h) + f) * p..][..p];
@@ -338,7 +334,7 @@ impl Rollout {
             }
             let (c_done, c_now) = s.c2.split_at_mut(i * n * hd);
             let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
-            cell_forward(act2, &w.b2, c_prev, &mut c_now[..n * hd], &mut s.in3[i * n * w3..], w3);
+            cell_forward(act2, &w.b2, c_prev, &mut c_now[..n * hd], (&mut s.in3[i * n * w3..], w3), tanh_c);
             // z = tanh(FC1 [h2, x]), y = tanh(FC2 z).
             let z = &mut s.z[i * n * hd..(i + 1) * n * hd];
             gemm_into(n, hd, w3, z, hd, false, mat(&s.in3, i * n * w3, w3), mat(&t.fc1, 0, hd));
@@ -375,6 +371,7 @@ impl Rollout {
         let (dh1_next, dc1) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * hd]);
         let (dh2_next, dc2) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * hd]);
         let (dh, din3, dx_next) = (&mut vec![0f32; n * hd], &mut vec![0f32; n * w3], &mut vec![0f32; n * d]);
+        let tc = &mut vec![0f32; hd];
         for i in (0..k.t).rev() {
             // Step i's rows of a saved array of `width` values per row, and step i − 1's.
             let step = |v: &'a [f32], width: usize| &v[i * n * width..(i + 1) * n * width];
@@ -404,7 +401,7 @@ impl Rollout {
                 }
             }
             let dp2_i = &mut dp2[i * n * g..(i + 1) * n * g];
-            cell_backward(hd, step(act2, g), prev(c2, hd), step(c2, hd), dh, dc2, dp2_i);
+            cell_backward(step(act2, g), prev(c2, hd), step(c2, hd), (dh, dc2), dp2_i, tc);
             if i > 0 {
                 gemm_into(n, hd, g, dh2_next, hd, false, mat(dp2, i * n * g, g), mat(w.w_hh2, 0, hd));
             }
@@ -412,7 +409,7 @@ impl Rollout {
             gemm_into(n, hd, g, dh, hd, false, mat(dp2, i * n * g, g), mat(w.w_ih2, 0, k.in2()));
             dh.iter_mut().zip(dh1_next.iter()).for_each(|(a, b)| *a += b);
             let dp1_i = &mut dp1[i * n * g..(i + 1) * n * g];
-            cell_backward(hd, step(act1, g), prev(c1, hd), step(c1, hd), dh, dc1, dp1_i);
+            cell_backward(step(act1, g), prev(c1, hd), step(c1, hd), (dh, dc1), dp1_i, tc);
             if i > 0 {
                 gemm_into(n, hd, g, dh1_next, hd, false, mat(dp1, i * n * g, g), mat(w.w_hh1, 0, hd));
             }
