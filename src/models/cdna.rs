@@ -27,7 +27,9 @@
 //! are slim's default activation, which Finn's code does not switch off; we keep them. The
 //! kernels are `relu(x − 1e-12) + 1e-12`, normalised to sum 1 each, and applied depthwise to
 //! the previous image (each window its own kernels, the same kernel on every colour channel:
-//! [`apply_kernels`]). The output is `mask₀·previous + mask₁·generated + Σ maskₙ₊₁·transformedₙ`.
+//! [`apply_kernels`]). The output is `mask₀·previous + mask₁·generated + Σ maskₙ₊₁·transformedₙ`;
+//! on the CPU the masks' softmax and this sum are one operation with its own gradient
+//! ([`composite_op`]), and the layer norms one each ([`super::fused::layer_norm`]).
 //! Finn's code zips 11 masks with the 11 layers [generated, 10 transformed] after the previous
 //! image, so its 10th transformed image is dropped; option `compositing: finn` (default)
 //! reproduces that (the 10th kernel is predicted but never used), `compositing: all` uses
@@ -74,6 +76,8 @@
 //! iterations" (STUDY): Finn trained 100,000 iterations; our default of 5 epochs is about
 //! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
 //! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
+
+pub mod composite_op;
 
 use super::conv::{
     apply_kernels, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d,
@@ -447,9 +451,13 @@ impl RecurrentCell for CdnaCell<'_> {
             Compositing::All => m.kernels,
         };
         let transformed = apply_kernels(x, &kernels.narrow(1, 0, used)?)?; // [B, used, 3, S, S]
-        let masks = softmax_channels(&self.convt7.forward_relu(&[Channels::All(&enc6)])?)?; // [B, used + 2, S, S]
+        let logits = self.convt7.forward_relu(&[Channels::All(&enc6)])?; // [B, used + 2, S, S]
         let candidates = Tensor::cat(&[&x.unsqueeze(1)?, &generated.unsqueeze(1)?, &transformed], 1)?;
-        let y = candidates.broadcast_mul(&masks.unsqueeze(2)?)?.sum(1)?;
+        let y = if super::op_path::fast(&candidates) {
+            composite_op::composite(&candidates, &logits)?
+        } else {
+            candidates.broadcast_mul(&softmax_channels(&logits)?.unsqueeze(2)?)?.sum(1)?
+        };
         debug_assert_eq!(y.dims()[0], b);
         Ok((y, (vec![s1, s2, s3, s4, s5, s6, s7], i + 1)))
     }

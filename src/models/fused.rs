@@ -1,14 +1,18 @@
-//! Batch normalisation and leaky ReLU as single CPU operations with hand-written gradients.
+//! Batch normalisation, layer normalisation and leaky ReLU as single CPU operations with
+//! hand-written gradients.
 //!
 //! Composed from candle operations, a batch norm of `[B, C, H, W]` is a transposed copy, two
 //! reductions and three broadcast passes forward, and about ten full-size passes backward
 //! (each broadcast's gradient is a strided reduction); a leaky ReLU is five passes. SVG runs
 //! both after every convolution on all frames of a batch, so they were a third of its
-//! training step. Here each is one pass forward and one or two backward.
+//! training step. CDNA's layer norms (nine per rollout step) are the same story: candle's
+//! strided reductions of their γ and β gradients ran on one thread. Here each is one pass
+//! forward and one or two backward.
 //!
-//! The statistics of every channel are summed in a fixed order (batch item, then pixel), in
-//! f64, whatever the thread count; the work is split over channels or batch items, never
-//! inside a sum. Other devices (and `TACTILE_COMPOSED_OPS=1`) take the composed form
+//! Every sum runs in a fixed order in f64, whatever the thread count: a batch norm's
+//! statistics per channel (batch item, then pixel), a layer norm's per batch item (channel,
+//! then pixel), and the γ and β gradients of both per channel (batch item, then pixel). The
+//! work is split over channels or batch items, never inside a sum. Other devices (and `TACTILE_COMPOSED_OPS=1`) take the composed form
 //! ([`super::op_path`]).
 
 use super::layers::{cpu_f32, with_f32};
@@ -38,6 +42,13 @@ pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, mean: Vec<f32>, var
     x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, BatchNormOp { mean, inv_std })
 }
 
+/// TensorFlow's layer norm of `x` `[B, C, ...]`: each batch item normalised to zero mean and
+/// unit biased variance over all its values, then y = γ·x̂ + β per channel (`gamma`, `beta`
+/// `[C]`), the gradient flowing through the statistics.
+pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, LayerNormOp { eps })
+}
+
 /// Leaky ReLU: x for x > 0, `slope`·x otherwise (gradient `slope` at 0, as PyTorch's).
 pub fn leaky_relu(x: &Tensor, slope: f32) -> Result<Tensor> {
     x.contiguous()?.apply_op1(LeakyOp { slope })
@@ -48,11 +59,11 @@ fn plane(t: &[f32], i: usize, ch: usize, c: usize, s: usize) -> &[f32] {
     &t[(i * c + ch) * s..(i * c + ch + 1) * s]
 }
 
-/// (B, C, pixels per plane) of a `[B, C, ...]` layout.
-fn planes(l: &Layout) -> Result<(usize, usize, usize)> {
+/// (B, C, pixels per plane) of a `[B, C, ...]` layout, for the operation `op`.
+fn planes(l: &Layout, op: &str) -> Result<(usize, usize, usize)> {
     match l.dims() {
         [b, c, rest @ ..] => Ok((*b, *c, rest.iter().product())),
-        d => candle_core::bail!("batch norm: expected [B, C, ...], got {d:?}"),
+        d => candle_core::bail!("{op}: expected [B, C, ...], got {d:?}"),
     }
 }
 
@@ -76,7 +87,7 @@ impl CustomOp3 for BatchNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (_, c, s) = planes(l1)?;
+        let (_, c, s) = planes(l1, self.name())?;
         let (x, gamma, beta) =
             (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
         if gamma.len() != c || beta.len() != c || self.mean.len() != c {
@@ -102,7 +113,7 @@ impl CustomOp3 for BatchNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (b, c, s) = planes(x.layout())?;
+        let (b, c, s) = planes(x.layout(), self.name())?;
         let (dx, dgamma, dbeta) = with_f32([x, gamma, grad], |[x, gamma, dy]| {
             let n = (b * s) as f64;
             // Σ dy and Σ dy·x̂ per channel, in the order batch item, then pixel.
@@ -135,6 +146,114 @@ impl CustomOp3 for BatchNormOp {
             });
             let to_f32 = |v: Vec<f64>| v.into_iter().map(|g| g as f32).collect::<Vec<f32>>();
             (dx, to_f32(dgamma), to_f32(dbeta))
+        })?;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), dev)?),
+            Some(Tensor::from_vec(dgamma, c, dev)?),
+            Some(Tensor::from_vec(dbeta, c, dev)?),
+        ))
+    }
+}
+
+/// The operation behind [`layer_norm`].
+struct LayerNormOp {
+    eps: f64,
+}
+
+impl LayerNormOp {
+    /// Each batch item's mean and 1/√(σ² + ε) (biased variance) over its `n` values of `x`,
+    /// summed in f64 in order.
+    fn item_stats(&self, x: &[f32], n: usize) -> Vec<(f32, f32)> {
+        x.par_chunks(n.max(1))
+            .map(|xi| {
+                let mean = xi.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+                let var = xi.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+                (mean as f32, (1.0 / (var + self.eps).sqrt()) as f32)
+            })
+            .collect()
+    }
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, c, s) = planes(l1, self.name())?;
+        let (x, gamma, beta) =
+            (cpu_f32(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
+        if gamma.len() != c || beta.len() != c {
+            candle_core::bail!("layer norm: {c} channels, γ {}, β {}", gamma.len(), beta.len());
+        }
+        let stats = self.item_stats(x, c * s);
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(c * s).zip(x.par_chunks(c * s)).zip(&stats).for_each(|((yi, xi), &(m, k))| {
+            for ch in 0..c {
+                let (scale, b) = (k * gamma[ch], beta[ch]);
+                for (o, &v) in yi[ch * s..(ch + 1) * s].iter_mut().zip(&xi[ch * s..(ch + 1) * s]) {
+                    *o = (v - m) * scale + b;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        gamma: &Tensor,
+        _beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (_, c, s) = planes(x.layout(), self.name())?;
+        let (dx, dgamma, dbeta) = with_f32([x, gamma, grad], |[x, gamma, dy]| {
+            let stats = self.item_stats(x, c * s);
+            // Σ dy and Σ dy·x̂ per channel, in the order batch item, then pixel.
+            let (dbeta, dgamma): (Vec<f32>, Vec<f32>) = (0..c)
+                .into_par_iter()
+                .map(|ch| {
+                    let (mut sum, mut dot) = (0f64, 0f64);
+                    for (i, &(m, k)) in stats.iter().enumerate() {
+                        for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
+                            sum += d as f64;
+                            dot += d as f64 * ((v - m) * k) as f64;
+                        }
+                    }
+                    (sum as f32, dot as f32)
+                })
+                .unzip();
+            // Per item, with g = γ·dy: dx = k·(g − mean(g) − x̂·mean(g·x̂)).
+            let n = (c * s) as f64;
+            let mut dx = vec![0f32; x.len()];
+            dx.par_chunks_mut(c * s).enumerate().for_each(|(i, dxi)| {
+                let (m, k) = stats[i];
+                let (mut sum, mut dot) = (0f64, 0f64);
+                for (ch, &gc) in gamma.iter().enumerate() {
+                    for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
+                        let g = (gc * d) as f64;
+                        sum += g;
+                        dot += g * ((v - m) * k) as f64;
+                    }
+                }
+                let (mean_g, mean_dot) = ((sum / n) as f32, (dot / n) as f32);
+                for ((ch, &gc), dxc) in gamma.iter().enumerate().zip(dxi.chunks_mut(s)) {
+                    for ((o, &d), &v) in dxc.iter_mut().zip(plane(dy, i, ch, c, s)).zip(plane(x, i, ch, c, s)) {
+                        *o = k * (gc * d - mean_g - (v - m) * k * mean_dot);
+                    }
+                }
+            });
+            (dx, dgamma, dbeta)
         })?;
         let dev = x.device();
         Ok((
@@ -229,6 +348,43 @@ mod tests {
             let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
             assert!(max_diff(a, b) < 1e-4, "gradient differs by {}", max_diff(a, b));
         }
+    }
+
+    /// candle's own operations (the composed path of `norm::LayerNorm`): the reference.
+    fn composed_ln(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Tensor {
+        let dims = x.dims().to_vec();
+        let flat = x.flatten_from(1).unwrap();
+        let centred = flat.broadcast_sub(&flat.mean_keepdim(1).unwrap()).unwrap();
+        let inv_std = (centred.sqr().unwrap().mean_keepdim(1).unwrap() + eps).unwrap().sqrt().unwrap().recip().unwrap();
+        let normed = centred.broadcast_mul(&inv_std).unwrap().reshape(dims.as_slice()).unwrap();
+        let shape = [1, dims[1], 1, 1];
+        normed
+            .broadcast_mul(&gamma.reshape(&shape).unwrap())
+            .unwrap()
+            .broadcast_add(&beta.reshape(&shape).unwrap())
+            .unwrap()
+    }
+
+    #[test]
+    fn layer_norm_matches_candles_ops_values_and_gradients() {
+        let (x, gamma, beta) = (random(&[3, 4, 5, 6], 7), random(&[4], 8), random(&[4], 9));
+        let w = random(&[3, 4, 5, 6], 10); // a loss Σ w·y weighs every output differently
+        let ours = layer_norm(x.as_tensor(), gamma.as_tensor(), beta.as_tensor(), 1e-12).unwrap();
+        let reference = composed_ln(x.as_tensor(), gamma.as_tensor(), beta.as_tensor(), 1e-12);
+        assert!(max_diff(&ours, &reference) < 1e-5, "values differ by {}", max_diff(&ours, &reference));
+        let g1 = (&ours * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&reference * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &gamma, &beta] {
+            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert!(max_diff(a, b) < 1e-4, "gradient differs by {}", max_diff(a, b));
+        }
+    }
+
+    #[test]
+    fn layer_norm_rejects_a_channel_count_it_was_not_given() {
+        let (x, gamma) = (random(&[2, 3, 4], 11), random(&[4], 12));
+        let err = layer_norm(x.as_tensor(), gamma.as_tensor(), gamma.as_tensor(), 1e-5).unwrap_err();
+        assert!(err.to_string().contains("layer norm: 3 channels, γ 4, β 4"), "{err}");
     }
 
     #[test]

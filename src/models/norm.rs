@@ -1,5 +1,7 @@
 //! Normalisation layers built from primitive candle ops, so that every parameter gets a
-//! gradient (candle_nn's `LayerNorm` returns none, a trap measured in candle 0.11).
+//! gradient (candle_nn's `LayerNorm` returns none, a trap measured in candle 0.11). On the
+//! CPU both take one fused operation of [`super::fused`] instead (for batch norm: when it
+//! normalises with the batch's statistics), the same function with its own gradients.
 //!
 //! - [`BatchNorm`]: PyTorch's `nn.BatchNorm2d` / `BatchNorm1d` (statistics over every dimension
 //!   but the channels, dim 1), with running statistics kept as buffers
@@ -152,6 +154,14 @@ impl LayerNorm {
         let dims = x.dims();
         if dims.len() < 2 || dims[1] != self.channels {
             candle_core::bail!("layer norm over {} channels got an input of shape {dims:?}", self.channels);
+        }
+        if super::op_path::fast(x) {
+            return super::fused::layer_norm(
+                x,
+                &weight_for(&self.weight, mode),
+                &weight_for(&self.bias, mode),
+                self.eps,
+            );
         }
         let flat = x.flatten_from(1)?; // [B, n]
         let mean = flat.mean_keepdim(1)?;
