@@ -497,6 +497,27 @@ fn pooling_and_upsampling_match_candle_and_their_definitions() {
     assert_close(&flat(grads.get(x.as_tensor()).unwrap()), &want, 1e-6, "upsampling gradient");
 }
 
+/// On odd sizes the last row and column are dropped, as PyTorch's `MaxPool2d(2)`: values as
+/// candle's, and no gradient reaches the dropped edges.
+#[test]
+fn max_pooling_drops_odd_edges() {
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    let (h, w) = (5, 7);
+    let x = var(&mut rng, &[2, 3, h, w], -1.0, 1.0);
+    let pooled = max_pool2(x.as_tensor()).unwrap();
+    assert_eq!(pooled.dims(), &[2, 3, 2, 3]);
+    assert_eq!(max_abs_diff(&pooled, &x.as_tensor().max_pool2d(2).unwrap()), 0.0);
+    let grads = pooled.sum_all().unwrap().backward().unwrap();
+    let g = flat(grads.get(x.as_tensor()).unwrap());
+    for (i, &v) in g.iter().enumerate() {
+        let (y, xx) = ((i / w) % h, i % w);
+        if y == h - 1 || xx == w - 1 {
+            assert_eq!(v, 0.0, "gradient at dropped ({y}, {xx})");
+        }
+    }
+    assert_eq!(g.iter().sum::<f32>(), (2 * 3 * 2 * 3) as f32, "one unit of gradient per window");
+}
+
 /// Two ConvLSTM steps (from the zero state, then from the state it produced) against the
 /// plain-f32 cell.
 #[test]

@@ -19,17 +19,25 @@ fn planes(dims: &[usize], what: &str) -> Result<(usize, usize, usize)> {
 struct MaxPool2;
 
 impl MaxPool2 {
-    /// Index within `plane` (`h×w`) of the first maximum of output cell (oy, ox).
-    #[inline]
-    fn argmax(plane: &[f32], w: usize, oy: usize, ox: usize) -> usize {
-        let base = 2 * oy * w + 2 * ox;
-        let mut best = base;
-        for idx in [base + 1, base + w, base + w + 1] {
-            if plane[idx] > plane[best] || plane[idx].is_nan() {
-                best = idx;
+    /// Which of a window's values `[top-left, top-right, bottom-left, bottom-right]` is its
+    /// first maximum (a NaN counts as the maximum, as in PyTorch), and its value.
+    #[inline(always)]
+    fn first_max(v: [f32; 4]) -> (usize, f32) {
+        let (mut k, mut best) = (0, v[0]);
+        for (i, &x) in v.iter().enumerate().skip(1) {
+            if x > best || x.is_nan() {
+                (k, best) = (i, x);
             }
         }
-        best
+        (k, best)
+    }
+
+    /// The windows of output row `oy` of `plane` (`h×w`, `ow` windows a row), as
+    /// (top row pair, bottom row pair).
+    fn windows(plane: &[f32], w: usize, ow: usize, oy: usize) -> impl Iterator<Item = [f32; 4]> + '_ {
+        let top = plane[2 * oy * w..][..2 * ow].chunks_exact(2);
+        let bottom = plane[(2 * oy + 1) * w..][..2 * ow].chunks_exact(2);
+        top.zip(bottom).map(|(a, b)| [a[0], a[1], b[0], b[1]])
     }
 }
 
@@ -45,10 +53,8 @@ impl CustomOp1 for MaxPool2 {
         let mut out = vec![0f32; n * oh * ow];
         out.par_chunks_mut((oh * ow).max(1)).enumerate().for_each(|(p, out_p)| {
             let plane = &x[p * h * w..][..h * w];
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    out_p[oy * ow + ox] = plane[Self::argmax(plane, w, oy, ox)];
-                }
+            for (oy, row) in out_p.chunks_mut(ow.max(1)).enumerate().take(oh) {
+                row.iter_mut().zip(Self::windows(plane, w, ow, oy)).for_each(|(o, v)| *o = Self::first_max(v).1);
             }
         });
         let d = l.dims();
@@ -65,12 +71,25 @@ impl CustomOp1 for MaxPool2 {
             let plane = &x[p * h * w..][..h * w];
             let dy_p = &dy[p * oh * ow..][..oh * ow];
             for oy in 0..oh {
-                for ox in 0..ow {
-                    dx_p[Self::argmax(plane, w, oy, ox)] = dy_p[oy * ow + ox];
+                let (top, bottom) = dx_p[2 * oy * w..][..2 * w].split_at_mut(w);
+                let windows = Self::windows(plane, w, ow, oy).zip(&dy_p[oy * ow..][..ow]);
+                for ((v, &d), (t, b)) in windows.zip(top.chunks_exact_mut(2).zip(bottom.chunks_exact_mut(2))) {
+                    let k = Self::first_max(v).0;
+                    (t[0], t[1], b[0], b[1]) = (sel(k == 0, d), sel(k == 1, d), sel(k == 2, d), sel(k == 3, d));
                 }
             }
         });
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// `d` where `on`, else 0.
+#[inline(always)]
+fn sel(on: bool, d: f32) -> f32 {
+    if on {
+        d
+    } else {
+        0.0
     }
 }
 
