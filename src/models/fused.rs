@@ -12,8 +12,8 @@
 //! Every sum runs in a fixed order in f64, whatever the thread count: a batch norm's
 //! statistics per channel (batch item, then pixel), a layer norm's per batch item (channel,
 //! then pixel), and the γ and β gradients of both per channel (batch item, then pixel). The
-//! work is split over channels or batch items, never inside a sum. Other devices (and `TACTILE_COMPOSED_OPS=1`) take the composed form
-//! ([`super::op_path`]).
+//! work is split over channels or batch items, never inside a sum. Other devices (and
+//! `TACTILE_COMPOSED_OPS=1`) take the composed form ([`super::op_path`]).
 
 use super::layers::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};

@@ -3,10 +3,11 @@
 //!
 //! From candle's operations this is a maximum and a sum over dim 1 (strided reductions),
 //! five element-wise passes and a broadcast product summed over dim 1 forward, and more
-//! strided reductions backward; at 64×64 they took about 1.2 s of a training step on one
-//! thread, and would not spread over threads. Here it is one pass forward and one backward
-//! per window, windows in parallel. Every sum runs over the masks in order, so nothing
-//! depends on the thread count.
+//! strided reductions backward, which candle runs on one thread. At 64×64, with the kernel
+//! application before it, that was 61 ms per rollout step on one thread (`cargo bench
+//! --bench cdna`, "kernels + masks + compositing"), 1.2 s of a training step. Here it is one
+//! pass forward and one backward per window, windows in parallel. Every sum runs over the
+//! masks in order, so nothing depends on the thread count.
 
 use super::super::layers::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
