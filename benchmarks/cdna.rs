@@ -10,15 +10,17 @@
 //!   closed-loop inference at batch 1 and 8.
 //! - `cdna-parts`: forward + backward of each layer kind at its CDNA shape for 8 images, one
 //!   rollout step's worth (a training step runs 19 of them): the seven 5×5 ConvLSTMs
-//!   (our custom op), the three strided and three transposed convolutions (candle's
-//!   `conv2d` / `conv_transpose2d`), and the kernel application + mask compositing.
+//!   (our custom op), the three strided and three transposed convolutions (our strided
+//!   op), and the kernel application (candle's ops) + the masks' softmax and compositing
+//!   (one op, `models/cdna/composite_op.rs`).
 //! - `actvp`: ACTVP's training step at batch 32, the baseline.
 
 use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
-use tactile_bench::models::cdna::{normalised_kernels, softmax_channels};
+use tactile_bench::models::cdna::composite_op::composite;
+use tactile_bench::models::cdna::normalised_kernels;
 use tactile_bench::models::conv::{
     apply_kernels, Channels, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d,
 };
@@ -141,11 +143,10 @@ fn parts(c: &mut Criterion) {
         bench.iter(|| {
             let kernels = normalised_kernels(raw.as_tensor(), 10, 3).unwrap();
             let transformed = apply_kernels(image.as_tensor(), &kernels.narrow(1, 0, 9).unwrap()).unwrap();
-            let masks = softmax_channels(logits.as_tensor()).unwrap();
             let candidates =
                 Tensor::cat(&[&image.as_tensor().unsqueeze(1).unwrap(), generated.as_tensor(), &transformed], 1)
                     .unwrap();
-            black_box(fwd_bwd(candidates.broadcast_mul(&masks.unsqueeze(2).unwrap()).unwrap().sum(1).unwrap()))
+            black_box(fwd_bwd(composite(&candidates, logits.as_tensor()).unwrap()))
         })
     });
     g.finish();
