@@ -46,7 +46,23 @@ pub fn batch_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, mean: Vec<f32>, var
 /// unit biased variance over all its values, then y = γ·x̂ + β per channel (`gamma`, `beta`
 /// `[C]`), the gradient flowing through the statistics.
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, LayerNormOp { eps })
+    let x = x.contiguous()?;
+    let (b, _, _) = planes(x.layout(), "layer-norm")?;
+    let n = x.elem_count() / b.max(1);
+    let stats = with_f32([&x], |[v]| item_stats(v, n, eps))?;
+    x.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, LayerNormOp { stats })
+}
+
+/// Each batch item's mean and 1/√(σ² + ε) (biased variance) over its `n` values of `x`,
+/// summed in f64 in order.
+fn item_stats(x: &[f32], n: usize, eps: f64) -> Vec<(f32, f32)> {
+    x.par_chunks(n.max(1))
+        .map(|xi| {
+            let mean = xi.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+            let var = xi.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+            (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
+        })
+        .collect()
 }
 
 /// Leaky ReLU: x for x > 0, `slope`·x otherwise (gradient `slope` at 0, as PyTorch's).
@@ -65,6 +81,58 @@ fn planes(l: &Layout, op: &str) -> Result<(usize, usize, usize)> {
         [b, c, rest @ ..] => Ok((*b, *c, rest.iter().product())),
         d => candle_core::bail!("{op}: expected [B, C, ...], got {d:?}"),
     }
+}
+
+/// y = (x − m)·(k·γ) + β on every plane (batch item i, channel ch) of `x` `[B, C, s pixels]`,
+/// with (m, k) = `stats(i, ch)`: the forward pass of both norms.
+fn normalise(
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    (c, s): (usize, usize),
+    stats: impl Fn(usize, usize) -> (f32, f32) + Sync,
+) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    y.par_chunks_mut(c * s).zip(x.par_chunks(c * s)).enumerate().for_each(|(i, (yi, xi))| {
+        for ch in 0..c {
+            let (m, k) = stats(i, ch);
+            let (scale, b) = (k * gamma[ch], beta[ch]);
+            for (o, &v) in yi[ch * s..(ch + 1) * s].iter_mut().zip(&xi[ch * s..(ch + 1) * s]) {
+                *o = (v - m) * scale + b;
+            }
+        }
+    });
+    y
+}
+
+/// Σ dy and Σ dy·x̂ per channel (the gradients of β and γ), x̂ = (x − m)·k with (m, k) =
+/// `stats(i, ch)`, over `x` and `dy` `[B, C, s pixels]`, in f64 in the order batch item,
+/// then pixel.
+fn channel_sums(
+    x: &[f32],
+    dy: &[f32],
+    (b, c, s): (usize, usize, usize),
+    stats: impl Fn(usize, usize) -> (f32, f32) + Sync,
+) -> (Vec<f64>, Vec<f64>) {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut sum, mut dot) = (0f64, 0f64);
+            for i in 0..b {
+                let (m, k) = stats(i, ch);
+                for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
+                    sum += d as f64;
+                    dot += d as f64 * ((v - m) * k) as f64;
+                }
+            }
+            (sum, dot)
+        })
+        .unzip()
+}
+
+/// f64 sums as f32.
+fn to_f32(v: Vec<f64>) -> Vec<f32> {
+    v.into_iter().map(|g| g as f32).collect()
 }
 
 /// The operation behind [`batch_norm`]: the batch statistics it normalises with.
@@ -93,15 +161,7 @@ impl CustomOp3 for BatchNormOp {
         if gamma.len() != c || beta.len() != c || self.mean.len() != c {
             candle_core::bail!("batch norm: {c} channels, γ {}, β {}", gamma.len(), beta.len());
         }
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(c * s).zip(x.par_chunks(c * s)).for_each(|(yi, xi)| {
-            for ch in 0..c {
-                let (m, k, b) = (self.mean[ch], self.inv_std[ch] * gamma[ch], beta[ch]);
-                for (o, &v) in yi[ch * s..(ch + 1) * s].iter_mut().zip(&xi[ch * s..(ch + 1) * s]) {
-                    *o = (v - m) * k + b;
-                }
-            }
-        });
+        let y = normalise(x, gamma, beta, (c, s), |_, ch| (self.mean[ch], self.inv_std[ch]));
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -116,21 +176,7 @@ impl CustomOp3 for BatchNormOp {
         let (b, c, s) = planes(x.layout(), self.name())?;
         let (dx, dgamma, dbeta) = with_f32([x, gamma, grad], |[x, gamma, dy]| {
             let n = (b * s) as f64;
-            // Σ dy and Σ dy·x̂ per channel, in the order batch item, then pixel.
-            let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
-                .into_par_iter()
-                .map(|ch| {
-                    let (m, k) = (self.mean[ch], self.inv_std[ch]);
-                    let (mut sum, mut dot) = (0f64, 0f64);
-                    for i in 0..b {
-                        for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
-                            sum += d as f64;
-                            dot += d as f64 * ((v - m) * k) as f64;
-                        }
-                    }
-                    (sum, dot)
-                })
-                .unzip();
+            let (dbeta, dgamma) = channel_sums(x, dy, (b, c, s), |_, ch| (self.mean[ch], self.inv_std[ch]));
             let mut dx = vec![0f32; x.len()];
             dx.par_chunks_mut(c * s).enumerate().for_each(|(i, dxi)| {
                 for ch in 0..c {
@@ -144,7 +190,6 @@ impl CustomOp3 for BatchNormOp {
                     }
                 }
             });
-            let to_f32 = |v: Vec<f64>| v.into_iter().map(|g| g as f32).collect::<Vec<f32>>();
             (dx, to_f32(dgamma), to_f32(dbeta))
         })?;
         let dev = x.device();
@@ -156,23 +201,9 @@ impl CustomOp3 for BatchNormOp {
     }
 }
 
-/// The operation behind [`layer_norm`].
+/// The operation behind [`layer_norm`]: each batch item's (mean, 1/√(σ² + ε)).
 struct LayerNormOp {
-    eps: f64,
-}
-
-impl LayerNormOp {
-    /// Each batch item's mean and 1/√(σ² + ε) (biased variance) over its `n` values of `x`,
-    /// summed in f64 in order.
-    fn item_stats(&self, x: &[f32], n: usize) -> Vec<(f32, f32)> {
-        x.par_chunks(n.max(1))
-            .map(|xi| {
-                let mean = xi.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
-                let var = xi.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
-                (mean as f32, (1.0 / (var + self.eps).sqrt()) as f32)
-            })
-            .collect()
-    }
+    stats: Vec<(f32, f32)>,
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -195,16 +226,7 @@ impl CustomOp3 for LayerNormOp {
         if gamma.len() != c || beta.len() != c {
             candle_core::bail!("layer norm: {c} channels, γ {}, β {}", gamma.len(), beta.len());
         }
-        let stats = self.item_stats(x, c * s);
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(c * s).zip(x.par_chunks(c * s)).zip(&stats).for_each(|((yi, xi), &(m, k))| {
-            for ch in 0..c {
-                let (scale, b) = (k * gamma[ch], beta[ch]);
-                for (o, &v) in yi[ch * s..(ch + 1) * s].iter_mut().zip(&xi[ch * s..(ch + 1) * s]) {
-                    *o = (v - m) * scale + b;
-                }
-            }
-        });
+        let y = normalise(x, gamma, beta, (c, s), |i, _| self.stats[i]);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -216,28 +238,14 @@ impl CustomOp3 for LayerNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (_, c, s) = planes(x.layout(), self.name())?;
+        let (b, c, s) = planes(x.layout(), self.name())?;
         let (dx, dgamma, dbeta) = with_f32([x, gamma, grad], |[x, gamma, dy]| {
-            let stats = self.item_stats(x, c * s);
-            // Σ dy and Σ dy·x̂ per channel, in the order batch item, then pixel.
-            let (dbeta, dgamma): (Vec<f32>, Vec<f32>) = (0..c)
-                .into_par_iter()
-                .map(|ch| {
-                    let (mut sum, mut dot) = (0f64, 0f64);
-                    for (i, &(m, k)) in stats.iter().enumerate() {
-                        for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
-                            sum += d as f64;
-                            dot += d as f64 * ((v - m) * k) as f64;
-                        }
-                    }
-                    (sum as f32, dot as f32)
-                })
-                .unzip();
+            let (dbeta, dgamma) = channel_sums(x, dy, (b, c, s), |i, _| self.stats[i]);
             // Per item, with g = γ·dy: dx = k·(g − mean(g) − x̂·mean(g·x̂)).
             let n = (c * s) as f64;
             let mut dx = vec![0f32; x.len()];
             dx.par_chunks_mut(c * s).enumerate().for_each(|(i, dxi)| {
-                let (m, k) = stats[i];
+                let (m, k) = self.stats[i];
                 let (mut sum, mut dot) = (0f64, 0f64);
                 for (ch, &gc) in gamma.iter().enumerate() {
                     for (&d, &v) in plane(dy, i, ch, c, s).iter().zip(plane(x, i, ch, c, s)) {
@@ -253,7 +261,7 @@ impl CustomOp3 for LayerNormOp {
                     }
                 }
             });
-            (dx, dgamma, dbeta)
+            (dx, to_f32(dgamma), to_f32(dbeta))
         })?;
         let dev = x.device();
         Ok((
