@@ -4,14 +4,19 @@
 //! amsgrad), in f32: m ← β₁m + (1−β₁)g; v ← β₂v + (1−β₂)g²;
 //! θ ← θ − (lr / (1−β₁ᵗ))·m / (√v / √(1−β₂ᵗ) + ε).
 //!
-//! On the CPU the update is one loop over plain f32 buffers, on the calling thread (spread
-//! over 2 threads it made ACTP's step slower, 58.7 → 77–92 ms); on another device (or with the
-//! composed path forced, [`crate::models::op_path`]) the moments stay on the device and the
-//! same formulas run as tensor operations, so a GPU step copies nothing to the host.
+//! On the CPU the update is one loop over plain f32 buffers that writes the parameters in
+//! place and reads the gradient where it lies (no copies); a variable of at least
+//! 4·[`PARALLEL_CHUNK`] values is updated in chunks of that size on rayon's threads. The
+//! update is element-wise, so the values do not depend on the thread count. On another device
+//! (or with the composed path forced, [`crate::models::op_path`]) the moments stay on the
+//! device and the same formulas run as tensor operations, so a GPU step copies nothing to the
+//! host.
 
 use candle_core::backprop::GradStore;
-use candle_core::{Result, Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 use candle_nn::VarMap;
+use rayon::prelude::*;
+use std::cell::RefCell;
 use std::collections::HashMap;
 
 /// First-moment decay β₁.
@@ -20,6 +25,10 @@ pub const BETA1: f64 = 0.9;
 pub const BETA2: f64 = 0.999;
 /// Denominator guard ε.
 pub const EPS: f64 = 1e-8;
+/// Values per chunk of a CPU update spread over threads. Variables of fewer than
+/// `4 · PARALLEL_CHUNK` values are updated on the calling thread (spreading ACTP's small ones
+/// over 2 threads made its step slower, 58.7 → 77–92 ms; the MLPs' 230,400-value weight too).
+pub const PARALLEL_CHUNK: usize = 1 << 16;
 
 /// One variable and its moments.
 struct Slot {
@@ -55,6 +64,48 @@ impl Coefficients {
             *theta -= self.step_size * *m / denom;
         }
     }
+
+    /// [`Coefficients::update`], in chunks of [`PARALLEL_CHUNK`] on rayon's threads for a
+    /// variable of at least four chunks when rayon has more than one thread.
+    fn update_chunked(&self, theta: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        if theta.len() < 4 * PARALLEL_CHUNK || rayon::current_num_threads() == 1 {
+            return self.update(theta, m, v, g);
+        }
+        let c = PARALLEL_CHUNK;
+        theta
+            .par_chunks_mut(c)
+            .zip(m.par_chunks_mut(c))
+            .zip(v.par_chunks_mut(c))
+            .zip(g.par_chunks(c))
+            .for_each(|(((theta, m), v), g)| self.update(theta, m, v, g));
+    }
+}
+
+/// The CPU update of one variable as an in-place operation on its storage: the gradient is
+/// the operation's second argument, the moments are host buffers.
+struct HostUpdate<'a> {
+    c: &'a Coefficients,
+    moments: RefCell<(&'a mut [f32], &'a mut [f32])>,
+}
+
+impl InplaceOp2 for HostUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "adam-update"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+        let g = crate::models::layers::cpu_f32(s2, l2, self.name())?;
+        let (CpuStorage::F32(theta), Some((a, b))) = (s1, l1.contiguous_offsets()) else {
+            candle_core::bail!("adam-update: contiguous f32 parameters only")
+        };
+        let theta = &mut theta[a..b];
+        let (m, v) = &mut *self.moments.borrow_mut();
+        if theta.len() != g.len() || m.len() != g.len() || v.len() != g.len() {
+            candle_core::bail!("adam-update: {} parameters, {} gradients, {} moments", theta.len(), g.len(), m.len());
+        }
+        self.c.update_chunked(theta, m, v, g);
+        Ok(())
+    }
 }
 
 impl Moments {
@@ -72,10 +123,8 @@ impl Moments {
     fn update(&mut self, var: &Var, grad: &Tensor, c: &Coefficients) -> Result<()> {
         match self {
             Moments::Host { m, v } => {
-                let g = grad.flatten_all()?.to_vec1::<f32>()?;
-                let mut theta = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-                c.update(&mut theta, m, v, &g);
-                var.set(&Tensor::from_vec(theta, var.shape().clone(), var.device())?)
+                let update = HostUpdate { c, moments: RefCell::new((m, v)) };
+                var.as_tensor().inplace_op2(&grad.contiguous()?, &update)
             }
             Moments::Device { m, v } => {
                 let grad = grad.to_dtype(m.dtype())?;
@@ -188,5 +237,56 @@ impl Adam {
         }
         self.step = steps;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// The in-place, chunked CPU update gives the bits of the plain loop over copies, for a
+    /// variable below and one above the parallel threshold.
+    #[test]
+    fn the_in_place_update_equals_the_plain_loop() {
+        let varmap = VarMap::new();
+        let lens = [("small", 1000), ("large", 5 * PARALLEL_CHUNK + 5)];
+        let values = |n: usize, k: f32| (0..n).map(|i| (i as f32 * 0.37 + k).sin()).collect::<Vec<f32>>();
+        let mut vars = Vec::new();
+        for (name, n) in lens {
+            varmap.get(n, name, candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
+            let var = varmap.data().lock().unwrap()[name].clone();
+            var.set(&Tensor::from_vec(values(n, 1.0), n, &Device::Cpu).unwrap()).unwrap();
+            vars.push((var, n));
+        }
+        let loss = vars
+            .iter()
+            .map(|(v, n)| (v.as_tensor() * Tensor::from_vec(values(*n, 2.0), *n, &Device::Cpu).unwrap()).unwrap())
+            .map(|t| t.sqr().unwrap().sum_all().unwrap())
+            .reduce(|a, b| (a + b).unwrap())
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let mut adam = Adam::new(&varmap, 1e-2).unwrap();
+        let mut expected: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+            vars.iter().map(|(v, n)| (v.as_tensor().to_vec1().unwrap(), vec![0.0; *n], vec![0.0; *n])).collect();
+        for t in 1..=3 {
+            adam.step(&grads).unwrap();
+            let c = Coefficients {
+                b1: BETA1 as f32,
+                b2: BETA2 as f32,
+                step_size: (1e-2 / (1.0 - BETA1.powi(t))) as f32,
+                bc2_sqrt: (1.0 - BETA2.powi(t)).sqrt() as f32,
+                eps: EPS as f32,
+            };
+            for ((v, _), (theta, m, s)) in vars.iter().zip(&mut expected) {
+                let g: Vec<f32> = grads.get(v.as_tensor()).unwrap().to_vec1().unwrap();
+                c.update(theta, m, s, &g);
+            }
+        }
+        for ((v, n), (theta, _, _)) in vars.iter().zip(&expected) {
+            let got: Vec<f32> = v.as_tensor().to_vec1().unwrap();
+            assert_eq!(got.len(), *n);
+            assert!(got.iter().zip(theta).all(|(a, b)| a.to_bits() == b.to_bits()), "{n} values differ");
+        }
     }
 }
