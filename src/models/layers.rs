@@ -279,9 +279,11 @@ impl Lstm {
 
     /// The layer as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundLstm> {
+        let w_hh = weight_for(&self.weight_hh, mode);
         Ok(BoundLstm {
             w_ih_t: weight_for(&self.weight_ih, mode).t()?,
-            w_hh_t: weight_for(&self.weight_hh, mode).t()?,
+            w_hh_t: w_hh.t()?,
+            w_hh,
             bias: (weight_for(&self.bias_ih, mode) + weight_for(&self.bias_hh, mode))?,
             hidden: self.hidden,
         })
@@ -304,6 +306,9 @@ impl LstmState {
 pub struct BoundLstm {
     w_ih_t: Tensor,
     w_hh_t: Tensor,
+    /// W_hh as registered, for the sequence operation (its gradient then needs no transposed
+    /// copies on the way back).
+    w_hh: Tensor,
     bias: Tensor,
     hidden: usize,
 }
@@ -317,7 +322,7 @@ impl BoundLstm {
         let (t, b, input) = xs.dims3()?;
         if super::op_path::fast(xs) {
             let pre = xs.reshape((t * b, input))?.matmul(&self.w_ih_t)?.reshape((t, b, 4 * self.hidden))?;
-            return super::lstm_sequence::lstm_sequence(&pre, &self.w_hh_t.t()?, &self.bias);
+            return super::lstm_sequence::lstm_sequence(&pre, &self.w_hh, &self.bias);
         }
         let mut state = LstmState::zero();
         let mut hs = Vec::with_capacity(t);
@@ -436,7 +441,7 @@ pub(crate) fn update_cell(act: &[f32], c: &mut [f32], h: &mut [f32], tanh_c: &mu
 }
 
 /// The f32 values of a contiguous CPU storage.
-pub(super) fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(crate) fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensors only") };
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
