@@ -82,7 +82,8 @@ fn product(threads: usize, (m, k, n): (usize, usize, usize), lhs_t: bool) -> (Ve
 /// Matrix products of each kind give the same bits at 1 and 2 threads, close to the f64 sums.
 fn check_matrix_products() {
     // Whole (below 2^24), split by rows, split by columns (2^24 .. 2^27), gemm's own split.
-    let shapes = [((32, 600, 480), false), ((1024, 256, 304), false), ((304, 256, 1024), true), ((512, 512, 512), false)];
+    let shapes =
+        [((32, 600, 480), false), ((1024, 256, 304), false), ((304, 256, 1024), true), ((512, 512, 512), false)];
     for ((m, k, n), lhs_t) in shapes {
         let ((one, exact), (two, _)) = (product(1, (m, k, n), lhs_t), product(2, (m, k, n), lhs_t));
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();

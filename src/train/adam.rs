@@ -26,8 +26,10 @@ pub const BETA2: f64 = 0.999;
 /// Denominator guard ε.
 pub const EPS: f64 = 1e-8;
 /// Values per chunk of a CPU update spread over threads. Variables of fewer than
-/// `4 · PARALLEL_CHUNK` values are updated on the calling thread (spreading ACTP's small ones
-/// over 2 threads made its step slower, 58.7 → 77–92 ms; the MLPs' 230,400-value weight too).
+/// `4 · PARALLEL_CHUNK` values are updated on the calling thread: spreading ACTP's small ones
+/// over 2 threads made its step slower (58.7 → 77–92 ms), and a first build that chunked from
+/// 2 chunks (the MLPs' 230,400-value weights included, beside a lower product-split threshold)
+/// made the MLPs' steps slower.
 pub const PARALLEL_CHUNK: usize = 1 << 16;
 
 /// One variable and its moments.
