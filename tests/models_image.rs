@@ -286,11 +286,22 @@ fn candle_conv(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
 #[test]
 fn conv_matches_candle_forward_and_gradients() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    // (batch, cin, cout, h, w, k): both thread paths (batch 1 and several), row chunking
-    // (48 channels × 32 columns), 5×5 kernels, non-square images, one-channel output.
-    for (b, cin, cout, h, w, k) in
-        [(1, 3, 8, 6, 7, 3), (3, 15, 48, 8, 8, 3), (2, 48, 8, 32, 32, 3), (2, 27, 24, 9, 5, 5), (3, 4, 1, 4, 4, 5)]
-    {
+    // (batch, cin, cout, h, w, k): one image, row chunking (48 channels × 32 columns), 5×5
+    // kernels, non-square images, one-channel output; planes under 64 pixels, whose images
+    // share patch matrices: the whole batch as one block (2×2, and 4×4 for 3 images), blocks
+    // of 4 or 5 images with a shorter last one, with input gradients through the scattered
+    // patch gradients (cin < cout) and the flipped kernel (cin ≥ cout).
+    for (b, cin, cout, h, w, k) in [
+        (1, 3, 8, 6, 7, 3),
+        (3, 15, 48, 8, 8, 3),
+        (2, 48, 8, 32, 32, 3),
+        (2, 27, 24, 9, 5, 5),
+        (3, 4, 1, 4, 4, 5),
+        (5, 6, 10, 4, 4, 3),
+        (9, 12, 4, 4, 4, 3),
+        (6, 5, 7, 3, 5, 3),
+        (5, 12, 4, 2, 2, 3),
+    ] {
         let x = var(&mut rng, &[b, cin, h, w], -1.0, 1.0);
         let bound = 1.0 / ((cin * k * k) as f32).sqrt();
         let wt = var(&mut rng, &[cout, cin, k, k], -bound, bound);
@@ -685,7 +696,7 @@ fn pmn_family_forward_matches_a_plain_implementation() {
 }
 
 /// The conv ops give bit-identical values and gradients whatever the number of threads
-/// (each image on one thread, reductions over images in image order).
+/// (blocks of images fixed by the sizes, reductions over images in image order).
 #[test]
 fn conv_ops_do_not_depend_on_the_thread_count() {
     let cfg = ModelConfig { context: 2, horizon: 2, ..ModelConfig::study() };

@@ -6,14 +6,17 @@
 //! as custom ops with their own backward passes:
 //!
 //! - A convolution (stride 1, "same" zero padding, bias) is im2col + one matrix multiply per
-//!   image (the `gemm` crate candle itself uses, built with AVX-512). Its input is a list of
+//!   image (the `gemm` crate candle itself uses, built with AVX-512); planes of fewer than
+//!   64 pixels are put together, several consecutive images to one patch matrix, so that
+//!   the products keep their width (a 2×2 plane alone makes a 4-column product, and its
+//!   weight gradient a product of depth 4 into a fresh matrix per image). Its input is a list of
 //!   channel groups ([`Channels`]) read in place, so concatenations are never materialised;
 //!   constant planes (the tiled [state, action]) need no patch matrix at all, since their
 //!   response depends only on which kernel taps fall inside the image. The backward pass is
 //!   the same kernel: input gradient = convolution of the output gradient with the flipped,
-//!   transposed kernel; weight gradient = `dY · im2col(x)ᵀ` per image, summed over the
-//!   images in order. Patch matrices are built a few image rows at a time, so that they stay
-//!   in cache, and rebuilt in the backward pass rather than kept.
+//!   transposed kernel; weight gradient = `dY · im2col(x)ᵀ` per image or block, summed over
+//!   the blocks in order. Patch matrices of one image are built a few image rows at a time,
+//!   so that they stay in cache, and rebuilt in the backward pass rather than kept.
 //! - A ConvLSTM step ([`BoundConvLstm::step`]) is one op: the convolution over (inputs, h)
 //!   followed by the gate update, whose pre-activations it keeps for the backward pass. Its
 //!   state (h, c) is one `[B, 2·hidden, H, W]` tensor that the next step, and other layers
@@ -27,11 +30,12 @@
 //!   kernels (CDNA's transformations), on candle's ops (see `conv/depthwise.rs`).
 //!
 //! Weights use PyTorch's layout, default initialisation (drawn from the seeded
-//! [`ParamStore`]) and parameter names. Work is split over the images of a batch with rayon
-//! (`RAYON_NUM_THREADS` threads), each image's matrix multiplies on one thread (gemm's own
-//! threading measured slower for these small products, so a batch of one image uses one
-//! thread). Every reduction over images runs in image order, so results do not depend on the
-//! thread count.
+//! [`ParamStore`]) and parameter names. Work is split over the images (or blocks of images)
+//! of a batch with rayon (`RAYON_NUM_THREADS` threads), each block's matrix multiplies on one
+//! thread (gemm's own threading measured slower for these small products, so a batch of one
+//! image uses one thread), unless the whole batch is one block of several images. The blocks
+//! follow from the layer's sizes and every reduction over images runs in image order, so
+//! results do not depend on the thread count.
 //!
 //! The kernels take f32 on the CPU. On any other device (or with the composed path forced,
 //! [`super::op_path`]) every layer here runs as a composition of candle's own operations
@@ -62,8 +66,8 @@ use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use kernels::{
-    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks,
-    sum_blocks_in_order, with_scratch, zeroed,
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_into_parallel, im2col_rows,
+    init_planes, row_chunks, sum_blocks_in_order, with_scratch, zeroed,
 };
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -130,6 +134,15 @@ enum Kind {
     /// state `[B, 2·hidden, H, W]`, `None` for the zero state.
     Lstm { hidden: usize, state: Option<usize> },
 }
+
+/// Planes of fewer pixels than this are convolved several images to a patch matrix, so that
+/// each matrix multiply has about this many columns (and a weight gradient this depth).
+const BLOCK_PIXELS: usize = 64;
+/// Patch-matrix values up to which images are put together in one block.
+const BLOCK_BUDGET: usize = 1 << 21;
+
+/// The signature of [`gemm_into`] and [`gemm_into_parallel`].
+type Gemm = fn(usize, usize, usize, &mut [f32], usize, bool, Mat, Mat);
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
@@ -220,47 +233,142 @@ impl ConvOp {
             .collect()
     }
 
-    /// Writes the patches of rows `y0..y1` of image b's planes groups into `cols`.
-    fn image_cols(&self, planes: &[(&[f32], usize)], y0: usize, y1: usize, cols: &mut [f32]) {
-        let n = (y1 - y0) * self.w * self.kk();
-        let mut offset = 0;
+    /// Writes the patches of rows `y0..y1` of one image's planes groups into the first
+    /// `(y1−y0)·w` columns of `cols` (rows `ld` apart).
+    fn image_cols(&self, planes: &[(&[f32], usize)], y0: usize, y1: usize, cols: &mut [f32], ld: usize) {
+        let mut row = 0;
         for &(x, count) in planes {
-            im2col_rows(x, count, self.h, self.w, self.k, y0, y1, &mut cols[offset..offset + count * n]);
-            offset += count * n;
+            im2col_rows(x, count, self.h, self.w, self.k, y0, y1, &mut cols[row * ld..], ld);
+            row += count * self.kk();
         }
     }
 
-    /// The convolution of image b into `out` (`[cout, h·w]`, uninitialised): bias and
-    /// constant planes, then the patch-matrix multiply. Returns `out`, initialised.
-    fn convolve_image<'o>(
+    /// Consecutive images whose patches share one matrix: one for planes of at least
+    /// [`BLOCK_PIXELS`] pixels, else enough for that many columns within [`BLOCK_BUDGET`].
+    /// It depends on the sizes only, never on the thread count.
+    fn images_per_block(&self) -> usize {
+        let hw = self.pixels().max(1);
+        if hw >= BLOCK_PIXELS {
+            return 1;
+        }
+        let fit = BLOCK_BUDGET / (self.plane_channels() * self.kk() * hw).max(1);
+        BLOCK_PIXELS.div_ceil(hw).min(fit).clamp(1, self.batch.max(1))
+    }
+
+    /// The image-row ranges of a block of `g` images whose patch matrix has `patch` rows:
+    /// chunks of rows for one image, whole images for several.
+    fn row_ranges(&self, g: usize, patch: usize) -> Vec<(usize, usize)> {
+        if g == 1 {
+            row_chunks(self.h, self.w, patch).collect()
+        } else {
+            vec![(0, self.h)]
+        }
+    }
+
+    /// The matrix multiply of a block of `g` images: on rayon's threads when the whole batch
+    /// is one block of several images (nothing else then runs beside it), else on this one.
+    fn gemm(&self, g: usize) -> Gemm {
+        if g > 1 && self.batch <= g {
+            gemm_into_parallel
+        } else {
+            gemm_into
+        }
+    }
+
+    /// `dst` (the `g` images of a block, `per_image` values apart, each `m` planes of h·w)
+    /// rows `y0..y1` += `lhs` (`[m, k]`) · `rhs` (`[k, g·(y1−y0)·w]`, image i's columns from
+    /// i·(y1−y0)·w). One image is multiplied straight into `dst`, several through a scratch
+    /// matrix.
+    #[allow(clippy::too_many_arguments)]
+    fn multiply_into_images(
+        &self,
+        g: usize,
+        (m, k): (usize, usize),
+        lhs: Mat,
+        rhs: Mat,
+        dst: &mut [f32],
+        per_image: usize,
+        (y0, y1): (usize, usize),
+    ) {
+        let (hw, w) = (self.pixels(), self.w);
+        let span = (y1 - y0) * w;
+        if g == 1 {
+            gemm_into(m, span, k, &mut dst[y0 * w..], hw, true, lhs, rhs);
+            return;
+        }
+        let n = g * span;
+        with_scratch(m * n, |res| {
+            self.gemm(g)(m, n, k, res, n, false, lhs, rhs);
+            for i in 0..g {
+                for r in 0..m {
+                    let d = &mut dst[i * per_image + r * hw + y0 * w..][..span];
+                    d.iter_mut().zip(&res[r * n + i * span..][..span]).for_each(|(d, &v)| *d += v);
+                }
+            }
+        });
+    }
+
+    /// Runs `f` on rows `y0..y1` of the output gradients `dy` of `g` images (`[g, cout, h·w]`)
+    /// as one matrix `[cout, g·(y1−y0)·w]` (image i's columns from i·(y1−y0)·w).
+    fn dy_matrix<R>(&self, dy: &[f32], g: usize, (y0, y1): (usize, usize), f: impl FnOnce(Mat) -> R) -> R {
+        let (hw, w) = (self.pixels(), self.w);
+        if g == 1 {
+            return f(Mat { data: &dy[y0 * w..], rs: hw, cs: 1 });
+        }
+        let span = (y1 - y0) * w;
+        let n = g * span;
+        with_scratch(self.cout * n, |m| {
+            for i in 0..g {
+                for o in 0..self.cout {
+                    m[o * n + i * span..][..span].copy_from_slice(&dy[(i * self.cout + o) * hw + y0 * w..][..span]);
+                }
+            }
+            f(Mat { data: m, rs: n, cs: 1 })
+        })
+    }
+
+    /// The convolution of the `out.len() / (cout·h·w)` images from image `b0` into `out`
+    /// (`[g, cout, h·w]`, uninitialised): bias and constant planes, then the patch-matrix
+    /// multiply. Returns `out`, initialised.
+    fn convolve_block<'o>(
         &self,
         args: &[&[f32]],
         wb: &[f32],
-        b: usize,
+        b0: usize,
         out: &'o mut [MaybeUninit<f32>],
     ) -> &'o mut [f32] {
         let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
-        let mut constants = Vec::new();
-        let mut col = 0;
-        for g in &self.groups {
-            if let Group::Constant { count, values } = g {
-                constants.push((&values[b * count..][..*count], col));
-                col += count * kk;
+        let per_image = (self.cout * hw).max(1);
+        let g = out.len() / per_image;
+        for (i, out_i) in out.chunks_mut(per_image).enumerate() {
+            let b = b0 + i;
+            let mut constants = Vec::new();
+            let mut col = 0;
+            for group in &self.groups {
+                if let Group::Constant { count, values } = group {
+                    constants.push((&values[b * count..][..*count], col));
+                    col += count * kk;
+                }
             }
+            init_planes(out_i, wb, rs, self.k_full, &constants, self.cout, self.h, self.w, self.k);
         }
-        let out = init_planes(out, wb, rs, self.k_full, &constants, self.cout, self.h, self.w, self.k);
-        let planes = self.image_planes(args, b);
+        // SAFETY: `init_planes` wrote every value of every image above.
+        let out = unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
         let patch = self.plane_channels() * kk;
         if patch == 0 {
             return out;
         }
-        for (y0, y1) in row_chunks(self.h, self.w, patch) {
-            let n = (y1 - y0) * self.w;
-            with_scratch(patch * n, |scratch| {
-                self.image_cols(&planes, y0, y1, scratch);
-                let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
-                let rhs = Mat { data: scratch, rs: n, cs: 1 };
-                gemm_into(self.cout, n, patch, &mut out[y0 * self.w..], hw, true, lhs, rhs);
+        let planes: Vec<_> = (0..g).map(|i| self.image_planes(args, b0 + i)).collect();
+        let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
+        for rows in self.row_ranges(g, patch) {
+            let span = (rows.1 - rows.0) * self.w;
+            let n = g * span;
+            with_scratch(patch * n, |cols| {
+                for (i, p) in planes.iter().enumerate() {
+                    self.image_cols(p, rows.0, rows.1, &mut cols[i * span..], n);
+                }
+                let rhs = Mat { data: cols, rs: n, cs: 1 };
+                self.multiply_into_images(g, (self.cout, patch), lhs, rhs, out, per_image, rows);
             });
         }
         out
@@ -270,11 +378,12 @@ impl ConvOp {
         let wb = args[args.len() - 1];
         let (shape, per_image) = self.out_shape();
         let total = self.batch * per_image;
+        let g = self.images_per_block();
         let mut out: Vec<f32> = Vec::with_capacity(total);
-        let images = out.spare_capacity_mut()[..total].par_chunks_mut(per_image.max(1)).enumerate();
+        let blocks = out.spare_capacity_mut()[..total].par_chunks_mut((g * per_image).max(1)).enumerate();
         match self.kind {
-            Kind::Conv { relu } => images.for_each(|(b, out_b)| {
-                let out_b = self.convolve_image(args, wb, b, out_b);
+            Kind::Conv { relu } => blocks.for_each(|(blk, out_b)| {
+                let out_b = self.convolve_block(args, wb, blk * g, out_b);
                 if relu {
                     out_b.iter_mut().for_each(|v| *v = v.max(0.0));
                 }
@@ -282,26 +391,27 @@ impl ConvOp {
             Kind::Lstm { hidden, state } => {
                 let n = hidden * self.pixels();
                 let mut gates: Vec<f32> = Vec::with_capacity(self.batch * 4 * n);
-                images.zip(gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut(4 * n.max(1))).for_each(
-                    |((b, out_b), g_b)| {
-                        let g_b = self.convolve_image(args, wb, b, g_b);
-                        let (h_new, c_new) = out_b.split_at_mut(n);
+                let gate_blocks = gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut((g * 4 * n).max(1));
+                blocks.zip(gate_blocks).for_each(|((blk, out_b), g_b)| {
+                    let g_b = self.convolve_block(args, wb, blk * g, g_b);
+                    for (i, (out_i, g_i)) in out_b.chunks_mut(2 * n).zip(g_b.chunks(4 * n)).enumerate() {
+                        let (h_new, c_new) = out_i.split_at_mut(n);
                         match state {
-                            Some(s) => gates_forward(g_b, &args[s][(2 * b + 1) * n..][..n], h_new, c_new),
+                            Some(s) => gates_forward(g_i, &args[s][(2 * (blk * g + i) + 1) * n..][..n], h_new, c_new),
                             None => with_scratch(n, |zeros| {
                                 zeros.fill(0.0);
-                                gates_forward(g_b, zeros, h_new, c_new)
+                                gates_forward(g_i, zeros, h_new, c_new)
                             }),
                         }
-                    },
-                );
-                // SAFETY: every image's pre-activations were written by `convolve_image`.
+                    }
+                });
+                // SAFETY: every image's pre-activations were written by `convolve_block`.
                 unsafe { gates.set_len(self.batch * 4 * n) };
                 // An op instance runs forward once; the pre-activations serve its backward.
                 let _ = self.gates.set(gates);
             }
         }
-        // SAFETY: every image's output was written above (by `convolve_image`, or by
+        // SAFETY: every image's output was written above (by `convolve_block`, or by
         // `gates_forward` for both halves of a ConvLSTM state).
         unsafe { out.set_len(total) };
         Ok((CpuStorage::F32(out), shape))
@@ -363,13 +473,14 @@ impl ConvOp {
             )
         };
 
-        // Per-image outputs: kernel-matrix partials and input-gradient slices.
-        // Zeroed by each image in the parallel loop below.
-        let partial_len = self.batch * self.cout * rs;
+        // Per-block outputs: kernel-matrix partials and input-gradient slices.
+        // Zeroed by each block in the parallel loop below.
+        let g = self.images_per_block();
+        let partial_len = self.batch.div_ceil(g) * self.cout * rs;
         let mut partial: Vec<f32> = Vec::with_capacity(partial_len);
         let mut dx: Vec<Option<Vec<f32>>> =
             (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
-        let mut images: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
+        let mut blocks: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
             .chunks_mut((self.cout * rs).max(1))
             .map(|p| Uninit { partial: p, dx: Vec::new() })
             .collect();
@@ -378,26 +489,28 @@ impl ConvOp {
                 Some(buf) => {
                     let len = args[a].elem_count();
                     let per = (len / self.batch.max(1)).max(1);
-                    images
+                    blocks
                         .iter_mut()
-                        .zip(buf.spare_capacity_mut()[..len].chunks_mut(per))
-                        .for_each(|(im, chunk)| im.dx.push(Some(chunk)));
+                        .zip(buf.spare_capacity_mut()[..len].chunks_mut(g * per))
+                        .for_each(|(blk, chunk)| blk.dx.push(Some(chunk)));
                 }
-                None => images.iter_mut().for_each(|im| im.dx.push(None)),
+                None => blocks.iter_mut().for_each(|blk| blk.dx.push(None)),
             }
         }
 
         let patch = self.plane_channels() * kk;
         let input_grad = &input_grad;
-        images.into_par_iter().enumerate().try_for_each(|(b, im)| -> Result<()> {
-            let mut im = Image { partial: zeroed(im.partial), dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect() };
-            let dy_len = self.cout * hw;
-            with_scratch(dy_len, |dy_buf| -> Result<()> {
-                // The gradient of the convolution output for this image.
+        blocks.into_par_iter().enumerate().try_for_each(|(blk, im)| -> Result<()> {
+            let mut im = Block { partial: zeroed(im.partial), dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect() };
+            let (b0, dy_len) = (blk * g, self.cout * hw);
+            let images = g.min(self.batch - b0);
+            with_scratch(images * dy_len, |dy_buf| -> Result<()> {
+                // The gradient of the convolution outputs of the block's images.
                 let dy: &[f32] = match self.kind {
-                    Kind::Conv { relu: false } => &dout[b * per_out..][..dy_len],
+                    Kind::Conv { relu: false } => &dout[b0 * per_out..][..images * dy_len],
                     Kind::Conv { relu: true } => {
-                        let (o, d) = (&out[b * per_out..][..dy_len], &dout[b * per_out..][..dy_len]);
+                        let at = b0 * per_out..(b0 + images) * per_out;
+                        let (o, d) = (&out[at.clone()], &dout[at]);
                         dy_buf
                             .iter_mut()
                             .zip(o.iter().zip(d))
@@ -406,30 +519,34 @@ impl ConvOp {
                     }
                     Kind::Lstm { hidden, state } => {
                         let n = hidden * hw;
-                        let g = &gates.expect("ConvLSTM pre-activations")[b * 4 * n..][..4 * n];
-                        let (d_h, d_c) = dout[b * 2 * n..][..2 * n].split_at(n);
-                        let c_new = &out[(2 * b + 1) * n..][..n];
-                        match state {
-                            Some(s) => {
-                                let c_old = &data[s][(2 * b + 1) * n..][..n];
-                                let dstate = im.dx[s].as_deref_mut().expect("state gradient");
-                                gates_backward(g, c_old, c_new, d_h, d_c, dy_buf, &mut dstate[n..2 * n]);
+                        for (i, dy_i) in dy_buf.chunks_mut(dy_len).enumerate() {
+                            let b = b0 + i;
+                            let pre = &gates.expect("ConvLSTM pre-activations")[b * 4 * n..][..4 * n];
+                            let (d_h, d_c) = dout[b * 2 * n..][..2 * n].split_at(n);
+                            let c_new = &out[(2 * b + 1) * n..][..n];
+                            match state {
+                                Some(s) => {
+                                    let c_old = &data[s][(2 * b + 1) * n..][..n];
+                                    let dstate = im.dx[s].as_deref_mut().expect("state gradient");
+                                    let dc_old = &mut dstate[(2 * i + 1) * n..][..n];
+                                    gates_backward(pre, c_old, c_new, d_h, d_c, dy_i, dc_old);
+                                }
+                                None => with_scratch(2 * n, |tmp| {
+                                    let (zeros, dc) = tmp.split_at_mut(n);
+                                    zeros.fill(0.0);
+                                    gates_backward(pre, zeros, c_new, d_h, d_c, dy_i, dc);
+                                }),
                             }
-                            None => with_scratch(2 * n, |tmp| {
-                                let (zeros, dc) = tmp.split_at_mut(n);
-                                zeros.fill(0.0);
-                                gates_backward(g, zeros, c_new, d_h, d_c, dy_buf, dc);
-                            }),
                         }
                         dy_buf
                     }
                 };
-                self.image_backward(&data, wb, b, dy, &mut im, patch, input_grad);
+                self.block_backward(&data, wb, b0, images, dy, &mut im, patch, input_grad);
                 Ok(())
             })
         })?;
 
-        // SAFETY: every image zeroed its chunks of `partial` and of each `dx` buffer (the
+        // SAFETY: every block zeroed its chunks of `partial` and of each `dx` buffer (the
         // chunks cover the buffers) before writing gradients into them.
         unsafe {
             partial.set_len(partial_len);
@@ -463,53 +580,65 @@ enum InputGrad {
     Flipped(Vec<(usize, usize, usize, Vec<f32>)>),
 }
 
-/// One image's share of the backward pass before it is zeroed.
+/// One block's share of the backward pass before it is zeroed.
 struct Uninit<'a> {
     partial: &'a mut [MaybeUninit<f32>],
     dx: Vec<Option<&'a mut [MaybeUninit<f32>]>>,
 }
 
-/// One image's share of the backward pass: kernel-matrix partial and input gradients.
-struct Image<'a> {
+/// One block's share of the backward pass: kernel-matrix partial and input gradients.
+struct Block<'a> {
     partial: &'a mut [f32],
     dx: Vec<Option<&'a mut [f32]>>,
 }
 
 impl ConvOp {
-    /// Image b's backward pass from the gradient `dy` (`[cout, h·w]`) of its convolution
-    /// output: bias and kernel gradients into `im.partial`, input gradients into `im.dx`.
+    /// The backward pass of the `g` images from image `b0`, from the gradients `dy`
+    /// (`[g, cout, h·w]`) of their convolution outputs: bias and kernel gradients into
+    /// `im.partial` (summed in image order), input gradients into `im.dx`.
     #[allow(clippy::too_many_arguments)]
-    fn image_backward(
+    fn block_backward(
         &self,
         data: &[&[f32]],
         wb: &[f32],
-        b: usize,
+        b0: usize,
+        g: usize,
         dy: &[f32],
-        im: &mut Image,
+        im: &mut Block,
         patch: usize,
         input_grad: &InputGrad,
     ) {
         let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
-        for (o, plane) in dy.chunks(hw).enumerate() {
-            im.partial[o * rs + self.k_full] = plane.iter().sum();
-        }
-        let mut col = 0;
-        for g in &self.groups {
-            if let Group::Constant { count, values } = g {
-                let v = &values[b * count..][..*count];
-                constant_planes_weight_grad(&mut im.partial[col..], v, dy, rs, self.cout, self.h, w, self.k);
-                col += count * kk;
+        let dy_len = self.cout * hw;
+        for (i, dy_i) in dy.chunks(dy_len.max(1)).enumerate() {
+            for (o, plane) in dy_i.chunks(hw).enumerate() {
+                let sum: f32 = plane.iter().sum();
+                let bias = &mut im.partial[o * rs + self.k_full];
+                *bias = if i == 0 { sum } else { *bias + sum };
+            }
+            let mut col = 0;
+            for group in &self.groups {
+                if let Group::Constant { count, values } = group {
+                    let v = &values[(b0 + i) * count..][..*count];
+                    constant_planes_weight_grad(&mut im.partial[col..], v, dy_i, rs, self.cout, self.h, w, self.k);
+                    col += count * kk;
+                }
             }
         }
+        let gemm = self.gemm(g);
         if patch > 0 {
-            let planes = self.image_planes(data, b);
-            for (y0, y1) in row_chunks(self.h, w, patch) {
-                let n = (y1 - y0) * w;
-                with_scratch(patch * n, |scratch| {
-                    self.image_cols(&planes, y0, y1, scratch);
-                    let lhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
-                    let rhs = Mat { data: scratch, rs: 1, cs: n };
-                    gemm_into(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs);
+            let planes: Vec<_> = (0..g).map(|i| self.image_planes(data, b0 + i)).collect();
+            for rows in self.row_ranges(g, patch) {
+                let span = (rows.1 - rows.0) * w;
+                let n = g * span;
+                with_scratch(patch * n, |cols| {
+                    for (i, p) in planes.iter().enumerate() {
+                        self.image_cols(p, rows.0, rows.1, &mut cols[i * span..], n);
+                    }
+                    self.dy_matrix(dy, g, rows, |lhs| {
+                        let rhs = Mat { data: cols, rs: 1, cs: n };
+                        gemm(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs);
+                    });
                 });
             }
         }
@@ -518,40 +647,62 @@ impl ConvOp {
             InputGrad::Scatter(groups) => {
                 // Per group: the patch gradients W_gᵀ·dY, scattered back onto the input planes.
                 let dpatch = groups.iter().map(|g| g.2).max().unwrap_or(0) * kk;
-                for (y0, y1) in row_chunks(self.h, w, dpatch) {
-                    let n = (y1 - y0) * w;
+                for rows in self.row_ranges(g, dpatch) {
+                    let span = (rows.1 - rows.0) * w;
+                    let n = g * span;
                     with_scratch(dpatch * n, |scratch| {
-                        for &(arg, first, count, col) in groups {
-                            let lhs = Mat { data: &wb[col..], rs: 1, cs: rs };
-                            let rhs = Mat { data: &dy[y0 * w..], rs: hw, cs: 1 };
-                            gemm_into(count * kk, n, self.cout, scratch, n, false, lhs, rhs);
-                            let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
-                            col2im_rows(
-                                scratch,
-                                count,
-                                self.h,
-                                w,
-                                self.k,
-                                y0,
-                                y1,
-                                &mut dst[first * hw..(first + count) * hw],
-                            );
-                        }
+                        self.dy_matrix(dy, g, rows, |rhs| {
+                            for &(arg, first, count, col) in groups {
+                                let lhs = Mat { data: &wb[col..], rs: 1, cs: rs };
+                                gemm(count * kk, n, self.cout, scratch, n, false, lhs, rhs);
+                                let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
+                                let per_image = dst.len() / g;
+                                for i in 0..g {
+                                    let planes = &mut dst[i * per_image + first * hw..][..count * hw];
+                                    col2im_rows(
+                                        &scratch[i * span..],
+                                        n,
+                                        count,
+                                        self.h,
+                                        w,
+                                        self.k,
+                                        rows.0,
+                                        rows.1,
+                                        planes,
+                                    );
+                                }
+                            }
+                        });
                     });
                 }
             }
             InputGrad::Flipped(groups) => {
                 // dY convolved with each group's flipped, transposed kernel.
                 let dpatch = self.cout * kk;
-                for (y0, y1) in row_chunks(self.h, w, dpatch) {
-                    let n = (y1 - y0) * w;
+                for rows in self.row_ranges(g, dpatch) {
+                    let span = (rows.1 - rows.0) * w;
+                    let n = g * span;
                     with_scratch(dpatch * n, |scratch| {
-                        im2col_rows(dy, self.cout, self.h, w, self.k, y0, y1, scratch);
+                        for (i, dy_i) in dy.chunks(dy_len).enumerate() {
+                            im2col_rows(
+                                dy_i,
+                                self.cout,
+                                self.h,
+                                w,
+                                self.k,
+                                rows.0,
+                                rows.1,
+                                &mut scratch[i * span..],
+                                n,
+                            );
+                        }
                         for (arg, first, count, f) in groups {
                             let dst = im.dx[*arg].as_deref_mut().expect("input gradient buffer");
+                            let per_image = dst.len() / g;
                             let lhs = Mat { data: f, rs: dpatch, cs: 1 };
                             let rhs = Mat { data: scratch, rs: n, cs: 1 };
-                            gemm_into(*count, n, dpatch, &mut dst[first * hw + y0 * w..], hw, true, lhs, rhs);
+                            let planes = &mut dst[first * hw..];
+                            self.multiply_into_images(g, (*count, dpatch), lhs, rhs, planes, per_image, rows);
                         }
                     });
                 }

@@ -31,6 +31,37 @@ pub(crate) fn gemm_into(
     lhs: Mat,
     rhs: Mat,
 ) {
+    gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::None)
+}
+
+/// [`gemm_into`] on rayon's threads (gemm splits the output into blocks; each value is summed
+/// in the same order as on one thread, so the bits do not depend on the thread count).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gemm_into_parallel(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: Mat,
+    rhs: Mat,
+) {
+    gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::Rayon(0))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gemm_with(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: Mat,
+    rhs: Mat,
+    parallelism: Parallelism,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -65,7 +96,7 @@ pub(crate) fn gemm_into(
             false,
             false,
             false,
-            Parallelism::None,
+            parallelism,
         )
     }
 }
@@ -116,13 +147,23 @@ pub(super) fn valid_outputs(tap: usize, size: usize, k: usize) -> (usize, usize)
 }
 
 /// Writes the patches of output rows `y0..y1` of the `cin` planes `x` (`[cin, h, w]`) into
-/// `cols` (`[cin·k·k, (y1−y0)·w]`, rows ordered (channel, ky, kx) like a PyTorch kernel),
-/// zero outside the image.
+/// the first `(y1−y0)·w` columns of `cols` (`cin·k·k` rows `ld` apart, ordered (channel, ky,
+/// kx) like a PyTorch kernel), zero outside the image.
 ///
 /// A patch row is its source plane shifted by (ky − pad, kx − pad): it is copied as one
 /// block, and the few values that the shift wraps around a row edge are zeroed afterwards.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y0: usize, y1: usize, cols: &mut [f32]) {
+pub(super) fn im2col_rows(
+    x: &[f32],
+    cin: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    y0: usize,
+    y1: usize,
+    cols: &mut [f32],
+    ld: usize,
+) {
     let pad = k / 2;
     let n = (y1 - y0) * w;
     for c in 0..cin {
@@ -132,7 +173,7 @@ pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y
             let (ylo, yhi) = valid_outputs(ky, h, k);
             let (ya, yb) = (ylo.clamp(y0, y1), yhi.clamp(y0, y1).max(ylo.clamp(y0, y1)));
             for kx in 0..k {
-                let row = &mut cols[((c * k + ky) * k + kx) * n..][..n];
+                let row = &mut cols[((c * k + ky) * k + kx) * ld..][..n];
                 row[..(ya - y0) * w].fill(0.0);
                 row[(yb - y0) * w..].fill(0.0);
                 if ya == yb {
@@ -163,11 +204,21 @@ pub(super) fn im2col_rows(x: &[f32], cin: usize, h: usize, w: usize, k: usize, y
     }
 }
 
-/// The adjoint of [`im2col_rows`]: adds the patch gradients `cols` (`[cin·k·k, (y1−y0)·w]`)
-/// of output rows `y0..y1` back onto the input planes `x` (`[cin, h, w]`), skipping the
-/// kernel taps that fall outside the image.
+/// The adjoint of [`im2col_rows`]: adds the patch gradients in the first `(y1−y0)·w` columns
+/// of `cols` (`cin·k·k` rows `ld` apart) of output rows `y0..y1` back onto the input planes
+/// `x` (`[cin, h, w]`), skipping the kernel taps that fall outside the image.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn col2im_rows(cols: &[f32], cin: usize, h: usize, w: usize, k: usize, y0: usize, y1: usize, x: &mut [f32]) {
+pub(super) fn col2im_rows(
+    cols: &[f32],
+    ld: usize,
+    cin: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    y0: usize,
+    y1: usize,
+    x: &mut [f32],
+) {
     let pad = k / 2;
     let n = (y1 - y0) * w;
     for c in 0..cin {
@@ -175,7 +226,7 @@ pub(super) fn col2im_rows(cols: &[f32], cin: usize, h: usize, w: usize, k: usize
         for ky in 0..k {
             let (ylo, yhi) = valid_outputs(ky, h, k);
             for kx in 0..k {
-                let row = &cols[((c * k + ky) * k + kx) * n..][..n];
+                let row = &cols[((c * k + ky) * k + kx) * ld..][..n];
                 let (lo, hi) = valid_outputs(kx, w, k);
                 if lo == hi {
                     continue; // the tap never lands inside the plane
@@ -413,6 +464,29 @@ mod tests {
         assert_eq!(exp(-1000.0), exp(-87.0));
         assert!(exp(1000.0).is_finite());
         assert!(sigmoid(-1000.0) >= 0.0 && sigmoid(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
+    }
+
+    /// gemm splits a product over threads by output blocks only: the same bits as on one.
+    #[test]
+    fn parallel_products_equal_the_serial_bits() {
+        // (m, n, k): CDNA's 2×2 ConvLSTM over a batch of 8 (forward, weight gradient).
+        for (m, n, k) in [(512, 32, 4800), (512, 4800, 32), (300, 200, 1000)] {
+            let lhs: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 1e-3).collect();
+            let rhs: Vec<f32> = (0..k * n).map(|i| ((i * 104_729 % 997) as f32 - 498.0) * 1e-3).collect();
+            let product = |threads: usize, parallel: bool| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut dst = vec![0.5f32; m * n];
+                let (l, r) = (Mat { data: &lhs, rs: k, cs: 1 }, Mat { data: &rhs, rs: n, cs: 1 });
+                let gemm = if parallel { gemm_into_parallel } else { gemm_into };
+                pool.install(|| gemm(m, n, k, &mut dst, n, true, l, r));
+                dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            let serial = product(1, false);
+            assert!(serial.iter().any(|&b| b != 0.5f32.to_bits()));
+            for threads in [1, 2, 3] {
+                assert!(product(threads, true) == serial, "{m}×{n}×{k} at {threads} threads");
+            }
+        }
     }
 
     #[test]
