@@ -13,6 +13,7 @@
 //!   (our custom op), the three strided and three transposed convolutions (our strided
 //!   op), and the kernel application (candle's ops) + the masks' softmax and compositing
 //!   (one op, `models/cdna/composite_op.rs`).
+//! - `cdna-16`: the training step at 16×16 (`configs/quick.yaml`'s CDNA cell), batch 8.
 //! - `actvp`: ACTVP's training step at batch 32, the baseline.
 
 use candle_core::{Device, Tensor, Var};
@@ -43,11 +44,12 @@ fn batch(b: usize, size: usize) -> Batch {
     Batch { frames, poses: rand(&[b, 20, 6]).affine(0.5, 0.5).unwrap(), context: 10, horizon: 10 }
 }
 
-/// One training step of the registered model `name` on `train`.
-fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
+/// One training step of the registered model `name`, built with `cfg`, on `train`, in the
+/// benchmark group `group`.
+fn train_step(c: &mut Criterion, group: &str, name: &str, cfg: &ModelConfig, train: &Batch, seconds: u64) {
     tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
-    let model: Box<dyn Model> = Registry::builtin().build(name, &ModelConfig::study()).unwrap();
-    let mut g = c.benchmark_group(name);
+    let model: Box<dyn Model> = Registry::builtin().build(name, cfg).unwrap();
+    let mut g = c.benchmark_group(group);
     g.sample_size(10).warm_up_time(Duration::from_secs(1)).measurement_time(Duration::from_secs(seconds));
     let mut adam = Adam::new(model.varmap().unwrap(), 1e-3).unwrap();
     let kind = model.info().training.loss;
@@ -59,7 +61,7 @@ fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
             black_box(loss)
         })
     });
-    if name == "cdna" {
+    if group == "cdna" {
         g.measurement_time(Duration::from_secs(10));
         for b in [1, 8] {
             let data = batch(b, 64);
@@ -72,11 +74,18 @@ fn train_step(c: &mut Criterion, name: &str, train: &Batch, seconds: u64) {
 }
 
 fn cdna(c: &mut Criterion) {
-    train_step(c, "cdna", &batch(8, 64), 60);
+    train_step(c, "cdna", "cdna", &ModelConfig::study(), &batch(8, 64), 60);
+}
+
+/// CDNA as `configs/quick.yaml` trains it: 16×16 images (planes down to 2×2).
+fn cdna16(c: &mut Criterion) {
+    let mut cfg = ModelConfig::study();
+    cfg.options.insert("image_size".into(), 16u64.into());
+    train_step(c, "cdna-16", "cdna", &cfg, &batch(8, 16), 20);
 }
 
 fn actvp(c: &mut Criterion) {
-    train_step(c, "actvp", &batch(32, 32), 25);
+    train_step(c, "actvp", "actvp", &ModelConfig::study(), &batch(32, 32), 25);
 }
 
 /// Forward + backward of one layer call, the gradient of every input and parameter kept.
@@ -152,5 +161,5 @@ fn parts(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, parts, cdna, actvp);
+criterion_group!(benches, parts, cdna, cdna16, actvp);
 criterion_main!(benches);
