@@ -50,6 +50,7 @@ pub(super) fn gemm_into_parallel(
     gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::Rayon(0))
 }
 
+/// The product of [`gemm_into`], with gemm's `parallelism`.
 #[allow(clippy::too_many_arguments)]
 fn gemm_with(
     m: usize,
