@@ -65,9 +65,10 @@ pub use strided::{ConvShape, ConvTranspose2d, StridedConv2d};
 use super::layers::{weight_for, ParamStore};
 use super::Mode;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use gemm::Parallelism;
 use kernels::{
-    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_into_parallel, im2col_rows,
-    init_planes, row_chunks, sum_blocks_in_order, with_scratch, zeroed,
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_with, im2col_rows, init_planes,
+    row_chunks, sum_blocks_in_order, with_scratch, zeroed,
 };
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
@@ -140,9 +141,6 @@ enum Kind {
 const BLOCK_PIXELS: usize = 64;
 /// Patch-matrix values up to which images are put together in one block.
 const BLOCK_BUDGET: usize = 1 << 21;
-
-/// The signature of [`gemm_into`] and [`gemm_into_parallel`].
-type Gemm = fn(usize, usize, usize, &mut [f32], usize, bool, Mat, Mat);
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
@@ -265,13 +263,13 @@ impl ConvOp {
         }
     }
 
-    /// The matrix multiply of a block of `g` images: on rayon's threads when the whole batch
-    /// is one block of several images (nothing else then runs beside it), else on this one.
-    fn gemm(&self, g: usize) -> Gemm {
+    /// How a block of `g` images multiplies: on rayon's threads when the whole batch is one
+    /// block of several images (nothing else then runs beside it), else on this one.
+    fn parallelism(&self, g: usize) -> Parallelism {
         if g > 1 && self.batch <= g {
-            gemm_into_parallel
+            Parallelism::Rayon(0)
         } else {
-            gemm_into
+            Parallelism::None
         }
     }
 
@@ -298,7 +296,7 @@ impl ConvOp {
         }
         let n = g * span;
         with_scratch(m * n, |res| {
-            self.gemm(g)(m, n, k, res, n, false, lhs, rhs);
+            gemm_with(m, n, k, res, n, false, lhs, rhs, self.parallelism(g));
             for i in 0..g {
                 for r in 0..m {
                     let d = &mut dst[i * per_image + r * hw + y0 * w..][..span];
@@ -625,7 +623,7 @@ impl ConvOp {
                 }
             }
         }
-        let gemm = self.gemm(g);
+        let par = self.parallelism(g);
         if patch > 0 {
             let planes: Vec<_> = (0..g).map(|i| self.image_planes(data, b0 + i)).collect();
             for rows in self.row_ranges(g, patch) {
@@ -637,7 +635,8 @@ impl ConvOp {
                     }
                     self.dy_matrix(dy, g, rows, |lhs| {
                         let rhs = Mat { data: cols, rs: 1, cs: n };
-                        gemm(self.cout, patch, n, &mut im.partial[self.constant_columns()..], rs, true, lhs, rhs);
+                        let dw = &mut im.partial[self.constant_columns()..];
+                        gemm_with(self.cout, patch, n, dw, rs, true, lhs, rhs, par);
                     });
                 });
             }
@@ -654,7 +653,7 @@ impl ConvOp {
                         self.dy_matrix(dy, g, rows, |rhs| {
                             for &(arg, first, count, col) in groups {
                                 let lhs = Mat { data: &wb[col..], rs: 1, cs: rs };
-                                gemm(count * kk, n, self.cout, scratch, n, false, lhs, rhs);
+                                gemm_with(count * kk, n, self.cout, scratch, n, false, lhs, rhs, par);
                                 let dst = im.dx[arg].as_deref_mut().expect("input gradient buffer");
                                 let per_image = dst.len() / g;
                                 for i in 0..g {

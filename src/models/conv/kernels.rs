@@ -34,25 +34,11 @@ pub(crate) fn gemm_into(
     gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::None)
 }
 
-/// [`gemm_into`] on rayon's threads (gemm splits the output into blocks; each value is summed
-/// in the same order as on one thread, so the bits do not depend on the thread count).
+/// [`gemm_into`] with gemm's `parallelism`. On rayon's threads gemm splits the output into
+/// blocks and sums each value in the same order as on one thread, so the bits do not depend
+/// on the thread count.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_into_parallel(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: Mat,
-    rhs: Mat,
-) {
-    gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::Rayon(0))
-}
-
-/// The product of [`gemm_into`], with gemm's `parallelism`.
-#[allow(clippy::too_many_arguments)]
-fn gemm_with(
+pub(super) fn gemm_with(
     m: usize,
     n: usize,
     k: usize,
@@ -478,8 +464,8 @@ mod tests {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
                 let mut dst = vec![0.5f32; m * n];
                 let (l, r) = (Mat { data: &lhs, rs: k, cs: 1 }, Mat { data: &rhs, rs: n, cs: 1 });
-                let gemm = if parallel { gemm_into_parallel } else { gemm_into };
-                pool.install(|| gemm(m, n, k, &mut dst, n, true, l, r));
+                let par = if parallel { Parallelism::Rayon(0) } else { Parallelism::None };
+                pool.install(|| gemm_with(m, n, k, &mut dst, n, true, l, r, par));
                 dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
             };
             let serial = product(1, false);
