@@ -290,7 +290,10 @@ fn conv_matches_candle_forward_and_gradients() {
     // kernels, non-square images, one-channel output; planes under 64 pixels, whose images
     // share patch matrices: the whole batch as one block (2×2, and 4×4 for 3 images), blocks
     // of 4 or 5 images with a shorter last one, with input gradients through the scattered
-    // patch gradients (cin < cout) and the flipped kernel (cin ≥ cout).
+    // patch gradients (cin < cout) and the flipped kernel (cin ≥ cout); wide kernels (more
+    // than 2^18 values), whose products get 256 columns: blocks of 4 + 2 images at 8×8, two
+    // chunks of 10 rows where the cache budget alone would make four of 5, blocks of 2 + 1
+    // images at 12×12 through the flipped kernel.
     for (b, cin, cout, h, w, k) in [
         (1, 3, 8, 6, 7, 3),
         (3, 15, 48, 8, 8, 3),
@@ -301,6 +304,9 @@ fn conv_matches_candle_forward_and_gradients() {
         (9, 12, 4, 4, 4, 3),
         (6, 5, 7, 3, 5, 3),
         (5, 12, 4, 2, 2, 3),
+        (6, 40, 264, 8, 8, 5),
+        (1, 64, 170, 20, 16, 5),
+        (3, 104, 104, 12, 12, 5),
     ] {
         let x = var(&mut rng, &[b, cin, h, w], -1.0, 1.0);
         let bound = 1.0 / ((cin * k * k) as f32).sqrt();

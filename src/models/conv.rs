@@ -9,7 +9,9 @@
 //!   image (the `gemm` crate candle itself uses, built with AVX-512); planes of fewer than
 //!   64 pixels are put together, several consecutive images to one patch matrix, so that
 //!   the products keep their width (a 2×2 plane alone makes a 4-column product, and its
-//!   weight gradient a product of depth 4 into a fresh matrix per image). Its input is a list of
+//!   weight gradient a product of depth 4 into a fresh matrix per image). Kernels of more
+//!   than 2^18 values (CDNA's wider ConvLSTMs) get products of 256 columns on larger planes:
+//!   taller row chunks, or blocks of images on 8×8. Its input is a list of
 //!   channel groups ([`Channels`]) read in place, so concatenations are never materialised;
 //!   constant planes (the tiled [state, action]) need no patch matrix at all, since their
 //!   response depends only on which kernel taps fall inside the image. The backward pass is
@@ -139,6 +141,15 @@ enum Kind {
 /// Planes of fewer pixels than this are convolved several images to a patch matrix, so that
 /// each matrix multiply has about this many columns (and a weight gradient this depth).
 const BLOCK_PIXELS: usize = 64;
+/// Kernel matrices of more values than this (1 MiB) are wide: they do not stay in a core's
+/// cache, so each product streams them through memory once (the weights as gemm packs them,
+/// the weight gradient as it adds to it). On planes of [`BLOCK_PIXELS`] or more their products
+/// are made [`WIDE_COLUMNS`] wide (deep, for the weight gradient) to make up for it.
+const WIDE_KERNEL: usize = 1 << 18;
+/// The columns of a wide kernel's products: taller row chunks, or more images per block
+/// (CDNA's 5×5 ConvLSTMs state3 .. state7 on 64×64 images; on smaller planes, blocks of 64
+/// columns measured no slower at CDNA's batch of 8).
+const WIDE_COLUMNS: usize = 256;
 /// Patch-matrix values up to which images are put together in one block.
 const BLOCK_BUDGET: usize = 1 << 21;
 
@@ -241,23 +252,35 @@ impl ConvOp {
         }
     }
 
-    /// Consecutive images whose patches share one matrix: one for planes of at least
-    /// [`BLOCK_PIXELS`] pixels, else enough for that many columns within [`BLOCK_BUDGET`].
-    /// It depends on the sizes only, never on the thread count.
+    /// Whether the kernel matrix is wide ([`WIDE_KERNEL`]).
+    fn wide(&self) -> bool {
+        self.cout * (self.k_full + 1) > WIDE_KERNEL
+    }
+
+    /// Consecutive images whose patches share one matrix, so that its products have about
+    /// [`BLOCK_PIXELS`] columns on smaller planes, and [`WIDE_COLUMNS`] on larger ones under a
+    /// wide kernel; within [`BLOCK_BUDGET`], else one image. It depends on the sizes only,
+    /// never on the thread count.
     fn images_per_block(&self) -> usize {
         let hw = self.pixels().max(1);
-        if hw >= BLOCK_PIXELS {
+        let columns = if hw < BLOCK_PIXELS {
+            BLOCK_PIXELS
+        } else if self.wide() {
+            WIDE_COLUMNS
+        } else {
             return 1;
-        }
+        };
         let fit = BLOCK_BUDGET / (self.plane_channels() * self.kk() * hw).max(1);
-        BLOCK_PIXELS.div_ceil(hw).min(fit).clamp(1, self.batch.max(1))
+        columns.div_ceil(hw).min(fit).clamp(1, self.batch.max(1))
     }
 
     /// The image-row ranges of a block of `g` images whose patch matrix has `patch` rows:
-    /// chunks of rows for one image, whole images for several.
+    /// chunks of rows for one image (of [`WIDE_COLUMNS`] at least for a wide kernel), whole
+    /// images for several.
     fn row_ranges(&self, g: usize, patch: usize) -> Vec<(usize, usize)> {
         if g == 1 {
-            row_chunks(self.h, self.w, patch).collect()
+            let min_rows = if self.wide() { WIDE_COLUMNS.div_ceil(self.w.max(1)) } else { 1 };
+            row_chunks(self.h, self.w, patch, min_rows).collect()
         } else {
             vec![(0, self.h)]
         }

@@ -106,10 +106,11 @@ pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R 
     result
 }
 
-/// Image-row ranges `[y0, y1)` whose patch matrices (`patch` values per pixel, `w` pixels per
-/// row) fit [`COLS_BUDGET`], of near-equal height.
-pub(super) fn row_chunks(h: usize, w: usize, patch: usize) -> impl Iterator<Item = (usize, usize)> {
-    let rows = (COLS_BUDGET / (patch * w).max(1)).clamp(1, h.max(1));
+/// Image-row ranges `[y0, y1)` of near-equal height: as many ranges as chunks of
+/// `min_rows` rows need, or more where the patch matrices (`patch` values per pixel, `w`
+/// pixels per row) would not fit [`COLS_BUDGET`].
+pub(super) fn row_chunks(h: usize, w: usize, patch: usize, min_rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    let rows = (COLS_BUDGET / (patch * w).max(1)).max(min_rows).clamp(1, h.max(1));
     let chunks = h.div_ceil(rows).max(1);
     let rows = h.div_ceil(chunks);
     (0..chunks).map(move |i| (i * rows, ((i + 1) * rows).min(h)))
@@ -479,12 +480,15 @@ mod tests {
     #[test]
     fn row_chunks_cover_the_image() {
         let patch = 48 * 9;
-        let chunks: Vec<_> = row_chunks(32, 32, patch).collect();
+        let chunks: Vec<_> = row_chunks(32, 32, patch, 1).collect();
         assert!(chunks.len() > 1);
         assert_eq!(chunks.first().unwrap().0, 0);
         assert_eq!(chunks.last().unwrap().1, 32);
         assert!(chunks.windows(2).all(|p| p[0].1 == p[1].0));
         assert!(chunks.iter().all(|(a, b)| (b - a) * 32 * patch <= COLS_BUDGET));
+        // A minimum height wins over the budget: 8 rows of a 3200-value patch are 3.3 MB.
+        let tall: Vec<_> = row_chunks(32, 32, 3200, 8).collect();
+        assert_eq!(tall, [(0, 8), (8, 16), (16, 24), (24, 32)]);
     }
 
     #[test]
