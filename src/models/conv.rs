@@ -10,8 +10,8 @@
 //!   64 pixels are put together, several consecutive images to one patch matrix, so that
 //!   the products keep their width (a 2×2 plane alone makes a 4-column product, and its
 //!   weight gradient a product of depth 4 into a fresh matrix per image). Kernels of more
-//!   than 2^18 values (CDNA's wider ConvLSTMs) get products of 256 columns on larger planes:
-//!   taller row chunks, or blocks of images on 8×8. Its input is a list of
+//!   than 2^18 values (CDNA's wider ConvLSTMs) get products of 256 columns on planes of 64
+//!   pixels or more: taller row chunks, or blocks of images on 8×8. Its input is a list of
 //!   channel groups ([`Channels`]) read in place, so concatenations are never materialised;
 //!   constant planes (the tiled [state, action]) need no patch matrix at all, since their
 //!   response depends only on which kernel taps fall inside the image. The backward pass is
@@ -147,8 +147,9 @@ const BLOCK_PIXELS: usize = 64;
 /// are made [`WIDE_COLUMNS`] wide (deep, for the weight gradient) to make up for it.
 const WIDE_KERNEL: usize = 1 << 18;
 /// The columns of a wide kernel's products: taller row chunks, or more images per block
-/// (CDNA's 5×5 ConvLSTMs state3 .. state7 on 64×64 images; on smaller planes, blocks of 64
-/// columns measured no slower at CDNA's batch of 8).
+/// (CDNA's 5×5 ConvLSTMs state3 .. state7 on 64×64 images). Planes under 64 pixels keep
+/// blocks of [`BLOCK_PIXELS`] columns: 256 made CDNA's batch of 8 one block there, which
+/// measured slower at 2 threads in two of three runs.
 const WIDE_COLUMNS: usize = 256;
 /// Patch-matrix values up to which images are put together in one block.
 const BLOCK_BUDGET: usize = 1 << 21;
