@@ -318,6 +318,57 @@ fn fused_lstm_gates_match_composed_operations() {
     }
 }
 
+/// The fully connected layer as one CPU operation gives the composed layer's values and
+/// gradients bit for bit, at the MLPs' sizes and an odd one, and computes no gradient for an
+/// input that is data.
+#[test]
+fn linear_op_matches_the_composed_layer_bit_for_bit() {
+    use candle_core::Var;
+    use tactile_bench::models::linear_op::linear;
+    let bits =
+        |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for (b, input, out) in [(32, 480, 480), (32, 600, 480), (3, 7, 5)] {
+        let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let x = Var::from_vec(draw(b * input), (b, input), &Device::Cpu).unwrap();
+        let w = Var::from_vec(draw(out * input), (out, input), &Device::Cpu).unwrap();
+        let bias = Var::from_vec(draw(out), out, &Device::Cpu).unwrap();
+        let r = Tensor::from_vec(draw(b * out), (b, out), &Device::Cpu).unwrap();
+        let what = format!("{b}x{input} -> {out}");
+        let ours = linear(x.as_tensor(), w.as_tensor(), bias.as_tensor()).unwrap();
+        let composed =
+            x.as_tensor().matmul(&w.as_tensor().t().unwrap()).unwrap().broadcast_add(bias.as_tensor()).unwrap();
+        assert_eq!(bits(&ours), bits(&composed), "{what}: forward");
+        let g_ours = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_composed = (&composed * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for (v, name) in [(&x, "d x"), (&w, "d weight"), (&bias, "d bias")] {
+            assert_eq!(
+                bits(g_ours.get(v.as_tensor()).unwrap()),
+                bits(g_composed.get(v.as_tensor()).unwrap()),
+                "{what}: {name}"
+            );
+        }
+        let data = x.as_tensor().detach();
+        let g_data = (linear(&data, w.as_tensor(), bias.as_tensor()).unwrap() * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g_data.get(&data).is_none(), "{what}: a data input gets no gradient");
+        assert_eq!(
+            bits(g_data.get(w.as_tensor()).unwrap()),
+            bits(g_composed.get(w.as_tensor()).unwrap()),
+            "{what}: d weight, data input"
+        );
+    }
+    let x = Tensor::zeros((2, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let w = Tensor::zeros((4, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let err =
+        linear(&x, &w, &Tensor::zeros(4, candle_core::DType::F32, &Device::Cpu).unwrap()).unwrap_err().to_string();
+    assert!(err.contains("linear: input [2, 3], weight [4, 5] and bias [4] do not fit"), "{err}");
+}
+
 #[test]
 fn a_model_without_options_rejects_one() {
     let mut cfg = ModelConfig::study();

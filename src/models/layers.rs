@@ -219,21 +219,27 @@ impl Linear {
 
     /// The layer as used in one forward pass.
     pub fn bind(&self, mode: Mode) -> Result<BoundLinear> {
-        Ok(BoundLinear { weight_t: weight_for(&self.weight, mode).t()?, bias: weight_for(&self.bias, mode) })
+        Ok(BoundLinear { weight: weight_for(&self.weight, mode), bias: weight_for(&self.bias, mode) })
     }
 }
 
-/// A [`Linear`] bound for one forward pass (the weight as a transposed `[in, out]` view,
-/// which the matrix product reads without a copy).
+/// A [`Linear`] bound for one forward pass.
 pub struct BoundLinear {
-    weight_t: Tensor,
+    weight: Tensor,
     bias: Tensor,
 }
 
 impl BoundLinear {
-    /// Applies the layer to `x`: `[B, in]` → `[B, out]`.
+    /// Applies the layer to `x`: `[B, in]` → `[B, out]`. On the CPU, a product of at most
+    /// [`super::linear_op::WHOLE_PRODUCT`] multiply-adds runs as one operation
+    /// ([`super::linear_op::linear`]); otherwise (and on other devices) it is a product with
+    /// the transposed weight view, which gemm reads without a copy, and a broadcast addition.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.matmul(&self.weight_t)?.broadcast_add(&self.bias)
+        let (out_dim, in_dim) = self.weight.dims2()?;
+        if super::op_path::fast(x) && x.dims()[0] * in_dim * out_dim <= super::linear_op::WHOLE_PRODUCT {
+            return super::linear_op::linear(x, &self.weight, &self.bias);
+        }
+        x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)
     }
 }
 

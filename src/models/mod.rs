@@ -11,6 +11,7 @@ pub mod fast;
 pub mod fastmath;
 pub mod fused;
 pub mod layers;
+pub mod linear_op;
 pub mod loss;
 pub mod lstm_sequence;
 pub mod mlp;
