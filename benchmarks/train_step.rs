@@ -1,8 +1,8 @@
 //! ACTP at the study size: one training step (the trainer's `train_step`: forward, backward
 //! and Adam) on a batch of 32 windows of 20 frames, and inference of a 10 + 10 window at batch
 //! 1 and 32 — the figures of the PyTorch peer (`shared/peer/pytorch_models_bench.py`). Group
-//! `linear`: the same training step for the other taxel models (MLP, MLP-AC); the image models
-//! are in `conv.rs`.
+//! `linear`: the same training step for the other taxel models (MLP, MLP-AC; their peer is
+//! `benchmarks/peer/pytorch_mlp_bench.py`); the image models are in `conv.rs`.
 //!
 //! candle's thread count is process-wide and read from `RAYON_NUM_THREADS`, so run the bench
 //! once per thread count; the count is part of each benchmark's name:
