@@ -1,11 +1,12 @@
 //! A fully connected layer, y = x·Wᵀ + b, as one CPU operation with a hand-written gradient.
 //!
-//! Composed from candle's operations ([`super::layers::BoundLinear`] on other devices), the
-//! layer is a product with the transposed view Wᵀ and a broadcast addition. Its backward pass
-//! then computes the input's gradient even when the input is data (the MLPs' context frames:
-//! a product as large as the forward one, for nothing), and gets W's gradient as (xᵀ·g)ᵀ,
-//! which the gradient store copies element by element into W's layout. Here the gradient
-//! of x is computed only when x needs one, and W's directly as gᵀ·x.
+//! Composed from candle's operations (as [`super::layers::BoundLinear`] runs it on other
+//! devices), the layer is a product with the transposed view Wᵀ and a broadcast addition.
+//! Its backward pass then computes the input's gradient even when the input is data (the
+//! MLPs' context frames: a product as large as the forward one, for nothing), and gets W's
+//! gradient as (xᵀ·g)ᵀ, which the gradient store copies element by element into W's
+//! layout. Here the gradient of x is computed only when x needs one, and W's directly as
+//! gᵀ·x.
 //!
 //! The operation serves products small enough that candle runs them as one gemm call on
 //! the calling thread ([`WHOLE_PRODUCT`]), and makes the same calls: the forward values, the
