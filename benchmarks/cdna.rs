@@ -20,13 +20,13 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
-use tactile_bench::models::cdna::composite_op::composite;
 use tactile_bench::models::cdna::normalised_kernels;
-use tactile_bench::models::conv::{
-    apply_kernels, Channels, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d,
-};
-use tactile_bench::models::layers::{Init, ParamStore};
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::nn::{
+    apply_kernels, Channels, ConvLstmCell, ConvLstmState, ConvShape, ConvTranspose2d, StridedConv2d,
+};
+use tactile_bench::nn::{Init, ParamStore};
+use tactile_bench::ops::composite::composite;
 use tactile_bench::train::adam::Adam;
 
 fn threads() -> String {
@@ -102,7 +102,7 @@ fn parts(c: &mut Criterion) {
     let lstms = [(32, 32, 32), (32, 32, 32), (32, 64, 16), (64, 64, 16), (64, 128, 8), (128, 64, 16), (96, 32, 32)];
     for (i, &(cin, hidden, side)) in lstms.iter().enumerate() {
         let cell =
-            ConvLstm::new(&mut p, &format!("state{}", i + 1), cin, hidden, 5).unwrap().bind(Mode::Train).unwrap();
+            ConvLstmCell::new(&mut p, &format!("state{}", i + 1), cin, hidden, 5).unwrap().bind(Mode::Train).unwrap();
         let x = Var::from_tensor(&rand(&[b, cin, side, side])).unwrap();
         let s0 = cell.step(&[Channels::All(&rand(&[b, cin, side, side]))], &ConvLstmState::zero()).unwrap();
         g.bench_function(

@@ -15,8 +15,8 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
-use tactile_bench::models::conv::conv2d_same;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::ops::conv::conv2d_same;
 use tactile_bench::train::adam::Adam;
 
 fn threads() -> String {

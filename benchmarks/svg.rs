@@ -12,9 +12,9 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
-use tactile_bench::models::conv::{ConvShape, ConvTranspose2d, StridedConv2d};
-use tactile_bench::models::layers::{Init, ParamStore};
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::nn::{ConvShape, ConvTranspose2d, StridedConv2d};
+use tactile_bench::nn::{Init, ParamStore};
 use tactile_bench::train::adam::Adam;
 
 fn threads() -> String {

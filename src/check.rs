@@ -2,7 +2,7 @@
 //! within the spec's tolerances and in each metric's better direction (MAE may not rise,
 //! PSNR and SSIM may not fall).
 
-use crate::data::Role;
+use crate::data::splits::Role;
 use crate::eval::TrialScore;
 use crate::record::{Manifest, ResultRecord};
 use crate::report::{Metric, Space, Steps, Summary};

@@ -438,7 +438,7 @@ fn device_label(spec: &Spec, device: &Device) -> Option<String> {
     if !device.is_cpu() {
         spec.device.clone()
     } else {
-        crate::models::op_path::composed_on_cpu().then(|| "cpu (composed ops)".to_string())
+        crate::ops::path::composed_on_cpu().then(|| "cpu (composed ops)".to_string())
     }
 }
 
@@ -513,7 +513,7 @@ fn add_device(spec: &Spec, inputs: &mut serde_json::Value) {
     if let Some(device) = spec.device.as_deref().filter(|d| *d != "cpu") {
         inputs["device"] = device.into();
     }
-    if spec.device.as_deref().is_none_or(|d| d == "cpu") && crate::models::op_path::composed_on_cpu() {
+    if spec.device.as_deref().is_none_or(|d| d == "cpu") && crate::ops::path::composed_on_cpu() {
         inputs["ops"] = "composed".into();
     }
 }
@@ -836,7 +836,7 @@ fn trace_trial(spec: &Spec, ds: &Dataset, fold: &Fold) -> anyhow::Result<usize> 
         None => Ok(fold
             .test
             .iter()
-            .find(|(_, r)| *r == crate::data::Role::TestNovel)
+            .find(|(_, r)| *r == crate::data::splits::Role::TestNovel)
             .or(fold.test.first())
             .map(|&(i, _)| i)
             .expect("a fold has test trials")),

@@ -319,7 +319,7 @@ fn residual_training_loss_is_the_loss_of_the_residual_prediction() {
         let batch = common::random_batch(model.as_ref(), &cfg, 3, 8);
         for kind in [LossKind::L1, LossKind::Mse] {
             let loss = model.training_loss(&batch, kind).unwrap().to_scalar::<f32>().unwrap();
-            let direct = tactile_bench::models::loss::horizon_loss(
+            let direct = tactile_bench::nn::horizon_loss(
                 kind,
                 &model.forward(&batch, Mode::Train).unwrap(),
                 &batch.target().unwrap(),

@@ -13,8 +13,8 @@ mod common;
 
 use candle_core::Tensor;
 use std::sync::Mutex;
-use tactile_bench::models::op_path::set_composed_on_cpu;
 use tactile_bench::models::{Mode, ModelConfig, Registry};
+use tactile_bench::ops::path::set_composed_on_cpu;
 use tactile_bench::spec::LossKind;
 use tactile_bench::train::adam::Adam;
 

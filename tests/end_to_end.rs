@@ -5,7 +5,7 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use tactile_bench::data::Role;
+use tactile_bench::data::splits::Role;
 use tactile_bench::models::Registry;
 use tactile_bench::record::{Manifest, ResultRecord, Training};
 use tactile_bench::runner::{run, RunOptions};

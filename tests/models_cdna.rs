@@ -5,8 +5,8 @@ use candle_core::{Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tactile_bench::models::cdna::{ground_truth_probability, normalised_kernels, softmax_channels};
-use tactile_bench::models::conv::apply_kernels;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
+use tactile_bench::nn::apply_kernels;
 
 fn uniform(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -249,7 +249,7 @@ fn five_by_five_convolution_on_planes_smaller_than_the_kernel() {
         let xt = Var::from_vec(x.clone(), (1, cin, h, w), &Device::Cpu).unwrap();
         let wv = Tensor::from_vec(wt.clone(), (cout, cin, k, k), &Device::Cpu).unwrap();
         let bv = Tensor::from_vec(bias.clone(), cout, &Device::Cpu).unwrap();
-        let y = tactile_bench::models::conv::conv2d_same(xt.as_tensor(), &wv, &bv).unwrap();
+        let y = tactile_bench::ops::conv::conv2d_same(xt.as_tensor(), &wv, &bv).unwrap();
         let got = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let r = (k / 2) as i64;
         for o in 0..cout {

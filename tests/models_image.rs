@@ -7,11 +7,10 @@ use candle_core::{Device, Tensor, Var};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
-use tactile_bench::models::conv::{
-    conv2d_same, max_pool2, upsample_nearest2, Channels, Conv2d, ConvLstm, ConvLstmState,
-};
-use tactile_bench::models::layers::ParamStore;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
+use tactile_bench::nn::ParamStore;
+use tactile_bench::nn::{max_pool2, upsample_nearest2, Channels, Conv2d, ConvLstmCell, ConvLstmState};
+use tactile_bench::ops::conv::conv2d_same;
 use tactile_bench::spec::LossKind;
 use tactile_bench::train::adam::Adam;
 
@@ -418,8 +417,8 @@ fn convlstm_steps_match_composed_candle_ops() {
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     let (b, h, w, cin, h1, h2, nt) = (2, 5, 6, 3, 4, 5, 3);
     let mut p = ParamStore::new(8, &Device::Cpu);
-    let cell1 = ConvLstm::new(&mut p, "a", cin, h1, 3).unwrap();
-    let cell2 = ConvLstm::new(&mut p, "b", nt + h1, h2, 3).unwrap();
+    let cell1 = ConvLstmCell::new(&mut p, "a", cin, h1, 3).unwrap();
+    let cell2 = ConvLstmCell::new(&mut p, "b", nt + h1, h2, 3).unwrap();
     let vm = p.into_varmap();
     let get = |n: &str| vm.data().lock().unwrap()[n].as_tensor().clone();
     let (wa, ba, wbk, bb) = (get("a.conv.weight"), get("a.conv.bias"), get("b.conv.weight"), get("b.conv.bias"));
@@ -541,7 +540,7 @@ fn max_pooling_drops_odd_edges() {
 fn convlstm_steps_match_a_plain_cell() {
     let (cin, hd, h, w) = (4, 6, 5, 7);
     let mut p = ParamStore::new(5, &Device::Cpu);
-    let cell = ConvLstm::new(&mut p, "cell", cin, hd, 3).unwrap();
+    let cell = ConvLstmCell::new(&mut p, "cell", cin, hd, 3).unwrap();
     assert_eq!(p.parameter_count(), 4 * hd * (cin + hd) * 9 + 4 * hd);
     let weights = params(&p.into_varmap());
     let mut rng = ChaCha8Rng::seed_from_u64(15);

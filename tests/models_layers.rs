@@ -3,10 +3,10 @@
 //! by hand or by plain loops, and with gradients reaching every parameter.
 
 use candle_core::{Device, Tensor};
-use tactile_bench::models::conv::{ConvShape, ConvTranspose2d, StridedConv2d};
-use tactile_bench::models::layers::{Init, ParamStore};
-use tactile_bench::models::norm::{BatchNorm, BatchStats, LayerNorm};
 use tactile_bench::models::Mode;
+use tactile_bench::nn::{BatchNorm, BatchStats, LayerNorm};
+use tactile_bench::nn::{ConvShape, ConvTranspose2d, StridedConv2d};
+use tactile_bench::nn::{Init, ParamStore};
 
 fn store() -> ParamStore {
     ParamStore::new(3, &Device::Cpu)

@@ -4,8 +4,8 @@
 use candle_core::{Device, Tensor};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tactile_bench::models::layers::is_buffer;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry, Representation};
+use tactile_bench::nn::is_buffer;
 use tactile_bench::spec::LossKind;
 
 /// A batch of `b` random windows in `representation`, values in [0, 1).
@@ -287,7 +287,7 @@ fn mlp_ac_forward_matches_a_plain_implementation() {
 #[test]
 fn fused_lstm_gates_match_composed_operations() {
     use candle_core::Var;
-    use tactile_bench::models::layers::{lstm_activations, lstm_cell_state, lstm_gates_composed, lstm_hidden};
+    use tactile_bench::ops::lstm_gates::{lstm_activations, lstm_cell_state, lstm_gates_composed, lstm_hidden};
     let (b, hd) = (3, 5);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let mut draw = |n: usize, scale: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-scale..scale)).collect() };
@@ -324,7 +324,7 @@ fn fused_lstm_gates_match_composed_operations() {
 #[test]
 fn linear_op_matches_the_composed_layer_bit_for_bit() {
     use candle_core::Var;
-    use tactile_bench::models::linear_op::linear;
+    use tactile_bench::ops::linear::linear;
     let bits =
         |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
     let mut rng = ChaCha8Rng::seed_from_u64(5);

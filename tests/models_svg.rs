@@ -6,9 +6,9 @@
 use candle_core::{Device, Tensor};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tactile_bench::models::layers::is_buffer;
 use tactile_bench::models::svg::{gaussian_kl, Svg};
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::nn::is_buffer;
 use tactile_bench::spec::LossKind;
 
 /// A batch of `b` random 32×32 image windows, values in [0, 1).

@@ -8,7 +8,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use tactile_bench::data::preprocess::prepare;
 use tactile_bench::data::scaler::Scaler;
-use tactile_bench::data::Role;
+use tactile_bench::data::splits::Role;
 use tactile_bench::data::{RawTrial, Trial, TACTILE_DIM};
 use tactile_bench::eval::{score_trial, EvalSettings};
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};

@@ -5,8 +5,8 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 use tactile_bench::data::WindowRef;
-use tactile_bench::models::loss::horizon_loss;
 use tactile_bench::models::{Batch, Model, ModelConfig, Registry, TrainingDefaults};
+use tactile_bench::nn::horizon_loss;
 use tactile_bench::spec::{LossKind, TrainingOverrides, TrainingSpec, Validation};
 use tactile_bench::train::{fit, split_validation, validation_loss, Progress, TrainReport, TrainSettings};
 

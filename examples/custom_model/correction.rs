@@ -19,7 +19,7 @@ impl Correction {
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         cfg.no_options("correction")?;
         anyhow::ensure!(cfg.context >= 2, "correction needs at least 2 context frames");
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let correction = Linear::new(&mut p, "correction", TACTILE_DIM + cfg.pose_dim, TACTILE_DIM)?;
         let info = ModelInfo {
             name: "correction".into(),

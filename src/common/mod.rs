@@ -1,8 +1,9 @@
 //! The ground floor: what every stage of the pipeline shares (hashing, atomic writes, the
-//! damaged-file error, safetensors I/O, figure files). It uses no stage.
+//! damaged-file error, safetensors I/O, figure files, seeded normal draws). It uses no stage.
 
 pub mod figure;
 mod files;
+pub mod random;
 pub mod tensors;
 
 pub use files::{damaged, hostname, is_damaged, sha256_hex, temp_path, write_atomic, DamagedFile};

@@ -40,6 +40,20 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// Checks that `batch` can be rolled out: at least one context and one horizon frame, and
+    /// c + h poses per window. A model's own rollout operation checks the same.
+    pub fn check_rollout(&self) -> Result<()> {
+        let (c, h) = (self.context, self.horizon);
+        if c == 0 || h == 0 {
+            candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
+        }
+        let pose_frames = self.poses.dims()[1];
+        if pose_frames < c + h {
+            candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
+        }
+        Ok(())
+    }
+
     /// Windows in the batch.
     pub fn len(&self) -> usize {
         self.frames.dims()[0]

@@ -15,7 +15,6 @@ pub mod synthetic;
 pub mod windows;
 
 pub use batch::{Batch, Representation};
-pub use splits::Role;
 
 use serde::{Deserialize, Serialize};
 

@@ -7,8 +7,8 @@ mod scores;
 pub mod ssim;
 
 use crate::data::image::{image_to_taxels, taxels_to_image};
+use crate::data::splits::Role;
 use crate::data::windows::{build_batch, window_starts};
-use crate::data::Role;
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM, TAXELS};
 use crate::models::{Mode, Model, Representation};
 use crate::spec::{Spec, WindowStarts};

@@ -1,6 +1,6 @@
 //! What scoring writes into a result record: metrics per trial, role and horizon step.
 
-use crate::data::Role;
+use crate::data::splits::Role;
 use serde::{Deserialize, Serialize};
 
 /// Scores of one trial per horizon step (index 0 = t+1); each is the mean over the trial's

@@ -2,27 +2,22 @@
 //! LSTM1 48 → H on the input frame; tile = [action, state] repeated 4× (8·P values);
 //! LSTM2 (H + 8·P) → H on concat(LSTM1 out, tile); concat(LSTM2 out, input frame) →
 //! FC (H + 48) → H, tanh → FC H → 48, tanh. H = 200 in the study (option `hidden`).
-//! Driven by the shared [`rollout`](super::rollout::rollout) on a GPU; on the CPU the whole
-//! rollout is one operation with a hand-written gradient ([`rollout_op`]), which spreads a
+//! Driven by the shared [`rollout`](crate::nn::rollout::rollout) on a GPU; on the CPU the whole
+//! rollout is one operation with a hand-written gradient ([`crate::ops::actp_rollout`]), which spreads a
 //! training step over every core. [`Model::fast_recurrent`] gives the same step on plain f32
 //! buffers ([`ActpFast`]) for the streaming predictor.
 
-pub mod rollout_op;
-
-use super::fast::{FastLinear, FastLstm, FastRecurrent};
-use super::layers::{
-    parse_options, tanh_in_place, weight_for, BoundLinear, BoundLstm, Linear, Lstm, LstmState, ParamStore,
-};
-use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::TACTILE_DIM;
+use crate::data::{Batch, Representation};
+use crate::nn::fast::{FastLinear, FastLstm, FastRecurrent};
+use crate::nn::{rollout, weight_for, BoundLinear, BoundLstm, Linear, Lstm, LstmState, Mode, RecurrentCell};
+use crate::ops::actp_rollout::{actp_rollout, TILE_REPEATS};
+use crate::ops::fastmath::tanh_in_place;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
 use serde::Deserialize;
-
-/// How many times [action, state] is repeated in the tile fed to LSTM2.
-const TILE_REPEATS: usize = 4;
 
 /// Options of `actp`.
 #[derive(Debug, Deserialize)]
@@ -56,7 +51,7 @@ impl Actp {
         anyhow::ensure!(opts.hidden > 0, "options of model actp: hidden must be positive");
         let hidden = opts.hidden;
         let tile = TILE_REPEATS * 2 * cfg.pose_dim;
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let lstm1 = Lstm::new(&mut p, "lstm1", TACTILE_DIM, hidden)?;
         let lstm2 = Lstm::new(&mut p, "lstm2", hidden + tile, hidden)?;
         let fc1 = Linear::new(&mut p, "fc1", hidden + TACTILE_DIM, hidden)?;
@@ -111,13 +106,13 @@ impl Model for Actp {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
-        if super::op_path::fast(&batch.frames) {
+        if crate::ops::path::fast(&batch.frames) {
             let [a, b, c, d] = self.lstm1.parameters();
             let [e, f, g, h] = self.lstm2.parameters();
             let ([i, j], [k, l]) = (self.fc1.parameters(), self.fc2.parameters());
             let params = [a, b, c, d, e, f, g, h, i, j, k, l].map(|t| weight_for(t, mode));
             let params = params.each_ref();
-            return rollout_op::actp_rollout(&params, batch);
+            return actp_rollout(&params, batch);
         }
         let cell = ActpCell {
             lstm1: self.lstm1.bind(mode)?,
@@ -240,5 +235,108 @@ impl FastRecurrent for ActpFast {
         tanh_in_place(&mut self.hidden[..rows * hd]);
         self.fc2.forward(&self.hidden, hd, rows, out);
         tanh_in_place(&mut out[..rows * d]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Actp, ActpCell};
+    use crate::data::Batch;
+    use crate::models::model::{Model, ModelConfig};
+    use crate::nn::{rollout, Mode, ParamStore};
+    use candle_core::{Device, Tensor};
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// The largest difference between `a` and `b`, relative to the largest magnitude of `b`.
+    fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let (a, b) = (values(a), values(b));
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max) / scale
+    }
+
+    /// ACTP with hidden size 12, and `b` random windows of 4 + 3 frames with weights for a
+    /// loss Σ w·ŷ.
+    fn setup(b: usize) -> (Actp, Batch, Tensor) {
+        let cfg = ModelConfig {
+            context: 4,
+            horizon: 3,
+            options: serde_yaml_ng::from_str("{ hidden: 12 }").unwrap(),
+            ..ModelConfig::study()
+        };
+        let model = Actp::new(&cfg).unwrap();
+        let mut p = ParamStore::new(5, &Device::Cpu);
+        let frames = p.normal("frames", &[b, 7, 48], 0.0, 0.5).unwrap();
+        let poses = p.normal("poses", &[b, 7, 6], 0.0, 0.5).unwrap();
+        let w = p.normal("w", &[b, 3, 48], 0.0, 1.0).unwrap();
+        (model, Batch { frames, poses, context: 4, horizon: 3 }, w)
+    }
+
+    /// The operation against the step-by-step rollout of [`ActpCell`] (candle's matrix
+    /// products and the fused gate operations), over two slices of windows (16 + 4):
+    /// predictions and the gradient of every parameter.
+    #[test]
+    fn the_operation_equals_the_step_by_step_rollout() {
+        let (model, batch, w) = setup(20);
+        let fused = model.forward(&batch, Mode::Train).unwrap();
+        let cell = ActpCell {
+            lstm1: model.lstm1.bind(Mode::Train).unwrap(),
+            lstm2: model.lstm2.bind(Mode::Train).unwrap(),
+            fc1: model.fc1.bind(Mode::Train).unwrap(),
+            fc2: model.fc2.bind(Mode::Train).unwrap(),
+        };
+        let steps = rollout(&cell, &batch).unwrap();
+        assert_eq!(fused.dims(), &[20, 3, 48]);
+        assert!(relative_diff(&fused, &steps) < 1e-5, "predictions differ by {}", relative_diff(&fused, &steps));
+        let g1 = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&steps * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let data = model.varmap.data().lock().unwrap();
+        for (name, v) in data.iter() {
+            let (a, b) = (g1.get(v.as_tensor()).expect("gradient"), g2.get(v.as_tensor()).expect("gradient"));
+            assert!(relative_diff(a, b) < 1e-4, "gradient of {name} differs by {}", relative_diff(a, b));
+        }
+        assert_eq!(data.len(), 12, "every parameter checked");
+    }
+
+    /// Predictions and gradients over three slices (16 + 16 + 8) are the same bits at 1 and
+    /// at 2 threads.
+    #[test]
+    fn the_thread_count_changes_no_bit() {
+        let (model, batch, w) = setup(40);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let y = model.forward(&batch, Mode::Train).unwrap();
+                let grads = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                let data = model.varmap.data().lock().unwrap();
+                let mut bits: Vec<u32> = values(&y).iter().map(|v| v.to_bits()).collect();
+                for v in data.values() {
+                    bits.extend(values(grads.get(v.as_tensor()).unwrap()).iter().map(|v| v.to_bits()));
+                }
+                bits
+            })
+        };
+        assert_eq!(run(1), run(2));
+    }
+
+    /// In evaluation the operation reads only the context frames, as the rollout does.
+    #[test]
+    fn evaluation_reads_only_the_context_frames() {
+        let (model, batch, _) = setup(3);
+        let blanked = Batch {
+            frames: Tensor::cat(
+                &[
+                    batch.frames.narrow(1, 0, 4).unwrap(),
+                    Tensor::zeros((3, 3, 48), candle_core::DType::F32, &Device::Cpu).unwrap(),
+                ],
+                1,
+            )
+            .unwrap(),
+            ..batch.clone()
+        };
+        let (a, b) = (model.forward(&batch, Mode::Eval).unwrap(), model.forward(&blanked, Mode::Eval).unwrap());
+        assert_eq!(values(&a), values(&b));
     }
 }

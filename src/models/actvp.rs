@@ -2,13 +2,14 @@
 //! PyTorch code, on 32×32 tactile images: ConvLSTM1 3 → 12 (3×3) on the input image; the
 //! 2·P values [state, action] tiled as constant planes; ConvLSTM2 (2·P + 12) → 24 (3×3) on
 //! concat(tile, h1); concat(h2, input image) → conv 5×5 (24 + 3) → 24 → conv 5×5 24 → 3, no
-//! activations. Driven by the shared [`rollout`](super::rollout::rollout).
+//! activations. Driven by the shared [`rollout`](crate::nn::rollout::rollout).
 
-use super::conv::{BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState};
-use super::layers::ParamStore;
-use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
+use crate::data::{Batch, Representation};
+use crate::nn::{
+    rollout, BoundConv2d, BoundConvLstmCell, Channels, Conv2d, ConvLstmCell, ConvLstmState, Mode, RecurrentCell,
+};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -28,8 +29,8 @@ const OUT_KERNEL: usize = 5;
 /// `convlstm2.conv.*`, `conv1.*`, `conv2.*`.
 pub struct Actvp {
     info: ModelInfo,
-    convlstm1: ConvLstm,
-    convlstm2: ConvLstm,
+    convlstm1: ConvLstmCell,
+    convlstm2: ConvLstmCell,
     conv1: Conv2d,
     conv2: Conv2d,
     varmap: VarMap,
@@ -41,9 +42,9 @@ impl Actvp {
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         cfg.no_options("actvp")?;
         let tile = 2 * cfg.pose_dim;
-        let mut p = ParamStore::for_config(cfg);
-        let convlstm1 = ConvLstm::new(&mut p, "convlstm1", CHANNELS, HIDDEN1, LSTM_KERNEL)?;
-        let convlstm2 = ConvLstm::new(&mut p, "convlstm2", tile + HIDDEN1, HIDDEN2, LSTM_KERNEL)?;
+        let mut p = cfg.param_store();
+        let convlstm1 = ConvLstmCell::new(&mut p, "convlstm1", CHANNELS, HIDDEN1, LSTM_KERNEL)?;
+        let convlstm2 = ConvLstmCell::new(&mut p, "convlstm2", tile + HIDDEN1, HIDDEN2, LSTM_KERNEL)?;
         let conv1 = Conv2d::new(&mut p, "conv1", HIDDEN2 + CHANNELS, HIDDEN2, OUT_KERNEL)?;
         let conv2 = Conv2d::new(&mut p, "conv2", HIDDEN2, CHANNELS, OUT_KERNEL)?;
         let info = ModelInfo {
@@ -62,8 +63,8 @@ impl Actvp {
 
 /// ACTVP's layers bound for one forward pass.
 struct ActvpCell {
-    convlstm1: BoundConvLstm,
-    convlstm2: BoundConvLstm,
+    convlstm1: BoundConvLstmCell,
+    convlstm2: BoundConvLstmCell,
     conv1: BoundConv2d,
     conv2: BoundConv2d,
 }

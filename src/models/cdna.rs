@@ -29,7 +29,7 @@
 //! the previous image (each window its own kernels, the same kernel on every colour channel:
 //! [`apply_kernels`]). The output is `mask₀·previous + mask₁·generated + Σ maskₙ₊₁·transformedₙ`;
 //! on the CPU the masks' softmax and this sum are one operation with its own gradient
-//! ([`composite_op`]), and the layer norms one each ([`super::fused::layer_norm`]).
+//! ([`crate::ops::composite`]), and the layer norms one each ([`crate::ops::norm::layer_norm`]).
 //! Finn's code zips 11 masks with the 11 layers [generated, 10 transformed] after the previous
 //! image, so its 10th transformed image is dropped; option `compositing: finn` (default)
 //! reproduces that (the 10th kernel is predicted but never used), `compositing: all` uses
@@ -43,9 +43,9 @@
 //!
 //! **ConvLSTM.** Finn's cell is TensorFlow's basic conv LSTM: one 5×5 convolution over
 //! concat(input, h) to gates i, j, f, o, c' = c·σ(f + 1) + σ(i)·tanh(j), h' = tanh(c')·σ(o).
-//! Ours ([`ConvLstm`]) splits the same convolution's outputs as i, f, o, g (g = Finn's j): a
+//! Ours ([`ConvLstmCell`]) splits the same convolution's outputs as i, f, o, g (g = Finn's j): a
 //! permutation of output channels, the same function. The constant forget bias +1 is an
-//! initialisation offset of the f slice of the bias ([`ConvLstm::with_forget_bias`]), which
+//! initialisation offset of the f slice of the bias ([`ConvLstmCell::with_forget_bias`]), which
 //! with a trainable bias gives the same function and the same Adam updates.
 //!
 //! **Padding.** TensorFlow's "SAME" padding is asymmetric for the strided layers (5×5 stride
@@ -77,17 +77,15 @@
 //! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
 //! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
 
-pub mod composite_op;
-
-use super::conv::{
-    apply_kernels, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState, ConvShape, ConvTranspose2d,
+use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use crate::data::image::CHANNELS;
+use crate::data::{Batch, Representation};
+use crate::nn::{
+    apply_kernels, rollout, rollout_scheduled, BoundConv2d, BoundConvLstmCell, BoundLinear, Channels, Conv2d,
+    ConvLstmCell, ConvLstmState, ConvShape, ConvTranspose2d, Init, LayerNorm, Linear, Mode, ParamStore, RecurrentCell,
     StridedConv2d,
 };
-use super::layers::{parse_options, BoundLinear, Init, Linear, ParamStore};
-use super::norm::LayerNorm;
-use super::rollout::{rollout, rollout_scheduled, RecurrentCell};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
-use crate::data::image::CHANNELS;
+use crate::ops::composite::composite;
 use crate::spec::LossKind;
 use candle_core::{DType, Result, Tensor, D};
 use candle_nn::VarMap;
@@ -174,7 +172,7 @@ pub fn ground_truth_probability(k: f64, step: u64) -> f64 {
 pub struct Cdna {
     info: ModelInfo,
     enc0: StridedConv2d,
-    lstms: Vec<ConvLstm>,
+    lstms: Vec<ConvLstmCell>,
     norms: Vec<LayerNorm>,
     conv2: StridedConv2d,
     conv3: StridedConv2d,
@@ -222,12 +220,12 @@ impl Cdna {
         );
         let sa = 2 * cfg.pose_dim;
         let l = LSTM_SIZE;
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let pt = Init::PyTorch;
         let mut lstms = Vec::new();
         let mut norms = Vec::new();
         let mut lstm = |p: &mut ParamStore, i: usize, input: usize| -> Result<()> {
-            lstms.push(ConvLstm::with_forget_bias(p, &format!("state{}", i + 1), input, l[i], LSTM_KERNEL, 1.0)?);
+            lstms.push(ConvLstmCell::with_forget_bias(p, &format!("state{}", i + 1), input, l[i], LSTM_KERNEL, 1.0)?);
             Ok(())
         };
         let enc0 = StridedConv2d::new(&mut p, "scale1_conv1", shape(CHANNELS, 32, 5, 2), pt)?;
@@ -396,7 +394,7 @@ pub fn normalised_kernels(raw: &Tensor, kernels: usize, k: usize) -> Result<Tens
 struct CdnaCell<'a> {
     model: &'a Cdna,
     mode: Mode,
-    lstms: Vec<BoundConvLstm>,
+    lstms: Vec<BoundConvLstmCell>,
     conv4: BoundConv2d,
     convt4: BoundConv2d,
     convt7: BoundConv2d,
@@ -453,8 +451,8 @@ impl RecurrentCell for CdnaCell<'_> {
         let transformed = apply_kernels(x, &kernels.narrow(1, 0, used)?)?; // [B, used, 3, S, S]
         let logits = self.convt7.forward_relu(&[Channels::All(&enc6)])?; // [B, used + 2, S, S]
         let candidates = Tensor::cat(&[&x.unsqueeze(1)?, &generated.unsqueeze(1)?, &transformed], 1)?;
-        let y = if super::op_path::fast(&candidates) {
-            composite_op::composite(&candidates, &logits)?
+        let y = if crate::ops::path::fast(&candidates) {
+            composite(&candidates, &logits)?
         } else {
             candidates.broadcast_mul(&softmax_channels(&logits)?.unsqueeze(2)?)?.sum(1)?
         };
@@ -480,7 +478,7 @@ impl Model for Cdna {
     /// states against the true poses p_c .. p_{c+h-1}.
     fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
         let (frames, states) = self.run(batch, Mode::Train)?;
-        let frame_loss = super::loss::horizon_loss(kind, &frames, &batch.target()?)?;
+        let frame_loss = crate::nn::loss::horizon_loss(kind, &frames, &batch.target()?)?;
         let predicted = Cdna::horizon_states(batch, &states)?;
         let truth = batch.poses.narrow(1, batch.context, batch.horizon)?.to_dtype(DType::F32)?;
         let state_loss = (predicted - truth)?.sqr()?.mean_all()?;
@@ -489,5 +487,52 @@ impl Model for Cdna {
 
     fn set_training_step(&self, step: u64) {
         self.step.store(step, Ordering::Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::softmax_channels;
+    use crate::ops::composite::composite;
+    use candle_core::{Device, Tensor, Var};
+
+    fn random(dims: &[usize], seed: u64) -> Var {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n = dims.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| crate::common::random::standard_normal(&mut rng) as f32 * 1.5 + 0.3).collect();
+        Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        let (a, b): (Vec<f32>, Vec<f32>) =
+            (a.flatten_all().unwrap().to_vec1().unwrap(), b.flatten_all().unwrap().to_vec1().unwrap());
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn composite_matches_candles_ops_values_and_gradients() {
+        let (cand, logits) = (random(&[2, 5, 3, 4, 6], 1), random(&[2, 5, 4, 6], 2));
+        let w = random(&[2, 3, 4, 6], 3); // a loss Σ w·y weighs every output differently
+        let ours = composite(cand.as_tensor(), logits.as_tensor()).unwrap();
+        let masks = softmax_channels(logits.as_tensor()).unwrap();
+        let reference = cand.as_tensor().broadcast_mul(&masks.unsqueeze(2).unwrap()).unwrap().sum(1).unwrap();
+        assert!(max_diff(&ours, &reference) < 1e-5, "values differ by {}", max_diff(&ours, &reference));
+        let g1 = (&ours * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&reference * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&cand, &logits] {
+            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert!(max_diff(a, b) < 1e-5, "gradient differs by {}", max_diff(a, b));
+        }
+    }
+
+    #[test]
+    fn composite_rejects_masks_that_do_not_fit() {
+        let (cand, logits) = (random(&[2, 5, 3, 4, 6], 1), random(&[2, 4, 4, 6], 2));
+        let err = composite(cand.as_tensor(), logits.as_tensor()).unwrap_err();
+        assert!(
+            err.to_string().contains("composite: candidates [2, 5, 3, 4, 6] and mask logits [2, 4, 4, 6]"),
+            "{err}"
+        );
     }
 }

@@ -4,8 +4,9 @@
 //! j (1-based) predicts x_{c-1} + j·s, clamped to [0, 1], the range the scaler maps the data
 //! it was fitted on. No training; not action-conditioned.
 
-use super::layers::parse_options;
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use crate::data::{Batch, Representation};
+use crate::nn::Mode;
 use candle_core::{Result, Tensor};
 use serde::Deserialize;
 

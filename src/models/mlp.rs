@@ -1,9 +1,10 @@
 //! MLP (STUDY §4): the c context frames flattened time-major → Linear(c·48 → h·48) → tanh,
 //! all h frames at once. Not action-conditioned.
 
-use super::layers::{HorizonHead, ParamStore};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::TACTILE_DIM;
+use crate::data::{Batch, Representation};
+use crate::nn::{HorizonHead, Mode};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -19,7 +20,7 @@ impl Mlp {
     /// Builds the model for `cfg.context` and `cfg.horizon`, weights drawn from `cfg.seed`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         cfg.no_options("mlp")?;
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let head = HorizonHead::new(&mut p, cfg.context * TACTILE_DIM, cfg.horizon, TACTILE_DIM)?;
         let info = ModelInfo {
             name: "mlp".into(),

@@ -1,9 +1,10 @@
 //! MLP-AC (STUDY §4): concat(all c+h poses flattened, the c context frames flattened
 //! time-major) → Linear((c+h)·P + c·48 → h·48) → tanh, all h frames at once.
 
-use super::layers::{HorizonHead, ParamStore};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::TACTILE_DIM;
+use crate::data::{Batch, Representation};
+use crate::nn::{HorizonHead, Mode};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -22,7 +23,7 @@ impl MlpAc {
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         cfg.no_options("mlp_ac")?;
         let poses = cfg.context + cfg.horizon;
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let in_dim = poses * cfg.pose_dim + cfg.context * TACTILE_DIM;
         let head = HorizonHead::new(&mut p, in_dim, cfg.horizon, TACTILE_DIM)?;
         let info = ModelInfo {

@@ -1,224 +1,24 @@
 //! Every predictor behind one trait, [`Model`], and one [`Registry`] that maps spec names to
 //! constructors. Each model lives in its own file and is registered in [`registry`]; nothing
-//! else in the crate names a concrete model.
+//! else in the crate names a concrete model. Models are written in the layers of
+//! [`crate::nn`]; the kernels they run on are in [`crate::ops`].
 
 pub mod actp;
 pub mod actvp;
 pub mod cdna;
-pub mod conv;
 mod drift;
-pub mod fast;
-pub mod fastmath;
-pub mod fused;
-pub mod layers;
-pub mod linear_op;
-pub mod loss;
-pub mod lstm_sequence;
 pub mod mlp;
 pub mod mlp_ac;
-pub mod norm;
-pub mod op_path;
+pub mod model;
 mod persistence;
 pub mod pmn;
 pub mod registry;
 mod residual;
 mod ridge;
-pub mod rollout;
 pub mod svg;
 pub mod torch_import;
 
 pub use crate::data::{Batch, Representation};
+pub use crate::nn::Mode;
+pub use model::{parse_options, ClosedFormFit, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults};
 pub use registry::{Constructor, Registry};
-
-use crate::spec::LossKind;
-use candle_core::{Device, Result, Tensor};
-use serde::{Deserialize, Serialize};
-
-/// The feature flags of the study's first table (STUDY §4).
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
-pub struct Features {
-    /// Conditioned on the robot's actions.
-    pub action_conditioned: bool,
-    /// Predicts by moving pixels (optical flow).
-    pub optical_flow: bool,
-    /// Draws random latents.
-    pub stochastic: bool,
-    /// Works on tactile images.
-    pub image: bool,
-    /// Works on the taxel vector.
-    pub linear: bool,
-    /// Has an encoder-decoder structure.
-    pub encoder_decoder: bool,
-}
-
-/// A model's study training settings (STUDY §5), before spec overrides.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
-pub struct TrainingDefaults {
-    /// Loss over the horizon predictions.
-    pub loss: LossKind,
-    /// Maximum epochs.
-    pub epochs: usize,
-    /// Adam learning rate.
-    pub learning_rate: f64,
-    /// Windows per batch.
-    pub batch_size: usize,
-}
-
-impl Default for TrainingDefaults {
-    fn default() -> Self {
-        TrainingDefaults { loss: LossKind::L1, epochs: 50, learning_rate: 1e-3, batch_size: 32 }
-    }
-}
-
-/// What a model is: the facts `list` and table 1 show.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct ModelInfo {
-    /// Registered name, as written in specs.
-    pub name: String,
-    /// Name in tables (the study's spelling, e.g. `PMN-AC`).
-    pub display_name: String,
-    /// How it sees frames.
-    pub representation: Representation,
-    /// Table 1 flags.
-    pub features: Features,
-    /// Number of trainable scalars.
-    pub parameters: usize,
-    /// Whether it can roll out past the horizon it was built for.
-    pub extends_horizon: bool,
-    /// Study training settings.
-    pub training: TrainingDefaults,
-    /// Whether the model predicts the change from the last context frame, which the harness
-    /// adds back (`options: { residual: true }`; see [`Registry::build`]).
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub residual: bool,
-}
-
-/// Whether a forward pass is for training or evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
-    /// Training: stochastic models may use the posterior, normalisation uses batch statistics.
-    Train,
-    /// Evaluation: only the context frames and the poses may be used.
-    Eval,
-}
-
-/// The windows a model fitted in closed form ([`Model::fit_closed_form`]) learns from: the
-/// cell's train windows and its validation windows, and how to batch them.
-pub struct FitWindows<'a> {
-    /// Train windows (validation ones excluded).
-    pub train: &'a [crate::data::WindowRef],
-    /// Validation windows, for choosing hyperparameters.
-    pub val: &'a [crate::data::WindowRef],
-    /// Windows per batch.
-    pub batch_size: usize,
-    /// The cell's loss, for validation scores.
-    pub loss: LossKind,
-    /// Builds the batch of some windows, in the model's representation.
-    pub make_batch: &'a dyn Fn(&[crate::data::WindowRef]) -> Result<Batch>,
-}
-
-/// What a closed-form fit ([`Model::fit_closed_form`]) did, for the record's `training`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ClosedFormFit {
-    /// The method, in words (e.g. "closed-form ridge regression").
-    pub method: String,
-    /// Whatever else the model reports of its fit (chosen hyperparameters, losses, sizes).
-    #[serde(flatten)]
-    pub details: serde_json::Map<String, serde_json::Value>,
-}
-
-/// Everything a constructor needs to build a model for one cell.
-#[derive(Debug, Clone)]
-pub struct ModelConfig {
-    /// Context frames c.
-    pub context: usize,
-    /// Predicted frames h.
-    pub horizon: usize,
-    /// Values per pose (6, or 9 with `angles: sincos`).
-    pub pose_dim: usize,
-    /// Seed for weight initialisation and sampling.
-    pub seed: u64,
-    /// Where tensors live.
-    pub device: Device,
-    /// Model-specific options from the spec (`models[i].options`).
-    pub options: serde_yaml_ng::Mapping,
-}
-
-impl ModelConfig {
-    /// An error naming `model` and the option when the spec gives options to a model that
-    /// takes none (a misspelt or misplaced key is never silently ignored).
-    pub fn no_options(&self, model: &str) -> anyhow::Result<()> {
-        let Some(key) = self.options.keys().next() else { return Ok(()) };
-        let key = key.as_str().map_or_else(|| format!("{key:?}"), str::to_string);
-        anyhow::bail!("options of model {model}: unknown option `{key}`: {model} takes no options")
-    }
-
-    /// The study's configuration: c = 10, h = 10, 6-D poses, seed 42, CPU.
-    pub fn study() -> Self {
-        ModelConfig {
-            context: 10,
-            horizon: 10,
-            pose_dim: 6,
-            seed: 42,
-            device: Device::Cpu,
-            options: Default::default(),
-        }
-    }
-}
-
-/// A tactile predictor: from a window's context frames and all its poses to the horizon.
-pub trait Model: Send + Sync {
-    /// What the model is.
-    fn info(&self) -> &ModelInfo;
-
-    /// Predicts the `h` horizon frames of every window: `[B, h, ...]` in the model's
-    /// representation. In [`Mode::Eval`] it must not read the horizon frames of `batch`.
-    fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor>;
-
-    /// Sample `sample` (0, 1, ...) of a stochastic model's predictions, shaped as
-    /// [`Model::forward`]'s; the same `sample` of the same window always gives the same
-    /// values. Deterministic models ignore `sample` (the default calls `forward`).
-    fn forward_sample(&self, batch: &Batch, mode: Mode, sample: u64) -> Result<Tensor> {
-        let _ = sample;
-        self.forward(batch, mode)
-    }
-
-    /// The trainable variables, or `None` for a model that needs no training.
-    fn varmap(&self) -> Option<&candle_nn::VarMap> {
-        None
-    }
-
-    /// Fits a model that learns without gradient steps (a closed-form solution) on
-    /// `windows`; returns what it did, for the record (`training`). `None` (the default): the
-    /// model is not fitted so. The fitted values live in [`Model::fitted_vars`].
-    fn fit_closed_form(&self, windows: &FitWindows) -> Option<anyhow::Result<ClosedFormFit>> {
-        let _ = windows;
-        None
-    }
-
-    /// The variables a closed-form fit sets (saved with the cell like trained weights, and
-    /// loaded back by the streaming predictor); `None` for other models.
-    fn fitted_vars(&self) -> Option<&candle_nn::VarMap> {
-        None
-    }
-
-    /// The scalar the trainer minimises on one batch. By default `kind` over the horizon
-    /// predictions of a [`Mode::Train`] forward pass; a model whose objective differs (a KL
-    /// term, every rollout step) overrides it.
-    fn training_loss(&self, batch: &Batch, kind: LossKind) -> Result<Tensor> {
-        loss::horizon_loss(kind, &self.forward(batch, Mode::Train)?, &batch.target()?)
-    }
-
-    /// Tells the model how many optimiser steps training has taken before the next batch
-    /// (the trainer calls it before every batch, counting across resumed sessions). Models
-    /// whose training depends on it (CDNA's scheduled sampling) keep it; others ignore it.
-    fn set_training_step(&self, _step: u64) {}
-
-    /// A dedicated inference path for a recurrent model driven by the shared rollout: its
-    /// step on plain f32 buffers, with a copy of the current weights
-    /// ([`fast::FastRecurrent`]). `None` (the default): the model is served through
-    /// [`Model::forward`].
-    fn fast_recurrent(&self) -> Option<anyhow::Result<Box<dyn fast::FastRecurrent>>> {
-        None
-    }
-}

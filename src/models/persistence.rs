@@ -1,7 +1,9 @@
 //! Persistence: predicts the last context frame for every horizon step. No training; the
 //! floor every model must beat.
 
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use crate::data::{Batch, Representation};
+use crate::nn::Mode;
 use candle_core::{Result, Tensor};
 
 /// The persistence baseline.

@@ -6,15 +6,15 @@
 //! tiled as 8×8 planes first, 2·P + 32 → 32); upconv1 32 → 32 ReLU, nearest ×2;
 //! concat(out1, ·) 64 → upconv2 → 32 ReLU, nearest ×2; outconv 32 → 3, tanh = the motion
 //! map M; the prediction is M + x_i (PMN, PMN-AC) or M alone (PMN-AC-NA). All kernels 3×3.
-//! Driven by the shared [`rollout`](super::rollout::rollout).
+//! Driven by the shared [`rollout`](crate::nn::rollout::rollout).
 
-use super::conv::{
-    max_pool2, upsample_nearest2, BoundConv2d, BoundConvLstm, Channels, Conv2d, ConvLstm, ConvLstmState,
-};
-use super::layers::ParamStore;
-use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
+use crate::data::{Batch, Representation};
+use crate::nn::{
+    max_pool2, rollout, upsample_nearest2, BoundConv2d, BoundConvLstmCell, Channels, Conv2d, ConvLstmCell,
+    ConvLstmState, Mode, RecurrentCell,
+};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -73,8 +73,8 @@ pub struct Pmn {
     variant: PmnVariant,
     conv1: Conv2d,
     conv2: Conv2d,
-    convlstm1: ConvLstm,
-    convlstm2: ConvLstm,
+    convlstm1: ConvLstmCell,
+    convlstm2: ConvLstmCell,
     upconv1: Conv2d,
     upconv2: Conv2d,
     outconv: Conv2d,
@@ -87,11 +87,11 @@ impl Pmn {
     pub fn new(cfg: &ModelConfig, variant: PmnVariant) -> anyhow::Result<Self> {
         cfg.no_options(variant.name())?;
         let tile = if variant.action_conditioned() { 2 * cfg.pose_dim } else { 0 };
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let conv1 = Conv2d::new(&mut p, "conv1", CHANNELS, 32, KERNEL)?;
         let conv2 = Conv2d::new(&mut p, "conv2", 32, 64, KERNEL)?;
-        let convlstm1 = ConvLstm::new(&mut p, "convlstm1", 64, 32, KERNEL)?;
-        let convlstm2 = ConvLstm::new(&mut p, "convlstm2", tile + 32, 32, KERNEL)?;
+        let convlstm1 = ConvLstmCell::new(&mut p, "convlstm1", 64, 32, KERNEL)?;
+        let convlstm2 = ConvLstmCell::new(&mut p, "convlstm2", tile + 32, 32, KERNEL)?;
         let upconv1 = Conv2d::new(&mut p, "upconv1", 32, 32, KERNEL)?;
         let upconv2 = Conv2d::new(&mut p, "upconv2", 64, 32, KERNEL)?;
         let outconv = Conv2d::new(&mut p, "outconv", 32, CHANNELS, KERNEL)?;
@@ -130,8 +130,8 @@ struct PmnCell {
     variant: PmnVariant,
     conv1: BoundConv2d,
     conv2: BoundConv2d,
-    convlstm1: BoundConvLstm,
-    convlstm2: BoundConvLstm,
+    convlstm1: BoundConvLstmCell,
+    convlstm2: BoundConvLstmCell,
     upconv1: BoundConv2d,
     upconv2: BoundConv2d,
     outconv: BoundConv2d,

@@ -1,6 +1,6 @@
 //! The one place that names concrete models: spec names → constructors.
 
-use super::{Model, ModelConfig};
+use super::model::{Model, ModelConfig};
 use crate::spec::{not_registered_reason, residual_option, STUDY_MODELS};
 
 /// Builds a model for one cell of a study.

@@ -10,7 +10,9 @@
 //! CDNA's every-step loss, keeps it, on those changes), so that the loss of f against the
 //! changes is the loss of x̂ against the frames.
 
-use super::{Batch, Mode, Model, ModelInfo};
+use super::model::{Model, ModelInfo};
+use crate::data::Batch;
+use crate::nn::Mode;
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 

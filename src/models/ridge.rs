@@ -12,11 +12,12 @@
 //! the loss of the train windows when there are none; the first of equal ones) is kept.
 //! Prediction: x_{c−1} + (features · W) per horizon step. Before fitting W = 0: persistence.
 
-use super::layers::parse_options;
-use super::{
-    Batch, ClosedFormFit, Features, FitWindows, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults,
+use super::model::{
+    parse_options, ClosedFormFit, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults,
 };
 use crate::data::TACTILE_DIM;
+use crate::data::{Batch, Representation};
+use crate::nn::Mode;
 use crate::spec::LossKind;
 use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::VarMap;
@@ -95,7 +96,7 @@ impl Ridge {
         for chunk in windows.chunks(w.batch_size.max(1)) {
             let batch = (w.make_batch)(chunk)?;
             let pred = self.forward(&batch, Mode::Eval)?;
-            let loss = super::loss::horizon_loss(w.loss, &pred, &batch.target()?)?.to_scalar::<f32>()?;
+            let loss = crate::nn::loss::horizon_loss(w.loss, &pred, &batch.target()?)?.to_scalar::<f32>()?;
             sum += loss as f64 * chunk.len() as f64;
             n += chunk.len();
         }

@@ -55,14 +55,14 @@
 //! in it): each epoch's reshuffled batches draw fresh noise, and a resumed run draws what an
 //! uninterrupted one would.
 
-use super::conv::{ConvShape, ConvTranspose2d, StridedConv2d};
-use super::layers::{
-    parse_options, standard_normal, BoundLinear, BoundLstm, Init, Linear, Lstm, LstmState, ParamStore,
-};
-use super::norm::{BatchNorm, BatchStats};
-use super::rollout::{rollout, RecurrentCell};
-use super::{Batch, Features, Mode, Model, ModelConfig, ModelInfo, Representation, TrainingDefaults};
+use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use crate::common::random::standard_normal;
 use crate::data::image::CHANNELS;
+use crate::data::{Batch, Representation};
+use crate::nn::{
+    rollout, BatchNorm, BatchStats, BoundLinear, BoundLstm, ConvShape, ConvTranspose2d, Init, Linear, Lstm, LstmState,
+    Mode, ParamStore, RecurrentCell, StridedConv2d,
+};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -138,7 +138,7 @@ impl Act {
     fn apply(self, x: &Tensor) -> Result<Tensor> {
         match self {
             // max(x, 0) − 0.2·max(−x, 0): leaky ReLU from ops with gradients.
-            Act::Leaky if super::op_path::fast(x) => super::fused::leaky_relu(x, LEAK as f32),
+            Act::Leaky if crate::ops::path::fast(x) => crate::ops::norm::leaky_relu(x, LEAK as f32),
             Act::Leaky => x.relu()? - (x.neg()?.relu()? * LEAK)?,
             Act::Tanh => x.tanh(),
             Act::Sigmoid => candle_nn::ops::sigmoid(x),
@@ -394,7 +394,7 @@ impl Svg {
     /// `cfg.seed` in the study's order: frame predictor, posterior, prior, encoder, decoder.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         let options: SvgOptions = parse_options(cfg, "svg")?;
-        let mut p = ParamStore::for_config(cfg);
+        let mut p = cfg.param_store();
         let frame_predictor =
             LstmStack::new(&mut p, "frame_predictor", G_DIM + Z_DIM + 2 * cfg.pose_dim, PREDICTOR_LAYERS)?;
         let predictor_out = Linear::with_init(&mut p, "frame_predictor.output.0", RNN_SIZE, G_DIM, INIT)?;
@@ -638,7 +638,7 @@ impl Model for Svg {
         let (pred, kl) = self.teacher_forced(batch)?;
         let t = batch.context + batch.horizon;
         let target = batch.frames.narrow(1, 1, t - 1)?;
-        let recon = (super::loss::horizon_loss(kind, &pred, &target)? * (t - 1) as f64)?;
+        let recon = (crate::nn::loss::horizon_loss(kind, &pred, &target)? * (t - 1) as f64)?;
         recon + (kl * (BETA / batch.len() as f64))?
     }
 }

@@ -6,7 +6,7 @@
 //! PyTorch's (`lstm1.weight_ih_l0`, `fc1.bias`, ...); a `module.` prefix on every name (a model
 //! saved from `nn.DataParallel`) is dropped.
 
-use super::Model;
+use super::model::Model;
 use anyhow::Context;
 use candle_core::Tensor;
 use std::collections::BTreeMap;

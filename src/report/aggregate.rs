@@ -1,7 +1,7 @@
 //! From per-trial scores to table cells: mean over a group's trials per (model, seed), then
 //! mean ± standard deviation over seeds.
 
-use crate::data::Role;
+use crate::data::splits::Role;
 use crate::eval::{StepScores, TrialScore};
 use crate::record::{Manifest, ResultRecord};
 use std::collections::BTreeMap;

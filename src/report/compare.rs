@@ -18,7 +18,7 @@
 //! pairs as the units, as a user comparing two models over seeds and trials does.
 
 use super::aggregate::{Metric, Space};
-use crate::data::Role;
+use crate::data::splits::Role;
 use crate::eval::StepScores;
 use crate::record::ResultRecord;
 use rand::{RngExt, SeedableRng};
@@ -199,7 +199,7 @@ fn values(records: &[&ResultRecord], o: &CompareOptions) -> anyhow::Result<Value
 
 /// Compares two models of the results folder `dir`.
 pub fn compare_dir(dir: &Path, o: &CompareOptions) -> anyhow::Result<Comparison> {
-    let results = super::load_results(dir)?;
+    let results = super::results::load_results(dir)?;
     compare(&results.records, o)
 }
 

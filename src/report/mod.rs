@@ -6,33 +6,21 @@ pub mod compare;
 mod figures;
 pub mod plot;
 mod render;
+mod results;
 mod slip;
 mod sweep;
+mod table;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
 pub use render::{detect_terminal_width, render, terminal_fit};
+pub use results::{load_results, Results};
+pub use table::Table;
 
-use crate::record::{GroundTruthRecord, Manifest, ResultRecord, SweepManifest};
+use crate::record::SweepManifest;
 use crate::recovery;
 use crate::spec::{FigureSpec, Format};
-use serde::Serialize;
 use std::path::Path;
-
-/// A rendered-independent table: title, column headers, rows of formatted cells, caption.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Table {
-    /// Identifier, e.g. `1` or `3b`; CSV files are named `table<id>.csv`.
-    pub id: String,
-    /// Title line.
-    pub title: String,
-    /// Column headers.
-    pub header: Vec<String>,
-    /// Rows of cells.
-    pub rows: Vec<Vec<String>>,
-    /// What the numbers are and how they were computed.
-    pub caption: String,
-}
 
 /// Builds every table from a manifest, its records and its ground-truth slip records.
 pub fn build_tables(results: &Results) -> Vec<Table> {
@@ -40,38 +28,6 @@ pub fn build_tables(results: &Results) -> Vec<Table> {
         tables::all(&results.manifest, &Summary::new(&results.manifest, &results.records), &results.records);
     tables.extend(slip::table(&results.manifest, &results.records, &results.ground_truth));
     tables
-}
-
-/// Everything a results folder holds.
-pub struct Results {
-    /// The run's manifest.
-    pub manifest: Manifest,
-    /// One record per cell.
-    pub records: Vec<ResultRecord>,
-    /// The ground-truth slip forests, one per fold.
-    pub ground_truth: Vec<GroundTruthRecord>,
-}
-
-/// Reads a results folder's manifest and records. A damaged file is an error naming it and
-/// the command that recovers it ([`crate::recovery`]).
-pub fn load_results(dir: &Path) -> anyhow::Result<Results> {
-    let manifest = recovery::read_manifest(dir)?;
-    let records = manifest
-        .records
-        .iter()
-        .enumerate()
-        .map(|(i, r)| ResultRecord::read(&dir.join(r)).map_err(|e| recovery::cell_recovery(e, dir, &manifest, i)))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let output_dir = Some(manifest.spec.output.dir.clone());
-    let ground_truth = manifest
-        .ground_truth
-        .iter()
-        .map(|r| {
-            GroundTruthRecord::read(&dir.join(r))
-                .map_err(|e| recovery::run_recovery(e, dir, &manifest.spec_name, output_dir.as_deref()))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    Ok(Results { manifest, records, ground_truth })
 }
 
 /// Whether `dir` is the folder of a label-sensitivity study (it holds `sweep.json`).

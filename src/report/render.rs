@@ -1,6 +1,6 @@
 //! Rendering tables as terminal text, Markdown, CSV, LaTeX and JSON.
 
-use super::Table;
+use super::table::Table;
 use crate::spec::Format;
 use comfy_table::{
     presets::{UTF8_FULL, UTF8_FULL_CONDENSED},

@@ -4,7 +4,7 @@
 //! scored (f1, s1, s2, Score); with several seeds an object's values are the mean over seeds.
 //! The table shows the mean over test objects and, for the score, the worst and best object.
 
-use super::Table;
+use super::table::Table;
 use crate::record::{GroundTruthRecord, Manifest, ResultRecord};
 use crate::slip::SlipCounts;
 use crate::slip::{SlipResult, SlipTrace};

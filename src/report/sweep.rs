@@ -5,7 +5,7 @@
 
 use super::plot::{LineChart, Series, PALETTE};
 use super::slip::{fmt, rows, spread, GROUND_TRUTH};
-use super::Table;
+use super::table::Table;
 use crate::record::{SweepManifest, SweepSetting};
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -50,7 +50,7 @@ fn collect(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<(Vec<String>,
     let mut models: Vec<String> = Vec::new();
     let mut per_setting = Vec::new();
     for s in &manifest.settings {
-        let results = super::load_results(&dir.join(&s.dir))?;
+        let results = super::results::load_results(&dir.join(&s.dir))?;
         let rows = rows(&results.manifest, &results.records, &results.ground_truth);
         for r in rows.iter().filter(|r| r.label != GROUND_TRUTH) {
             if !models.contains(&r.label) {

@@ -2,8 +2,8 @@
 
 use super::aggregate::{Draw, Metric, Space, Stat, Steps, Summary};
 use super::compare::{self, CompareOptions, Split};
-use super::Table;
-use crate::data::Role;
+use super::table::Table;
+use crate::data::splits::Role;
 use crate::eval::TrialScore;
 use crate::record::{Manifest, ResultRecord};
 

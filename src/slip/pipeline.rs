@@ -3,9 +3,12 @@
 //! the per-trial counts of the score. Alignment as in the module docs of [`crate::slip`].
 
 use super::features::push_features;
-use super::{ForestSpec, SlipCounts, SlipFeatures, SlipForest, SlipForestParams, SlipResult, SlipTrace, SlipTrial};
-use crate::data::{Role, TACTILE_DIM};
+use super::forest::{SlipForest, SlipForestParams};
+use super::results::{SlipResult, SlipTrace, SlipTrial};
+use super::score::SlipCounts;
+use crate::data::{splits::Role, TACTILE_DIM};
 use crate::eval::Scored;
+use crate::spec::{ForestSpec, SlipFeatures};
 use linfa::prelude::{Fit, Predict};
 use ndarray::{Array1, Array2};
 

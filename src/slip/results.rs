@@ -1,8 +1,8 @@
 //! What slip prediction writes into a result record: counts per test trial, scores per
 //! horizon, alarms over time.
 
-use super::SlipCounts;
-use crate::data::Role;
+use super::score::SlipCounts;
+use crate::data::splits::Role;
 use serde::{Deserialize, Serialize};
 
 /// The slip counts of one test trial.

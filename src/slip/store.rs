@@ -11,10 +11,11 @@
 //! u32 `[trees]`; metadata `forest` and `features`, JSON. Files written before trees were
 //! kept have only the samples: [`load_forest`] refits those (seconds).
 
+use super::forest::SlipForest;
 use super::pipeline::Samples;
 use super::trees::{TreeArrays, Trees};
-use super::{ForestSpec, SlipFeatures, SlipForest};
 use crate::common::tensors::{load_tensors_of, save_tensors};
+use crate::spec::{ForestSpec, SlipFeatures};
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;

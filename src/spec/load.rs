@@ -1,6 +1,6 @@
 //! Reading a spec file: YAML → [`Spec`], with errors that name the file, line and key.
 
-use super::Spec;
+use super::schema::Spec;
 use std::fmt;
 use std::path::Path;
 

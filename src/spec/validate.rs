@@ -1,6 +1,7 @@
 //! Value checks on a parsed spec; each error names the key path and what was expected.
 
-use super::{DataSource, Spec, SpecError};
+use super::load::SpecError;
+use super::schema::{DataSource, Spec, TrainingOverrides};
 
 /// The spec names of the study's nine models (STUDY §4). A spec naming one that a build does
 /// not register (a plugin build that registers only some) runs the others and says so.
@@ -63,7 +64,7 @@ fn check_name(spec: &Spec, f: &mut Findings) {
     if spec.name.is_empty() || !spec.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
         f.err("name", format!("must be a non-empty name of letters, digits, '-', '_' or '.', got {:?}", spec.name));
     }
-    if spec.name == super::WEIGHTS_DIR && spec.output.weights.is_none() {
+    if spec.name == super::schema::WEIGHTS_DIR && spec.output.weights.is_none() {
         f.err(
             "name",
             format!(
@@ -251,7 +252,7 @@ fn check_evaluation(spec: &Spec, f: &mut Findings) {
 /// The device, the Slurm settings and the output formats.
 fn check_device_and_output(spec: &Spec, f: &mut Findings) {
     if let Some(device) = &spec.device {
-        match super::parse_device(device) {
+        match super::schema::parse_device(device) {
             Err(message) => f.err("device", message),
             Ok(Some(n)) if !cfg!(feature = "cuda") => f.err(
                 "device",
@@ -284,7 +285,7 @@ fn check_device_and_output(spec: &Spec, f: &mut Findings) {
 }
 
 /// Training overrides at `path` (`training` or a model's `training`).
-fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &super::TrainingOverrides) {
+fn check_overrides(err: &mut impl FnMut(&str, String), path: &str, o: &TrainingOverrides) {
     if let Some(e) = o.epochs {
         if e < 1 {
             err(&format!("{path}.epochs"), format!("must be >= 1, got {e}"));

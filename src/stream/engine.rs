@@ -2,7 +2,7 @@
 //! (and the planned poses) to the h predicted frames, equal to batch evaluation of the window
 //! that ends at the newest frame.
 //!
-//! Batch evaluation ([`crate::models::rollout`]) starts the recurrent state at zero in every
+//! Batch evaluation ([`crate::nn::rollout`]) starts the recurrent state at zero in every
 //! window. [`Staggered`] keeps the windows that are still reading their context as a batch of
 //! staggered states: when frame x_t arrives, every open window takes its step on x_{t-1}
 //! (action p_t, now measured) in one batched step, a new zero-state window opens at t-1, and
@@ -15,8 +15,8 @@
 use crate::data::image::image_to_taxels;
 use crate::data::windows::build_batch;
 use crate::data::{ScaledTrial, WindowRef, TACTILE_DIM};
-use crate::models::fast::FastRecurrent;
 use crate::models::{Mode, Model, Representation};
+use crate::nn::fast::FastRecurrent;
 use candle_core::Device;
 use std::collections::VecDeque;
 use std::sync::Arc;

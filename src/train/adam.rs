@@ -8,7 +8,7 @@
 //! place and reads the gradient where it lies (no copies); a variable of at least
 //! 4·[`PARALLEL_CHUNK`] values is updated in chunks of that size on rayon's threads. The
 //! update is element-wise, so the values do not depend on the thread count. On another device
-//! (or with the composed path forced, [`crate::models::op_path`]) the moments stay on the
+//! (or with the composed path forced, [`crate::ops::path`]) the moments stay on the
 //! device and the same formulas run as tensor operations, so a GPU step copies nothing to the
 //! host.
 
@@ -96,7 +96,7 @@ impl InplaceOp2 for HostUpdate<'_> {
     }
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
-        let g = crate::models::layers::cpu_f32(s2, l2, self.name())?;
+        let g = crate::ops::storage::cpu_f32(s2, l2, self.name())?;
         let (CpuStorage::F32(theta), Some((a, b))) = (s1, l1.contiguous_offsets()) else {
             candle_core::bail!("adam-update: contiguous f32 parameters only")
         };
@@ -114,7 +114,7 @@ impl Moments {
     /// Zero moments for `var`, where its update runs.
     fn zeros(var: &Var) -> Result<Self> {
         let n = var.elem_count();
-        Ok(if crate::models::op_path::fast(var.as_tensor()) {
+        Ok(if crate::ops::path::fast(var.as_tensor()) {
             Moments::Host { m: vec![0.0; n], v: vec![0.0; n] }
         } else {
             Moments::Device { m: var.as_tensor().zeros_like()?, v: var.as_tensor().zeros_like()? }

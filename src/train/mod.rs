@@ -501,7 +501,7 @@ pub fn validation_loss(
     for chunk in windows.chunks(batch_size) {
         let batch = make_batch(chunk)?;
         let pred = model.forward(&batch, Mode::Eval)?;
-        let loss = crate::models::loss::horizon_loss(kind, &pred, &batch.target()?)?;
+        let loss = crate::nn::loss::horizon_loss(kind, &pred, &batch.target()?)?;
         sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
         n += chunk.len();
     }

@@ -1,6 +1,6 @@
 //! A fully connected layer, y = x·Wᵀ + b, as one CPU operation with a hand-written gradient.
 //!
-//! Composed from candle's operations (as [`super::layers::BoundLinear`] runs it on other
+//! Composed from candle's operations (as [`BoundLinear`](crate::nn::BoundLinear) runs it on other
 //! devices), the layer is a product with the transposed view Wᵀ and a broadcast addition.
 //! Its backward pass then computes the input's gradient even when the input is data (the
 //! MLPs' context frames: a product as large as the forward one, for nothing), and gets W's
@@ -13,8 +13,8 @@
 //! input gradient and the bias gradient (summed over the batch in order) are those of the
 //! composed layer, and W's gradient sums the same products in the same order.
 
-use super::conv::{gemm_into, Mat};
-use super::layers::{cpu_f32, with_f32};
+use super::gemm::{gemm_into, Mat};
+use super::storage::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 /// The most multiply-adds (batch · in · out) for which the layer runs as this operation:

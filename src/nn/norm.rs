@@ -1,6 +1,6 @@
 //! Normalisation layers built from primitive candle ops, so that every parameter gets a
 //! gradient (candle_nn's `LayerNorm` returns none, a trap measured in candle 0.11). On the
-//! CPU both take one fused operation of [`super::fused`] instead (for batch norm: when it
+//! CPU both take one fused operation of [`crate::ops::norm`] instead (for batch norm: when it
 //! normalises with the batch's statistics), the same function with its own gradients.
 //!
 //! - [`BatchNorm`]: PyTorch's `nn.BatchNorm2d` / `BatchNorm1d` (statistics over every dimension
@@ -9,8 +9,10 @@
 //! - [`LayerNorm`]: normalisation over every dimension but the batch (dim 0), with a
 //!   per-channel scale and shift, as TensorFlow's `layer_norm` on NHWC images (CDNA's).
 
-use super::layers::{weight_for, with_f32, Init, ParamStore};
-use super::Mode;
+use super::mode::{weight_for, Mode};
+use super::param::{Init, ParamStore};
+use crate::ops::storage::with_f32;
+use crate::ops::{norm, path};
 use candle_core::{Result, Tensor, Var};
 
 /// How a [`BatchNorm`] normalises in a forward pass.
@@ -82,7 +84,7 @@ impl BatchNorm {
         if n < 2 && stats == BatchStats::Batch {
             candle_core::bail!("batch norm with batch statistics needs more than one value per channel, got {dims:?}");
         }
-        if stats != BatchStats::Running && super::op_path::fast(x) {
+        if stats != BatchStats::Running && path::fast(x) {
             return self.forward_fused(x, n, stats, mode);
         }
         let (mean, var) = match stats {
@@ -107,16 +109,16 @@ impl BatchNorm {
     }
 
     /// [`BatchNorm::forward`] with the batch's statistics (`n` values per channel) as one CPU
-    /// operation ([`super::fused::batch_norm`]).
+    /// operation ([`norm::batch_norm`]).
     fn forward_fused(&self, x: &Tensor, n: usize, stats: BatchStats, mode: Mode) -> Result<Tensor> {
         let (b, c) = (x.dims()[0], self.channels);
-        let (mean, var) = with_f32([x], |[v]| super::fused::channel_stats(v, b, c, n / b))?;
+        let (mean, var) = with_f32([x], |[v]| norm::channel_stats(v, b, c, n / b))?;
         if stats == BatchStats::Batch {
             let dev = x.device();
             self.update_running(&Tensor::new(mean.as_slice(), dev)?, &Tensor::new(var.as_slice(), dev)?, n)?;
         }
         let (gamma, beta) = (weight_for(&self.weight, mode), weight_for(&self.bias, mode));
-        super::fused::batch_norm(x, &gamma, &beta, mean, &var, self.eps)
+        norm::batch_norm(x, &gamma, &beta, mean, &var, self.eps)
     }
 
     /// running ← (1 − momentum)·running + momentum·batch, the variance made unbiased (n/(n−1)).
@@ -155,13 +157,8 @@ impl LayerNorm {
         if dims.len() < 2 || dims[1] != self.channels {
             candle_core::bail!("layer norm over {} channels got an input of shape {dims:?}", self.channels);
         }
-        if super::op_path::fast(x) {
-            return super::fused::layer_norm(
-                x,
-                &weight_for(&self.weight, mode),
-                &weight_for(&self.bias, mode),
-                self.eps,
-            );
+        if path::fast(x) {
+            return norm::layer_norm(x, &weight_for(&self.weight, mode), &weight_for(&self.bias, mode), self.eps);
         }
         let flat = x.flatten_from(1)?; // [B, n]
         let mean = flat.mean_keepdim(1)?;

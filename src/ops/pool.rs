@@ -1,8 +1,8 @@
 //! 2×2 max-pooling and nearest ×2 upsampling with their backward passes (PMN family): own
 //! CPU kernels, and compositions of candle's reshape, broadcast and max off the fast path
-//! ([`crate::models::op_path`]).
+//! ([`crate::ops::path`]).
 
-use super::{cpu_values, storage_values};
+use super::storage::{cpu_f32, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -49,7 +49,7 @@ impl CustomOp1 for MaxPool2 {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, h, w) = planes(l.dims(), "max_pool2")?;
         let (oh, ow) = (h / 2, w / 2);
-        let x = cpu_values(s, l)?;
+        let x = cpu_f32(s, l, "pool")?;
         let mut out = vec![0f32; n * oh * ow];
         out.par_chunks_mut((oh * ow).max(1)).enumerate().for_each(|(p, out_p)| {
             let plane = &x[p * h * w..][..h * w];
@@ -64,8 +64,8 @@ impl CustomOp1 for MaxPool2 {
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (n, h, w) = planes(arg.dims(), "max_pool2")?;
         let (oh, ow) = (h / 2, w / 2);
-        values!(x = arg);
-        values!(dy = grad);
+        values!(x = arg, "pool");
+        values!(dy = grad, "pool");
         let mut dx = vec![0f32; n * h * w];
         dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dx_p)| {
             let plane = &x[p * h * w..][..h * w];
@@ -96,7 +96,7 @@ fn sel(on: bool, d: f32) -> f32 {
 /// 2×2 max-pooling with stride 2 of `[B, C, H, W]` → `[B, C, H/2, W/2]`, PyTorch's
 /// `nn.MaxPool2d(2, stride=2)`.
 pub fn max_pool2(x: &Tensor) -> Result<Tensor> {
-    if crate::models::op_path::fast(x) {
+    if super::path::fast(x) {
         return x.contiguous()?.apply_op1(MaxPool2);
     }
     // The maximum of each 2×2 window as two reductions over a [B, C, H/2, 2, W/2, 2] view; a
@@ -116,7 +116,7 @@ impl CustomOp1 for UpsampleNearest2 {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, h, w) = planes(l.dims(), "upsample_nearest2")?;
-        let x = cpu_values(s, l)?;
+        let x = cpu_f32(s, l, "pool")?;
         let mut out = vec![0f32; n * 4 * h * w];
         out.par_chunks_mut((4 * h * w).max(1)).enumerate().for_each(|(p, out_p)| {
             let plane = &x[p * h * w..][..h * w];
@@ -135,7 +135,7 @@ impl CustomOp1 for UpsampleNearest2 {
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (n, h, w) = planes(arg.dims(), "upsample_nearest2")?;
-        values!(dy = grad);
+        values!(dy = grad, "pool");
         let mut dx = vec![0f32; n * h * w];
         dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dx_p)| {
             let dy_p = &dy[p * 4 * h * w..][..4 * h * w];
@@ -153,7 +153,7 @@ impl CustomOp1 for UpsampleNearest2 {
 /// Nearest-neighbour ×2 upsampling of `[B, C, H, W]` → `[B, C, 2H, 2W]`, PyTorch's
 /// `nn.Upsample(scale_factor=2)`.
 pub fn upsample_nearest2(x: &Tensor) -> Result<Tensor> {
-    if crate::models::op_path::fast(x) {
+    if super::path::fast(x) {
         return x.contiguous()?.apply_op1(UpsampleNearest2);
     }
     // Each value broadcast over a 2×2 block: [B, C, H, 1, W, 1] → [B, C, H, 2, W, 2].

@@ -15,7 +15,7 @@
 //! work is split over channels or batch items, never inside a sum. Other devices (and
 //! `TACTILE_COMPOSED_OPS=1`) take the composed form ([`super::op_path`]).
 
-use super::layers::{cpu_f32, with_f32};
+use super::storage::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -313,7 +313,7 @@ mod tests {
         use rand::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n = dims.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| super::super::layers::standard_normal(&mut rng) as f32 * 1.5 + 0.3).collect();
+        let v: Vec<f32> = (0..n).map(|_| crate::common::random::standard_normal(&mut rng) as f32 * 1.5 + 0.3).collect();
         Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
     }
 

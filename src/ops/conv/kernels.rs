@@ -1,110 +1,11 @@
-//! The raw f32 kernels behind the convolution ops: patch matrices (im2col), the matrix
-//! multiply, constant planes, ConvLSTM gates and the vectorised exponential they use.
+//! The raw f32 kernels behind the convolution ops: patch matrices (im2col), constant planes
+//! and the ConvLSTM gates.
 
-use crate::models::fastmath::exp;
-use gemm::Parallelism;
-use rayon::prelude::*;
-use std::cell::RefCell;
+use crate::ops::fastmath::{sigmoid, tanh};
 use std::mem::MaybeUninit;
 
 /// Patch-matrix size (f32 values) above which im2col works in chunks of image rows.
 pub(super) const COLS_BUDGET: usize = 1 << 17;
-
-/// A strided read-only matrix view: element (i, j) at `data[i·rs + j·cs]`.
-#[derive(Clone, Copy)]
-pub(crate) struct Mat<'a> {
-    pub data: &'a [f32],
-    pub rs: usize,
-    pub cs: usize,
-}
-
-/// `dst[m×n] (row stride dst_rs) = [dst +] lhs[m×k] · rhs[k×n]`, bounds checked, on the
-/// calling thread.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn gemm_into(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: Mat,
-    rhs: Mat,
-) {
-    gemm_with(m, n, k, dst, dst_rs, accumulate, lhs, rhs, Parallelism::None)
-}
-
-/// [`gemm_into`] with gemm's `parallelism`. On rayon's threads gemm splits the output into
-/// blocks and sums each value in the same order as on one thread, so the bits do not depend
-/// on the thread count.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_with(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: Mat,
-    rhs: Mat,
-    parallelism: Parallelism,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    assert!((m - 1) * dst_rs + n <= dst.len(), "gemm: destination too small");
-    if k == 0 {
-        if !accumulate {
-            (0..m).for_each(|i| dst[i * dst_rs..i * dst_rs + n].fill(0.0));
-        }
-        return;
-    }
-    assert!((m - 1) * lhs.rs + (k - 1) * lhs.cs < lhs.data.len(), "gemm: lhs too small");
-    assert!((k - 1) * rhs.rs + (n - 1) * rhs.cs < rhs.data.len(), "gemm: rhs too small");
-    // SAFETY: every index the multiply touches lies inside the slices (checked above), and
-    // `dst` is borrowed mutably, so nothing else reads or writes it meanwhile.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        )
-    }
-}
-
-thread_local! {
-    /// Per-thread working buffers of the kernels, lent out by [`with_scratch`].
-    static SCRATCH: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
-}
-
-/// Runs `f` on a scratch buffer of `len` values (contents unspecified) lent by this thread's
-/// pool; calls may nest, and a thread may run other work meanwhile (rayon work stealing
-/// inside a parallel matrix multiply).
-pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut buf = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
-    if buf.len() < len {
-        buf.resize(len, 0.0);
-    }
-    let result = f(&mut buf[..len]);
-    SCRATCH.with(|s| s.borrow_mut().push(buf));
-    result
-}
 
 /// Image-row ranges `[y0, y1)` of near-equal height: as many ranges as chunks of
 /// `min_rows` rows need, or more where the patch matrices (`patch` values per pixel, `w`
@@ -229,23 +130,6 @@ pub(super) fn col2im_rows(
     }
 }
 
-/// The element-wise sum of the consecutive blocks of `len` values in `blocks`, each element
-/// summed first block to last (so the result does not depend on the thread count).
-pub(super) fn sum_blocks_in_order(blocks: &[f32], len: usize) -> Vec<f32> {
-    const SPAN: usize = 4096;
-    let count = blocks.len() / len.max(1);
-    let mut out = vec![0f32; len];
-    out.par_chunks_mut(SPAN).enumerate().for_each(|(i, span)| {
-        let start = i * SPAN;
-        span.copy_from_slice(&blocks[start..start + span.len()]);
-        for block in 1..count {
-            let src = &blocks[block * len + start..][..span.len()];
-            span.iter_mut().zip(src).for_each(|(a, &b)| *a += b);
-        }
-    });
-    out
-}
-
 /// Zeroes an uninitialised slice and returns it initialised.
 pub(super) fn zeroed(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
     s.iter_mut().for_each(|v| {
@@ -360,20 +244,6 @@ pub(super) fn constant_planes_weight_grad(
     }
 }
 
-// ---- Vectorised elementwise math ------------------------------------------------------------
-
-/// The logistic function 1 / (1 + e⁻ˣ).
-#[inline(always)]
-pub(super) fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp(-x))
-}
-
-/// tanh x = 2·σ(2x) − 1 (absolute error ≈ 1e-7).
-#[inline(always)]
-pub(super) fn tanh(x: f32) -> f32 {
-    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
-}
-
 /// One image's gate update: pre-activations `g` (`[4, n]`: i, f, o, g), cell `c` (`[n]`) →
 /// `h'`, `c'` (every value written).
 #[inline(always)]
@@ -422,13 +292,13 @@ fn gates_backward_kernel(
     }
 }
 
-crate::models::fastmath::multiversion! {
+crate::ops::fastmath::multiversion! {
     /// The ConvLSTM update of one image (i, f, o = σ, g = tanh, c' = f·c + i·g,
     /// h' = o·tanh c'), vectorised for this CPU.
     pub(super) fn gates_forward(g: &[f32], c: &[f32], h_out: &mut [MaybeUninit<f32>], c_out: &mut [MaybeUninit<f32>]) => gates_forward_kernel
 }
 
-crate::models::fastmath::multiversion! {
+crate::ops::fastmath::multiversion! {
     /// The backward pass of [`gates_forward`], vectorised for this CPU.
     pub(super) fn gates_backward(g: &[f32], c: &[f32], c_new: &[f32], dh: &[f32], dc_new: &[f32], dg: &mut [f32], dc: &mut [f32]) => gates_backward_kernel
 }
@@ -436,46 +306,6 @@ crate::models::fastmath::multiversion! {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn vector_math_matches_std() {
-        let mut worst = (0f32, 0f32, 0f32);
-        for i in -20_000..=20_000 {
-            let x = i as f32 * 4.35e-3; // [−87, 87]: inside the clamp
-            let e = (exp(x) - x.exp()).abs() / x.exp();
-            let s = (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs();
-            let t = (tanh(x) - x.tanh()).abs();
-            worst = (worst.0.max(e), worst.1.max(s), worst.2.max(t));
-        }
-        assert!(worst.0 < 3e-7, "exp relative error {}", worst.0);
-        assert!(worst.1 < 2e-7 && worst.2 < 3e-7, "sigmoid {} tanh {}", worst.1, worst.2);
-        assert_eq!(exp(-1000.0), exp(-87.0));
-        assert!(exp(1000.0).is_finite());
-        assert!(sigmoid(-1000.0) >= 0.0 && sigmoid(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
-    }
-
-    /// gemm splits a product over threads by output blocks only: the same bits as on one.
-    #[test]
-    fn parallel_products_equal_the_serial_bits() {
-        // (m, n, k): CDNA's 2×2 ConvLSTM over a batch of 8 (forward, weight gradient).
-        for (m, n, k) in [(512, 32, 4800), (512, 4800, 32), (300, 200, 1000)] {
-            let lhs: Vec<f32> = (0..m * k).map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 1e-3).collect();
-            let rhs: Vec<f32> = (0..k * n).map(|i| ((i * 104_729 % 997) as f32 - 498.0) * 1e-3).collect();
-            let product = |threads: usize, parallel: bool| {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-                let mut dst = vec![0.5f32; m * n];
-                let (l, r) = (Mat { data: &lhs, rs: k, cs: 1 }, Mat { data: &rhs, rs: n, cs: 1 });
-                let par = if parallel { Parallelism::Rayon(0) } else { Parallelism::None };
-                pool.install(|| gemm_with(m, n, k, &mut dst, n, true, l, r, par));
-                dst.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-            };
-            let serial = product(1, false);
-            assert!(serial.iter().any(|&b| b != 0.5f32.to_bits()));
-            for threads in [1, 2, 3] {
-                assert!(product(threads, true) == serial, "{m}×{n}×{k} at {threads} threads");
-            }
-        }
-    }
 
     #[test]
     fn row_chunks_cover_the_image() {

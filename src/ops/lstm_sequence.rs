@@ -13,8 +13,9 @@
 //! over the four gates (forward) and their weight rows (backward), never inside a sum, so the
 //! values do not depend on the thread count.
 
-use super::conv::{gemm_into, Mat};
-use super::layers::{cpu_f32, sigmoid_in_place, tanh_in_place, with_f32};
+use super::fastmath::{sigmoid_in_place, tanh_in_place};
+use super::gemm::{gemm_into, Mat};
+use super::storage::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -170,54 +171,5 @@ impl CustomOp3 for Sequence {
             Some(Tensor::from_vec(dw, (g4, hd), dev)?),
             Some(Tensor::from_vec(dbias, g4, dev)?),
         ))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::super::layers::{Lstm, ParamStore};
-    use super::super::Mode;
-    use candle_core::{Device, Tensor, Var};
-
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1().unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        values(a).iter().zip(values(b)).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-    }
-
-    /// The sequence operation against T steps of the layer's step-by-step form (candle's
-    /// matmuls and the fused gate operations): outputs and every gradient.
-    #[test]
-    fn the_sequence_equals_the_steps_values_and_gradients() {
-        let (t, b, input, hidden) = (5, 3, 7, 6);
-        let mut p = ParamStore::new(11, &Device::Cpu);
-        let lstm = Lstm::cell(&mut p, "l", input, hidden).unwrap();
-        let vars = p.into_varmap();
-        let mut q = ParamStore::new(12, &Device::Cpu);
-        let xs = Var::from_tensor(&q.normal("x", &[t, b, input], 0.0, 1.0).unwrap()).unwrap();
-        let weights = q.normal("w", &[t, b, hidden], 0.0, 1.0).unwrap(); // loss Σ w·h
-        let bound = lstm.bind(Mode::Train).unwrap();
-        let fast = bound.sequence(xs.as_tensor()).unwrap();
-        let mut state = super::super::layers::LstmState::zero();
-        let mut hs = Vec::new();
-        for i in 0..t {
-            let (h, next) = bound.step(&xs.as_tensor().get(i).unwrap(), &state).unwrap();
-            hs.push(h);
-            state = next;
-        }
-        let steps = Tensor::stack(&hs, 0).unwrap();
-        assert!(max_diff(&fast, &steps) < 1e-6, "outputs differ by {}", max_diff(&fast, &steps));
-        let g1 = (&fast * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (&steps * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-        let data = vars.data().lock().unwrap();
-        let mut checked = 0;
-        for v in data.values().chain([&xs]) {
-            let (a, b) = (g1.get(v.as_tensor()).expect("gradient"), g2.get(v.as_tensor()).expect("gradient"));
-            assert!(max_diff(a, b) < 1e-5, "gradient differs by {}", max_diff(a, b));
-            checked += 1;
-        }
-        assert_eq!(checked, 5, "four parameters and the input");
     }
 }

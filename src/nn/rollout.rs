@@ -10,7 +10,7 @@
 //! 2015; CDNA's training): at steps i ≥ c some windows see their ground-truth frame x_i
 //! instead of their own prediction.
 
-use super::Batch;
+use crate::data::Batch;
 use candle_core::{Result, Tensor};
 
 /// One step of a recurrent model, as the rollout drives it.
@@ -52,7 +52,7 @@ pub fn rollout_scheduled<C: RecurrentCell>(cell: &C, batch: &Batch, truth: &[Ten
 
 /// The rollout, with ground truth mixed into the inputs of steps ≥ c where `truth` says.
 fn run<C: RecurrentCell>(cell: &C, batch: &Batch, truth: Option<&[Tensor]>) -> Result<Tensor> {
-    check(batch)?;
+    batch.check_rollout()?;
     let (c, h) = (batch.context, batch.horizon);
     // Time-major copies so that every step takes a contiguous [B, ...] slice; the horizon
     // frames only when scheduled sampling reads them.
@@ -77,20 +77,6 @@ fn run<C: RecurrentCell>(cell: &C, batch: &Batch, truth: Option<&[Tensor]>) -> R
         previous = Some(y);
     }
     Tensor::stack(&outputs, 1)
-}
-
-/// Checks that `batch` can be rolled out: at least one context and one horizon frame, and
-/// c + h poses per window. A model's own rollout operation checks the same.
-pub fn check(batch: &Batch) -> Result<()> {
-    let (c, h) = (batch.context, batch.horizon);
-    if c == 0 || h == 0 {
-        candle_core::bail!("rollout needs at least one context and one horizon frame (c = {c}, h = {h})");
-    }
-    let pose_frames = batch.poses.dims()[1];
-    if pose_frames < c + h {
-        candle_core::bail!("rollout needs {} poses per window, the batch has {pose_frames}", c + h);
-    }
-    Ok(())
 }
 
 /// own·(1 − m) + truth·m per window, `m` `[B]` broadcast over the frame.

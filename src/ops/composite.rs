@@ -9,13 +9,13 @@
 //! pass forward and one backward per window, windows in parallel. Every sum runs over the
 //! masks in order, so nothing depends on the thread count.
 
-use super::super::layers::{cpu_f32, with_f32};
+use super::storage::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// `Σₘ softmaxₘ(logits)[b, m, p] · candidates[b, m, c, p]`: `candidates` `[B, M, C, H, W]`,
 /// `logits` `[B, M, H, W]` → `[B, C, H, W]`, gradients to both. CPU f32 only (see
-/// [`super::super::op_path`]).
+/// [`super::path`]).
 pub fn composite(candidates: &Tensor, logits: &Tensor) -> Result<Tensor> {
     candidates.contiguous()?.apply_op2(&logits.contiguous()?, Composite)
 }
@@ -117,52 +117,5 @@ impl CustomOp2 for Composite {
             Some(Tensor::from_vec(dcand, cand.shape(), cand.device())?),
             Some(Tensor::from_vec(dlogits, logits.shape(), logits.device())?),
         ))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Var};
-
-    fn random(dims: &[usize], seed: u64) -> Var {
-        use rand::SeedableRng;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n = dims.iter().product();
-        let v: Vec<f32> =
-            (0..n).map(|_| super::super::super::layers::standard_normal(&mut rng) as f32 * 1.5 + 0.3).collect();
-        Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        let (a, b): (Vec<f32>, Vec<f32>) =
-            (a.flatten_all().unwrap().to_vec1().unwrap(), b.flatten_all().unwrap().to_vec1().unwrap());
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-    }
-
-    #[test]
-    fn composite_matches_candles_ops_values_and_gradients() {
-        let (cand, logits) = (random(&[2, 5, 3, 4, 6], 1), random(&[2, 5, 4, 6], 2));
-        let w = random(&[2, 3, 4, 6], 3); // a loss Σ w·y weighs every output differently
-        let ours = composite(cand.as_tensor(), logits.as_tensor()).unwrap();
-        let masks = super::super::softmax_channels(logits.as_tensor()).unwrap();
-        let reference = cand.as_tensor().broadcast_mul(&masks.unsqueeze(2).unwrap()).unwrap().sum(1).unwrap();
-        assert!(max_diff(&ours, &reference) < 1e-5, "values differ by {}", max_diff(&ours, &reference));
-        let g1 = (&ours * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (&reference * w.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
-        for v in [&cand, &logits] {
-            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
-            assert!(max_diff(a, b) < 1e-5, "gradient differs by {}", max_diff(a, b));
-        }
-    }
-
-    #[test]
-    fn composite_rejects_masks_that_do_not_fit() {
-        let (cand, logits) = (random(&[2, 5, 3, 4, 6], 1), random(&[2, 4, 4, 6], 2));
-        let err = composite(cand.as_tensor(), logits.as_tensor()).unwrap_err();
-        assert!(
-            err.to_string().contains("composite: candidates [2, 5, 3, 4, 6] and mask logits [2, 4, 4, 6]"),
-            "{err}"
-        );
     }
 }

@@ -1,6 +1,6 @@
-//! The CPU custom op behind [`StridedConv2d`](super::StridedConv2d) and
-//! [`ConvTranspose2d`](super::ConvTranspose2d) (candle's CPU `conv_transpose2d` is slow, and
-//! its `conv2d` backward uses it for the input gradient).
+//! Strided and transposed convolutions ([`conv2d_strided`], [`conv_transpose2d`]): on f32 CPU
+//! tensors one custom op with its own backward pass (candle's CPU `conv_transpose2d` is slow,
+//! and its `conv2d` backward uses it for the input gradient), elsewhere candle's own.
 //!
 //! Both layers are one linear map between a "large" side L (`cl` channels, `hl × wl`) and a
 //! "small" side S (`cs` channels, `hs × ws`) with the kernel matrix `Wm` `[cs, cl·k·k]`:
@@ -19,10 +19,50 @@
 //! the layer's sizes (fixed groups of consecutive images, each summed in image order, then the
 //! groups in order), never on the thread count.
 
-use super::kernels::{gemm_into, sum_blocks_in_order, with_scratch, Mat};
-use super::{cpu_values, storage_values, ConvShape};
+use super::gemm::{gemm_into, sum_blocks_in_order, with_scratch, Mat};
+use super::path;
+use super::storage::{cpu_f32, values};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+
+/// The size arguments of a convolution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ConvShape {
+    /// Input channels.
+    pub in_ch: usize,
+    /// Output channels.
+    pub out_ch: usize,
+    /// Square kernel side.
+    pub k: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub padding: usize,
+    /// Transposed convolutions only: extra output rows and columns at the bottom and right
+    /// (PyTorch's `output_padding`, less than the stride); 0 for a strided convolution.
+    pub output_padding: usize,
+}
+
+impl ConvShape {
+    /// The output side of a strided convolution on an input side `h`:
+    /// `(h + 2·padding − k) / stride + 1`.
+    pub fn strided_side(&self, h: usize) -> Result<usize> {
+        if self.stride == 0 || h + 2 * self.padding < self.k {
+            candle_core::bail!("conv {self:?}: input side {h} (with padding) is smaller than the kernel, or stride 0");
+        }
+        Ok((h + 2 * self.padding - self.k) / self.stride + 1)
+    }
+
+    /// The output side of a transposed convolution on an input side `h`:
+    /// `(h − 1)·stride − 2·padding + k + output_padding`.
+    pub fn transposed_side(&self, h: usize) -> Result<usize> {
+        let full = h.saturating_sub(1) * self.stride + self.k + self.output_padding;
+        if h == 0 || self.stride == 0 || full <= 2 * self.padding {
+            candle_core::bail!("transposed conv {self:?}: no output for input side {h}");
+        }
+        Ok(full - 2 * self.padding)
+    }
+}
 
 /// Patch-matrix values (per thread) up to which consecutive images share one multiply.
 const CHUNK_BUDGET: usize = 1 << 20;
@@ -327,7 +367,8 @@ impl CustomOp3 for StridedOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         self.check(l1.dims(), l2.dims(), l3.dims())?;
-        let (x, wm, bias) = (cpu_values(s1, l1)?, cpu_values(s2, l2)?, cpu_values(s3, l3)?);
+        let (x, wm, bias) =
+            (cpu_f32(s1, l1, "strided conv")?, cpu_f32(s2, l2, "strided conv")?, cpu_f32(s3, l3, "strided conv")?);
         let mut y = self.apply(wm, x, false);
         let po = self.sides().1 .1.max(1);
         let co = bias.len();
@@ -346,9 +387,9 @@ impl CustomOp3 for StridedOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        values!(dy = grad);
-        values!(wm = w);
-        values!(xv = x);
+        values!(dy = grad, "strided conv");
+        values!(wm = w, "strided conv");
+        values!(xv = x, "strided conv");
         let dx =
             if x.track_op() { Some(Tensor::from_vec(self.apply(wm, dy, true), x.shape(), x.device())?) } else { None };
         let (dw, db) = if w.track_op() || b.track_op() {
@@ -362,9 +403,37 @@ impl CustomOp3 for StridedOp {
     }
 }
 
+/// PyTorch's `F.conv2d(x, weight, bias, stride, padding)`: `x` `[B, in, H, W]`, `weight`
+/// `[out, in, k, k]`, `bias` `[out]` → `[B, out, H', W']` with H' = (H + 2·padding − k) /
+/// stride + 1. The custom op on f32 CPU tensors ([`path::fast`]), candle's `conv2d` elsewhere.
+pub fn conv2d_strided(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape) -> Result<Tensor> {
+    if path::fast(x) {
+        return run(x, weight, bias, shape, false);
+    }
+    add_channel_bias(x.conv2d(weight, shape.padding, shape.stride, 1, 1)?, bias)
+}
+
+/// PyTorch's `F.conv_transpose2d(x, weight, bias, stride, padding, output_padding)`: `x`
+/// `[B, in, H, W]`, `weight` `[in, out, k, k]`, `bias` `[out]` → `[B, out, H', W']` with
+/// H' = (H − 1)·stride − 2·padding + k + output_padding. The custom op on f32 CPU tensors,
+/// candle's `conv_transpose2d` elsewhere.
+pub fn conv_transpose2d(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape) -> Result<Tensor> {
+    if path::fast(x) {
+        return run(x, weight, bias, shape, true);
+    }
+    let s = shape;
+    add_channel_bias(x.conv_transpose2d(weight, s.padding, s.output_padding, s.stride, 1)?, bias)
+}
+
+/// Adds a per-channel bias `[C]` to `[B, C, H, W]`.
+fn add_channel_bias(y: Tensor, bias: &Tensor) -> Result<Tensor> {
+    let c = bias.dims1()?;
+    y.broadcast_add(&bias.reshape((1, c, 1, 1))?)
+}
+
 /// Runs the op on (x, weight, bias) of a layer with sizes `shape` (`transposed`: PyTorch's
 /// `conv_transpose2d`, else `conv2d`), f32 CPU tensors.
-pub(super) fn run(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape, transposed: bool) -> Result<Tensor> {
+fn run(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape, transposed: bool) -> Result<Tensor> {
     let (batch, _, h, w) = x.dims4()?;
     let ConvShape { in_ch, out_ch, k, stride, padding, .. } = shape;
     let geo = if transposed {

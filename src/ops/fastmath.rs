@@ -1,5 +1,10 @@
 //! Branch-free f32 maths that vectorises in loops over slices, shared by the fused LSTM and
-//! convolution kernels.
+//! convolution kernels: eˣ, the logistic function and tanh.
+//!
+//! tanh has two forms here, each the one its kernels were measured and recorded with: the
+//! ConvLSTM gates use 2·σ(2x) − 1 ([`tanh`]), the LSTM gates 1 − 2 / (1 + e^(2x))
+//! ([`tanh_in_place`]). Both are within about 1e-7 of tanh; unifying them would change the
+//! recorded numbers in their last bits.
 
 /// eˣ in f32, branch-free so that loops over it vectorise: Cephes' `expf` (range reduction by
 /// ln 2, degree-5 polynomial; ≈1 ulp), inputs clamped to [−87, 88].
@@ -20,6 +25,35 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 0.166_666_65;
     p = p * r + 0.5;
     (p * r * r + r + 1.0) * pow2n
+}
+
+/// The logistic function 1 / (1 + e⁻ˣ).
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// tanh x = 2·σ(2x) − 1 (absolute error ≈ 1e-7).
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    2.0 / (1.0 + exp(-2.0 * x)) - 1.0
+}
+
+/// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
+#[inline(always)]
+pub fn sigmoid_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = 1.0 / (1.0 + exp(-*x));
+    }
+}
+
+/// tanh(x) = 1 − 2 / (1 + e^(2x)) for every element of `v`, in place (absolute error about
+/// 1e-7 near 0, exact ±1 in the tails).
+#[inline(always)]
+pub fn tanh_in_place(v: &mut [f32]) {
+    for x in v {
+        *x = 1.0 - 2.0 / (1.0 + exp(2.0 * *x));
+    }
 }
 
 /// Defines `$name` as `$kernel` compiled for the widest vector unit the CPU offers (AVX-512,
@@ -60,6 +94,7 @@ pub(crate) use multiversion;
 #[cfg(test)]
 mod tests {
     use super::exp as exp_fast;
+    use super::{exp, sigmoid, tanh};
 
     #[test]
     fn exp_fast_is_within_two_ulp() {
@@ -72,5 +107,22 @@ mod tests {
         }
         assert!(exp_fast(f32::NAN).is_nan());
         assert!(exp_fast(-1e4) > 0.0 && exp_fast(1e4).is_finite());
+    }
+
+    #[test]
+    fn vector_math_matches_std() {
+        let mut worst = (0f32, 0f32, 0f32);
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 4.35e-3; // [−87, 87]: inside the clamp
+            let e = (exp(x) - x.exp()).abs() / x.exp();
+            let s = (sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs();
+            let t = (tanh(x) - x.tanh()).abs();
+            worst = (worst.0.max(e), worst.1.max(s), worst.2.max(t));
+        }
+        assert!(worst.0 < 3e-7, "exp relative error {}", worst.0);
+        assert!(worst.1 < 2e-7 && worst.2 < 3e-7, "sigmoid {} tanh {}", worst.1, worst.2);
+        assert_eq!(exp(-1000.0), exp(-87.0));
+        assert!(exp(1000.0).is_finite());
+        assert!(sigmoid(-1000.0) >= 0.0 && sigmoid(1000.0) == 1.0 && tanh(-1000.0) == -1.0);
     }
 }

@@ -1,10 +1,10 @@
 //! The convolution and ConvLSTM step of [`super::run`] as candle operations, for devices
 //! without the CPU kernels (a GPU) and for the CPU when the composed path is forced
-//! ([`crate::models::op_path`]). Same function, same gradients: the channel groups are
+//! ([`crate::ops::path`]). Same function, same gradients: the channel groups are
 //! concatenated (constant planes broadcast, without gradient), the kernel matrix is unpacked
 //! into PyTorch's weight and bias, and candle's `conv2d` does the convolution.
 
-use super::{Channels, ConvLstmState};
+use super::channels::{Channels, ConvLstmState};
 use candle_core::{Result, Tensor};
 
 /// [`super::run`] on candle operations: `wb` is the kernel matrix `[cout, in_ch·k·k + 1]`.

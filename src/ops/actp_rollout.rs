@@ -11,18 +11,21 @@
 //! slice by slice, split over fixed blocks of its output rows. Nothing depends on the
 //! thread count, so the numbers do not either.
 //!
-//! The layers and their order are [`super::ActpCell::step`]'s; `tests` checks values and
-//! gradients against it.
+//! The layers and their order are those of ACTP's step (`models/actp.rs`), whose tests check
+//! values and gradients against it.
 
-use super::super::conv::{gemm_into, Mat};
-use super::super::fast::transpose;
-use super::super::layers::{activate_gates, cpu_f32, tanh_in_place, update_cell, with_f32};
-use super::super::Batch;
-use super::TILE_REPEATS;
-use crate::data::TACTILE_DIM;
+use super::fastmath::tanh_in_place;
+use super::gemm::{gemm_into, Mat};
+use super::lstm_gates::{activate_gates, update_cell};
+use super::small_gemm::transpose;
+use super::storage::{cpu_f32, with_f32};
+use crate::data::{Batch, TACTILE_DIM};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 use std::sync::OnceLock;
+
+/// How many times [action, state] is repeated in the tile fed to ACTP's LSTM2.
+pub const TILE_REPEATS: usize = 4;
 
 /// Windows per slice: the unit of parallel work in both passes (a fixed size, so that the
 /// thread count changes no number).
@@ -31,12 +34,12 @@ const SLICE: usize = 16;
 const GRAD_ROWS: usize = 100;
 
 /// The predictions `[B, h, 48]` of ACTP's rollout over `batch` (as
-/// [`rollout`](super::super::rollout::rollout): only the context frames and the first c + h
+/// [`rollout`](crate::nn::rollout::rollout): only the context frames and the first c + h
 /// poses are read), with the parameters in the order lstm1 (weight_ih, weight_hh, bias_ih,
 /// bias_hh), lstm2 (the same), fc1 (weight, bias), fc2 (weight, bias). CPU f32 only (see
-/// [`super::super::op_path`]).
+/// [`super::path`]).
 pub fn actp_rollout(params: &[&Tensor; 12], batch: &Batch) -> Result<Tensor> {
-    super::super::rollout::check(batch)?;
+    batch.check_rollout()?;
     let (context, horizon) = (batch.context, batch.horizon);
     let (b, hd, p) = (batch.len(), params[1].dims2()?.1, batch.poses.dims()[2]);
     let dims = Dims { b, c: context, h: horizon, t: context + horizon - 1, d: TACTILE_DIM, hd, p };
@@ -504,107 +507,4 @@ fn weight_gradients(k: &Dims, saved: &[Saved], deltas: &[Deltas]) -> Vec<f32> {
     b_hh1.copy_from_slice(b_ih1);
     b_hh2.copy_from_slice(b_ih2);
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::super::{Actp, ActpCell};
-    use crate::models::layers::ParamStore;
-    use crate::models::rollout::rollout;
-    use crate::models::{Batch, Mode, Model, ModelConfig};
-    use candle_core::{Device, Tensor};
-
-    fn values(t: &Tensor) -> Vec<f32> {
-        t.flatten_all().unwrap().to_vec1().unwrap()
-    }
-
-    /// The largest difference between `a` and `b`, relative to the largest magnitude of `b`.
-    fn relative_diff(a: &Tensor, b: &Tensor) -> f32 {
-        let (a, b) = (values(a), values(b));
-        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
-        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max) / scale
-    }
-
-    /// ACTP with hidden size 12, and `b` random windows of 4 + 3 frames with weights for a
-    /// loss Σ w·ŷ.
-    fn setup(b: usize) -> (Actp, Batch, Tensor) {
-        let cfg = ModelConfig {
-            context: 4,
-            horizon: 3,
-            options: serde_yaml_ng::from_str("{ hidden: 12 }").unwrap(),
-            ..ModelConfig::study()
-        };
-        let model = Actp::new(&cfg).unwrap();
-        let mut p = ParamStore::new(5, &Device::Cpu);
-        let frames = p.normal("frames", &[b, 7, 48], 0.0, 0.5).unwrap();
-        let poses = p.normal("poses", &[b, 7, 6], 0.0, 0.5).unwrap();
-        let w = p.normal("w", &[b, 3, 48], 0.0, 1.0).unwrap();
-        (model, Batch { frames, poses, context: 4, horizon: 3 }, w)
-    }
-
-    /// The operation against the step-by-step rollout of [`ActpCell`] (candle's matrix
-    /// products and the fused gate operations), over two slices of windows (16 + 4):
-    /// predictions and the gradient of every parameter.
-    #[test]
-    fn the_operation_equals_the_step_by_step_rollout() {
-        let (model, batch, w) = setup(20);
-        let fused = model.forward(&batch, Mode::Train).unwrap();
-        let cell = ActpCell {
-            lstm1: model.lstm1.bind(Mode::Train).unwrap(),
-            lstm2: model.lstm2.bind(Mode::Train).unwrap(),
-            fc1: model.fc1.bind(Mode::Train).unwrap(),
-            fc2: model.fc2.bind(Mode::Train).unwrap(),
-        };
-        let steps = rollout(&cell, &batch).unwrap();
-        assert_eq!(fused.dims(), &[20, 3, 48]);
-        assert!(relative_diff(&fused, &steps) < 1e-5, "predictions differ by {}", relative_diff(&fused, &steps));
-        let g1 = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (&steps * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let data = model.varmap.data().lock().unwrap();
-        for (name, v) in data.iter() {
-            let (a, b) = (g1.get(v.as_tensor()).expect("gradient"), g2.get(v.as_tensor()).expect("gradient"));
-            assert!(relative_diff(a, b) < 1e-4, "gradient of {name} differs by {}", relative_diff(a, b));
-        }
-        assert_eq!(data.len(), 12, "every parameter checked");
-    }
-
-    /// Predictions and gradients over three slices (16 + 16 + 8) are the same bits at 1 and
-    /// at 2 threads.
-    #[test]
-    fn the_thread_count_changes_no_bit() {
-        let (model, batch, w) = setup(40);
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            pool.install(|| {
-                let y = model.forward(&batch, Mode::Train).unwrap();
-                let grads = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
-                let data = model.varmap.data().lock().unwrap();
-                let mut bits: Vec<u32> = values(&y).iter().map(|v| v.to_bits()).collect();
-                for v in data.values() {
-                    bits.extend(values(grads.get(v.as_tensor()).unwrap()).iter().map(|v| v.to_bits()));
-                }
-                bits
-            })
-        };
-        assert_eq!(run(1), run(2));
-    }
-
-    /// In evaluation the operation reads only the context frames, as the rollout does.
-    #[test]
-    fn evaluation_reads_only_the_context_frames() {
-        let (model, batch, _) = setup(3);
-        let blanked = Batch {
-            frames: Tensor::cat(
-                &[
-                    batch.frames.narrow(1, 0, 4).unwrap(),
-                    Tensor::zeros((3, 3, 48), candle_core::DType::F32, &Device::Cpu).unwrap(),
-                ],
-                1,
-            )
-            .unwrap(),
-            ..batch.clone()
-        };
-        let (a, b) = (model.forward(&batch, Mode::Eval).unwrap(), model.forward(&blanked, Mode::Eval).unwrap());
-        assert_eq!(values(&a), values(&b));
-    }
 }

@@ -1,114 +1,20 @@
-//! Convolutional building blocks of the image models (ACTVP and the PMN family, STUDY §4).
-//!
-//! candle's CPU convolution is slow, its backward pass (a direct `conv_transpose2d` for the
-//! input gradient) far more so, and a 19-step recurrent rollout through candle's autograd
-//! also pays for every concatenation, split and elementwise gate op. So the layers here run
-//! as custom ops with their own backward passes:
-//!
-//! - A convolution (stride 1, "same" zero padding, bias) is im2col + one matrix multiply per
-//!   image (the `gemm` crate candle itself uses, built with AVX-512); planes of fewer than
-//!   64 pixels are put together, several consecutive images to one patch matrix, so that
-//!   the products keep their width (a 2×2 plane alone makes a 4-column product, and its
-//!   weight gradient a product of depth 4 into a fresh matrix per image). Kernels of more
-//!   than 2^18 values (CDNA's wider ConvLSTMs) get products of 256 columns on planes of 64
-//!   pixels or more: taller row chunks, or blocks of images on 8×8. Its input is a list of
-//!   channel groups ([`Channels`]) read in place, so concatenations are never materialised;
-//!   constant planes (the tiled [state, action]) need no patch matrix at all, since their
-//!   response depends only on which kernel taps fall inside the image. The backward pass is
-//!   the same kernel: input gradient = convolution of the output gradient with the flipped,
-//!   transposed kernel; weight gradient = `dY · im2col(x)ᵀ` per image or block, summed over
-//!   the blocks in order. Patch matrices of one image are built a few image rows at a time,
-//!   so that they stay in cache, and rebuilt in the backward pass rather than kept.
-//! - A ConvLSTM step ([`BoundConvLstm::step`]) is one op: the convolution over (inputs, h)
-//!   followed by the gate update, whose pre-activations it keeps for the backward pass. Its
-//!   state (h, c) is one `[B, 2·hidden, H, W]` tensor that the next step, and other layers
-//!   through [`Channels::Hidden`], read in place.
-//! - ReLU can be fused into a convolution ([`BoundConv2d::forward_relu`]).
-//! - 2×2 max-pooling and nearest ×2 upsampling ([`max_pool2`], [`upsample_nearest2`]).
-//! - Strided and transposed convolutions ([`StridedConv2d`], [`ConvTranspose2d`]) for the
-//!   encoder-decoder baselines: one matrix multiply per chunk of images + im2col / col2im,
-//!   forward and backward (see `conv/strided_op.rs`).
-//! - Depthwise kernel application ([`apply_kernels`]): each image convolved with its own
-//!   kernels (CDNA's transformations), on candle's ops (see `conv/depthwise.rs`).
-//!
-//! Weights use PyTorch's layout, default initialisation (drawn from the seeded
-//! [`ParamStore`]) and parameter names. Work is split over the images (or blocks of images)
-//! of a batch with rayon (`RAYON_NUM_THREADS` threads), each block's matrix multiplies on one
-//! thread (gemm's own threading measured slower for these small products, so a batch of one
-//! image uses one thread), unless the whole batch is one block of several images. The blocks
-//! follow from the layer's sizes and every reduction over images runs in image order, so
-//! results do not depend on the thread count.
-//!
-//! The kernels take f32 on the CPU. On any other device (or with the composed path forced,
-//! [`super::op_path`]) every layer here runs as a composition of candle's own operations
-//! (`conv/composed.rs`), which gives the same function and gradients.
+//! The convolution op: its CPU kernels forward and backward, and the dispatch between them
+//! and the composed path.
 
-/// Borrows the values of `$t` (made contiguous first) as `$name: &[f32]`.
-macro_rules! values {
-    ($name:ident = $t:expr) => {
-        let owned = $t.contiguous()?;
-        let (guard, layout) = owned.storage_and_layout();
-        let $name = storage_values(&guard, layout)?;
-    };
-}
-
-mod composed;
-mod depthwise;
-mod kernels;
-mod pool;
-mod strided;
-mod strided_op;
-
-pub use depthwise::apply_kernels;
-pub(crate) use kernels::{gemm_into, Mat};
-pub use pool::{max_pool2, upsample_nearest2};
-pub use strided::{ConvShape, ConvTranspose2d, StridedConv2d};
-
-use super::layers::{weight_for, ParamStore};
-use super::Mode;
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor};
-use gemm::Parallelism;
-use kernels::{
-    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, gemm_with, im2col_rows, init_planes,
-    row_chunks, sum_blocks_in_order, with_scratch, zeroed,
+use super::channels::{Channels, ConvLstmState};
+use super::composed;
+use super::kernels::{
+    col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks,
+    zeroed,
 };
+use crate::ops::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
+use crate::ops::path;
+use crate::ops::storage::{cpu_f32, storage_f32, values};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 use std::sync::OnceLock;
-
-// ---- Raw data access ------------------------------------------------------------------------
-
-/// The values of a contiguous f32 CPU storage under `layout`.
-fn cpu_values<'a>(s: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg("conv ops take contiguous tensors".into()))?;
-    Ok(&s.as_slice::<f32>()?[start..end])
-}
-
-/// The values of a contiguous f32 tensor's storage (see [`cpu_values`]).
-fn storage_values<'a>(s: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
-    match s {
-        Storage::Cpu(cpu) => cpu_values(cpu, layout),
-        _ => candle_core::bail!("the image-model ops run on the CPU only"),
-    }
-}
-
-// ---- Channel groups -------------------------------------------------------------------------
-
-/// One group of input channels of a [`Conv2d`] or [`ConvLstm`]; a layer's input is its
-/// groups concatenated in order, as `torch.cat(groups, 1)` would be. A layer reads at most
-/// two tensors (a ConvLSTM's own state counts as one) and any number of constant groups.
-#[derive(Clone, Copy)]
-pub enum Channels<'a> {
-    /// Every channel of a `[B, C, H, W]` tensor.
-    All(&'a Tensor),
-    /// The hidden state h of a (non-zero) ConvLSTM state.
-    Hidden(&'a ConvLstmState),
-    /// One constant plane per value of a `[B, N]` tensor, which gets no gradient (the
-    /// study's tiled [state, action]). Constant groups must come first.
-    Constant(&'a Tensor),
-}
 
 /// A group of input channels as the op sees it.
 #[derive(Debug, Clone)]
@@ -443,9 +349,9 @@ impl ConvOp {
     fn backward(&self, args: &[&Tensor], res: &Tensor, grad: &Tensor) -> Result<Vec<Option<Tensor>>> {
         let owned: Vec<Tensor> = args.iter().map(|t| t.contiguous()).collect::<Result<_>>()?;
         let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
-        let data: Vec<&[f32]> = guards.iter().map(|(g, l)| storage_values(g, l)).collect::<Result<_>>()?;
-        values!(out = res);
-        values!(dout = grad);
+        let data: Vec<&[f32]> = guards.iter().map(|(g, l)| storage_f32(g, l, "conv")).collect::<Result<_>>()?;
+        values!(out = res, "conv");
+        values!(dout = grad, "conv");
         let wb = data[data.len() - 1];
         let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
         let (_, per_out) = self.out_shape();
@@ -748,7 +654,7 @@ impl CustomOp1 for ConvOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         self.check(&[l.dims()])?;
-        self.forward(&[cpu_values(s, l)?])
+        self.forward(&[cpu_f32(s, l, "conv")?])
     }
 
     fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -763,7 +669,7 @@ impl CustomOp2 for ConvOp {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         self.check(&[l1.dims(), l2.dims()])?;
-        self.forward(&[cpu_values(s1, l1)?, cpu_values(s2, l2)?])
+        self.forward(&[cpu_f32(s1, l1, "conv")?, cpu_f32(s2, l2, "conv")?])
     }
 
     fn bwd(&self, a1: &Tensor, a2: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -787,7 +693,7 @@ impl CustomOp3 for ConvOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         self.check(&[l1.dims(), l2.dims(), l3.dims()])?;
-        self.forward(&[cpu_values(s1, l1)?, cpu_values(s2, l2)?, cpu_values(s3, l3)?])
+        self.forward(&[cpu_f32(s1, l1, "conv")?, cpu_f32(s2, l2, "conv")?, cpu_f32(s3, l3, "conv")?])
     }
 
     fn bwd(
@@ -813,7 +719,7 @@ fn run(
     lstm: Option<(usize, &ConvLstmState)>,
     relu: bool,
 ) -> Result<Tensor> {
-    if !super::op_path::fast(wb) {
+    if !path::fast(wb) {
         return composed::run(wb, k, in_ch, inputs, lstm, relu);
     }
     let mut args: Vec<Tensor> = Vec::new();
@@ -886,7 +792,7 @@ fn run(
 }
 
 /// The kernel matrix of a PyTorch kernel `[out, in, k, k]` and bias `[out]`: `[out, in·k·k + 1]`.
-fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+pub fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let out = weight.dims()[0];
     Tensor::cat(&[weight.reshape((out, ()))?, bias.reshape((out, 1))?], 1)
 }
@@ -907,141 +813,24 @@ pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor>
     run(&kernel_matrix(weight, bias)?, k, cin, &[Channels::All(x)], None, false)
 }
 
-// ---- Layers ---------------------------------------------------------------------------------
+/// A convolution over the concatenation of `inputs` with the kernel matrix `wb`
+/// (`[cout, in_ch·k·k + 1]`, see [`kernel_matrix`]), ReLU after it if `relu`:
+/// `[B, in_ch, H, W]` in all → `[B, cout, H, W]`.
+pub fn conv2d(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], relu: bool) -> Result<Tensor> {
+    run(wb, k, in_ch, inputs, None, relu)
+}
 
-/// A 2-D convolution, stride 1, "same" padding, with bias: PyTorch's
-/// `nn.Conv2d(in, out, k, padding=k//2)` (weight `[out, in, k, k]`).
-pub struct Conv2d {
-    weight: Tensor,
-    bias: Tensor,
-    in_ch: usize,
+/// One ConvLSTM step: the convolution of `wb` (`[4·hidden, in_ch·k·k + 1]`) over the
+/// concatenation of `inputs` and h, then the gate update (gates i, f, o, g). Returns the new
+/// state; its h is the step's output. Besides constant groups, `inputs` may hold one tensor
+/// group (two from the zero state).
+pub fn conv_lstm_step(
+    wb: &Tensor,
     k: usize,
-}
-
-impl Conv2d {
-    /// Registers `<name>.weight` `[out, in, k, k]` and `<name>.bias` `[out]`, both
-    /// U(−1/√fan_in, 1/√fan_in) with fan_in = in·k·k (PyTorch's default).
-    pub fn new(p: &mut ParamStore, name: &str, in_ch: usize, out_ch: usize, k: usize) -> Result<Self> {
-        if k.is_multiple_of(2) {
-            candle_core::bail!("conv {name}: the kernel size {k} must be odd for \"same\" padding");
-        }
-        let bound = 1.0 / ((in_ch * k * k) as f64).sqrt();
-        let weight = p.uniform(&format!("{name}.weight"), &[out_ch, in_ch, k, k], bound)?;
-        let bias = p.uniform(&format!("{name}.bias"), &[out_ch], bound)?;
-        Ok(Conv2d { weight, bias, in_ch, k })
-    }
-
-    /// The layer as used in one forward pass (weight and bias packed into one matrix once).
-    pub fn bind(&self, mode: Mode) -> Result<BoundConv2d> {
-        let wb = kernel_matrix(&weight_for(&self.weight, mode), &weight_for(&self.bias, mode))?;
-        Ok(BoundConv2d { wb, in_ch: self.in_ch, k: self.k })
-    }
-}
-
-/// A [`Conv2d`] bound for one forward pass.
-pub struct BoundConv2d {
-    wb: Tensor,
     in_ch: usize,
-    k: usize,
-}
-
-impl BoundConv2d {
-    /// Applies the layer to the concatenation of `inputs` (`[B, in, H, W]` in all) →
-    /// `[B, out, H, W]`.
-    pub fn forward(&self, inputs: &[Channels]) -> Result<Tensor> {
-        run(&self.wb, self.k, self.in_ch, inputs, None, false)
-    }
-
-    /// ReLU of [`BoundConv2d::forward`], fused.
-    pub fn forward_relu(&self, inputs: &[Channels]) -> Result<Tensor> {
-        run(&self.wb, self.k, self.in_ch, inputs, None, true)
-    }
-}
-
-/// A ConvLSTM cell (STUDY §4): one convolution over concat(input, h) to 4·hidden channels,
-/// "same" padding, with bias; gates split i, f, o, g (PyTorch's `torch.split` order); σ on
-/// i, f, o, tanh on g; c' = f·c + i·g; h' = o·tanh(c'). Its convolution is `<name>.conv`, as
-/// in the study's PyTorch `ConvLSTMCell`.
-pub struct ConvLstm {
-    conv: Conv2d,
     hidden: usize,
-}
-
-impl ConvLstm {
-    /// Registers `<name>.conv.weight` `[4·hidden, input + hidden, k, k]` and
-    /// `<name>.conv.bias` `[4·hidden]` (PyTorch's default initialisation).
-    pub fn new(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize) -> Result<Self> {
-        Ok(ConvLstm { conv: Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?, hidden })
-    }
-
-    /// [`ConvLstm::new`] with `forget_bias` added to the initial bias of the forget gate
-    /// (output channels `hidden .. 2·hidden`): TensorFlow's `BasicConvLSTMCell` adds a
-    /// constant forget bias (1.0) to f at every step, which with a trainable bias is the same
-    /// function and the same Adam trajectory as starting that bias slice `forget_bias` higher.
-    pub fn with_forget_bias(
-        p: &mut ParamStore,
-        name: &str,
-        input: usize,
-        hidden: usize,
-        k: usize,
-        forget_bias: f64,
-    ) -> Result<Self> {
-        let cell = ConvLstm::new(p, name, input, hidden, k)?;
-        p.shift(&format!("{name}.conv.bias"), hidden..2 * hidden, forget_bias)?;
-        Ok(cell)
-    }
-
-    /// The cell as used in one forward pass.
-    pub fn bind(&self, mode: Mode) -> Result<BoundConvLstm> {
-        Ok(BoundConvLstm { conv: self.conv.bind(mode)?, hidden: self.hidden })
-    }
-}
-
-/// The state (h, c) of a ConvLSTM as one `[B, 2·hidden, H, W]` tensor (h's channels first);
-/// [`ConvLstmState::zero`] is the all-zero state, kept symbolic so that the first step
-/// convolves the input channels only.
-#[derive(Clone)]
-pub struct ConvLstmState(Option<Tensor>);
-
-impl ConvLstmState {
-    /// The zero state, for any batch and image size.
-    pub fn zero() -> Self {
-        ConvLstmState(None)
-    }
-
-    /// The hidden state h `[B, hidden, H, W]` (a view), unless the state is zero.
-    pub fn h(&self) -> Result<Option<Tensor>> {
-        self.half(0)
-    }
-
-    /// The cell state c `[B, hidden, H, W]` (a view), unless the state is zero.
-    pub fn c(&self) -> Result<Option<Tensor>> {
-        self.half(1)
-    }
-
-    fn half(&self, which: usize) -> Result<Option<Tensor>> {
-        self.0
-            .as_ref()
-            .map(|t| {
-                let hidden = t.dims4()?.1 / 2;
-                t.narrow(1, which * hidden, hidden)
-            })
-            .transpose()
-    }
-}
-
-/// A [`ConvLstm`] bound for one forward pass.
-pub struct BoundConvLstm {
-    conv: BoundConv2d,
-    hidden: usize,
-}
-
-impl BoundConvLstm {
-    /// One step on the concatenation of `inputs` (the cell's input channels in all): returns
-    /// the new state; its h is the step's output. Besides constant groups, `inputs` may hold
-    /// one tensor group (two from the zero state).
-    pub fn step(&self, inputs: &[Channels], state: &ConvLstmState) -> Result<ConvLstmState> {
-        let conv = &self.conv;
-        Ok(ConvLstmState(Some(run(&conv.wb, conv.k, conv.in_ch, inputs, Some((self.hidden, state)), false)?)))
-    }
+    inputs: &[Channels],
+    state: &ConvLstmState,
+) -> Result<ConvLstmState> {
+    Ok(ConvLstmState(Some(run(wb, k, in_ch, inputs, Some((hidden, state)), false)?)))
 }
