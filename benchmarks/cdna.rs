@@ -12,7 +12,7 @@
 //!   rollout step's worth (a training step runs 19 of them): the seven 5×5 ConvLSTMs
 //!   (our custom op), the three strided and three transposed convolutions (our strided
 //!   op), and the kernel application (candle's ops) + the masks' softmax and compositing
-//!   (one op, `models/cdna/composite_op.rs`).
+//!   (one op, `src/ops/composite.rs`).
 //! - `cdna-16`: the training step at 16×16 (`configs/quick.yaml`'s CDNA cell), batch 8.
 //! - `actvp`: ACTVP's training step at batch 32, the baseline.
 
