@@ -3,17 +3,16 @@
 //! LSTM2 (H + 8·P) → H on concat(LSTM1 out, tile); concat(LSTM2 out, input frame) →
 //! FC (H + 48) → H, tanh → FC H → 48, tanh. H = 200 in the study (option `hidden`).
 //! Driven by the shared [`rollout`](crate::nn::rollout::rollout) on a GPU; on the CPU the whole
-//! rollout is one operation with a hand-written gradient ([`crate::ops::actp_rollout`]), which spreads a
-//! training step over every core. [`Model::fast_recurrent`] gives the same step on plain f32
-//! buffers ([`ActpFast`]) for the streaming predictor.
+//! rollout is one operation with a hand-written gradient ([`crate::ops::actp_rollout`]), which
+//! spreads a training step over every core. [`Model::fast_recurrent`] gives that operation's
+//! step on plain f32 buffers ([`ActpStep`]) to the streaming predictor.
 
 use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::TACTILE_DIM;
 use crate::data::{Batch, Representation};
-use crate::nn::fast::{FastLinear, FastLstm, FastRecurrent};
+use crate::nn::fast::FastRecurrent;
 use crate::nn::{rollout, weight_for, BoundLinear, BoundLstm, Linear, Lstm, LstmState, Mode, RecurrentCell};
-use crate::ops::actp_rollout::{actp_rollout, TILE_REPEATS};
-use crate::ops::fastmath::tanh_in_place;
+use crate::ops::actp_rollout::{actp_rollout, ActpStep, TILE_REPEATS};
 use crate::spec::LossKind;
 use candle_core::{Result, Tensor};
 use candle_nn::VarMap;
@@ -40,6 +39,8 @@ pub struct Actp {
     lstm2: Lstm,
     fc1: Linear,
     fc2: Linear,
+    /// Values per pose P (the tile holds 8·P).
+    pose_dim: usize,
     varmap: VarMap,
 }
 
@@ -66,7 +67,17 @@ impl Actp {
             training: TrainingDefaults { loss: LossKind::Mse, epochs: 50, learning_rate: 1e-3, batch_size: 32 },
             residual: false,
         };
-        Ok(Actp { info, lstm1, lstm2, fc1, fc2, varmap: p.into_varmap() })
+        Ok(Actp { info, lstm1, lstm2, fc1, fc2, pose_dim: cfg.pose_dim, varmap: p.into_varmap() })
+    }
+
+    /// The twelve parameters in the rollout operation's order (lstm1, lstm2: weight_ih,
+    /// weight_hh, bias_ih, bias_hh; fc1, fc2: weight, bias), as a forward pass in `mode` uses
+    /// them.
+    fn parameters(&self, mode: Mode) -> [Tensor; 12] {
+        let [a, b, c, d] = self.lstm1.parameters();
+        let [e, f, g, h] = self.lstm2.parameters();
+        let ([i, j], [k, l]) = (self.fc1.parameters(), self.fc2.parameters());
+        [a, b, c, d, e, f, g, h, i, j, k, l].map(|t| weight_for(t, mode))
     }
 }
 
@@ -107,12 +118,7 @@ impl Model for Actp {
 
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
         if crate::ops::path::fast(&batch.frames) {
-            let [a, b, c, d] = self.lstm1.parameters();
-            let [e, f, g, h] = self.lstm2.parameters();
-            let ([i, j], [k, l]) = (self.fc1.parameters(), self.fc2.parameters());
-            let params = [a, b, c, d, e, f, g, h, i, j, k, l].map(|t| weight_for(t, mode));
-            let params = params.each_ref();
-            return actp_rollout(&params, batch);
+            return actp_rollout(&self.parameters(mode).each_ref(), batch);
         }
         let cell = ActpCell {
             lstm1: self.lstm1.bind(mode)?,
@@ -128,113 +134,32 @@ impl Model for Actp {
     }
 
     fn fast_recurrent(&self) -> Option<anyhow::Result<Box<dyn FastRecurrent>>> {
-        Some(ActpFast::new(&self.varmap).map(|f| Box::new(f) as Box<dyn FastRecurrent>))
+        let step = ActpStep::new(&self.parameters(Mode::Eval).each_ref(), self.pose_dim);
+        Some(step.map(|s| Box::new(s) as Box<dyn FastRecurrent>).map_err(Into::into))
     }
 }
 
-/// ACTP's step on plain f32 buffers (a copy of the weights taken when it is built): the same
-/// layers and order as [`ActpCell::step`]. A window's state is `[h1, c1, h2, c2]`, 4·H values.
-pub struct ActpFast {
-    lstm1: FastLstm,
-    lstm2: FastLstm,
-    fc1: FastLinear,
-    fc2: FastLinear,
-    pose_dim: usize,
-    /// Scratch, `rows ×` gates (4H), LSTM2 input (H + 8P), FC1 input (H + 48), FC1 output (H).
-    gates: Vec<f32>,
-    in2: Vec<f32>,
-    in3: Vec<f32>,
-    hidden: Vec<f32>,
-    tanh_c: Vec<f32>,
-}
-
-impl ActpFast {
-    /// Copies ACTP's weights from `varmap` (names as in [`Actp`]).
-    pub fn new(varmap: &VarMap) -> anyhow::Result<Self> {
-        let lstm1 = FastLstm::from_varmap(varmap, "lstm1")?;
-        let lstm2 = FastLstm::from_varmap(varmap, "lstm2")?;
-        let fc1 = FastLinear::from_varmap(varmap, "fc1")?;
-        let fc2 = FastLinear::from_varmap(varmap, "fc2")?;
-        let hd = lstm1.hidden();
-        let tile = lstm2.in_dim().checked_sub(hd).filter(|t| t % (2 * TILE_REPEATS) == 0);
-        let Some(tile) = tile else { anyhow::bail!("fast ACTP: lstm2 takes {} inputs, not H + 8·P", lstm2.in_dim()) };
-        anyhow::ensure!(
-            lstm1.in_dim() == TACTILE_DIM
-                && lstm2.hidden() == hd
-                && fc1.in_dim() == hd + TACTILE_DIM
-                && fc2.out_dim() == TACTILE_DIM,
-            "fast ACTP: layer sizes do not fit together"
-        );
-        let mut fast = ActpFast {
-            lstm1,
-            lstm2,
-            fc1,
-            fc2,
-            pose_dim: tile / (2 * TILE_REPEATS),
-            gates: Vec::new(),
-            in2: Vec::new(),
-            in3: Vec::new(),
-            hidden: Vec::new(),
-            tanh_c: vec![0.0; hd],
-        };
-        fast.reserve(1);
-        Ok(fast)
-    }
-}
-
-impl FastRecurrent for ActpFast {
+/// The streaming predictor's step: the rollout operation's own (a copy of the weights taken
+/// when it is built).
+impl FastRecurrent for ActpStep {
     fn frame_len(&self) -> usize {
         TACTILE_DIM
     }
 
     fn pose_len(&self) -> usize {
-        self.pose_dim
+        ActpStep::pose_len(self)
     }
 
     fn state_len(&self) -> usize {
-        4 * self.lstm1.hidden()
+        ActpStep::state_len(self)
     }
 
     fn reserve(&mut self, rows: usize) {
-        let hd = self.lstm1.hidden();
-        let grow = |v: &mut Vec<f32>, n: usize| {
-            if v.len() < n {
-                v.resize(n, 0.0);
-            }
-        };
-        grow(&mut self.gates, rows * 4 * hd);
-        grow(&mut self.in2, rows * self.lstm2.in_dim());
-        grow(&mut self.in3, rows * self.fc1.in_dim());
-        grow(&mut self.hidden, rows * hd);
+        ActpStep::reserve(self, rows)
     }
 
     fn step(&mut self, x: &[f32], action: &[f32], state_pose: &[f32], state: &mut [f32], out: &mut [f32]) {
-        let (hd, p, d) = (self.lstm1.hidden(), self.pose_dim, TACTILE_DIM);
-        let rows = x.len() / d;
-        self.reserve(rows);
-        let s = 4 * hd;
-        self.lstm1.step(x, d, rows, state, s, (0, hd), &mut self.gates, &mut self.tanh_c);
-        let w2 = self.lstm2.in_dim();
-        for r in 0..rows {
-            let row = &mut self.in2[r * w2..(r + 1) * w2];
-            row[..hd].copy_from_slice(&state[r * s..r * s + hd]);
-            for rep in 0..TILE_REPEATS {
-                let at = hd + rep * 2 * p;
-                row[at..at + p].copy_from_slice(&action[r * p..(r + 1) * p]);
-                row[at + p..at + 2 * p].copy_from_slice(&state_pose[r * p..(r + 1) * p]);
-            }
-        }
-        self.lstm2.step(&self.in2, w2, rows, state, s, (2 * hd, 3 * hd), &mut self.gates, &mut self.tanh_c);
-        let w3 = self.fc1.in_dim();
-        for r in 0..rows {
-            let row = &mut self.in3[r * w3..(r + 1) * w3];
-            row[..hd].copy_from_slice(&state[r * s + 2 * hd..r * s + 3 * hd]);
-            row[hd..].copy_from_slice(&x[r * d..(r + 1) * d]);
-        }
-        self.fc1.forward(&self.in3, w3, rows, &mut self.hidden);
-        tanh_in_place(&mut self.hidden[..rows * hd]);
-        self.fc2.forward(&self.hidden, hd, rows, out);
-        tanh_in_place(&mut out[..rows * d]);
+        ActpStep::step(self, x, action, state_pose, state, out)
     }
 }
 

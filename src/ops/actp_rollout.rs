@@ -1,5 +1,7 @@
 //! ACTP's closed-loop rollout as one CPU operation with a hand-written gradient
-//! (backpropagation through time), so that a training step uses every core.
+//! (backpropagation through time), so that a training step uses every core, and ACTP's step
+//! on plain f32 values ([`ActpStep`]) that both this operation and the streaming predictor
+//! run.
 //!
 //! Step by step in candle, each of the 19 steps adds its own weight gradients into the
 //! running sums (a product over only B rows per weight and step), and the work cannot be
@@ -17,7 +19,6 @@
 use super::fastmath::tanh_in_place;
 use super::gemm::{gemm_into, Mat};
 use super::lstm_gates::{activate_gates, update_cell};
-use super::small_gemm::transpose;
 use super::storage::{cpu_f32, with_f32};
 use crate::data::{Batch, TACTILE_DIM};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -42,33 +43,23 @@ pub fn actp_rollout(params: &[&Tensor; 12], batch: &Batch) -> Result<Tensor> {
     batch.check_rollout()?;
     let (context, horizon) = (batch.context, batch.horizon);
     let (b, hd, p) = (batch.len(), params[1].dims2()?.1, batch.poses.dims()[2]);
-    let dims = Dims { b, c: context, h: horizon, t: context + horizon - 1, d: TACTILE_DIM, hd, p };
-    let sizes = dims.param_sizes();
-    for (t, &n) in params.iter().zip(&sizes) {
-        if t.elem_count() != n {
-            candle_core::bail!("ACTP rollout: a parameter of shape {:?} does not fit hidden size {hd}", t.dims());
-        }
-    }
-    let flat: Vec<Tensor> = params.iter().map(|t| t.flatten_all()).collect::<Result<_>>()?;
-    let theta = Tensor::cat(&flat, 0)?;
+    let dims = Dims { b, c: context, h: horizon, t: context + horizon - 1, sizes: Sizes { d: TACTILE_DIM, hd, p } };
+    dims.check(params.iter().map(|t| (t.dims().to_vec(), t.elem_count())))?;
+    let theta = pack(params)?;
     let frames = batch.frames.narrow(1, 0, context)?.flatten_all()?.to_vec1::<f32>()?;
     let poses = batch.poses.narrow(1, 0, context + horizon)?.flatten_all()?.to_vec1::<f32>()?;
     theta.apply_op1(Rollout { dims, frames, poses, saved: OnceLock::new() })
 }
 
-/// Sizes of one rollout: batch, context, horizon, steps T = c + h − 1, frame, hidden, pose.
+/// ACTP's layer sizes: frame, hidden, pose.
 #[derive(Debug, Clone, Copy)]
-struct Dims {
-    b: usize,
-    c: usize,
-    h: usize,
-    t: usize,
+struct Sizes {
     d: usize,
     hd: usize,
     p: usize,
 }
 
-impl Dims {
+impl Sizes {
     /// Values of [action, state] × 4 fed to LSTM2 beside h1.
     fn tile(&self) -> usize {
         TILE_REPEATS * 2 * self.p
@@ -90,13 +81,127 @@ impl Dims {
         [g * d, g * hd, g, g, g * self.in2(), g * hd, g, g, hd * self.in3(), hd, d * hd, d]
     }
 
+    /// Checks that `params` (in [`actp_rollout`]'s order) have this hidden size's sizes.
+    fn check(&self, sizes: impl IntoIterator<Item = (Vec<usize>, usize)>) -> Result<()> {
+        for ((dims, n), want) in sizes.into_iter().zip(self.param_sizes()) {
+            if n != want {
+                candle_core::bail!("ACTP: a parameter of shape {dims:?} does not fit hidden size {}", self.hd);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// ACTP's step on plain f32 values for the streaming predictor: the rollout operation's own
+/// [`step`], with the weights transposed once when it is built, over windows that may each be
+/// at their own point of a rollout. A window's state is `[h1, c1, h2, c2]`, 4·H values; the
+/// all-zero state starts a window.
+pub struct ActpStep {
+    sizes: Sizes,
+    weights: StepWeights,
+    /// This step's rows and the previous step's state, for as many windows as reserved.
+    rows: Saved,
+    previous: Saved,
+    tanh_c: Vec<f32>,
+}
+
+impl ActpStep {
+    /// Takes the twelve parameters in [`actp_rollout`]'s order, for `pose_dim` values per
+    /// pose; the hidden size is that of lstm1's weight_hh.
+    pub fn new(params: &[&Tensor; 12], pose_dim: usize) -> Result<Self> {
+        let hd = params[1].dims2()?.1;
+        let sizes = Sizes { d: TACTILE_DIM, hd, p: pose_dim };
+        sizes.check(params.iter().map(|t| (t.dims().to_vec(), t.elem_count())))?;
+        let theta = pack(params)?.to_vec1::<f32>()?;
+        let weights = StepWeights::new(&Params::new(&theta, &sizes), &sizes);
+        let empty = || Saved::zeros(&sizes, 0);
+        let mut step = ActpStep { sizes, weights, rows: empty(), previous: empty(), tanh_c: vec![0.0; hd] };
+        step.reserve(1);
+        Ok(step)
+    }
+
+    /// Values per pose.
+    pub fn pose_len(&self) -> usize {
+        self.sizes.p
+    }
+
+    /// Values of one window's state.
+    pub fn state_len(&self) -> usize {
+        4 * self.sizes.hd
+    }
+
+    /// Makes room for steps of up to `rows` windows, so that [`ActpStep::step`] does not
+    /// allocate.
+    pub fn reserve(&mut self, rows: usize) {
+        if self.rows.y.len() < rows * self.sizes.d {
+            self.rows = Saved::zeros(&self.sizes, rows);
+            self.previous = Saved::zeros(&self.sizes, rows);
+        }
+    }
+
+    /// One step of `x.len() / 48` windows: input frame `x`, `action` p_{i+1}, `state_pose`
+    /// p_0 and `state` in (rows of 48, P, P and 4·H values); the predicted frame into `out`,
+    /// and the new state into `state`.
+    pub fn step(&mut self, x: &[f32], action: &[f32], state_pose: &[f32], state: &mut [f32], out: &mut [f32]) {
+        let k = self.sizes;
+        let (d, hd, p, w2, w3) = (k.d, k.hd, k.p, k.in2(), k.in3());
+        let n = x.len() / d;
+        self.reserve(n);
+        let (prev, rows) = (&mut self.previous, &mut self.rows);
+        for r in 0..n {
+            let st = &state[r * 4 * hd..(r + 1) * 4 * hd];
+            prev.in2[r * w2..][..hd].copy_from_slice(&st[..hd]);
+            prev.c1[r * hd..][..hd].copy_from_slice(&st[hd..2 * hd]);
+            prev.in3[r * w3..][..hd].copy_from_slice(&st[2 * hd..3 * hd]);
+            prev.c2[r * hd..][..hd].copy_from_slice(&st[3 * hd..]);
+            rows.in3[r * w3 + hd..(r + 1) * w3].copy_from_slice(&x[r * d..(r + 1) * d]);
+            fill_tile(&mut rows.in2[r * w2 + hd..(r + 1) * w2], &action[r * p..(r + 1) * p], &state_pose[r * p..][..p]);
+        }
+        let previous = Previous { in2: &prev.in2, c1: &prev.c1, in3: &prev.in3, c2: &prev.c2 };
+        step(&k, &self.weights, n, rows.rows(n, &k), Some(previous), &mut self.tanh_c);
+        for r in 0..n {
+            let st = &mut state[r * 4 * hd..(r + 1) * 4 * hd];
+            st[..hd].copy_from_slice(&rows.in2[r * w2..][..hd]);
+            st[hd..2 * hd].copy_from_slice(&rows.c1[r * hd..][..hd]);
+            st[2 * hd..3 * hd].copy_from_slice(&rows.in3[r * w3..][..hd]);
+            st[3 * hd..].copy_from_slice(&rows.c2[r * hd..][..hd]);
+        }
+        out[..n * d].copy_from_slice(&rows.y[..n * d]);
+    }
+}
+
+/// Sizes of one rollout: batch, context, horizon, steps T = c + h − 1, and the layers'.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    c: usize,
+    h: usize,
+    t: usize,
+    sizes: Sizes,
+}
+
+impl std::ops::Deref for Dims {
+    type Target = Sizes;
+
+    fn deref(&self) -> &Sizes {
+        &self.sizes
+    }
+}
+
+impl Dims {
     /// The slices' (first window, windows).
     fn slices(&self) -> Vec<(usize, usize)> {
         (0..self.b).step_by(SLICE).map(|r0| (r0, SLICE.min(self.b - r0))).collect()
     }
 }
 
-/// The parameters as slices of the packed vector, and the summed biases of each LSTM.
+/// The twelve parameters flattened and concatenated in [`actp_rollout`]'s order.
+fn pack(params: &[&Tensor; 12]) -> Result<Tensor> {
+    let flat: Vec<Tensor> = params.iter().map(|t| t.flatten_all()).collect::<Result<_>>()?;
+    Tensor::cat(&flat, 0)
+}
+
+/// The parameters as slices of the packed vector.
 struct Params<'a> {
     w_ih1: &'a [f32],
     w_hh1: &'a [f32],
@@ -106,13 +211,13 @@ struct Params<'a> {
     fc1_b: &'a [f32],
     fc2_w: &'a [f32],
     fc2_b: &'a [f32],
-    /// bias_ih + bias_hh of each LSTM.
-    b1: Vec<f32>,
-    b2: Vec<f32>,
+    /// Each LSTM's two biases, ih then hh.
+    b1: [&'a [f32]; 2],
+    b2: [&'a [f32]; 2],
 }
 
 impl<'a> Params<'a> {
-    fn new(theta: &'a [f32], dims: &Dims) -> Self {
+    fn new(theta: &'a [f32], dims: &Sizes) -> Self {
         let mut rest = theta;
         let mut next = |n: usize| {
             let (head, tail) = rest.split_at(n);
@@ -121,25 +226,29 @@ impl<'a> Params<'a> {
         };
         let [w_ih1, w_hh1, b_ih1, b_hh1, w_ih2, w_hh2, b_ih2, b_hh2, fc1_w, fc1_b, fc2_w, fc2_b] =
             dims.param_sizes().map(&mut next);
-        let sum = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x + y).collect();
-        let (b1, b2) = (sum(b_ih1, b_hh1), sum(b_ih2, b_hh2));
+        let (b1, b2) = ([b_ih1, b_hh1], [b_ih2, b_hh2]);
         Params { w_ih1, w_hh1, w_ih2, w_hh2, fc1_w, fc1_b, fc2_w, fc2_b, b1, b2 }
     }
 }
 
-/// The weights transposed to `[in, out]`, which the forward pass's products read as they
-/// are: lstm1 (ih, hh), lstm2 (ih, hh), fc1, fc2.
-struct Transposed {
+/// What a forward step reads: the weights transposed to `[in, out]`, which its products read
+/// as they are (lstm1 ih, hh; lstm2 ih, hh; fc1; fc2), each LSTM's two biases summed, and
+/// the FC biases.
+struct StepWeights {
     ih1: Vec<f32>,
     hh1: Vec<f32>,
     ih2: Vec<f32>,
     hh2: Vec<f32>,
     fc1: Vec<f32>,
     fc2: Vec<f32>,
+    b1: Vec<f32>,
+    b2: Vec<f32>,
+    fc1_b: Vec<f32>,
+    fc2_b: Vec<f32>,
 }
 
-impl Transposed {
-    fn new(w: &Params, dims: &Dims) -> Self {
+impl StepWeights {
+    fn new(w: &Params, dims: &Sizes) -> Self {
         let (g, hd, w2, w3) = (4 * dims.hd, dims.hd, dims.in2(), dims.in3());
         let jobs = [
             (w.w_ih1, g, dims.d),
@@ -151,7 +260,19 @@ impl Transposed {
         ];
         let mut t: Vec<Vec<f32>> = jobs.into_par_iter().map(|(m, out, inp)| transpose(m, out, inp)).collect();
         let mut take = || t.remove(0);
-        Transposed { ih1: take(), hh1: take(), ih2: take(), hh2: take(), fc1: take(), fc2: take() }
+        let sum = |[a, b]: [&[f32]; 2]| a.iter().zip(b).map(|(x, y)| x + y).collect();
+        StepWeights {
+            ih1: take(),
+            hh1: take(),
+            ih2: take(),
+            hh2: take(),
+            fc1: take(),
+            fc2: take(),
+            b1: sum(w.b1),
+            b2: sum(w.b2),
+            fc1_b: w.fc1_b.to_vec(),
+            fc2_b: w.fc2_b.to_vec(),
+        }
     }
 }
 
@@ -167,6 +288,103 @@ struct Saved {
     in3: Vec<f32>,
     z: Vec<f32>,
     y: Vec<f32>,
+}
+
+impl Saved {
+    /// Zeros for `rows` rows.
+    fn zeros(k: &Sizes, rows: usize) -> Self {
+        let (g, hd) = (4 * k.hd, k.hd);
+        Saved {
+            act1: vec![0.0; rows * g],
+            c1: vec![0.0; rows * hd],
+            in2: vec![0.0; rows * k.in2()],
+            act2: vec![0.0; rows * g],
+            c2: vec![0.0; rows * hd],
+            in3: vec![0.0; rows * k.in3()],
+            z: vec![0.0; rows * hd],
+            y: vec![0.0; rows * k.d],
+        }
+    }
+
+    /// The first `n` rows, as one step writes them.
+    fn rows(&mut self, n: usize, k: &Sizes) -> StepRows<'_> {
+        let (g, hd) = (4 * k.hd, k.hd);
+        StepRows {
+            act1: &mut self.act1[..n * g],
+            c1: &mut self.c1[..n * hd],
+            in2: &mut self.in2[..n * k.in2()],
+            act2: &mut self.act2[..n * g],
+            c2: &mut self.c2[..n * hd],
+            in3: &mut self.in3[..n * k.in3()],
+            z: &mut self.z[..n * hd],
+            y: &mut self.y[..n * k.d],
+        }
+    }
+}
+
+/// One step's rows of `n` windows, as [`Saved`] holds them: [`step`] writes all but the
+/// tile (in2's columns after h1) and x (in3's after h2), which the caller writes first.
+struct StepRows<'a> {
+    act1: &'a mut [f32],
+    c1: &'a mut [f32],
+    in2: &'a mut [f32],
+    act2: &'a mut [f32],
+    c2: &'a mut [f32],
+    in3: &'a mut [f32],
+    z: &'a mut [f32],
+    y: &'a mut [f32],
+}
+
+/// The previous step's state, read by [`step`]: h1 (in2's first H columns), c1, h2 (in3's
+/// first H columns) and c2.
+struct Previous<'a> {
+    in2: &'a [f32],
+    c1: &'a [f32],
+    in3: &'a [f32],
+    c2: &'a [f32],
+}
+
+/// ACTP's step over `n` windows: LSTM1 on x, LSTM2 on [h1, tile], z = tanh(FC1 [h2, x]),
+/// y = tanh(FC2 z). `previous` `None`: the zero state. The one step of ACTP on plain f32
+/// values, which the rollout operation and the streaming predictor ([`ActpStep`]) share.
+fn step(k: &Sizes, w: &StepWeights, n: usize, s: StepRows, previous: Option<Previous>, tanh_c: &mut [f32]) {
+    let (d, hd, g, w2, w3) = (k.d, k.hd, 4 * k.hd, k.in2(), k.in3());
+    gemm_into(n, g, d, s.act1, g, false, mat(s.in3, hd, w3), mat(&w.ih1, 0, g));
+    if let Some(prev) = &previous {
+        gemm_into(n, g, hd, s.act1, g, true, mat(prev.in2, 0, w2), mat(&w.hh1, 0, g));
+    }
+    cell_forward(s.act1, &w.b1, previous.as_ref().map(|p| p.c1), s.c1, (s.in2, w2), tanh_c);
+    gemm_into(n, g, w2, s.act2, g, false, mat(s.in2, 0, w2), mat(&w.ih2, 0, g));
+    if let Some(prev) = &previous {
+        gemm_into(n, g, hd, s.act2, g, true, mat(prev.in3, 0, w3), mat(&w.hh2, 0, g));
+    }
+    cell_forward(s.act2, &w.b2, previous.as_ref().map(|p| p.c2), s.c2, (s.in3, w3), tanh_c);
+    gemm_into(n, hd, w3, s.z, hd, false, mat(s.in3, 0, w3), mat(&w.fc1, 0, hd));
+    add_rows(s.z, &w.fc1_b);
+    tanh_in_place(s.z);
+    gemm_into(n, d, hd, s.y, d, false, mat(s.z, 0, hd), mat(&w.fc2, 0, d));
+    add_rows(s.y, &w.fc2_b);
+    tanh_in_place(s.y);
+}
+
+/// `[out, in]` row-major → `[in, out]` row-major.
+fn transpose(w: &[f32], out_dim: usize, in_dim: usize) -> Vec<f32> {
+    let mut t = vec![0f32; w.len()];
+    for o in 0..out_dim {
+        for i in 0..in_dim {
+            t[i * out_dim + o] = w[o * in_dim + i];
+        }
+    }
+    t
+}
+
+/// Writes the tile [action, state] × [`TILE_REPEATS`] into `row`.
+fn fill_tile(row: &mut [f32], action: &[f32], state: &[f32]) {
+    let p = action.len();
+    for rep in row.chunks_exact_mut(2 * p) {
+        rep[..p].copy_from_slice(action);
+        rep[p..].copy_from_slice(state);
+    }
 }
 
 /// The gradients of one slice's pre-activations, per row as in [`Saved`]: LSTM1's and
@@ -195,10 +413,9 @@ impl CustomOp1 for Rollout {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let k = self.dims;
-        let w = Params::new(cpu_f32(s, l, self.name())?, &k);
-        let t = Transposed::new(&w, &k);
+        let w = StepWeights::new(&Params::new(cpu_f32(s, l, self.name())?, &k), &k);
         let slices: Vec<(Saved, Vec<f32>)> =
-            k.slices().into_par_iter().map(|(r0, n)| self.forward_slice(&w, &t, r0, n)).collect();
+            k.slices().into_par_iter().map(|(r0, n)| self.forward_slice(&w, r0, n)).collect();
         let mut out = Vec::with_capacity(k.b * k.h * k.d);
         let mut saved = Vec::with_capacity(slices.len());
         for (s, o) in slices {
@@ -284,69 +501,48 @@ fn cell_backward(
 impl Rollout {
     /// The forward pass of windows `r0 .. r0 + n`: what it keeps, and the predictions
     /// `[n, h, 48]`.
-    fn forward_slice(&self, w: &Params, t: &Transposed, r0: usize, n: usize) -> (Saved, Vec<f32>) {
+    fn forward_slice(&self, w: &StepWeights, r0: usize, n: usize) -> (Saved, Vec<f32>) {
         let k = self.dims;
         let (d, hd, p, g) = (k.d, k.hd, k.p, 4 * k.hd);
         let (w2, w3) = (k.in2(), k.in3());
-        let rows = k.t * n;
-        let mut s = Saved {
-            act1: vec![0.0; rows * g],
-            c1: vec![0.0; rows * hd],
-            in2: vec![0.0; rows * w2],
-            act2: vec![0.0; rows * g],
-            c2: vec![0.0; rows * hd],
-            in3: vec![0.0; rows * w3],
-            z: vec![0.0; rows * hd],
-            y: vec![0.0; rows * d],
-        };
+        let mut s = Saved::zeros(&k, k.t * n);
         let mut out = vec![0f32; n * k.h * d];
         let tanh_c = &mut vec![0f32; hd];
         for i in 0..k.t {
-            // x_i: the context frame, or the previous prediction; into in3's last 48 columns.
+            let (in2_done, in2) = s.in2.split_at_mut(i * n * w2);
+            let (in3_done, in3) = s.in3.split_at_mut(i * n * w3);
+            let (c1_done, c1) = s.c1.split_at_mut(i * n * hd);
+            let (c2_done, c2) = s.c2.split_at_mut(i * n * hd);
+            let (y_done, y) = s.y.split_at_mut(i * n * d);
             for r in 0..n {
-                let x = &mut s.in3[(i * n + r) * w3 + hd..(i * n + r + 1) * w3];
+                // x_i (the context frame, or the previous prediction) into in3's last 48
+                // columns; the tile [action p_{i+1}, state p_0] × 4 into in2's after h1.
+                let x = &mut in3[r * w3 + hd..(r + 1) * w3];
                 if i < k.c {
                     x.copy_from_slice(&self.frames[((r0 + r) * k.c + i) * d..][..d]);
                 } else {
-                    x.copy_from_slice(&s.y[((i - 1) * n + r) * d..][..d]);
+                    x.copy_from_slice(&y_done[((i - 1) * n + r) * d..][..d]);
                 }
-            }
-            // LSTM1 on x_i.
-            let act1 = &mut s.act1[i * n * g..(i + 1) * n * g];
-            gemm_into(n, g, d, act1, g, false, mat(&s.in3, i * n * w3 + hd, w3), mat(&t.ih1, 0, g));
-            if i > 0 {
-                gemm_into(n, g, hd, act1, g, true, mat(&s.in2, (i - 1) * n * w2, w2), mat(&t.hh1, 0, g));
-            }
-            let (c_done, c_now) = s.c1.split_at_mut(i * n * hd);
-            let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
-            cell_forward(act1, &w.b1, c_prev, &mut c_now[..n * hd], (&mut s.in2[i * n * w2..], w2), tanh_c);
-            // The tile [action p_{i+1}, state p_0] × 4 beside h1.
-            for r in 0..n {
                 let pose = |f: usize| &self.poses[((r0 + r) * (k.c + k.h) + f) * p..][..p];
-                let row = &mut s.in2[(i * n + r) * w2 + hd..(i * n + r + 1) * w2];
-                for rep in row.chunks_exact_mut(2 * p) {
-                    rep[..p].copy_from_slice(pose(i + 1));
-                    rep[p..].copy_from_slice(pose(0));
-                }
+                fill_tile(&mut in2[r * w2 + hd..(r + 1) * w2], pose(i + 1), pose(0));
             }
-            // LSTM2 on [h1, tile]; h2 into in3's first H columns.
-            let act2 = &mut s.act2[i * n * g..(i + 1) * n * g];
-            gemm_into(n, g, w2, act2, g, false, mat(&s.in2, i * n * w2, w2), mat(&t.ih2, 0, g));
-            if i > 0 {
-                gemm_into(n, g, hd, act2, g, true, mat(&s.in3, (i - 1) * n * w3, w3), mat(&t.hh2, 0, g));
-            }
-            let (c_done, c_now) = s.c2.split_at_mut(i * n * hd);
-            let c_prev = (i > 0).then(|| &c_done[(i - 1) * n * hd..]);
-            cell_forward(act2, &w.b2, c_prev, &mut c_now[..n * hd], (&mut s.in3[i * n * w3..], w3), tanh_c);
-            // z = tanh(FC1 [h2, x]), y = tanh(FC2 z).
-            let z = &mut s.z[i * n * hd..(i + 1) * n * hd];
-            gemm_into(n, hd, w3, z, hd, false, mat(&s.in3, i * n * w3, w3), mat(&t.fc1, 0, hd));
-            add_rows(z, w.fc1_b);
-            tanh_in_place(z);
-            let y = &mut s.y[i * n * d..(i + 1) * n * d];
-            gemm_into(n, d, hd, y, d, false, mat(&s.z, i * n * hd, hd), mat(&t.fc2, 0, d));
-            add_rows(y, w.fc2_b);
-            tanh_in_place(y);
+            let previous = (i > 0).then(|| Previous {
+                in2: &in2_done[(i - 1) * n * w2..],
+                c1: &c1_done[(i - 1) * n * hd..],
+                in3: &in3_done[(i - 1) * n * w3..],
+                c2: &c2_done[(i - 1) * n * hd..],
+            });
+            let rows = StepRows {
+                act1: &mut s.act1[i * n * g..(i + 1) * n * g],
+                c1: &mut c1[..n * hd],
+                in2: &mut in2[..n * w2],
+                act2: &mut s.act2[i * n * g..(i + 1) * n * g],
+                c2: &mut c2[..n * hd],
+                in3: &mut in3[..n * w3],
+                z: &mut s.z[i * n * hd..(i + 1) * n * hd],
+                y: &mut y[..n * d],
+            };
+            step(&k, w, n, rows, previous, tanh_c);
             if i + 1 >= k.c {
                 let j = i + 1 - k.c;
                 for r in 0..n {

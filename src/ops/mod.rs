@@ -4,10 +4,11 @@
 //! layers or models: operations take tensors and sizes.
 //!
 //! - Reading values: [`storage`]. Scalar maths: [`fastmath`] (eˣ, σ, tanh).
-//! - Matrix products: [`gemm`] (the `gemm` crate on strided views), [`small_gemm`] (a few rows
-//!   at a time, for the streaming predictor), [`linear`] (a fully connected layer as one op).
+//! - Matrix products: [`gemm`] (the `gemm` crate on strided views, the one product kernel of
+//!   this floor), [`linear`] (a fully connected layer as one op).
 //! - Recurrences: [`lstm_gates`] (the LSTM gate arithmetic), [`lstm_sequence`] (an LSTM over a
-//!   known sequence), [`actp_rollout`] (ACTP's closed-loop rollout as one op).
+//!   known sequence), [`actp_rollout`] (ACTP's closed-loop rollout as one op, and its step
+//!   for the streaming predictor).
 //! - Images: [`conv`] (stride-1 "same" convolutions and ConvLSTM steps), [`strided`] (strided
 //!   and transposed convolutions), [`pool`] (2×2 max-pooling, ×2 upsampling), [`depthwise`]
 //!   (per-image kernels), [`composite`] (softmax-masked compositing), [`norm`] (batch and layer
@@ -25,6 +26,5 @@ pub mod lstm_sequence;
 pub mod norm;
 pub mod path;
 pub mod pool;
-pub mod small_gemm;
 pub mod storage;
 pub mod strided;
