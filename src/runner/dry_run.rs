@@ -27,95 +27,102 @@
 //! it counts; a record measured on another machine or under another load is only as good as
 //! that measurement, which is why each estimate names its basis.
 
-use super::throughput::Throughput;
-use super::{evaluated_horizon, model_config, train_windows, Cell, Selection};
-use crate::data::Dataset;
+use super::options::Selection;
+use super::plan::{evaluated_horizon, Cell, Plan};
+use super::throughput::{self, Throughput};
+use super::weights::cell_weights_dir;
 use crate::eval::EvalSettings;
-use crate::models::{ModelInfo, Registry};
+use crate::models::ModelInfo;
 use crate::record::ResultRecord;
-use crate::spec::Spec;
 use crate::train::{self, checkpoint, format_duration};
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
 /// The listing: one line per cell (index, name, cached or to run, and the estimate with its
 /// basis), then the total time left of the selected cells.
-#[allow(clippy::too_many_arguments)]
-pub(super) fn listing(
-    spec: &Spec,
-    spec_path: &Path,
-    registry: &Registry,
-    ds: &Dataset,
-    dir: &Path,
-    cells: &[Cell],
-    keys: &[String],
-    training_keys: &[String],
-    cached: &dyn Fn(&Cell, &str) -> bool,
-    select: Selection,
-    device: Option<&str>,
-) -> anyhow::Result<String> {
-    let paces = super::throughput::read(dir)?;
-    let mut out = format!("{} cells for spec {} ({}):\n", cells.len(), spec.name, spec_path.display());
-    let (mut total, mut measured, mut unknown) = (0.0, 0, 0);
-    // Seconds and measured cells per kind of work, in [`Work`] order.
-    let mut per_kind = [(0.0, 0usize); 3];
-    let weights = spec.weights_dir();
-    for (i, ((c, key), training_key)) in cells.iter().zip(keys).zip(training_keys).enumerate() {
+pub(super) fn listing(plan: &Plan) -> anyhow::Result<String> {
+    let paces = throughput::read(&plan.dir)?;
+    let select = plan.opts.select;
+    let mut out = format!("{} cells for spec {} ({}):\n", plan.cells.len(), plan.spec.name, plan.spec_path.display());
+    let mut tally = Tally::default();
+    for (i, c) in plan.cells.iter().enumerate() {
         let mark = if select != Selection::All && select.includes(i) { "  (selected)" } else { "" };
         let stem = c.id.stem();
-        if cached(c, key) {
+        if plan.cached(c) {
             out += &format!("  {i:>4}  {stem:<32} cached{mark}\n");
             continue;
         }
-        let cell = pending(
-            spec,
-            registry,
-            ds,
-            c,
-            &super::cell_weights_dir(&weights, &stem, training_key),
-            training_key,
-            device,
-        )?;
+        let cell = pending(plan, c)?;
         let work = cell.work();
-        let guess = match estimate(dir, &cell, &paces) {
-            Some(e) => {
-                if select.includes(i) {
-                    total += e.seconds;
-                    measured += 1;
-                    per_kind[work as usize].0 += e.seconds;
-                    per_kind[work as usize].1 += 1;
-                }
-                format!("≤ {} ({})", format_duration(e.seconds), e.basis)
-            }
-            None => {
-                unknown += usize::from(select.includes(i));
-                "time unknown: no record of this model build here yet".into()
-            }
+        let estimate = estimate(&plan.dir, &cell, &paces);
+        if select.includes(i) {
+            tally.add(work, estimate.as_ref());
+        }
+        let guess = match estimate {
+            Some(e) => format!("≤ {} ({})", format_duration(e.seconds), e.basis),
+            None => "time unknown: no record of this model build here yet".into(),
         };
         out += &format!("  {i:>4}  {stem:<32} {}  {guess}{mark}\n", work.label());
     }
-    if measured == 0 && unknown > 0 {
-        out += &format!("time left: not measured yet for any of the {unknown} {} to run\n", cells_word(unknown));
-    } else if measured > 0 {
+    Ok(out + &tally.summary())
+}
+
+/// The estimates of the selected cells still to run, added up.
+#[derive(Default)]
+struct Tally {
+    /// Seconds left of the measured cells.
+    total: f64,
+    /// Cells with an estimate.
+    measured: usize,
+    /// Cells without one.
+    unknown: usize,
+    /// Seconds and measured cells per kind of work, in [`Work`] order.
+    per_kind: [(f64, usize); 3],
+}
+
+impl Tally {
+    /// Counts a cell needing `work`, with its estimate if it has one.
+    fn add(&mut self, work: Work, estimate: Option<&CellEstimate>) {
+        match estimate {
+            Some(e) => {
+                self.total += e.seconds;
+                self.measured += 1;
+                self.per_kind[work as usize].0 += e.seconds;
+                self.per_kind[work as usize].1 += 1;
+            }
+            None => self.unknown += 1,
+        }
+    }
+
+    /// The listing's last line: the time left, in total and per kind of work (none when no
+    /// cell is left to run).
+    fn summary(&self) -> String {
+        let (measured, unknown) = (self.measured, self.unknown);
+        if measured == 0 {
+            return match unknown {
+                0 => String::new(),
+                n => format!("time left: not measured yet for any of the {n} {} to run\n", cells_word(n)),
+            };
+        }
         let kinds: Vec<String> = [Work::Train, Work::Rescore, Work::Score]
             .iter()
-            .filter(|&&w| per_kind[w as usize].1 > 0)
+            .filter(|&&w| self.per_kind[w as usize].1 > 0)
             .map(|&w| {
-                format!("{} ≤ {} ({})", w.label(), format_duration(per_kind[w as usize].0), per_kind[w as usize].1)
+                let (seconds, cells) = self.per_kind[w as usize];
+                format!("{} ≤ {} ({cells})", w.label(), format_duration(seconds))
             })
             .collect();
-        out += &format!(
+        let mut out = format!(
             "time left: ≤ {} for {measured} {} from measured throughput (early stopping can end training sooner): {}",
-            format_duration(total),
+            format_duration(self.total),
             cells_word(measured),
             kinds.join(", ")
         );
         if unknown > 0 {
             out += &format!("; plus {unknown} {} not measured yet", cells_word(unknown));
         }
-        out += "\n";
+        out + "\n"
     }
-    Ok(out)
 }
 
 /// What a cell that is not cached needs.
@@ -130,6 +137,7 @@ enum Work {
 }
 
 impl Work {
+    /// How the listing names it.
     fn label(self) -> &'static str {
         match self {
             Work::Train => "to train",
@@ -139,6 +147,7 @@ impl Work {
     }
 }
 
+/// "cell" or "cells", for `n` of them.
 fn cells_word(n: usize) -> &'static str {
     if n == 1 {
         "cell"
@@ -170,18 +179,10 @@ struct PendingCell {
 }
 
 /// Builds the cell's model (for its training defaults and horizon) and counts its windows.
-#[allow(clippy::too_many_arguments)]
-fn pending(
-    spec: &Spec,
-    registry: &Registry,
-    ds: &Dataset,
-    c: &Cell,
-    weights: &Path,
-    training_key: &str,
-    device: Option<&str>,
-) -> anyhow::Result<PendingCell> {
-    let model = registry
-        .build(&c.model.name, &model_config(spec, c, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu))?;
+fn pending(plan: &Plan, c: &Cell) -> anyhow::Result<PendingCell> {
+    let (spec, ds) = (plan.spec, plan.ds);
+    let cfg = c.model_config(spec, ds.trials.first().map_or(6, |t| t.pose_dim), Device::Cpu);
+    let model = plan.registry.build(&c.model.name, &cfg)?;
     let trains = model.varmap().is_some() && c.model.checkpoint.is_none();
     let max_epochs = if trains {
         let s = train::TrainSettings::resolve(
@@ -204,12 +205,12 @@ fn pending(
     Ok(PendingCell {
         stem: c.id.stem(),
         model: model.info().clone(),
-        training_key: training_key.to_string(),
-        weights: weights.to_path_buf(),
+        training_key: c.training_key.clone(),
+        weights: cell_weights_dir(&plan.weights, &c.id.stem(), &c.training_key),
         max_epochs,
-        epoch_windows: if trains { train_windows(spec, c, |t| ds.trials[t].len()).len() } else { 0 },
+        epoch_windows: if trains { c.train_windows(spec, |t| ds.trials[t].len()).len() } else { 0 },
         scored_windows,
-        device: device.map(str::to_string),
+        device: plan.device_label.map(str::to_string),
     })
 }
 

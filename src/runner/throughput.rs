@@ -5,7 +5,8 @@
 //! as the basis of an estimate for cells that have no checkpoint or record to go by (a study
 //! about to start on a new GPU, say).
 
-use super::{device_label, model_config, scale, train_windows, Cell};
+use super::plan::{device_label, load_validated_on, registered, Cell};
+use super::study::scale;
 use crate::models::{Mode, ModelInfo, Registry};
 use crate::record::{self, Machine};
 use crate::train::{self, adam::Adam};
@@ -88,7 +89,7 @@ pub fn read(dir: &Path) -> anyhow::Result<Vec<Throughput>> {
 /// folder's `throughput.json` (replacing earlier ones of the same model build and device).
 /// Returns the table of what was measured.
 pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> anyhow::Result<String> {
-    let (mut spec, _) = super::load_validated_on(path, registry, opts.device.as_deref())?;
+    let (mut spec, _) = load_validated_on(path, registry, opts.device.as_deref())?;
     if let Some(out) = &opts.out {
         spec.output.dir = out.clone();
     }
@@ -101,10 +102,10 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
     let fold = folds.first().ok_or_else(|| anyhow::anyhow!("{}: the spec resolves to no fold", path.display()))?;
     let (_, trials) = scale(&spec, &ds, fold);
     let mut measured = Vec::new();
-    for m in spec.models.iter().filter(|m| registry.contains(&m.name)) {
+    for m in registered(&spec, registry) {
         let seed = spec.seeds.first().copied().unwrap_or(42);
-        let c = Cell { id: record::CellId { model: m.cell_name(), seed, fold: fold.holdout }, model: m, fold };
-        let cfg = model_config(&spec, &c, trials.first().map_or(6, |t| t.pose_dim), device.clone());
+        let c = Cell::new(&spec, &ds, record::CellId { model: m.cell_name(), seed, fold: fold.holdout }, m, fold);
+        let cfg = c.model_config(&spec, trials.first().map_or(6, |t| t.pose_dim), device.clone());
         let model = registry.build(&m.name, &cfg)?;
         let settings = train::TrainSettings::resolve(
             &model.info().training,
@@ -114,7 +115,7 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
             PathBuf::new(),
             String::new(),
         );
-        let mut windows = train_windows(&spec, &c, |t| trials[t].len());
+        let mut windows = c.train_windows(&spec, |t| trials[t].len());
         anyhow::ensure!(!windows.is_empty(), "{}: no training windows to time", m.name);
         windows.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
         let (context, horizon) = m.window(&spec.preprocess);
