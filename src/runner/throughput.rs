@@ -7,9 +7,13 @@
 
 use super::plan::{device_label, load_validated_on, registered, Cell};
 use super::study::scale;
-use crate::models::{Mode, ModelInfo, Registry};
-use crate::record::{self, Machine};
-use crate::train::{self, adam::Adam};
+use crate::data::splits::Fold;
+use crate::data::{Batch, Dataset, ScaledTrial};
+use crate::models::{Mode, Model, ModelInfo, Registry};
+use crate::record::{self, CellId, Machine};
+use crate::spec::{ModelSpec, Spec};
+use crate::train::{self, adam::Adam, TrainSettings};
+use candle_core::Device;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -101,13 +105,41 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
         crate::data::splits::resolve(&spec.splits, &ds).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let fold = folds.first().ok_or_else(|| anyhow::anyhow!("{}: the spec resolves to no fold", path.display()))?;
     let (_, trials) = scale(&spec, &ds, fold);
-    let mut measured = Vec::new();
-    for m in registered(&spec, registry) {
+    let bench = Bench { spec: &spec, registry, ds: &ds, fold, trials: &trials, device: &device, label: &label, opts };
+    let measured = registered(&spec, registry).map(|m| bench.time(m)).collect::<anyhow::Result<Vec<_>>>()?;
+    let dir = spec.results_dir();
+    let mut all = read(&dir)?;
+    all.retain(|old| !measured.iter().any(|new| new.model == old.model && new.device == old.device));
+    all.extend(measured.iter().cloned());
+    std::fs::create_dir_all(&dir)?;
+    crate::common::write_atomic(&dir.join(FILE), &serde_json::to_vec_pretty(&all)?)?;
+    Ok(format!("{}written to {}\n", table(&measured), dir.join(FILE).display()))
+}
+
+/// What the timing of every model of a spec shares: the spec's first fold, its scaled
+/// trials, and the device.
+struct Bench<'a> {
+    spec: &'a Spec,
+    registry: &'a Registry,
+    ds: &'a Dataset,
+    fold: &'a Fold,
+    trials: &'a [ScaledTrial],
+    device: &'a Device,
+    /// The device as measurements name it ([`Throughput::device`]).
+    label: &'a str,
+    opts: &'a ThroughputOptions,
+}
+
+impl Bench<'_> {
+    /// Times model `m` as built for the spec's first cell of it, on that cell's training
+    /// windows (shuffled by its seed, reused in a cycle when the steps need more).
+    fn time(&self, m: &ModelSpec) -> anyhow::Result<Throughput> {
+        let (spec, trials) = (self.spec, self.trials);
         let seed = spec.seeds.first().copied().unwrap_or(42);
-        let c = Cell::new(&spec, &ds, record::CellId { model: m.cell_name(), seed, fold: fold.holdout }, m, fold);
-        let cfg = c.model_config(&spec, trials.first().map_or(6, |t| t.pose_dim), device.clone());
-        let model = registry.build(&m.name, &cfg)?;
-        let settings = train::TrainSettings::resolve(
+        let c = Cell::new(spec, self.ds, CellId { model: m.cell_name(), seed, fold: self.fold.holdout }, m, self.fold);
+        let cfg = c.model_config(spec, trials.first().map_or(6, |t| t.pose_dim), self.device.clone());
+        let model = self.registry.build(&m.name, &cfg)?;
+        let settings = TrainSettings::resolve(
             &model.info().training,
             &spec.training,
             &m.training,
@@ -115,49 +147,27 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
             PathBuf::new(),
             String::new(),
         );
-        let mut windows = c.train_windows(&spec, |t| trials[t].len());
+        let mut windows = c.train_windows(spec, |t| trials[t].len());
         anyhow::ensure!(!windows.is_empty(), "{}: no training windows to time", m.name);
         windows.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
         let (context, horizon) = m.window(&spec.preprocess);
         let repr = model.info().representation;
         let make_batch = |start: usize, size: usize| {
             let refs: Vec<_> = (0..size).map(|k| windows[(start + k) % windows.len()]).collect();
-            crate::data::windows::build_batch(&trials, &refs, context, horizon, repr, &device)
+            crate::data::windows::build_batch(trials, &refs, context, horizon, repr, self.device)
         };
-        eprintln!("{}: timing on {label} (batch {})", m.name, settings.batch_size);
-        let mut times = Vec::new();
-        if let Some(varmap) = model.varmap().filter(|_| m.checkpoint.is_none()) {
-            let mut adam = Adam::new(varmap, settings.learning_rate)?;
-            let started = Instant::now();
-            for step in 0..opts.warmup + opts.steps {
-                let t0 = Instant::now();
-                let batch = make_batch(step * settings.batch_size, settings.batch_size)?;
-                train::train_step(model.as_ref(), &mut adam, &batch, settings.loss)?;
-                if step >= opts.warmup {
-                    times.push(t0.elapsed().as_secs_f64());
-                    if started.elapsed().as_secs_f64() > opts.max_seconds {
-                        break;
-                    }
-                }
-            }
-        }
-        let eval_batch = spec.evaluation.batch_size;
-        let (started, mut scored) = (Instant::now(), 0);
-        for b in 0..20 {
-            let batch = make_batch(b * eval_batch, eval_batch)?;
-            model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
-            scored += eval_batch;
-            if started.elapsed().as_secs_f64() > opts.max_seconds / 4.0 {
-                break;
-            }
-        }
-        let eval_windows_per_s = scored as f64 / started.elapsed().as_secs_f64();
+        eprintln!("{}: timing on {} (batch {})", m.name, self.label, settings.batch_size);
+        let mut times = match model.varmap().filter(|_| m.checkpoint.is_none()) {
+            Some(varmap) => self.time_training(model.as_ref(), varmap, &settings, &make_batch)?,
+            None => Vec::new(),
+        };
+        let eval_windows_per_s = self.time_evaluation(model.as_ref(), &make_batch)?;
         times.sort_by(f64::total_cmp);
         let quantile = |q: f64| times.get(((times.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0);
         let median = quantile(0.5);
-        measured.push(Throughput {
+        Ok(Throughput {
             model: model.info().clone(),
-            device: label.clone(),
+            device: self.label.to_string(),
             batch_size: settings.batch_size,
             steps: times.len(),
             step_s_median: median,
@@ -167,15 +177,56 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
             machine: Machine::current(),
             git_commit: record::git_commit(),
             created_unix: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
-        });
+        })
     }
-    let dir = spec.results_dir();
-    let mut all = read(&dir)?;
-    all.retain(|old| !measured.iter().any(|new| new.model == old.model && new.device == old.device));
-    all.extend(measured.iter().cloned());
-    std::fs::create_dir_all(&dir)?;
-    crate::common::write_atomic(&dir.join(FILE), &serde_json::to_vec_pretty(&all)?)?;
-    Ok(format!("{}written to {}\n", table(&measured), dir.join(FILE).display()))
+
+    /// Seconds of each timed training step (forward, backward, Adam) after the untimed
+    /// warm-up ones, until the steps or the seconds allowed run out; `make_batch(start,
+    /// size)` builds the batch of the windows from `start` on.
+    fn time_training(
+        &self,
+        model: &dyn Model,
+        varmap: &candle_nn::VarMap,
+        settings: &TrainSettings,
+        make_batch: &dyn Fn(usize, usize) -> candle_core::Result<Batch>,
+    ) -> anyhow::Result<Vec<f64>> {
+        let opts = self.opts;
+        let mut adam = Adam::new(varmap, settings.learning_rate)?;
+        let mut times = Vec::new();
+        let started = Instant::now();
+        for step in 0..opts.warmup + opts.steps {
+            let t0 = Instant::now();
+            let batch = make_batch(step * settings.batch_size, settings.batch_size)?;
+            train::train_step(model, &mut adam, &batch, settings.loss)?;
+            if step >= opts.warmup {
+                times.push(t0.elapsed().as_secs_f64());
+                if started.elapsed().as_secs_f64() > opts.max_seconds {
+                    break;
+                }
+            }
+        }
+        Ok(times)
+    }
+
+    /// Windows per second of evaluation forward passes, predictions copied back to the host
+    /// (at most 20 batches of `evaluation.batch_size`, and a quarter of the seconds allowed).
+    fn time_evaluation(
+        &self,
+        model: &dyn Model,
+        make_batch: &dyn Fn(usize, usize) -> candle_core::Result<Batch>,
+    ) -> anyhow::Result<f64> {
+        let eval_batch = self.spec.evaluation.batch_size;
+        let (started, mut scored) = (Instant::now(), 0);
+        for b in 0..20 {
+            let batch = make_batch(b * eval_batch, eval_batch)?;
+            model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
+            scored += eval_batch;
+            if started.elapsed().as_secs_f64() > self.opts.max_seconds / 4.0 {
+                break;
+            }
+        }
+        Ok(scored as f64 / started.elapsed().as_secs_f64())
+    }
 }
 
 /// The measurements as a terminal table.
