@@ -34,6 +34,7 @@ pub(super) fn run_cell(study: &Study, c: &Cell) -> anyhow::Result<ResultRecord> 
     let steps = slip_steps(spec, horizon);
     let jobs = c.fold.scored();
     let scored = score(study, c, model.as_ref(), trials, &jobs, eval_h)?;
+    // The traced trial's last scoring: its test one (the fold's test trials are scored last).
     let trace = jobs
         .iter()
         .zip(scored.iter())
