@@ -4,6 +4,7 @@
 mod aggregate;
 pub mod compare;
 mod figures;
+pub mod html;
 pub mod plot;
 mod render;
 mod results;
@@ -83,7 +84,8 @@ pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
 }
 
 /// Re-renders the tables and figures of a results folder from its saved records (no
-/// recomputation). `figure` overrides the spec's choice of taxel signal.
+/// recomputation), and the page showing them all, `index.html` ([`html`]). `figure`
+/// overrides the spec's choice of taxel signal.
 ///
 /// The folder of a label-sensitivity study (`slip.sweep`, with its `sweep.json`) gets the
 /// sweep's tables and figures, from its settings' folders (each of which `report` renders
@@ -91,11 +93,18 @@ pub fn spec_formats(dir: &Path) -> anyhow::Result<Vec<Format>> {
 pub fn report(dir: &Path, formats: &[Format], figure: Option<&FigureSpec>) -> anyhow::Result<String> {
     if is_sweep(dir) {
         let manifest = SweepManifest::read(dir)?;
-        return write_tables(dir, &sweep::tables_and_figures(dir, &manifest)?, formats);
+        let (tables, figures) = sweep::tables_and_figures(dir, &manifest)?;
+        let printed = write_tables(dir, &tables, formats)?;
+        html::write(dir, &html::sweep_page(dir, &manifest, &tables, &figures)?)?;
+        return Ok(printed);
     }
     let results = load_results(dir)?;
     let spec_figure = &results.manifest.spec.evaluation.figure;
-    figures::prediction_figures(dir, &results.manifest, &results.records, figure.unwrap_or(spec_figure))?;
-    slip::figures(dir, &results.manifest, &results.records, &results.ground_truth)?;
-    write_tables(dir, &build_tables(&results), formats)
+    let mut figures =
+        figures::prediction_figures(dir, &results.manifest, &results.records, figure.unwrap_or(spec_figure))?;
+    figures.extend(slip::figures(dir, &results.manifest, &results.records, &results.ground_truth)?);
+    let tables = build_tables(&results);
+    let printed = write_tables(dir, &tables, formats)?;
+    html::write(dir, &html::study_page(dir, &results, &tables, &figures)?)?;
+    Ok(printed)
 }

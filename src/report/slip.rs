@@ -139,15 +139,16 @@ pub fn table(manifest: &Manifest, records: &[ResultRecord], truth: &[GroundTruth
 
 /// Writes `figures/slip-score-t<k>.{png,svg}` (score per model, best/worst object as error
 /// bars) and `figures/slip-trial-<model>-t<k>.{png,svg}` (the traced trial's labels, the
-/// ground-truth forest and the model's alarms over time).
+/// ground-truth forest and the model's alarms over time); returns the file stems written.
 pub fn figures(
     dir: &Path,
     manifest: &Manifest,
     records: &[ResultRecord],
     truth: &[GroundTruthRecord],
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Vec<String>> {
     let rows = rows(manifest, records, truth);
     let horizons: std::collections::BTreeSet<usize> = rows.iter().map(|r| r.horizon).collect();
+    let mut written = Vec::new();
     for k in horizons {
         let bars: Vec<(String, f64, f64, f64)> = rows
             .iter()
@@ -157,7 +158,9 @@ pub fn figures(
                 _ => None,
             })
             .collect();
-        crate::slip::plots::plot_slip_scores(&dir.join(format!("figures/slip-score-t{k}")), &bars)?;
+        let stem = format!("figures/slip-score-t{k}");
+        crate::slip::plots::plot_slip_scores(&dir.join(&stem), &bars)?;
+        written.push(stem);
         let gt_trace =
             truth.first().and_then(|g| g.slip.iter().find(|s| s.horizon == k)).and_then(|s| s.trace.as_ref());
         for model in &manifest.models {
@@ -165,17 +168,19 @@ pub fn figures(
             let Some(trace) = rec.slip.iter().find(|s| s.horizon == k).and_then(|s| s.trace.as_ref()) else { continue };
             let gt_by_frame = gt_trace.map(|g| by_frame(g, k)).unwrap_or_default();
             let title = format!("{}: slip on test trial {} (t+{k})", rec.model.display_name, trace.trial);
+            let stem = format!("figures/slip-trial-{model}-t{k}");
             crate::slip::plots::plot_trial_classification(
-                &dir.join(format!("figures/slip-trial-{model}-t{k}")),
+                &dir.join(&stem),
                 &title,
                 &trace.labels,
                 &gt_by_frame,
                 &by_frame(trace, k),
                 k,
             )?;
+            written.push(stem);
         }
     }
-    Ok(())
+    Ok(written)
 }
 
 /// A trace's alarms placed at the frame they are about (A(t) at frame t+k), each held for

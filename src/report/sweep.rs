@@ -192,8 +192,9 @@ fn stability_table(id: String, k: usize, models: &[String], settings: &[SettingS
 }
 
 /// Writes `figures/sweep-score-t<k>` and `figures/sweep-rank-t<k>` (PNG and SVG): per
-/// model, its score and its rank against the setting's number in the table.
-fn figures(dir: &Path, k: usize, models: &[String], settings: &[SettingScores]) -> anyhow::Result<()> {
+/// model, its score and its rank against the setting's number in the table; returns the two
+/// file stems.
+fn figures(dir: &Path, k: usize, models: &[String], settings: &[SettingScores]) -> anyhow::Result<[String; 2]> {
     let x = |i: usize| (i + 1) as f64;
     let series = |name: &str, i: usize, values: Vec<Option<f64>>| Series {
         name: name.to_string(),
@@ -213,34 +214,36 @@ fn figures(dir: &Path, k: usize, models: &[String], settings: &[SettingScores]) 
         .map(|(m, name)| series(name, m, all_ranks.iter().map(|r| r[m].map(|v| v as f64)).collect()))
         .collect();
     let size = (960, 540);
+    let stems = [format!("figures/sweep-score-t{k}"), format!("figures/sweep-rank-t{k}")];
     LineChart {
         title: format!("Slip score (t+{k}) per label setting"),
         x_label: "label setting (# of table S1)".into(),
         y_label: "Score".into(),
         series: scores,
     }
-    .write(&dir.join(format!("figures/sweep-score-t{k}")), size)?;
+    .write(&dir.join(&stems[0]), size)?;
     LineChart {
         title: format!("Slip rank (t+{k}) per label setting, 1 = best"),
         x_label: "label setting (# of table S1)".into(),
         y_label: "rank".into(),
         series: rank_series,
     }
-    .write(&dir.join(format!("figures/sweep-rank-t{k}")), size)
+    .write(&dir.join(&stems[1]), size)?;
+    Ok(stems)
 }
 
 /// The sweep's tables (per horizon: scores and ranks per setting, then rank stability),
-/// writing its figures into `dir`.
-pub fn tables_and_figures(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<Vec<Table>> {
+/// writing its figures into `dir`; returns the tables and the figures' file stems.
+pub fn tables_and_figures(dir: &Path, manifest: &SweepManifest) -> anyhow::Result<(Vec<Table>, Vec<String>)> {
     let (models, by_horizon) = collect(dir, manifest)?;
     let n = by_horizon.len();
-    let mut tables = Vec::new();
+    let (mut tables, mut stems) = (Vec::new(), Vec::new());
     for (k, settings) in &by_horizon {
-        figures(dir, *k, &models, settings)?;
+        stems.extend(figures(dir, *k, &models, settings)?);
         tables.push(per_setting_table(id(1, *k, n), *k, &models, settings));
         tables.push(stability_table(id(2, *k, n), *k, &models, settings));
     }
-    Ok(tables)
+    Ok((tables, stems))
 }
 
 #[cfg(test)]
