@@ -301,7 +301,7 @@ impl From<SplitArg> for crate::report::compare::Split {
 /// their own, extended with [`Registry::register`].
 pub fn main_with(registry: Registry) -> ExitCode {
     crate::allocator::keep_freed_memory();
-    crate::report::set_terminal_width(crate::report::detect_terminal_width());
+    crate::report::set_terminal_width(Some(crate::report::printed_width()));
     match execute(Cli::parse(), &registry) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

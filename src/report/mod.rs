@@ -14,7 +14,7 @@ mod table;
 mod tables;
 
 pub use aggregate::{Metric, Space, Stat, Steps, Summary};
-pub use render::{detect_terminal_width, render, terminal_fit};
+pub use render::{detect_terminal_width, printed_width, render, terminal_fit, LOG_WIDTH};
 pub use results::{load_results, Results};
 pub use table::Table;
 

@@ -45,6 +45,16 @@ pub fn detect_terminal_width() -> Option<usize> {
     comfy_table::Table::new().width().map(usize::from)
 }
 
+/// Width of the tables printed where stdout is not a terminal (a Slurm log, `| tee`): a
+/// whole table can be hundreds of columns wide, which a log viewer wraps into noise.
+pub const LOG_WIDTH: usize = 120;
+
+/// The width `run` and `report` fit their printed tables to: the terminal's
+/// ([`detect_terminal_width`]), else [`LOG_WIDTH`].
+pub fn printed_width() -> usize {
+    detect_terminal_width().unwrap_or(LOG_WIDTH)
+}
+
 fn fit_table(t: &Table, width: usize) -> String {
     let groups = column_groups(t, width);
     let caption = wrap(&t.caption, width);
