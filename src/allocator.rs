@@ -5,7 +5,7 @@
 //! with `mmap` and return freed heap memory to the kernel, so every batch faults the same
 //! memory back in page by page (about 6 % of an ACTVP step in `perf`). [`keep_freed_memory`]
 //! raises both thresholds once per process, which made an ACTVP training step 6–10 % and an
-//! ACTP step about 10 % faster here (results/conv_performance.md, results/performance.md).
+//! ACTP step about 10 % faster here (results/conv_performance.md, results/performance-log.md).
 //! The numbers computed do not change. `TACTILE_MALLOC=default` leaves glibc's defaults.
 
 /// Buffers up to this size come from the heap, not `mmap` (glibc's upper limit for the

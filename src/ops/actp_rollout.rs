@@ -4,7 +4,7 @@
 //! Step by step in candle, each of the 19 steps adds its own weight gradients into the
 //! running sums (a product over only B rows per weight and step), and the work cannot be
 //! spread: slicing the batch made every slice write full-size weight gradients per step
-//! (`results/performance.md`, 2026-12-20). Here the windows are cut into fixed slices of
+//! (`results/performance-log.md`, 2026-12-20). Here the windows are cut into fixed slices of
 //! [`SLICE`] windows; each slice runs its forward pass and its backward pass through time
 //! on its own (windows are independent, and these passes compute no weight gradient), and
 //! then every weight gradient is one product over all T rows of a slice's windows, added
