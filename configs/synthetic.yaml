@@ -2,7 +2,7 @@
 #
 #   cargo run --release -- run configs/synthetic.yaml
 name: synthetic
-description: Every registered model on the built-in synthetic dataset (a first try, no data needed).
+description: Persistence, MLP, MLP-AC and ACTP on the built-in synthetic dataset (a first try, no data needed).
 data:
   source: synthetic
   synthetic: { train_trials: 8, test_trials: 4, frames: 240, seed: 7 }

@@ -1,4 +1,4 @@
-//! The composed path — the candle operations a GPU runs (`models::op_path`) — forced on the
+//! The composed path — the candle operations a GPU runs (`ops::path`) — forced on the
 //! CPU and compared with the CPU kernels: for every registered model, the evaluation forward
 //! pass, the training loss and every parameter's gradient agree within a stated tolerance;
 //! Adam's device update gives the host loop's weights; and a small study trains, checkpoints

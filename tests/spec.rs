@@ -42,6 +42,26 @@ fn unknown_key_names_its_path_and_line() {
 }
 
 #[test]
+fn a_misspelt_sweep_key_is_named_with_the_keys_a_grid_takes() {
+    for sweep in ["{drift: [0.001]}", "[{drift_k: [0.001]}, {threshold: [0.002]}]"] {
+        let msg = parse_err(&format!("{MINIMAL}slip: {{sweep: {sweep}}}\n"));
+        assert!(msg.starts_with("spec.yaml: slip.sweep: "), "{msg}");
+        assert!(
+            msg.contains("unknown field") && msg.contains("expected one of `drift_k`, `threshold_h`, `reset_level`"),
+            "{msg}"
+        );
+    }
+}
+
+#[test]
+fn an_option_given_to_persistence_is_an_error() {
+    let mut cfg = tactile_bench::models::ModelConfig::study();
+    cfg.options.insert("horizn".into(), 10.into());
+    let err = Registry::builtin().build("persistence", &cfg).err().expect("persistence takes no options");
+    assert!(err.to_string().contains("unknown option `horizn`: persistence takes no options"), "{err}");
+}
+
+#[test]
 fn wrong_type_names_its_path() {
     let msg = parse_err("name: t\nmodels:\n  - name: persistence\n  - name: x\n    training: {epochs: many}\n");
     assert!(msg.contains("models[1].training.epochs"), "{msg}");

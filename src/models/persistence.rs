@@ -12,9 +12,11 @@ pub struct Persistence {
 }
 
 impl Persistence {
-    /// Builds the baseline; it works on taxels, and on images of any size alike.
-    pub fn new(_cfg: &ModelConfig) -> Self {
-        Persistence {
+    /// Builds the baseline; it works on taxels, and on images of any size alike. It takes no
+    /// options (an error names the first one given).
+    pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
+        cfg.no_options("persistence")?;
+        Ok(Persistence {
             info: ModelInfo {
                 name: "persistence".into(),
                 display_name: "Persistence".into(),
@@ -25,7 +27,7 @@ impl Persistence {
                 training: TrainingDefaults { epochs: 0, ..TrainingDefaults::default() },
                 residual: false,
             },
-        }
+        })
     }
 }
 

@@ -20,7 +20,7 @@ impl Registry {
     /// The models built into tactile-bench.
     pub fn builtin() -> Self {
         let mut r = Registry::empty();
-        r.register("persistence", |cfg| Ok(Box::new(super::persistence::Persistence::new(cfg))));
+        r.register("persistence", |cfg| Ok(Box::new(super::persistence::Persistence::new(cfg)?)));
         r.register("drift", |cfg| Ok(Box::new(super::drift::Drift::new(cfg)?)));
         r.register("ridge", |cfg| Ok(Box::new(super::ridge::Ridge::new(cfg)?)));
         r.register("mlp", |cfg| Ok(Box::new(super::mlp::Mlp::new(cfg)?)));

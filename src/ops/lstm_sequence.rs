@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 /// The outputs h `[T, B, H]` of an LSTM layer from the zero state, given the input projections
 /// `pre` `[T, B, 4H]` (x·W_ihᵀ, gates ordered i, f, g, o), the recurrent weight `w_hh`
-/// `[4H, H]` and the summed biases `bias` `[4H]`. CPU f32 only (see [`super::op_path`]).
+/// `[4H, H]` and the summed biases `bias` `[4H]`. CPU f32 only (see [`super::path`]).
 pub fn lstm_sequence(pre: &Tensor, w_hh: &Tensor, bias: &Tensor) -> Result<Tensor> {
     let hd = w_hh.dims2()?.1;
     let packed = pre.contiguous()?.apply_op3(&w_hh.contiguous()?, &bias.contiguous()?, Sequence)?;

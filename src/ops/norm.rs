@@ -13,7 +13,7 @@
 //! statistics per channel (batch item, then pixel), a layer norm's per batch item (channel,
 //! then pixel), and the γ and β gradients of both per channel (batch item, then pixel). The
 //! work is split over channels or batch items, never inside a sum. Other devices (and
-//! `TACTILE_COMPOSED_OPS=1`) take the composed form ([`super::op_path`]).
+//! `TACTILE_COMPOSED_OPS=1`) take the composed form ([`super::path`]).
 
 use super::storage::{cpu_f32, with_f32};
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};

@@ -41,13 +41,27 @@ pub struct SlipSpec {
 
 /// The label settings of a sweep: one grid, or a list of grids whose settings are taken in
 /// order (a setting already listed is not repeated). Each setting is scored as its own study.
-#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[derive(Serialize, Clone, Debug, PartialEq)]
 #[serde(untagged)]
 pub enum SlipSweep {
     /// One grid.
     Grid(SlipGrid),
     /// Several grids, e.g. drift k × threshold h, then the reset level alone.
     Grids(Vec<SlipGrid>),
+}
+
+/// A list is [`SlipSweep::Grids`], anything else one [`SlipSweep::Grid`], so that a wrong key
+/// is named with the keys a grid takes (an untagged enum would only say that nothing matched).
+impl<'de> Deserialize<'de> for SlipSweep {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let value = serde_yaml_ng::Value::deserialize(deserializer)?;
+        let sweep = if value.is_sequence() {
+            serde_yaml_ng::from_value(value).map(SlipSweep::Grids)
+        } else {
+            serde_yaml_ng::from_value(value).map(SlipSweep::Grid)
+        };
+        sweep.map_err(serde::de::Error::custom)
+    }
 }
 
 impl SlipSweep {
