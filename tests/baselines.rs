@@ -20,6 +20,11 @@ fn build(name: &str, cfg: &ModelConfig) -> Box<dyn Model> {
     Registry::builtin().build(name, cfg).unwrap_or_else(|e| panic!("{name}: {e:#}"))
 }
 
+/// `cfg` without its model options (persistence takes none).
+fn without_options(cfg: &ModelConfig) -> ModelConfig {
+    ModelConfig { options: Default::default(), ..cfg.clone() }
+}
+
 fn values(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
@@ -162,7 +167,7 @@ fn ridge_matches_the_closed_form_solution_computed_independently() {
     let (train, val) = refs.split_at(250);
     let all = batch_of(&refs).unwrap();
     // Unfitted, ridge is persistence.
-    let persistence = build("persistence", &cfg).forward(&all, Mode::Eval).unwrap();
+    let persistence = build("persistence", &without_options(&cfg)).forward(&all, Mode::Eval).unwrap();
     assert_eq!(values(&model.forward(&all, Mode::Eval).unwrap()), values(&persistence));
     let report = model
         .fit_closed_form(&FitWindows { train, val, batch_size: 64, loss: LossKind::Mse, make_batch: &batch_of })
@@ -294,7 +299,7 @@ fn residual_adds_the_last_frame_to_every_trained_model_and_starts_as_persistence
             for var in residual.varmap().unwrap().all_vars() {
                 var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
             }
-            let persistence = registry.build("persistence", &cfg).unwrap().forward(&batch, Mode::Eval).unwrap();
+            let persistence = registry.build("persistence", &without_options(&cfg)).unwrap().forward(&batch, Mode::Eval).unwrap();
             assert_eq!(
                 values(&residual.forward(&batch, Mode::Eval).unwrap()),
                 values(&persistence),
