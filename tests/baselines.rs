@@ -299,7 +299,8 @@ fn residual_adds_the_last_frame_to_every_trained_model_and_starts_as_persistence
             for var in residual.varmap().unwrap().all_vars() {
                 var.set(&var.as_tensor().zeros_like().unwrap()).unwrap();
             }
-            let persistence = registry.build("persistence", &without_options(&cfg)).unwrap().forward(&batch, Mode::Eval).unwrap();
+            let persistence =
+                registry.build("persistence", &without_options(&cfg)).unwrap().forward(&batch, Mode::Eval).unwrap();
             assert_eq!(
                 values(&residual.forward(&batch, Mode::Eval).unwrap()),
                 values(&persistence),
