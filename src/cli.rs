@@ -137,6 +137,18 @@ pub enum Command {
         #[arg(long, value_enum, default_value = "text")]
         format: CompareFormat,
     },
+    /// Write a trained cell's weights as a PyTorch state dict (`<cell>.pt`) and safetensors
+    /// (`<cell>.safetensors`), with PyTorch's parameter names.
+    Export {
+        /// A results folder written by `run` (its weight store beside it).
+        results: PathBuf,
+        /// The cell's model (needed when the results hold several).
+        #[arg(long)]
+        model: Option<String>,
+        /// The folder the two files go to.
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+    },
     /// Replay a recorded trial through the streaming predictor: control-step latency
     /// percentiles and the slip alarms against the labels.
     Replay {
@@ -354,6 +366,11 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
                 seed,
             };
             compare(&dir, &opts, format)?;
+        }
+        Command::Export { results, model, out } => {
+            for file in crate::export::export(&results, model.as_deref(), registry, &out)? {
+                println!("wrote {}", file.display());
+            }
         }
         Command::Replay { results, trial, model, realtime } => {
             let opts = crate::stream::replay::ReplayOptions { model, realtime };

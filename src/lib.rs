@@ -15,6 +15,7 @@ pub mod cli;
 pub mod common;
 pub mod data;
 pub mod eval;
+pub mod export;
 pub mod models;
 pub mod nn;
 pub mod ops;

@@ -27,7 +27,7 @@ const FLOORS: &[&[&str]] = &[
     &["recovery"],
     &["report"],
     &["check", "stream"],
-    &["runner"],
+    &["runner", "export"],
     &["slurm"],
     &["cli"],
     &["plugin"],

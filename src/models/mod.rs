@@ -16,6 +16,7 @@ pub mod registry;
 mod residual;
 mod ridge;
 pub mod svg;
+pub mod torch_export;
 pub mod torch_import;
 
 pub use crate::data::{Batch, Representation};
