@@ -90,3 +90,51 @@ fn an_exported_cell_loaded_back_scores_bit_identically() {
     assert!(stdout.contains("wrote") && stdout.contains("mlp-seed42.pt"), "{stdout}");
     assert_eq!(std::fs::read(cli.join("mlp-seed42.pt")).unwrap(), std::fs::read(&files[0]).unwrap());
 }
+
+/// The study's taxel models at the sizes of the authors' fixtures (`tests/fixtures/authors/`:
+/// c = 3, h = 2, ACTP's hidden size 8), trained a few steps from their seeded weights, then
+/// exported: the state dict loads back into a fresh model with the same predictions, bit for
+/// bit. With `TACTILE_EXPORT_CHECK=DIR` each model's `DIR/<model>.pt` and its inputs and
+/// predictions (`DIR/<model>.safetensors`) are kept, for `tests/fixtures/authors/check_export.py`,
+/// which loads them into the authors' PyTorch classes.
+#[test]
+fn trained_taxel_models_export_for_the_authors_classes() {
+    use tactile_bench::models::{Mode, ModelConfig};
+    use tactile_bench::train::{adam::Adam, checkpoint::named_weights, train_step};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = std::env::var_os("TACTILE_EXPORT_CHECK").map_or_else(|| tmp.path().to_path_buf(), Into::into);
+    std::fs::create_dir_all(&dir).unwrap();
+    for (name, options) in [("mlp", "{}"), ("mlp_ac", "{}"), ("actp", "{hidden: 8}")] {
+        let cfg = |seed| ModelConfig {
+            context: 3,
+            horizon: 2,
+            seed,
+            options: serde_yaml_ng::from_str(options).unwrap(),
+            ..ModelConfig::study()
+        };
+        let model = Registry::builtin().build(name, &cfg(42)).unwrap();
+        let batch = common::random_batch(model.as_ref(), &cfg(42), 2, 7);
+        let mut adam = Adam::new(model.varmap().unwrap(), 1e-2).unwrap();
+        for _ in 0..3 {
+            train_step(model.as_ref(), &mut adam, &batch, model.info().training.loss).unwrap();
+        }
+        let predicted = model.forward(&batch, Mode::Eval).unwrap();
+        let pt = dir.join(format!("{name}.pt"));
+        tactile_bench::models::torch_export::save_state_dict(&pt, &named_weights(model.varmap().unwrap())).unwrap();
+
+        let fresh = Registry::builtin().build(name, &cfg(7)).unwrap();
+        tactile_bench::models::torch_import::load_state_dict(fresh.as_ref(), &pt).unwrap();
+        let again = fresh.forward(&batch, Mode::Eval).unwrap();
+        let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(values(&again), values(&predicted), "{name}");
+
+        let tensors = [("frames", &batch.frames), ("poses", &batch.poses), ("predicted", &predicted)]
+            .map(|(k, t)| (k.to_string(), t.clone()));
+        tactile_bench::common::tensors::save_tensors(
+            &dir.join(format!("{name}.safetensors")),
+            &tensors,
+            Default::default(),
+        )
+        .unwrap();
+    }
+}
