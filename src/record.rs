@@ -248,6 +248,10 @@ pub enum Training {
     Imported {
         /// The checkpoint file.
         checkpoint: std::path::PathBuf,
+        /// Its entries the model has no variable for that are known to be unused (the
+        /// study's PMN `encoder`, batch norm's `num_batches_tracked`), ignored.
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        ignored: Vec<String>,
     },
     /// Fitted in closed form ([`crate::models::Model::fit_closed_form`]).
     ClosedForm(ClosedFormFit),
@@ -432,14 +436,17 @@ mod tests {
         let Training::Trained { report, weights_reused } = parse(trained).unwrap() else { panic!() };
         assert!(weights_reused && report.epochs_run == 3 && report.train_loss.len() == 3);
         let imported = parse(r#"{"checkpoint": "actp_h8.pt"}"#).unwrap();
-        assert_eq!(imported, Training::Imported { checkpoint: "actp_h8.pt".into() });
+        assert_eq!(imported, Training::Imported { checkpoint: "actp_h8.pt".into(), ignored: vec![] });
+        let with_ignored = parse(r#"{"checkpoint": "pmn.pt", "ignored": ["encoder.0.bias"]}"#).unwrap();
+        let Training::Imported { ignored, .. } = &with_ignored else { panic!("{with_ignored:?}") };
+        assert_eq!(ignored, &["encoder.0.bias"]);
         let Training::ClosedForm(fit) = parse(r#"{"method": "ridge", "lambda": 1e-6}"#).unwrap() else { panic!() };
         assert_eq!((fit.method.as_str(), fit.details["lambda"].as_f64()), ("ridge", Some(1e-6)));
         // A report from before the throughput was recorded reads with none (0).
         let older = trained.replace(r#""windows_per_s": 40.0,"#, "");
         assert_eq!(parse(&older).unwrap().report().map(|r| r.windows_per_s), Some(0.0));
         // Written and read back, each is the same.
-        for t in [parse(trained).unwrap(), imported, Training::ClosedForm(fit)] {
+        for t in [parse(trained).unwrap(), imported, with_ignored, Training::ClosedForm(fit)] {
             assert_eq!(parse(&serde_json::to_string(&t).unwrap()).unwrap(), t);
         }
     }

@@ -259,7 +259,7 @@ fn a_pytorch_checkpoint_is_evaluated_without_training() {
     let spec = common::write_spec(tmp.path(), &yaml);
     let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
     let rec = ResultRecord::read(&out.dir.join("records/actp-seed42.json")).unwrap();
-    let Some(Training::Imported { checkpoint }) = rec.training else {
+    let Some(Training::Imported { checkpoint, .. }) = rec.training else {
         panic!("a checkpoint is recorded: {:?}", rec.training)
     };
     assert!(checkpoint.ends_with("actp_h8.pt"), "{checkpoint:?}: no training may run");

@@ -194,6 +194,14 @@ pub trait Model: Send + Sync {
     /// whose training depends on it (CDNA's scheduled sampling) keep it; others ignore it.
     fn set_training_step(&self, _step: u64) {}
 
+    /// Entries that the study's own saved module holds beside this model's variables and that
+    /// its forward pass never uses, by name and shape (the PMN family's `encoder`): importing
+    /// a checkpoint accepts them and lists them as ignored. Batch norm's `num_batches_tracked`
+    /// counters are accepted for every model without being listed here. Empty by default.
+    fn unused_checkpoint_entries(&self) -> Vec<(String, Vec<usize>)> {
+        Vec::new()
+    }
+
     /// A dedicated inference path for a recurrent model driven by the shared rollout: its
     /// step on plain f32 buffers, with a copy of the current weights
     /// ([`FastRecurrent`]). `None` (the default): the model is served through

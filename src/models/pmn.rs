@@ -192,4 +192,19 @@ impl Model for Pmn {
     fn varmap(&self) -> Option<&VarMap> {
         Some(&self.varmap)
     }
+
+    /// The `encoder` the study's three PMN classes define and never call (`nn.Sequential`:
+    /// Conv2d 1 → 16 3×3, ReLU, max-pool, Conv2d 16 → 8 3×3, ReLU, max-pool): their saved
+    /// modules hold its two convolutions.
+    fn unused_checkpoint_entries(&self) -> Vec<(String, Vec<usize>)> {
+        [
+            ("encoder.0.weight", vec![16, 1, 3, 3]),
+            ("encoder.0.bias", vec![16]),
+            ("encoder.3.weight", vec![8, 16, 3, 3]),
+            ("encoder.3.bias", vec![8]),
+        ]
+        .into_iter()
+        .map(|(n, s)| (n.to_string(), s))
+        .collect()
+    }
 }

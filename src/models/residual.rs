@@ -79,4 +79,8 @@ impl Model for Residual {
     fn set_training_step(&self, step: u64) {
         self.inner.set_training_step(step)
     }
+
+    fn unused_checkpoint_entries(&self) -> Vec<(String, Vec<usize>)> {
+        self.inner.unused_checkpoint_entries()
+    }
 }

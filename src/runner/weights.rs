@@ -40,8 +40,16 @@ pub(super) fn train_model(
         return Ok((None, None));
     }
     if let Some(path) = &c.model.checkpoint {
-        load_state_dict(model, path)?;
-        return Ok((Some(Training::Imported { checkpoint: path.clone() }), None));
+        let imported = load_state_dict(model, path)?;
+        eprintln!("  weights from {} ({})", path.display(), imported.layout);
+        if !imported.ignored.is_empty() {
+            eprintln!("  ignored, known to be unused: {}", imported.ignored.join(", "));
+        }
+        if !imported.settings.is_empty() {
+            eprintln!("  skipped, holding no tensor: {}", imported.settings.join(", "));
+        }
+        let ignored = imported.ignored;
+        return Ok((Some(Training::Imported { checkpoint: path.clone(), ignored }), None));
     }
     let (context, horizon) = c.model.window(&study.plan.spec.preprocess);
     let (repr, device) = (model.info().representation, study.plan.device);

@@ -435,7 +435,9 @@ pub struct ModelSpec {
     /// Training overrides for this model.
     #[serde(default)]
     pub training: TrainingOverrides,
-    /// A saved state_dict / safetensors checkpoint to evaluate instead of training.
+    /// Trained weights to evaluate instead of training: a PyTorch file (a state dict, a whole
+    /// module or a dict of modules, as the study's trainers save them), a numpy npz or a
+    /// safetensors file ([`crate::models`]' `torch_import` reads them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<PathBuf>,
     /// Model-specific options, passed to its constructor.

@@ -245,7 +245,9 @@ impl StreamPredictor {
         // Trained weights, or the values of a closed-form fit, saved alike.
         if let Some(varmap) = built.varmap().or(built.fitted_vars()) {
             match &model_spec.checkpoint {
-                Some(path) => crate::models::torch_import::load_state_dict(built.as_ref(), path)?,
+                Some(path) => {
+                    crate::models::torch_import::load_state_dict(built.as_ref(), path)?;
+                }
                 None => {
                     // The weight store's folder the record names, else (a record written
                     // before the store) the results folder's own checkpoints.
