@@ -292,7 +292,7 @@ impl Machine<'_> {
     }
 
     fn set_items(&mut self, flat: Vec<Value>) -> Res<()> {
-        if flat.len() % 2 != 0 {
+        if !flat.len().is_multiple_of(2) {
             return Err("SETITEMS with an odd number of values".into());
         }
         let mut pairs = Vec::with_capacity(flat.len() / 2);
@@ -641,7 +641,7 @@ mod tests {
         let mut p = vec![0x80, 2, b'c'];
         p.extend_from_slice(b"__main__\nM\n");
         p.extend_from_slice(&[b')', 0x81, b'q', 0, b'}', b'X', 1, 0, 0, 0, b'a', b']', b'(', b'K', 1, b'K', 2]);
-        p.extend_from_slice(&[b'e', b's', b'b', b'.']);
+        p.extend_from_slice(b"esb.");
         let Value::Object(o) = read(&p).unwrap() else { panic!("an object") };
         let o = o.borrow();
         assert!(o.class.is("__main__", "M"));
