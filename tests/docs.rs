@@ -99,7 +99,7 @@ const README_COMMANDS: [(&str, &str); 8] = [
     ),
     ("cargo test --release", "CI's test command: this test runs inside it"),
     ("cargo run --release -- run configs/synthetic.yaml", "here"),
-    ("cargo run --release -- data fetch", "needs the network; tests/fetch.rs fetches from a local repository"),
+    ("cargo run --release -- data fetch", "tests/fetch.rs, from a local repository standing in for the public one"),
     ("cargo run --release --example custom_model -- run examples/custom_model/correction.yaml", ".ci/run, as written"),
     (
         "cargo run --release --example custom_model -- run examples/custom_model/early_fusion.yaml",

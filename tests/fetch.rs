@@ -76,6 +76,18 @@ fn run_quick_on_a_fresh_clone_starts_by_fetching_the_data() {
 }
 
 #[test]
+fn data_fetch_clones_the_dataset_into_the_default_folder() {
+    let root = tempfile::tempdir().unwrap();
+    let url = public_repo(root.path());
+    let dir = fresh_clone(root.path());
+    // The README's command, `cargo run --release -- data fetch`.
+    let fetch = tactile_bench(&dir, &url, &["data", "fetch"]);
+    assert!(fetch.status.success(), "{}", stderr(&fetch));
+    let data = dir.join("data/tactile_prediction_flat_dataset");
+    assert!(data.join("train").is_dir() && data.join("test").is_dir());
+}
+
+#[test]
 fn the_synthetic_study_needs_no_data_and_fetches_nothing() {
     let root = tempfile::tempdir().unwrap();
     let dir = fresh_clone(root.path());
