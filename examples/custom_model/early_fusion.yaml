@@ -8,5 +8,5 @@ models:
   - name: pmn_ac
   - name: early_fusion
 training:
-  epochs: 2
-  threads: 1
+  epochs: 1             # a first look (about two minutes on 2 cores); the plugin trains like any model
+  threads: 0            # all cores; the count changes no number
