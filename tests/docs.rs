@@ -178,35 +178,25 @@ fn the_readme_commands_run_as_written() {
 /// The probe key: no spec type has a field of that name.
 const PROBE: &str = "zz_probe";
 
-/// What the spec parser says of `value` at `path` in an otherwise minimal spec (`None`: it
-/// parses).
-fn parse_error_at(path: &[String], value: Value) -> Option<String> {
+/// What the spec parser says of a minimal spec with the probe key inside the mapping at
+/// `path` (under `models`, its first model; a value that is no mapping becomes one);
+/// `None`: it parses.
+fn probe_at(path: &[String]) -> Option<String> {
     let mut spec: Mapping = serde_yaml_ng::from_str("{name: probe, models: [{name: persistence}]}").unwrap();
     let mut node = &mut spec;
-    for (i, key) in path.iter().enumerate() {
-        let last = i + 1 == path.len();
-        if key == "models" {
-            let model = &mut spec_models(node)[0];
-            if last {
-                *model = value;
-                return parse(&spec);
-            }
-            node = model.as_mapping_mut().unwrap();
-            continue;
+    for key in path {
+        let child = if key == "models" {
+            &mut node.get_mut("models").and_then(Value::as_sequence_mut).unwrap()[0]
+        } else {
+            node.entry(key.as_str().into()).or_insert(Value::Null)
+        };
+        if !child.is_mapping() {
+            *child = Value::Mapping(Mapping::new());
         }
-        if last {
-            node.insert(key.as_str().into(), value);
-            return parse(&spec);
-        }
-        node =
-            node.entry(key.as_str().into()).or_insert_with(|| Value::Mapping(Mapping::new())).as_mapping_mut().unwrap();
+        node = child.as_mapping_mut().unwrap();
     }
-    node.insert(PROBE.into(), value);
+    node.insert(PROBE.into(), 1.into());
     parse(&spec)
-}
-
-fn spec_models(node: &mut Mapping) -> &mut Vec<Value> {
-    node.get_mut("models").and_then(Value::as_sequence_mut).unwrap()
 }
 
 fn parse(spec: &Mapping) -> Option<String> {
@@ -222,16 +212,7 @@ fn expected_names(message: &str) -> Vec<String> {
 
 /// The fields of the mapping at `path`, or `None` when a mapping is not what it takes.
 fn fields_at(path: &[String]) -> Option<Vec<String>> {
-    let mut probe = Mapping::new();
-    probe.insert(PROBE.into(), 1.into());
-    let value = if path.last().is_some_and(|k| k == "models") {
-        let mut model = probe.clone();
-        model.insert("name".into(), "persistence".into());
-        Value::Mapping(model)
-    } else {
-        Value::Mapping(probe)
-    };
-    let message = if path.is_empty() { parse_error_at(path, 1.into()) } else { parse_error_at(path, value) }?;
+    let message = probe_at(path)?;
     message.contains(&format!("unknown field `{PROBE}`")).then(|| expected_names(&message))
 }
 

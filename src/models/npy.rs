@@ -35,16 +35,14 @@ pub fn read_npy(bytes: &[u8]) -> Result<Tensor, String> {
         "|O" => return Err("an array of Python objects (|O): refused, reading it would run a pickle".into()),
         other => return Err(format!("numbers of type {other} (little-endian floats and integers are read)")),
     };
-    let count: usize = shape.iter().product();
+    let (count, size) = element_count(&shape)
+        .and_then(|n| Some((n, n.checked_mul(width)?)))
+        .ok_or("the .npy shape has more values than memory can hold (damaged?)")?;
     let data = &bytes[start + header_len..];
-    if data.len() < count * width {
-        return Err(format!(
-            "{} bytes of data for {count} values of {descr} ({} needed; truncated?)",
-            data.len(),
-            count * width
-        ));
+    if data.len() < size {
+        return Err(format!("{} bytes of data for {count} values of {descr} ({size} needed; truncated?)", data.len()));
     }
-    let data = &data[..count * width];
+    let data = &data[..size];
     let stored: Vec<usize> = if fortran { shape.iter().rev().copied().collect() } else { shape.clone() };
     let t = if dtype == DType::I64 && width < 8 {
         let values: Vec<i64> = data
@@ -84,6 +82,11 @@ fn parse_shape(text: &str) -> Result<Vec<usize>, String> {
         .filter(|s| !s.is_empty())
         .map(|s| s.trim_end_matches('L').parse::<usize>().map_err(|_| format!("shape {text}")))
         .collect()
+}
+
+/// The number of values of an array of `shape`; `None` when it overflows (a damaged file).
+pub(super) fn element_count(shape: &[usize]) -> Option<usize> {
+    shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))
 }
 
 #[cfg(test)]
@@ -126,6 +129,8 @@ mod tests {
     #[test]
     fn objects_and_short_data_are_refused() {
         assert!(read_npy(&npy("|O", false, "(1,)", &[0; 8])).unwrap_err().contains("refused"));
+        let huge = format!("({}, {})", usize::MAX / 2, 4);
+        assert!(read_npy(&npy("<f4", false, &huge, &[0; 8])).unwrap_err().contains("more values than memory"));
         assert!(read_npy(&npy("<f4", false, "(4,)", &[0; 8])).unwrap_err().contains("truncated"));
         assert!(read_npy(b"PK\x03\x04 not an array").unwrap_err().contains("magic"));
     }

@@ -65,6 +65,7 @@ const REDUCE: u8 = b'R';
 const SETITEMS: u8 = b'u';
 const BINUNICODE: u8 = b'X';
 const BININT: u8 = b'J';
+const LONG1: u8 = 0x8a;
 const BINPERSID: u8 = b'Q';
 const NEWFALSE: u8 = 0x89;
 const STOP: u8 = b'.';
@@ -96,9 +97,17 @@ impl Pickle {
     }
 
     fn int(&mut self, v: usize) {
-        let v = i32::try_from(v).expect("tensor sizes fit an i32");
-        self.bytes.push(BININT);
-        self.bytes.extend_from_slice(&v.to_le_bytes());
+        match i32::try_from(v) {
+            Ok(v) => {
+                self.bytes.push(BININT);
+                self.bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            Err(_) => {
+                // LONG1: 8 bytes, little-endian two's complement (sizes past 2^31 - 1).
+                self.bytes.extend_from_slice(&[LONG1, 8]);
+                self.bytes.extend_from_slice(&(v as i64).to_le_bytes());
+            }
+        }
     }
 
     fn ints(&mut self, vs: impl IntoIterator<Item = usize>) {

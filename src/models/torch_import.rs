@@ -273,11 +273,16 @@ impl TensorRef {
         if have < self.storage.numel {
             return Err(format!("{have} of its {} values are there (truncated?)", self.storage.numel));
         }
-        let count: usize = self.shape.iter().product();
+        let count = super::npy::element_count(&self.shape).ok_or("a shape with more values than memory can hold")?;
         if count > 0 {
-            let last = self.offset + self.shape.iter().zip(&self.stride).map(|(d, s)| (d - 1) * s).sum::<usize>();
-            if last >= self.storage.numel {
-                return Err(format!("the view reaches value {last} of a storage of {}", self.storage.numel));
+            let last = (self.shape.iter().zip(&self.stride))
+                .try_fold(self.offset, |at, (d, s)| at.checked_add((d - 1).checked_mul(*s)?));
+            match last {
+                Some(last) if last < self.storage.numel => {}
+                Some(last) => {
+                    return Err(format!("the view reaches value {last} of a storage of {}", self.storage.numel))
+                }
+                None => return Err(format!("the view reaches past a storage of {}", self.storage.numel)),
             }
         }
         let mut out = Vec::with_capacity(count * w);
