@@ -51,13 +51,17 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     let tmp = tempfile::tempdir().unwrap();
     let results = tmp.path().join("results");
     let first = spec(tmp.path(), &results, 4, "[1]");
+    // Nothing measured either model build here: the dry run times them itself.
     let listing = dry(&first);
-    assert!(
-        listing.contains("persistence-seed1 to score time unknown: no record of this model build here yet"),
-        "{listing}"
-    );
-    assert!(listing.contains("mlp-seed1 to train time unknown"), "{listing}");
-    assert!(listing.ends_with("time left: not measured yet for any of the 2 cells to run\n"), "{listing}");
+    let timed = |cell: &str, basis: &str| {
+        let line = listing.lines().find(|l| l.contains(cell)).unwrap_or_else(|| panic!("no {cell}:\n{listing}"));
+        assert!(line.contains(" ≤ ") && line.contains(&format!("(timed now on cpu: {basis}")), "{listing}");
+    };
+    timed("persistence-seed1 to score", "evaluation only)");
+    timed("mlp-seed1 to train", "");
+    assert!(listing.contains("ms per step of 32, 2 steps)"), "{listing}");
+    assert!(listing.contains("time left: ≤ "), "{listing}");
+    assert!(!results.join("throughput.json").exists(), "a dry run writes nothing");
     let out = run(&first, &Registry::builtin(), &RunOptions::default()).unwrap();
     let listing = dry(&first);
     assert_eq!(listing.matches("cached").count(), 2, "{listing}");
@@ -167,10 +171,10 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
         "{listing}"
     );
 
-    // A model never measured here has no estimate, and the total says so.
+    // A model build measured nowhere here is timed by the dry run, once for its two cells.
     std::fs::remove_dir_all(&weights).unwrap();
     std::fs::remove_file(out.dir.join("records/mlp-seed1.json")).unwrap();
     let listing = dry(&second);
-    assert!(listing.contains("mlp-seed1 to train time unknown: no record of this model build here yet"), "{listing}");
-    assert!(listing.ends_with("time left: ≤ 7s for 1 cell from measured throughput (early stopping can end training sooner): to score ≤ 7s (1); plus 2 cells not measured yet\n"), "{listing}");
+    assert_eq!(listing.matches("(timed now on cpu: ").count(), 2, "{listing}");
+    assert!(listing.contains("mlp-seed1 to train ≤ "), "{listing}");
 }

@@ -18,7 +18,10 @@
 //! 3. a measurement of the same model build by `tactile-bench throughput` in this results
 //!    folder (`throughput.json`): training windows per second × this cell's windows and
 //!    maximum epochs, plus its scored windows at the measured evaluation pace (the model's
-//!    forward passes only: metrics and slip forests not counted).
+//!    forward passes only: metrics and slip forests not counted);
+//! 4. failing all of these, the dry run times the cell's model itself, as `throughput` would
+//!    but for [`TIMED_NOW`]'s few steps (seconds for most models; it says so, and writes
+//!    nothing), once per model build.
 //!
 //! Records and measurements count only when they ran on the same device and operations path
 //! as this run (a GPU's pace says nothing about the CPU's).
@@ -29,7 +32,7 @@
 
 use super::options::Selection;
 use super::plan::{evaluated_horizon, Cell, Plan};
-use super::throughput::{self, Throughput};
+use super::throughput::{self, Throughput, ThroughputOptions};
 use super::weights::cell_weights_dir;
 use crate::eval::EvalSettings;
 use crate::models::ModelInfo;
@@ -38,10 +41,16 @@ use crate::train::{self, checkpoint, format_duration};
 use candle_core::Device;
 use std::path::{Path, PathBuf};
 
+/// How a dry run times a model build that nothing measured yet: one untimed step, two timed
+/// ones, half a minute at most.
+pub const TIMED_NOW: ThroughputOptions =
+    ThroughputOptions { steps: 2, warmup: 1, max_seconds: 30.0, device: None, out: None };
+
 /// The listing: one line per cell (index, name, cached or to run, and the estimate with its
 /// basis), then the total time left of the selected cells.
 pub(super) fn listing(plan: &Plan) -> anyhow::Result<String> {
     let paces = throughput::read(&plan.dir)?;
+    let mut timed: Vec<Throughput> = Vec::new();
     let select = plan.opts.select;
     let mut out = format!("{} cells for spec {} ({}):\n", plan.cells.len(), plan.spec.name, plan.spec_path.display());
     let mut tally = Tally::default();
@@ -54,7 +63,16 @@ pub(super) fn listing(plan: &Plan) -> anyhow::Result<String> {
         }
         let cell = pending(plan, c)?;
         let work = cell.work();
-        let estimate = estimate(&plan.dir, &cell, &paces);
+        let mut estimate = estimate(&plan.dir, &cell, &paces);
+        if estimate.is_none() && select.includes(i) {
+            if !timed.iter().any(|t| t.model == cell.model) {
+                eprintln!("{stem}: no record or measurement of this model build here; timing a few steps of it now");
+                let label = plan.device_label.unwrap_or("cpu");
+                let (spec, registry) = (plan.spec, plan.registry);
+                timed.push(throughput::time_now(spec, registry, plan.ds, c.fold, c.model, plan.device, label, &TIMED_NOW)?);
+            }
+            estimate = from_throughput(&cell, &timed, "timed now");
+        }
         if select.includes(i) {
             tally.add(work, estimate.as_ref());
         }
@@ -279,13 +297,14 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
             (0.0, format!("trained weights reused; evaluation from {name}"))
         }
         (None, Some((r, name))) => (cell.max_epochs as f64 * epoch_seconds(r, cell.epoch_windows)?, name.clone()),
-        (None, None) => return from_throughput(cell, paces),
+        (None, None) => return from_throughput(cell, paces, "measured throughput"),
     };
     Some(CellEstimate { seconds: train_s + eval.unwrap_or(0.0), basis })
 }
 
-/// The estimate from a `throughput` measurement of the cell's model build on its device.
-fn from_throughput(cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstimate> {
+/// The estimate from a `throughput` measurement of the cell's model build on its device,
+/// its basis named by `source`.
+fn from_throughput(cell: &PendingCell, paces: &[Throughput], source: &str) -> Option<CellEstimate> {
     let device = cell.device.as_deref().unwrap_or("cpu");
     let t = paces.iter().find(|t| t.model == cell.model && t.device == device)?;
     let train = if cell.max_epochs == 0 || cell.work() == Work::Rescore {
@@ -297,9 +316,9 @@ fn from_throughput(cell: &PendingCell, paces: &[Throughput]) -> Option<CellEstim
     };
     let eval = cell.scored_windows as f64 / t.eval_windows_per_s.max(f64::MIN_POSITIVE);
     let basis = match t.steps {
-        0 => format!("measured throughput on {device}: evaluation only"),
+        0 => format!("{source} on {device}: evaluation only"),
         n => format!(
-            "measured throughput on {device}: {:.0} ms per step of {}, {n} step{}",
+            "{source} on {device}: {:.0} ms per step of {}, {n} step{}",
             t.step_s_median * 1e3,
             t.batch_size,
             if n == 1 { "" } else { "s" }

@@ -116,6 +116,23 @@ pub fn measure(path: &Path, registry: &Registry, opts: &ThroughputOptions) -> an
     Ok(format!("{}written to {}\n", table(&measured), dir.join(FILE).display()))
 }
 
+/// Times model `m` of `spec` as [`measure`] does, on `fold` of `ds` (for the cells of `run
+/// --dry-run` that nothing measured yet); nothing is written.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn time_now(
+    spec: &Spec,
+    registry: &Registry,
+    ds: &Dataset,
+    fold: &Fold,
+    m: &ModelSpec,
+    device: &Device,
+    label: &str,
+    opts: &ThroughputOptions,
+) -> anyhow::Result<Throughput> {
+    let (_, trials) = scale(spec, ds, fold);
+    Bench { spec, registry, ds, fold, trials: &trials, device, label, opts }.time(m)
+}
+
 /// What the timing of every model of a spec shares: the spec's first fold, its scaled
 /// trials, and the device.
 struct Bench<'a> {
