@@ -5,7 +5,7 @@
 
 use super::mode::{weight_for, Mode};
 use super::param::ParamStore;
-use crate::ops::conv::{conv2d, conv_lstm_step, kernel_matrix, Channels, ConvLstmState};
+use crate::ops::conv::{conv2d, conv_lstm_step, Channels, ConvLstmState, ConvWeights};
 use candle_core::{Result, Tensor};
 
 /// A 2-D convolution, stride 1, "same" padding, with bias: PyTorch's
@@ -13,8 +13,6 @@ use candle_core::{Result, Tensor};
 pub struct Conv2d {
     weight: Tensor,
     bias: Tensor,
-    in_ch: usize,
-    k: usize,
 }
 
 impl Conv2d {
@@ -27,33 +25,31 @@ impl Conv2d {
         let bound = 1.0 / ((in_ch * k * k) as f64).sqrt();
         let weight = p.uniform(&format!("{name}.weight"), &[out_ch, in_ch, k, k], bound)?;
         let bias = p.uniform(&format!("{name}.bias"), &[out_ch], bound)?;
-        Ok(Conv2d { weight, bias, in_ch, k })
+        Ok(Conv2d { weight, bias })
     }
 
-    /// The layer as used in one forward pass (weight and bias packed into one matrix once).
+    /// The layer as used in one forward pass (weight and bias packed into one matrix once,
+    /// and transformed once where its calls take the Winograd path).
     pub fn bind(&self, mode: Mode) -> Result<BoundConv2d> {
-        let wb = kernel_matrix(&weight_for(&self.weight, mode), &weight_for(&self.bias, mode))?;
-        Ok(BoundConv2d { wb, in_ch: self.in_ch, k: self.k })
+        Ok(BoundConv2d { weights: ConvWeights::new(&weight_for(&self.weight, mode), &weight_for(&self.bias, mode))? })
     }
 }
 
 /// A [`Conv2d`] bound for one forward pass.
 pub struct BoundConv2d {
-    wb: Tensor,
-    in_ch: usize,
-    k: usize,
+    weights: ConvWeights,
 }
 
 impl BoundConv2d {
     /// Applies the layer to the concatenation of `inputs` (`[B, in, H, W]` in all) →
     /// `[B, out, H, W]`.
     pub fn forward(&self, inputs: &[Channels]) -> Result<Tensor> {
-        conv2d(&self.wb, self.k, self.in_ch, inputs, false)
+        conv2d(&self.weights, inputs, false)
     }
 
     /// ReLU of [`BoundConv2d::forward`], fused.
     pub fn forward_relu(&self, inputs: &[Channels]) -> Result<Tensor> {
-        conv2d(&self.wb, self.k, self.in_ch, inputs, true)
+        conv2d(&self.weights, inputs, true)
     }
 }
 
@@ -107,7 +103,6 @@ impl BoundConvLstmCell {
     /// the new state; its h is the step's output. Besides constant groups, `inputs` may hold
     /// one tensor group (two from the zero state).
     pub fn step(&self, inputs: &[Channels], state: &ConvLstmState) -> Result<ConvLstmState> {
-        let conv = &self.conv;
-        conv_lstm_step(&conv.wb, conv.k, conv.in_ch, self.hidden, inputs, state)
+        conv_lstm_step(&self.conv.weights, self.hidden, inputs, state)
     }
 }

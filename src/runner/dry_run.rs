@@ -69,7 +69,16 @@ pub(super) fn listing(plan: &Plan) -> anyhow::Result<String> {
                 eprintln!("{stem}: no record or measurement of this model build here; timing a few steps of it now");
                 let label = plan.device_label.unwrap_or("cpu");
                 let (spec, registry) = (plan.spec, plan.registry);
-                timed.push(throughput::time_now(spec, registry, plan.ds, c.fold, c.model, plan.device, label, &TIMED_NOW)?);
+                timed.push(throughput::time_now(
+                    spec,
+                    registry,
+                    plan.ds,
+                    c.fold,
+                    c.model,
+                    plan.device,
+                    label,
+                    &TIMED_NOW,
+                )?);
             }
             estimate = from_throughput(&cell, &timed, "timed now");
         }

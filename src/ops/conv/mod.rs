@@ -42,6 +42,9 @@ mod channels;
 mod composed;
 mod kernels;
 mod op;
+mod weights;
+pub mod winograd;
 
 pub use channels::{Channels, ConvLstmState};
-pub use op::{conv2d, conv2d_same, conv_lstm_step, kernel_matrix};
+pub use op::{conv2d, conv2d_same, conv_lstm_step};
+pub use weights::ConvWeights;

@@ -7,6 +7,8 @@ use super::kernels::{
     col2im_rows, constant_planes_weight_grad, gates_backward, gates_forward, im2col_rows, init_planes, row_chunks,
     zeroed,
 };
+use super::weights::ConvWeights;
+use super::winograd::{self, choose as winograd_for, InputGradient, Kernels, Transform, TT};
 use crate::ops::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
 use crate::ops::path;
 use crate::ops::storage::{cpu_f32, storage_f32, values};
@@ -59,6 +61,11 @@ const WIDE_KERNEL: usize = 1 << 18;
 const WIDE_COLUMNS: usize = 256;
 /// Patch-matrix values up to which images are put together in one block.
 const BLOCK_BUDGET: usize = 1 << 21;
+/// Tiles of a Winograd block's products, as many images as it takes to reach them.
+const WINOGRAD_TILES: usize = 128;
+/// Values of a Winograd block's transformed tiles (inputs and outputs) up to which images
+/// are put together.
+const WINOGRAD_BUDGET: usize = 1 << 22;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
@@ -76,6 +83,9 @@ struct ConvOp {
     k_full: usize,
     /// The ConvLSTM gate pre-activations `[B, 4·hidden, H·W]`, kept for the backward pass.
     gates: OnceLock<Vec<f32>>,
+    /// The Winograd transform the planes are convolved with (the weights argument then
+    /// holds the transformed kernels after the kernel matrix), or `None` for im2col.
+    winograd: Option<&'static Transform>,
 }
 
 impl ConvOp {
@@ -111,8 +121,14 @@ impl ConvOp {
     /// Checks the arguments' sizes against the op.
     fn check(&self, dims: &[&[usize]]) -> Result<()> {
         let wb = dims.last().copied().unwrap_or(&[]);
-        if wb != [self.cout, self.k_full + 1] {
-            candle_core::bail!("conv op: kernel matrix {wb:?}, expected [{}, {}]", self.cout, self.k_full + 1);
+        if wb != [self.weights_len()] && self.winograd.is_some()
+            || wb != [self.cout, self.k_full + 1] && self.winograd.is_none()
+        {
+            candle_core::bail!(
+                "conv op: weights {wb:?}, expected [{}, {}] (or Winograd's)",
+                self.cout,
+                self.k_full + 1
+            );
         }
         for g in &self.groups {
             if let Group::Planes { arg, total, .. } = g {
@@ -159,6 +175,22 @@ impl ConvOp {
         }
     }
 
+    /// Values of the weights argument: the kernel matrix, then (Winograd) `[36][cout][in]`.
+    fn weights_len(&self) -> usize {
+        self.cout * (self.k_full + 1) + self.winograd.map_or(0, |_| TT * self.cout * self.k_full / self.kk())
+    }
+
+    /// The transformed kernels in the weights argument `weights`, for a block's products.
+    fn kernels<'a>(&self, weights: &'a [f32]) -> Kernels<'a> {
+        let in_ch = self.k_full / self.kk();
+        Kernels {
+            u: &weights[self.cout * (self.k_full + 1)..],
+            cout: self.cout,
+            in_ch,
+            c0: self.constant_columns() / self.kk(),
+        }
+    }
+
     /// Whether the kernel matrix is wide ([`WIDE_KERNEL`]).
     fn wide(&self) -> bool {
         self.cout * (self.k_full + 1) > WIDE_KERNEL
@@ -169,6 +201,12 @@ impl ConvOp {
     /// wide kernel; within [`BLOCK_BUDGET`], else one image. It depends on the sizes only,
     /// never on the thread count.
     fn images_per_block(&self) -> usize {
+        if let Some(t) = self.winograd {
+            let per_image = (t.tiles(self.h) * t.tiles(self.w)).max(1);
+            let per_tile = TT * (self.plane_channels() + self.cout);
+            let fit = WINOGRAD_BUDGET / (per_tile * per_image).max(1);
+            return WINOGRAD_TILES.div_ceil(per_image).min(fit).clamp(1, self.batch.max(1));
+        }
         let hw = self.pixels().max(1);
         let columns = if hw < BLOCK_PIXELS {
             BLOCK_PIXELS
@@ -287,6 +325,10 @@ impl ConvOp {
             return out;
         }
         let planes: Vec<_> = (0..g).map(|i| self.image_planes(args, b0 + i)).collect();
+        if let Some(t) = self.winograd {
+            winograd::forward_block(t, &planes, (self.h, self.w), self.kernels(wb), out);
+            return out;
+        }
         let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
         for rows in self.row_ranges(g, patch) {
             let span = (rows.1 - rows.0) * self.w;
@@ -382,6 +424,10 @@ impl ConvOp {
         let wanted_channels: usize = groups.iter().map(|g| g.2).sum();
         let input_grad = if groups.is_empty() {
             InputGrad::None
+        } else if self.winograd.is_some() {
+            InputGrad::Winograd(
+                groups.into_iter().map(|(arg, first, count, col)| (arg, first, count, col / kk)).collect(),
+            )
         } else if wanted_channels < self.cout {
             InputGrad::Scatter(groups)
         } else {
@@ -404,13 +450,17 @@ impl ConvOp {
         // Per-block outputs: kernel-matrix partials and input-gradient slices.
         // Zeroed by each block in the parallel loop below.
         let g = self.images_per_block();
-        let partial_len = self.batch.div_ceil(g) * self.cout * rs;
+        let blocks_count = self.batch.div_ceil(g);
+        let partial_len = blocks_count * self.cout * rs;
         let mut partial: Vec<f32> = Vec::with_capacity(partial_len);
+        let u_len = self.weights_len() - self.cout * rs;
+        let mut partial_u: Vec<f32> = Vec::with_capacity(blocks_count * u_len);
+        let mut u_chunks = partial_u.spare_capacity_mut()[..blocks_count * u_len].chunks_mut(u_len.max(1));
         let mut dx: Vec<Option<Vec<f32>>> =
             (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
         let mut blocks: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
             .chunks_mut((self.cout * rs).max(1))
-            .map(|p| Uninit { partial: p, dx: Vec::new() })
+            .map(|p| Uninit { partial: p, partial_u: u_chunks.next().unwrap_or_default(), dx: Vec::new() })
             .collect();
         for (a, buf) in dx.iter_mut().enumerate() {
             match buf {
@@ -429,7 +479,11 @@ impl ConvOp {
         let patch = self.plane_channels() * kk;
         let input_grad = &input_grad;
         blocks.into_par_iter().enumerate().try_for_each(|(blk, im)| -> Result<()> {
-            let mut im = Block { partial: zeroed(im.partial), dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect() };
+            let mut im = Block {
+                partial: zeroed(im.partial),
+                partial_u: zeroed(im.partial_u),
+                dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect(),
+            };
             let (b0, dy_len) = (blk * g, self.cout * hw);
             let images = g.min(self.batch - b0);
             with_scratch(images * dy_len, |dy_buf| -> Result<()> {
@@ -478,6 +532,7 @@ impl ConvOp {
         // chunks cover the buffers) before writing gradients into them.
         unsafe {
             partial.set_len(partial_len);
+            partial_u.set_len(blocks_count * u_len);
             for (a, d) in dx.iter_mut().enumerate() {
                 if let Some(d) = d {
                     d.set_len(args[a].elem_count());
@@ -490,7 +545,14 @@ impl ConvOp {
             .enumerate()
             .map(|(a, d)| d.map(|d| Tensor::from_vec(d, args[a].shape(), args[a].device())).transpose())
             .collect::<Result<_>>()?;
-        grads.push(Some(Tensor::from_vec(dwb, (self.cout, rs), args[tensor_args].device())?));
+        let device = args[tensor_args].device();
+        grads.push(Some(if self.winograd.is_some() {
+            let mut d = dwb;
+            d.extend(sum_blocks_in_order(&partial_u, u_len));
+            Tensor::from_vec(d, self.weights_len(), device)?
+        } else {
+            Tensor::from_vec(dwb, (self.cout, rs), device)?
+        }));
         Ok(grads)
     }
 }
@@ -506,17 +568,23 @@ enum InputGrad {
     Scatter(Vec<(usize, usize, usize, usize)>),
     /// dY convolved with the group's flipped, transposed kernel (`[channels, cout·k·k]`).
     Flipped(Vec<(usize, usize, usize, Vec<f32>)>),
+    /// Winograd's transposed products and input-tile adjoints, with the group's first channel
+    /// in the transformed kernels.
+    Winograd(Vec<(usize, usize, usize, usize)>),
 }
 
 /// One block's share of the backward pass before it is zeroed.
 struct Uninit<'a> {
     partial: &'a mut [MaybeUninit<f32>],
+    partial_u: &'a mut [MaybeUninit<f32>],
     dx: Vec<Option<&'a mut [MaybeUninit<f32>]>>,
 }
 
-/// One block's share of the backward pass: kernel-matrix partial and input gradients.
+/// One block's share of the backward pass: kernel-matrix partial (and on the Winograd path
+/// the transformed kernels' partial) and input gradients.
 struct Block<'a> {
     partial: &'a mut [f32],
+    partial_u: &'a mut [f32],
     dx: Vec<Option<&'a mut [f32]>>,
 }
 
@@ -553,6 +621,20 @@ impl ConvOp {
                 }
             }
         }
+        if let Some(t) = self.winograd {
+            let planes: Vec<_> = (0..g).map(|i| self.image_planes(data, b0 + i)).collect();
+            let mut targets = Vec::new();
+            if let InputGrad::Winograd(groups) = input_grad {
+                // Each planes group reads its own argument, so each buffer has one target.
+                for &(arg, first, count, channel) in groups {
+                    let dst = im.dx[arg].take().expect("input gradient buffer");
+                    let per_image = dst.len() / g;
+                    targets.push(InputGradient { channel, count, dst, per_image, first });
+                }
+            }
+            winograd::backward_block(t, &planes, (self.h, w), self.kernels(wb), dy, im.partial_u, &mut targets);
+            return;
+        }
         let par = self.parallelism(g);
         if patch > 0 {
             let planes: Vec<_> = (0..g).map(|i| self.image_planes(data, b0 + i)).collect();
@@ -572,7 +654,8 @@ impl ConvOp {
             }
         }
         match input_grad {
-            InputGrad::None => {}
+            // (The Winograd path returned above.)
+            InputGrad::None | InputGrad::Winograd(_) => {}
             InputGrad::Scatter(groups) => {
                 // Per group: the patch gradients W_gᵀ·dY, scattered back onto the input planes.
                 let dpatch = groups.iter().map(|g| g.2).max().unwrap_or(0) * kk;
@@ -712,13 +795,12 @@ impl CustomOp3 for ConvOp {
 /// Runs a convolution (`lstm = None`) or a ConvLSTM step (`lstm = Some((hidden, state))`)
 /// over the channel groups `inputs` with the kernel matrix `wb` (`[cout, in·k·k + 1]`).
 fn run(
-    wb: &Tensor,
-    k: usize,
-    in_ch: usize,
+    weights: &ConvWeights,
     inputs: &[Channels],
     lstm: Option<(usize, &ConvLstmState)>,
     relu: bool,
 ) -> Result<Tensor> {
+    let (wb, k, in_ch) = (weights.matrix(), weights.k(), weights.in_channels());
     if !path::fast(wb) {
         return composed::run(wb, k, in_ch, inputs, lstm, relu);
     }
@@ -780,21 +862,31 @@ fn run(
     if channels != in_ch {
         candle_core::bail!("the inputs have {channels} channels, the layer takes {in_ch}");
     }
-    let op =
-        ConvOp { groups, kind, k, cout: wb.dims2()?.0, batch, h, w, k_full: in_ch * k * k, gates: OnceLock::new() };
-    let wb = wb.contiguous()?;
+    let cout = wb.dims2()?.0;
+    let plane_channels = channels - skipped - constants.iter().map(|c| c.1).sum::<usize>();
+    let transform = winograd_for(k, (h, w), plane_channels, cout);
+    let op = ConvOp {
+        groups,
+        kind,
+        k,
+        cout,
+        batch,
+        h,
+        w,
+        k_full: in_ch * k * k,
+        gates: OnceLock::new(),
+        winograd: transform,
+    };
+    let wb = match transform {
+        Some(t) => weights.winograd(t)?.clone(),
+        None => wb.contiguous()?,
+    };
     match args.as_slice() {
         [] => wb.apply_op1(op),
         [a] => a.apply_op2(&wb, op),
         [a, b] => a.apply_op3(b, &wb, op),
         _ => candle_core::bail!("a layer takes at most two tensor inputs besides its own state, got {}", args.len()),
     }
-}
-
-/// The kernel matrix of a PyTorch kernel `[out, in, k, k]` and bias `[out]`: `[out, in·k·k + 1]`.
-pub fn kernel_matrix(weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let out = weight.dims()[0];
-    Tensor::cat(&[weight.reshape((out, ()))?, bias.reshape((out, 1))?], 1)
 }
 
 /// A stride-1 convolution with "same" zero padding (k/2) and a bias, PyTorch's
@@ -810,27 +902,25 @@ pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor>
             bias.dims()
         );
     }
-    run(&kernel_matrix(weight, bias)?, k, cin, &[Channels::All(x)], None, false)
+    let _ = cin;
+    run(&ConvWeights::new(weight, bias)?, &[Channels::All(x)], None, false)
 }
 
-/// A convolution over the concatenation of `inputs` with the kernel matrix `wb`
-/// (`[cout, in_ch·k·k + 1]`, see [`kernel_matrix`]), ReLU after it if `relu`:
-/// `[B, in_ch, H, W]` in all → `[B, cout, H, W]`.
-pub fn conv2d(wb: &Tensor, k: usize, in_ch: usize, inputs: &[Channels], relu: bool) -> Result<Tensor> {
-    run(wb, k, in_ch, inputs, None, relu)
+/// A convolution with `weights` over the concatenation of `inputs`, ReLU after it if `relu`:
+/// `[B, in, H, W]` in all → `[B, out, H, W]`.
+pub fn conv2d(weights: &ConvWeights, inputs: &[Channels], relu: bool) -> Result<Tensor> {
+    run(weights, inputs, None, relu)
 }
 
-/// One ConvLSTM step: the convolution of `wb` (`[4·hidden, in_ch·k·k + 1]`) over the
+/// One ConvLSTM step: the convolution with `weights` (`4·hidden` outputs) over the
 /// concatenation of `inputs` and h, then the gate update (gates i, f, o, g). Returns the new
 /// state; its h is the step's output. Besides constant groups, `inputs` may hold one tensor
 /// group (two from the zero state).
 pub fn conv_lstm_step(
-    wb: &Tensor,
-    k: usize,
-    in_ch: usize,
+    weights: &ConvWeights,
     hidden: usize,
     inputs: &[Channels],
     state: &ConvLstmState,
 ) -> Result<ConvLstmState> {
-    Ok(ConvLstmState(Some(run(wb, k, in_ch, inputs, Some((hidden, state)), false)?)))
+    Ok(ConvLstmState(Some(run(weights, inputs, Some((hidden, state)), false)?)))
 }

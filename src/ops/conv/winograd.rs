@@ -1,0 +1,781 @@
+//! Winograd's minimal filtering (Lavin & Gray 2016, "Fast Algorithms for Convolutional Neural
+//! Networks") for the stride-1 "same" convolutions: F(4×4, 3×3) and F(2×2, 5×5), both on
+//! 6×6 tiles (larger tiles lose too much fp32 accuracy).
+//!
+//! A convolution Y = X ⋆ g becomes, per output tile of m×m pixels and its input tile d of
+//! 6×6 (the tile's pixels and the kernel's reach around them, zero outside the image),
+//! `Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`. Summed over input channels, the element-wise product is
+//! 36 independent matrix products, one per tile position ξ: `M_ξ = U_ξ · V_ξ` with
+//! `U_ξ [out, in]` the transformed kernels and `V_ξ [in, tiles]` the transformed input tiles.
+//! That is 4× fewer multiplies than the direct 3×3 convolution and 2.78× fewer than 5×5.
+//!
+//! The matrices come from the interpolation points 0, 1, −1, 2, −2 and ∞ (the Toom-Cook
+//! construction, scaled so that Bᵀ has integer entries and the fractions sit in G, which is
+//! applied to the kernels once per forward pass). Buffers of transformed tiles are laid out
+//! `[36][rows][tiles]`: position ξ's matrix is `rows × tiles`, row-major.
+//!
+//! The backward pass uses the adjoints of the same maps: the output gradient's tiles go
+//! through `A dY Aᵀ` (dM), the weight gradient is `dU_ξ = dM_ξ · V_ξᵀ` (taken back to the
+//! kernel by `Gᵀ dU G`) and the input gradient `dV_ξ = U_ξᵀ · dM_ξ`, whose tiles `B dV Bᵀ`
+//! are added back onto the overlapping input windows.
+
+use crate::ops::gemm::{gemm_into, with_scratch, Mat};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::OnceLock;
+
+/// Side of every tile here.
+pub(super) const T: usize = 6;
+/// Positions in a tile: the number of independent products.
+pub(super) const TT: usize = T * T;
+/// The finite interpolation points (the sixth is ∞).
+const POINTS: [f64; T - 1] = [0.0, 1.0, -1.0, 2.0, -2.0];
+
+/// Bᵀ of every transform here (it depends on the points only), Lavin & Gray's for F(4, 3).
+const BT: [[f32; T]; T] = [
+    [4., 0., -5., 0., 1., 0.],
+    [0., -4., -4., 1., 1., 0.],
+    [0., 4., -4., -1., 1., 0.],
+    [0., -2., -1., 2., 1., 0.],
+    [0., 2., -1., -2., 1., 0.],
+    [0., 4., 0., -5., 0., 1.],
+];
+/// Aᵀ of F(4×4, 3×3): row i holds the points' i-th powers (and ∞'s column).
+const AT43: [[f32; T]; 4] =
+    [[1., 1., 1., 1., 1., 0.], [0., 1., -1., 2., -2., 0.], [0., 1., 1., 4., 4., 0.], [0., 1., -1., 8., -8., 1.]];
+/// Aᵀ of F(2×2, 5×5).
+const AT25: [[f32; T]; 2] = [[1., 1., 1., 1., 1., 0.], [0., 1., -1., 2., -2., 1.]];
+
+/// The transpose of a matrix.
+const fn transpose<const R: usize, const C: usize>(m: &[[f32; C]; R]) -> [[f32; R]; C] {
+    let mut t = [[0f32; R]; C];
+    let mut i = 0;
+    while i < R {
+        let mut j = 0;
+        while j < C {
+            t[j][i] = m[i][j];
+            j += 1;
+        }
+        i += 1;
+    }
+    t
+}
+
+/// `dst_r[x] = Σ_k mat[r][k] · src_k[x]` for x < n, with `src_k` at `src[k·ss ..]` and `dst_r`
+/// at `dst[r·ds ..]`: a small constant matrix on C vectors at once (each read once, its
+/// zeros and ±1 folded by the compiler).
+#[inline(always)]
+fn apply<const R: usize, const C: usize>(
+    mat: &[[f32; C]; R],
+    src: &[f32],
+    ss: usize,
+    dst: &mut [f32],
+    ds: usize,
+    n: usize,
+) {
+    let srcs: [&[f32]; C] = std::array::from_fn(|k| &src[k * ss..][..n]);
+    let mut rows = dst.chunks_mut(ds.max(1));
+    let mut dsts: [&mut [f32]; R] = std::array::from_fn(|_| &mut rows.next().expect("destination rows")[..n]);
+    for x in 0..n {
+        let d: [f32; C] = std::array::from_fn(|k| srcs[k][x]);
+        for (r, row) in dsts.iter_mut().enumerate() {
+            row[x] = (0..C).fold(0.0, |acc, k| acc + mat[r][k] * d[k]);
+        }
+    }
+}
+
+/// Declares `$name(src, ss, dst, ds, n)`: [`apply`] of the constant `$mat`, compiled for this
+/// CPU's vector units.
+macro_rules! matrix_kernel {
+    ($(#[$meta:meta])* $name:ident, $kernel:ident, $mat:expr) => {
+        fn $kernel(src: &[f32], ss: usize, dst: &mut [f32], ds: usize, n: usize) {
+            apply(&$mat, src, ss, dst, ds, n)
+        }
+        crate::ops::fastmath::multiversion! {
+            $(#[$meta])*
+            fn $name(src: &[f32], ss: usize, dst: &mut [f32], ds: usize, n: usize) => $kernel
+        }
+    };
+}
+
+matrix_kernel!(
+    /// Bᵀ on six vectors.
+    by_bt, by_bt_kernel, BT
+);
+matrix_kernel!(
+    /// B on six vectors.
+    by_b, by_b_kernel, transpose(&BT)
+);
+matrix_kernel!(
+    /// F(4, 3)'s Aᵀ on six vectors.
+    by_at43, by_at43_kernel, AT43
+);
+matrix_kernel!(
+    /// F(4, 3)'s A on four vectors.
+    by_a43, by_a43_kernel, transpose(&AT43)
+);
+matrix_kernel!(
+    /// F(2, 5)'s Aᵀ on six vectors.
+    by_at25, by_at25_kernel, AT25
+);
+matrix_kernel!(
+    /// F(2, 5)'s A on two vectors.
+    by_a25, by_a25_kernel, transpose(&AT25)
+);
+
+/// `dst = Σ_k coefficients[k] · rows(k)` (vectors of `dst.len()`).
+fn linear_combination<'a>(coefficients: &[f32], rows: impl Fn(usize) -> &'a [f32], dst: &mut [f32]) {
+    let n = dst.len();
+    dst.fill(0.0);
+    for (k, &a) in coefficients.iter().enumerate().filter(|(_, &a)| a != 0.0) {
+        dst.iter_mut().zip(&rows(k)[..n]).for_each(|(d, &v)| *d += a * v);
+    }
+}
+
+/// A small matrix applied to vectors: `(src, ss, dst, ds, n)` as [`apply`].
+type MatrixKernel = fn(&[f32], usize, &mut [f32], usize, usize);
+
+/// The transform matrices of F(m×m, r×r) on 6×6 tiles.
+pub struct Transform {
+    /// Output tile side.
+    pub m: usize,
+    /// Kernel side.
+    pub r: usize,
+    /// Aᵀ on six vectors.
+    by_at: MatrixKernel,
+    /// A on m vectors.
+    by_a: MatrixKernel,
+    /// G, `[T, r]`.
+    g: Vec<f32>,
+}
+
+impl Transform {
+    /// The Toom-Cook matrices of F(m×m, r×r), m + r − 1 = 6 (see the module doc): G's row
+    /// for point a is (1, a, a², …) / Π_{b ≠ a} (a − b), ∞'s row picks the last tap.
+    fn new(m: usize, r: usize, by_at: MatrixKernel, by_a: MatrixKernel) -> Transform {
+        assert_eq!(m + r - 1, T, "Winograd: F({m}, {r}) is not a 6×6 tile");
+        let mut g = vec![0f32; T * r];
+        for (j, &a) in POINTS.iter().enumerate() {
+            let scale: f64 = POINTS.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| a - b).product();
+            for i in 0..r {
+                g[j * r + i] = (a.powi(i as i32) / scale) as f32;
+            }
+        }
+        g[(T - 1) * r + r - 1] = 1.0;
+        Transform { m, r, by_at, by_a, g }
+    }
+
+    /// Tiles along a side of `size` pixels (edge tiles are cut off at the image border).
+    pub fn tiles(&self, size: usize) -> usize {
+        size.div_ceil(self.m)
+    }
+
+    /// The transformed kernels `u` (`[36][cout][cin]`) of the PyTorch kernels in the rows of
+    /// `wb` (row o, `rs` apart: `[cin, r, r]` from column 0): `U = G g Gᵀ`, on vectors over
+    /// all (o, c) pairs.
+    pub fn kernels(&self, wb: &[f32], rs: usize, cout: usize, cin: usize, u: &mut [f32]) {
+        let (r, n) = (self.r, cout * cin);
+        with_scratch(r * r * n + T * r * n, |buf| {
+            let (taps, tmp) = buf.split_at_mut(r * r * n);
+            // taps[a·r + b][o·cin + c] = g[o][c][a][b].
+            for o in 0..cout {
+                for (c, kernel) in wb[o * rs..][..cin * r * r].chunks(r * r).enumerate() {
+                    kernel.iter().enumerate().for_each(|(t, &v)| taps[t * n + o * cin + c] = v);
+                }
+            }
+            // tmp[i][b] = Σ_a G[i][a] g[a][b], then U[i][j] = Σ_b G[j][b] tmp[i][b].
+            for i in 0..T {
+                for b in 0..r {
+                    let rows = |a: usize| &taps[(a * r + b) * n..][..n];
+                    linear_combination(&self.g[i * r..][..r], rows, &mut tmp[(i * r + b) * n..][..n]);
+                }
+            }
+            for i in 0..T {
+                for j in 0..T {
+                    let rows = |b: usize| &tmp[(i * r + b) * n..][..n];
+                    linear_combination(&self.g[j * r..][..r], rows, &mut u[(i * T + j) * n..][..n]);
+                }
+            }
+        })
+    }
+
+    /// The adjoint of [`Transform::kernels`]: adds `Gᵀ dU G` of `du` (`[36][cout][cin]`) to
+    /// the kernels in the rows of `dwb` (row o `rs` apart, `[cin, r, r]` from column 0).
+    pub fn kernels_adjoint(&self, du: &[f32], cout: usize, cin: usize, dwb: &mut [f32], rs: usize) {
+        let (r, n) = (self.r, cout * cin);
+        let g_col = |a: usize| -> Vec<f32> { (0..T).map(|i| self.g[i * r + a]).collect() };
+        with_scratch(r * T * n + r * r * n, |buf| {
+            let (tmp, taps) = buf.split_at_mut(r * T * n);
+            // tmp[a][j] = Σ_i G[i][a] dU[i][j], then dg[a][b] = Σ_j G[j][b] tmp[a][j].
+            for a in 0..r {
+                let col = g_col(a);
+                for j in 0..T {
+                    let rows = |i: usize| &du[(i * T + j) * n..][..n];
+                    linear_combination(&col, rows, &mut tmp[(a * T + j) * n..][..n]);
+                }
+            }
+            for b in 0..r {
+                let col = g_col(b);
+                for a in 0..r {
+                    let rows = |j: usize| &tmp[(a * T + j) * n..][..n];
+                    linear_combination(&col, rows, &mut taps[(a * r + b) * n..][..n]);
+                }
+            }
+            for o in 0..cout {
+                for (c, kernel) in dwb[o * rs..][..cin * r * r].chunks_mut(r * r).enumerate() {
+                    kernel.iter_mut().enumerate().for_each(|(t, v)| *v += taps[t * n + o * cin + c]);
+                }
+            }
+        })
+    }
+
+    /// The tile grid of a block of `images` images of `h×w`.
+    pub fn grid(&self, (h, w): (usize, usize), images: usize) -> Grid {
+        let (nty, ntx, m) = (self.tiles(h), self.tiles(w), self.m);
+        // Padded rows are whole phases of m columns: the last tile's window fits in.
+        let phase = ntx + (T - m).div_ceil(m);
+        Grid { h, w, nty, ntx, images, ph: nty * m + T - m, pw: phase * m, phase }
+    }
+
+    /// Copies `plane` (`h×w`) into `padded` (`ph×pw`, zero around it): pixel (y, x) at
+    /// (y + pad, x + pad).
+    fn pad(&self, g: &Grid, plane: &[f32], padded: &mut [f32]) {
+        let pad = self.r / 2;
+        padded.fill(0.0);
+        for (y, row) in plane.chunks(g.w).take(g.h).enumerate() {
+            padded[(y + pad) * g.pw + pad..][..g.w].copy_from_slice(row);
+        }
+    }
+
+    /// Splits `padded` (`ph×pw`) into its m column phases, `[m][ph][phase]`.
+    fn split(&self, g: &Grid, padded: &[f32], phases: &mut [f32]) {
+        let (m, plane) = (self.m, g.ph * g.phase);
+        for (y, row) in padded.chunks(g.pw).enumerate() {
+            for q in 0..m {
+                let dst = &mut phases[q * plane + y * g.phase..][..g.phase];
+                dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
+            }
+        }
+    }
+
+    /// The transformed input tiles `Bᵀ d B` of a block's images (`planes[i]`: image i's plane
+    /// groups with their channel counts, `channels` in all) into `v` (`[36][channels][tiles]`).
+    ///
+    /// Each image plane is padded and split into m column phases, so that the windows' values
+    /// d[k][l] of one tile row are contiguous in a phase; the two passes then run on vectors
+    /// over all tiles of the block.
+    pub fn inputs(&self, g: &Grid, planes: &[Vec<(&[f32], usize)>], channels: usize, v: &mut [f32]) {
+        let (tiles, plane_len, m, ntx) = (g.tiles(), g.h * g.w, self.m, g.ntx);
+        let phase_plane = g.ph * g.phase;
+        with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
+            let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
+            let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
+            let (d, tmp) = rest.split_at_mut(TT * tiles);
+            let mut c = 0;
+            for group in 0..planes.first().map_or(0, Vec::len) {
+                for cc in 0..planes[0][group].1 {
+                    for (img, groups) in planes.iter().enumerate() {
+                        self.pad(g, &groups[group].0[cc * plane_len..][..plane_len], padded);
+                        self.split(g, padded, phases);
+                        for k in 0..T {
+                            for l in 0..T {
+                                let src = &phases[(l % m) * phase_plane + l / m..];
+                                let dst = &mut d[(k * T + l) * tiles + img * g.per_image()..][..g.per_image()];
+                                for (ty, dst) in dst.chunks_mut(ntx).enumerate() {
+                                    dst.copy_from_slice(&src[(ty * m + k) * g.phase..][..ntx]);
+                                }
+                            }
+                        }
+                    }
+                    // tmp = Bᵀ d (over the tiles' rows), then V = tmp B (over their columns).
+                    for l in 0..T {
+                        by_bt(&d[l * tiles..], T * tiles, &mut tmp[l * tiles..], T * tiles, tiles);
+                    }
+                    for i in 0..T {
+                        let dst = &mut v[(i * T * channels + c) * tiles..];
+                        by_bt(&tmp[i * T * tiles..], tiles, dst, channels * tiles, tiles);
+                    }
+                    c += 1;
+                }
+            }
+            debug_assert_eq!(c, channels);
+        })
+    }
+
+    /// The adjoint of [`Transform::inputs`] for channels `channel .. channel + count` of
+    /// `dv` (`[36][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
+    /// each image's planes in `target`.
+    pub fn inputs_adjoint(&self, g: &Grid, dv: &[f32], target: &mut InputGradient) {
+        let (tiles, plane_len, m, ntx, pad, count) = (g.tiles(), g.h * g.w, self.m, g.ntx, self.r / 2, target.count);
+        let phase_plane = g.ph * g.phase;
+        with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
+            let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
+            let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
+            let (dd, tmp) = rest.split_at_mut(TT * tiles);
+            for c in 0..count {
+                // tmp = B dV, then dD = tmp Bᵀ.
+                for j in 0..T {
+                    let src = &dv[(j * count + c) * tiles..];
+                    by_b(src, T * count * tiles, &mut tmp[j * tiles..], T * tiles, tiles);
+                }
+                for k in 0..T {
+                    by_b(&tmp[k * T * tiles..], tiles, &mut dd[k * T * tiles..], tiles, tiles);
+                }
+                for img in 0..g.images {
+                    phases.fill(0.0);
+                    for k in 0..T {
+                        for l in 0..T {
+                            let dst = &mut phases[(l % m) * phase_plane + l / m..];
+                            let src = &dd[(k * T + l) * tiles + img * g.per_image()..][..g.per_image()];
+                            for (ty, src) in src.chunks(ntx).enumerate() {
+                                let d = &mut dst[(ty * m + k) * g.phase..][..ntx];
+                                d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+                            }
+                        }
+                    }
+                    for (y, row) in padded.chunks_mut(g.pw).enumerate() {
+                        for q in 0..m {
+                            let src = &phases[q * phase_plane + y * g.phase..][..g.phase];
+                            row[q..].iter_mut().step_by(m).zip(src).for_each(|(d, &v)| *d = v);
+                        }
+                    }
+                    let plane = &mut target.dst[img * target.per_image + (target.first + c) * plane_len..][..plane_len];
+                    for (y, row) in plane.chunks_mut(g.w).enumerate() {
+                        let src = &padded[(y + pad) * g.pw + pad..][..g.w];
+                        row.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+                    }
+                }
+            }
+        })
+    }
+
+    /// Adds the output tiles `Aᵀ M A` of `mm` (`[36][cout][tiles]`) to the block's output
+    /// planes `out` (`[images, cout, h, w]`), cut off at the image border.
+    pub fn outputs(&self, g: &Grid, mm: &[f32], cout: usize, out: &mut [f32]) {
+        let (tiles, m, plane_len) = (g.tiles(), self.m, g.h * g.w);
+        with_scratch(2 * m * T * tiles, |buf| {
+            let (tmp, y) = buf.split_at_mut(m * T * tiles);
+            for o in 0..cout {
+                // tmp = Aᵀ M ([m, T]), then Y = tmp A ([m, m]).
+                for l in 0..T {
+                    (self.by_at)(
+                        &mm[(l * cout + o) * tiles..],
+                        T * cout * tiles,
+                        &mut tmp[l * tiles..],
+                        T * tiles,
+                        tiles,
+                    );
+                }
+                for i in 0..m {
+                    (self.by_at)(&tmp[i * T * tiles..], tiles, &mut y[i * m * tiles..], tiles, tiles);
+                }
+                for img in 0..g.images {
+                    let plane = &mut out[(img * cout + o) * plane_len..][..plane_len];
+                    let p0 = img * g.per_image();
+                    for ty in 0..g.nty {
+                        for i in 0..m.min(g.h - ty * m) {
+                            let row = &mut plane[(ty * m + i) * g.w..][..g.w];
+                            for j in 0..m.min(g.w) {
+                                let src = &y[(i * m + j) * tiles + p0 + ty * g.ntx..][..g.ntx];
+                                let n = (g.w + m - 1 - j) / m; // tiles whose column j lies inside
+                                row[j..].iter_mut().step_by(m).zip(&src[..n]).for_each(|(d, &v)| *d += v);
+                            }
+                        }
+                    }
+                }
+            }
+        })
+    }
+
+    /// The adjoint of [`Transform::outputs`]: writes `A dY Aᵀ` of the output gradient `dy`
+    /// (`[images, cout, h, w]`, zero beyond the border) into `dm` (`[36][cout][tiles]`).
+    pub fn outputs_adjoint(&self, g: &Grid, dy: &[f32], cout: usize, dm: &mut [f32]) {
+        let (tiles, m, plane_len) = (g.tiles(), self.m, g.h * g.w);
+        with_scratch(2 * T * T * tiles, |buf| {
+            let (s, tmp) = buf.split_at_mut(TT * tiles);
+            for o in 0..cout {
+                s[..m * m * tiles].fill(0.0);
+                for img in 0..g.images {
+                    let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
+                    let p0 = img * g.per_image();
+                    for ty in 0..g.nty {
+                        for i in 0..m.min(g.h - ty * m) {
+                            let row = &plane[(ty * m + i) * g.w..][..g.w];
+                            for j in 0..m.min(g.w) {
+                                let dst = &mut s[(i * m + j) * tiles + p0 + ty * g.ntx..][..g.ntx];
+                                dst.iter_mut().zip(row[j..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
+                            }
+                        }
+                    }
+                }
+                // tmp = A dY ([T, m]), then dM = tmp Aᵀ ([T, T]).
+                for j in 0..m {
+                    (self.by_a)(&s[j * tiles..], m * tiles, &mut tmp[j * tiles..], m * tiles, tiles);
+                }
+                for k in 0..T {
+                    let dst = &mut dm[(k * T * cout + o) * tiles..];
+                    (self.by_a)(&tmp[k * m * tiles..], tiles, dst, cout * tiles, tiles);
+                }
+            }
+        })
+    }
+}
+
+/// The tile grid of a block of images (see [`Transform::grid`]).
+pub struct Grid {
+    h: usize,
+    w: usize,
+    nty: usize,
+    ntx: usize,
+    images: usize,
+    /// Padded plane: rows.
+    ph: usize,
+    /// Padded plane: columns (`phase · m`).
+    pw: usize,
+    /// Columns of a padded row in each of its m phases.
+    phase: usize,
+}
+
+impl Grid {
+    /// Tiles per image.
+    fn per_image(&self) -> usize {
+        self.nty * self.ntx
+    }
+
+    /// Tiles of the block.
+    pub fn tiles(&self) -> usize {
+        self.images * self.per_image()
+    }
+}
+
+/// The transformed kernels of one layer as a block's products read them: `u`
+/// (`[36][cout][in_ch]`) and the first channel `c0` of the block's planes in it.
+#[derive(Clone, Copy)]
+pub struct Kernels<'a> {
+    /// `[36][cout][in_ch]`.
+    pub u: &'a [f32],
+    /// Output channels.
+    pub cout: usize,
+    /// The layer's input channels (row length of `u`).
+    pub in_ch: usize,
+    /// The channel of `u` that the first plane of each image belongs to.
+    pub c0: usize,
+}
+
+/// One input-gradient target of a block: the planes of channels `channel .. channel + count`
+/// of `u`, written (added) at plane `first` of each image of `dst` (`per_image` values apart).
+pub struct InputGradient<'a> {
+    /// First channel in the transformed kernels.
+    pub channel: usize,
+    /// Channels.
+    pub count: usize,
+    /// The block's gradient buffer.
+    pub dst: &'a mut [f32],
+    /// Values per image in `dst`.
+    pub per_image: usize,
+    /// The first plane of the group in an image of `dst`.
+    pub first: usize,
+}
+
+/// The 36 products `dst_ξ = lhs(ξ) · rhs(ξ)` (`[m, k]` times `[k, n]`, `dst_ξ` the ξ-th
+/// `m·n` values of `dst`), on rayon's threads: they are independent, so the bits do not
+/// depend on the thread count.
+fn products<'a>(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    lhs: impl Fn(usize) -> Mat<'a> + Sync,
+    rhs: impl Fn(usize) -> Mat<'a> + Sync,
+) {
+    dst[..TT * m * n]
+        .par_chunks_mut((m * n).max(1))
+        .enumerate()
+        .for_each(|(xi, d)| gemm_into(m, n, k, d, n, false, lhs(xi), rhs(xi)));
+}
+
+/// Input planes per image of a block (`planes[i]`: image i's plane groups, with their
+/// channel counts).
+fn channels(planes: &[Vec<(&[f32], usize)>]) -> usize {
+    planes.first().map_or(0, |p| p.iter().map(|g| g.1).sum())
+}
+
+/// The Winograd convolution of a block of images: adds to `out` (`[g, cout, h, w]`, holding
+/// the bias already) the convolution of each image's `planes` with the kernels `k`.
+pub fn forward_block(t: &Transform, planes: &[Vec<(&[f32], usize)>], hw: (usize, usize), k: Kernels, out: &mut [f32]) {
+    let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
+    let tiles = grid.tiles();
+    with_scratch(TT * channels * tiles, |v| {
+        t.inputs(&grid, planes, channels, v);
+        with_scratch(TT * k.cout * tiles, |mm| {
+            let lhs = |xi: usize| Mat { data: &k.u[xi * k.cout * k.in_ch + k.c0..], rs: k.in_ch, cs: 1 };
+            let v = &*v;
+            let rhs = |xi: usize| Mat { data: &v[xi * channels * tiles..], rs: tiles, cs: 1 };
+            products((k.cout, tiles, channels), mm, lhs, rhs);
+            t.outputs(&grid, mm, k.cout, out);
+        })
+    })
+}
+
+/// The backward pass of [`forward_block`] from the gradient `dy` of its output
+/// (`[g, cout, h, w]`): writes the kernels' gradient `[36][cout][in_ch]` into `du` (the
+/// block's channels; the others are left as they are) and adds the input gradients to
+/// `targets`.
+pub fn backward_block(
+    t: &Transform,
+    planes: &[Vec<(&[f32], usize)>],
+    hw: (usize, usize),
+    k: Kernels,
+    dy: &[f32],
+    du: &mut [f32],
+    targets: &mut [InputGradient],
+) {
+    let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
+    let tiles = grid.tiles();
+    with_scratch(TT * k.cout * tiles, |dm| {
+        t.outputs_adjoint(&grid, dy, k.cout, dm);
+        let dm = &*dm;
+        if channels > 0 {
+            with_scratch(TT * channels * tiles, |v| {
+                t.inputs(&grid, planes, channels, v);
+                let v = &*v;
+                du.par_chunks_mut((k.cout * k.in_ch).max(1)).enumerate().for_each(|(xi, d)| {
+                    let lhs = Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
+                    let rhs = Mat { data: &v[xi * channels * tiles..], rs: 1, cs: tiles };
+                    gemm_into(k.cout, channels, tiles, &mut d[k.c0..], k.in_ch, false, lhs, rhs);
+                });
+            });
+        }
+        for target in targets.iter_mut() {
+            with_scratch(TT * target.count * tiles, |dv| {
+                let lhs = |xi: usize| Mat { data: &k.u[xi * k.cout * k.in_ch + target.channel..], rs: 1, cs: k.in_ch };
+                let rhs = |xi: usize| Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
+                products((target.count, tiles, k.cout), dv, lhs, rhs);
+                t.inputs_adjoint(&grid, dv, target);
+            });
+        }
+    })
+}
+
+/// The environment variable that turns the Winograd path off when it is `0`.
+pub const ENV: &str = "TACTILE_WINOGRAD";
+
+/// When the stride-1 3×3 and 5×5 convolutions take the Winograd path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Choice {
+    /// Never: im2col everywhere (`TACTILE_WINOGRAD=0`).
+    Off,
+    /// Where it measured faster for the layer's shape ([`choose`]; the default).
+    Measured,
+    /// Always (for tests and benchmarks).
+    Always,
+}
+
+/// The process-wide choice: 0 = not decided yet (read the environment), else 1 + the
+/// [`Choice`]'s index.
+static CHOICE: AtomicU8 = AtomicU8::new(0);
+
+/// Sets when the Winograd path is taken, for the whole process.
+pub fn set_choice(choice: Choice) {
+    CHOICE.store(1 + choice as u8, Ordering::SeqCst);
+}
+
+/// When the Winograd path is taken: [`Choice::Measured`] unless [`ENV`] is `0` or
+/// [`set_choice`] said otherwise.
+pub fn choice() -> Choice {
+    if CHOICE.load(Ordering::SeqCst) == 0 {
+        let off = std::env::var(ENV).is_ok_and(|v| v == "0");
+        let initial = 1 + if off { Choice::Off } else { Choice::Measured } as u8;
+        let _ = CHOICE.compare_exchange(0, initial, Ordering::SeqCst, Ordering::SeqCst);
+    }
+    match CHOICE.load(Ordering::SeqCst) {
+        1 => Choice::Off,
+        2 => Choice::Measured,
+        _ => Choice::Always,
+    }
+}
+
+/// The transform a k×k convolution of `channels` input planes (those read from tensors;
+/// constant planes need none) to `cout` outputs on `h×w` images takes, or `None` for im2col.
+pub fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: usize) -> Option<&'static Transform> {
+    let take = match choice() {
+        Choice::Off => false,
+        Choice::Always => true,
+        Choice::Measured => faster(k, (h, w), channels, cout),
+    };
+    take.then(|| for_kernel(k)).flatten()
+}
+
+/// Whether the Winograd path measured faster than im2col for the shape.
+fn faster(_k: usize, (h, w): (usize, usize), channels: usize, _cout: usize) -> bool {
+    channels >= 4 && h * w >= 16
+}
+
+/// The transform for a k×k kernel: F(4×4, 3×3) for k = 3, F(2×2, 5×5) for k = 5, none else.
+pub fn for_kernel(k: usize) -> Option<&'static Transform> {
+    static F43: OnceLock<Transform> = OnceLock::new();
+    static F25: OnceLock<Transform> = OnceLock::new();
+    match k {
+        3 => Some(F43.get_or_init(|| Transform::new(4, 3, by_at43, by_a43))),
+        5 => Some(F25.get_or_init(|| Transform::new(2, 5, by_at25, by_a25))),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The coefficients (lowest power first) of Π (x − a) over `roots`.
+    fn poly_from_roots(roots: impl Iterator<Item = f64>) -> Vec<f64> {
+        let mut p = vec![1.0];
+        for a in roots {
+            let mut next = vec![0.0; p.len() + 1];
+            for (i, &c) in p.iter().enumerate() {
+                next[i + 1] += c;
+                next[i] -= a * c;
+            }
+            p = next;
+        }
+        p
+    }
+
+    /// The constant Bᵀ and Aᵀ are the Toom-Cook matrices of the points: Bᵀ's row for a point
+    /// the coefficients of Π (x − b) over the other finite points (∞'s: over all of them),
+    /// Aᵀ's column for a point its powers; and G is Lavin & Gray's for F(4, 3).
+    #[test]
+    fn matrices_are_toom_cooks() {
+        for (j, &a) in POINTS.iter().enumerate() {
+            let others = POINTS.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| b);
+            let row: Vec<f32> = poly_from_roots(others).into_iter().map(|c| c as f32).collect();
+            assert_eq!(&BT[j][..5], &row[..], "Bᵀ row {j}");
+            for (i, at_row) in AT43.iter().enumerate() {
+                assert_eq!(at_row[j], a.powi(i as i32) as f32);
+            }
+            for (i, at_row) in AT25.iter().enumerate() {
+                assert_eq!(at_row[j], a.powi(i as i32) as f32);
+            }
+        }
+        let last: Vec<f32> = poly_from_roots(POINTS.into_iter()).into_iter().map(|c| c as f32).collect();
+        assert_eq!(&BT[5][..], &last[..]);
+        assert_eq!(AT43[3][5], 1.0);
+        assert_eq!(AT25[1][5], 1.0);
+        let g = [
+            [0.25, 0., 0.],
+            [-1. / 6., -1. / 6., -1. / 6.],
+            [-1. / 6., 1. / 6., -1. / 6.],
+            [1. / 24., 1. / 12., 1. / 6.],
+            [1. / 24., -1. / 12., 1. / 6.],
+            [0., 0., 1.],
+        ];
+        let t = for_kernel(3).unwrap();
+        t.g.iter().zip(g.concat()).for_each(|(&a, b)| assert_eq!(a, b as f32));
+    }
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        (0..n).map(|i| (((i as u64 * 2654435761 + seed * 97) % 2001) as f32 - 1000.0) / 1000.0).collect()
+    }
+
+    /// The direct "same" correlation in f64: `[cout, h, w]` of `x` `[cin, h, w]`, kernels
+    /// `[cout, cin, k, k]`.
+    fn direct(x: &[f32], k: &[f32], (cin, cout, h, w, r): (usize, usize, usize, usize, usize)) -> Vec<f64> {
+        let pad = r as isize / 2;
+        let mut y = vec![0f64; cout * h * w];
+        for o in 0..cout {
+            for c in 0..cin {
+                for yy in 0..h as isize {
+                    for xx in 0..w as isize {
+                        for a in 0..r as isize {
+                            for b in 0..r as isize {
+                                let (sy, sx) = (yy + a - pad, xx + b - pad);
+                                if sy >= 0 && sx >= 0 && sy < h as isize && sx < w as isize {
+                                    y[(o * h + yy as usize) * w + xx as usize] +=
+                                        x[(c * h + sy as usize) * w + sx as usize] as f64
+                                            * k[((o * cin + c) * r + a as usize) * r + b as usize] as f64;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// Forward pass, input and weight gradients of a block of two images (the planes in two
+    /// groups) against the direct convolution and its exact gradients.
+    #[test]
+    fn blocks_give_the_convolution_and_its_gradients() {
+        for (r, cin, cout, h, w) in
+            [(3, 2, 3, 8, 8), (3, 3, 2, 7, 5), (3, 1, 1, 1, 1), (5, 2, 3, 6, 9), (5, 3, 2, 3, 2), (5, 1, 2, 1, 4)]
+        {
+            let t = for_kernel(r).unwrap();
+            let images = 2;
+            let (hw, kk) = (h * w, r * r);
+            let (x, k, dy) = (values(images * cin * hw, 1), values(cout * cin * kk, 2), values(images * cout * hw, 3));
+            let mut u = vec![0f32; TT * cout * cin];
+            t.kernels(&k, cin * kk, cout, cin, &mut u);
+            let kernels = Kernels { u: &u, cout, in_ch: cin, c0: 0 };
+            // Image i's planes as two groups: channel 0, then the rest.
+            let planes: Vec<Vec<(&[f32], usize)>> = (0..images)
+                .map(|i| {
+                    let img = &x[i * cin * hw..][..cin * hw];
+                    let (a, b) = img.split_at(hw);
+                    if cin > 1 {
+                        vec![(a, 1), (b, cin - 1)]
+                    } else {
+                        vec![(a, 1)]
+                    }
+                })
+                .collect();
+            let mut y = vec![0f32; images * cout * hw];
+            forward_block(t, &planes, (h, w), kernels, &mut y);
+            let (mut du, mut dx) = (vec![0f32; TT * cout * cin], vec![0f32; images * cin * hw]);
+            let mut targets = [InputGradient { channel: 0, count: cin, dst: &mut dx, per_image: cin * hw, first: 0 }];
+            backward_block(t, &planes, (h, w), kernels, &dy, &mut du, &mut targets);
+            let mut dk = vec![0f32; cout * cin * kk];
+            t.kernels_adjoint(&du, cout, cin, &mut dk, cin * kk);
+
+            let close = |got: &[f32], want: &[f64], what: &str| {
+                let scale = want.iter().fold(1e-30f64, |m, v| m.max(v.abs()));
+                let worst = got.iter().zip(want).map(|(&g, &w)| (g as f64 - w).abs()).fold(0.0, f64::max);
+                assert!(worst <= 1e-5 * scale, "F({}, {r}) {cin}→{cout} {h}×{w} {what}: {worst:e} of {scale:e}", t.m);
+            };
+            // The exact gradients of Σ dy·y: dx = correlation of dy with the flipped,
+            // transposed kernels; dk[o][c][a][b] = Σ dy[o][y][x] · x[c][y + a − pad][x + b − pad].
+            let mut flipped = vec![0f32; cin * cout * kk];
+            for o in 0..cout {
+                for c in 0..cin {
+                    for a in 0..kk {
+                        flipped[(c * cout + o) * kk + kk - 1 - a] = k[(o * cin + c) * kk + a];
+                    }
+                }
+            }
+            let (mut want_y, mut want_dx, mut want_dk) = (Vec::new(), Vec::new(), vec![0f64; cout * cin * kk]);
+            let pad = r / 2;
+            for i in 0..images {
+                let (xi, dyi) = (&x[i * cin * hw..][..cin * hw], &dy[i * cout * hw..][..cout * hw]);
+                want_y.extend(direct(xi, &k, (cin, cout, h, w, r)));
+                want_dx.extend(direct(dyi, &flipped, (cout, cin, h, w, r)));
+                for o in 0..cout {
+                    for c in 0..cin {
+                        for a in 0..r {
+                            for b in 0..r {
+                                for yy in 0..h {
+                                    for xx in 0..w {
+                                        let (sy, sx) = ((yy + a).wrapping_sub(pad), (xx + b).wrapping_sub(pad));
+                                        if sy < h && sx < w {
+                                            want_dk[((o * cin + c) * r + a) * r + b] +=
+                                                dyi[(o * h + yy) * w + xx] as f64 * xi[(c * h + sy) * w + sx] as f64;
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            close(&y, &want_y, "forward");
+            close(&dx, &want_dx, "input gradient");
+            close(&dk, &want_dk, "weight gradient");
+        }
+    }
+}
