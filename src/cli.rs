@@ -138,7 +138,8 @@ pub enum Command {
         format: CompareFormat,
     },
     /// Write a trained cell's weights as a PyTorch state dict (`<cell>.pt`) and safetensors
-    /// (`<cell>.safetensors`), with PyTorch's parameter names.
+    /// (`<cell>.safetensors`), with PyTorch's parameter names, in the study's authors'
+    /// conventions (so that their code runs them) or as the cell holds them.
     Export {
         /// A results folder written by `run` (its weight store beside it).
         results: PathBuf,
@@ -148,6 +149,10 @@ pub enum Command {
         /// The folder the two files go to.
         #[arg(long, default_value = ".")]
         out: PathBuf,
+        /// `authors`: as the authors' classes take them (image kernels mirrored to their
+        /// orientation); `harness`: as the cell holds them.
+        #[arg(long, value_enum, default_value = "authors")]
+        conventions: ConventionsArg,
     },
     /// Replay a recorded trial through the streaming predictor: control-step latency
     /// percentiles and the slip alarms against the labels.
@@ -232,6 +237,15 @@ pub enum AxisArg {
     Y,
     /// Normal force.
     Z,
+}
+
+/// Whose conventions `export` writes.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ConventionsArg {
+    /// The study's authors' code's.
+    Authors,
+    /// The harness's: the weights as the cell holds them.
+    Harness,
 }
 
 /// Score spaces of `compare`.
@@ -367,8 +381,12 @@ pub fn execute(cli: Cli, registry: &Registry) -> anyhow::Result<()> {
             };
             compare(&dir, &opts, format)?;
         }
-        Command::Export { results, model, out } => {
-            for file in crate::export::export(&results, model.as_deref(), registry, &out)? {
+        Command::Export { results, model, out, conventions } => {
+            let conventions = match conventions {
+                ConventionsArg::Authors => crate::models::Conventions::Authors,
+                ConventionsArg::Harness => crate::models::Conventions::Harness,
+            };
+            for file in crate::export::export(&results, model.as_deref(), registry, &out, conventions)? {
                 println!("wrote {}", file.display());
             }
         }

@@ -2,19 +2,32 @@
 //! names (those of the study's model classes): a PyTorch state dict (`.pt`, for
 //! `model.load_state_dict(torch.load(path))`) and safetensors.
 //!
-//! The values are the cell's as trained here, in the harness's conventions (its image
-//! orientation and, for CDNA, its own layout); the authors' conventions are not converted.
+//! In the authors' conventions ([`Conventions::Authors`], the default of the command) the
+//! weights are what the study's classes take, so that a model trained here runs in their
+//! code ([`crate::models::Model::authors_weights`]: an image model trained in the harness's
+//! orientation has its kernels mirrored to theirs; ACTVP with STUDY's two output
+//! convolutions is refused), with the entries their classes hold and never use (the PMN
+//! family's `encoder`) written as zeros so that `load_state_dict(strict=True)` takes the file.
+//! In the harness's ([`Conventions::Harness`]) they are the cell's as it holds them, which
+//! `checkpoint:` under the cell's own conventions reads back bit for bit.
 
 use crate::models::torch_export::save_state_dict;
-use crate::models::Registry;
+use crate::models::{Conventions, Registry};
 use crate::stream::TrainedCell;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Writes cell `model` (may be left out when the folder holds one cell) of the results
-/// folder `dir` into the folder `out` as `<cell>.pt` and `<cell>.safetensors`, each
-/// atomically; returns the two files. A cell without weights is an error naming it.
-pub fn export(dir: &Path, model: Option<&str>, registry: &Registry, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+/// folder `dir` into the folder `out` as `<cell>.pt` and `<cell>.safetensors` in
+/// `conventions`, each atomically; returns the two files. A cell without weights, or one
+/// whose weights have no form in the authors' conventions, is an error naming it.
+pub fn export(
+    dir: &Path,
+    model: Option<&str>,
+    registry: &Registry,
+    out: &Path,
+    conventions: Conventions,
+) -> anyhow::Result<Vec<PathBuf>> {
     let cell = TrainedCell::load(dir, model, registry)?;
     let stem = cell.record.cell.stem();
     let Some(varmap) = cell.model.varmap().or(cell.model.fitted_vars()) else {
@@ -24,7 +37,17 @@ pub fn export(dir: &Path, model: Option<&str>, registry: &Registry, out: &Path) 
             cell.record.cell.model
         )
     };
-    let tensors = crate::train::checkpoint::named_weights(varmap);
+    let mut tensors = crate::train::checkpoint::named_weights(varmap);
+    if conventions == Conventions::Authors {
+        tensors = cell
+            .model
+            .authors_weights(tensors)
+            .map_err(|e| anyhow::anyhow!("cell {stem} of {}: {e:#}", dir.display()))?;
+        for (name, shape) in cell.model.unused_checkpoint_entries() {
+            tensors
+                .push((name, candle_core::Tensor::zeros(shape, candle_core::DType::F32, &candle_core::Device::Cpu)?));
+        }
+    }
     std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.display()))?;
     let pt = out.join(format!("{stem}.pt"));
     let safetensors = out.join(format!("{stem}.safetensors"));
@@ -33,6 +56,7 @@ pub fn export(dir: &Path, model: Option<&str>, registry: &Registry, out: &Path) 
         ("model".to_string(), cell.record.cell.model.clone()),
         ("cell".to_string(), stem.clone()),
         ("git_commit".to_string(), cell.record.provenance.git_commit.clone()),
+        ("conventions".to_string(), format!("{conventions:?}").to_lowercase()),
     ]);
     crate::common::tensors::save_tensors(&safetensors, &tensors, metadata)?;
     Ok(vec![pt, safetensors])

@@ -3,7 +3,7 @@
 use crate::common::write_atomic;
 use crate::data::scaler::Scaler;
 use crate::eval::TrialScore;
-use crate::models::{ClosedFormFit, ModelInfo};
+use crate::models::{ClosedFormFit, Conventions, ModelInfo};
 use crate::slip::SlipResult;
 use crate::spec::Spec;
 use crate::train::TrainReport;
@@ -163,6 +163,15 @@ pub struct Provenance {
     /// Frames dropped to align the trials' streams, when any were.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alignment: Option<AlignmentDrop>,
+    /// Whose conventions the model followed (`models[].conventions`): absent for the
+    /// harness's own, `authors` for those of the study's code.
+    #[serde(default, skip_serializing_if = "is_harness")]
+    pub conventions: Conventions,
+}
+
+/// Whether `c` is the harness's conventions (left out of a record).
+fn is_harness(c: &Conventions) -> bool {
+    *c == Conventions::Harness
 }
 
 /// Frames the loader dropped to align the trials' streams (each cut to the shortest).

@@ -1,20 +1,24 @@
 //! The study's checkpoints as its authors' trainers save them load through `checkpoint:`
 //! and predict as PyTorch does with them. The fixtures in `tests/fixtures/authors/` are made
 //! by its `make_fixtures.py` with PyTorch (whole modules with the authors' class and
-//! attribute names, saved from "cuda:0"; SVG's dict of modules; a Chainer-style npz) with
-//! PyTorch's predictions on one window; these tests need no Python.
+//! attribute names and forward passes, saved from "cuda:0"; SVG's dict of modules; a
+//! Chainer-style npz) with PyTorch's predictions on two windows; these tests need no Python.
 //!
-//! Inputs are given to both sides as the same arrays (PyTorch's time-first layout is the same
-//! data transposed), so the image models are checked on the load path, not on the study's
-//! image orientation.
+//! Both sides start from the same taxel windows. PyTorch gets the authors' images (their
+//! resize, `np.rot90` and permute (1, 0, 4, 3, 2)); tactile-bench builds its own from the
+//! taxels, so the image models match only under `conventions: authors`, which feeds them the
+//! authors' orientation and gives their predictions back in ours (the fixture's expected
+//! images are brought back by undoing the authors' pipeline, not by our mirroring).
 
 mod common;
 
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use tactile_bench::data::image::{mirror_width, taxels_to_image};
+use tactile_bench::models::svg::Svg;
 use tactile_bench::models::torch_import::{load_state_dict, read_checkpoint};
-use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::models::{Batch, Conventions, Mode, Model, ModelConfig, Registry};
 use tactile_bench::record::{ResultRecord, Training};
 use tactile_bench::runner::{run, RunOptions};
 
@@ -30,20 +34,52 @@ fn expected() -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture("expected.safetensors"), &Device::Cpu).unwrap()
 }
 
-fn build(name: &str, options: &str, seed: u64) -> Box<dyn Model> {
-    let cfg = ModelConfig {
+fn config(options: &str, seed: u64, conventions: Conventions) -> ModelConfig {
+    ModelConfig {
         context: CONTEXT,
         horizon: HORIZON,
         seed,
         options: serde_yaml_ng::from_str(options).unwrap(),
+        conventions,
         ..ModelConfig::study()
-    };
-    Registry::builtin().build(name, &cfg).unwrap()
+    }
 }
 
+fn build_in(name: &str, options: &str, seed: u64, conventions: Conventions) -> Box<dyn Model> {
+    Registry::builtin().build(name, &config(options, seed, conventions)).unwrap()
+}
+
+fn build(name: &str, options: &str, seed: u64) -> Box<dyn Model> {
+    build_in(name, options, seed, Conventions::Harness)
+}
+
+/// The fixture's window as tactile-bench builds it: its taxels, or its 32×32 images made
+/// from them (`images`) in the harness's orientation.
 fn batch(frames: &str) -> Batch {
     let e = expected();
-    Batch { frames: e[frames].clone(), poses: e["poses"].clone(), context: CONTEXT, horizon: HORIZON }
+    let taxels = e["taxels"].clone();
+    let frames = match frames {
+        "taxels" => taxels,
+        "images" => {
+            let (b, t, _) = taxels.dims3().unwrap();
+            let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
+            let mut image = vec![0f32; b * t * 3 * 32 * 32];
+            for (frame, out) in values.chunks_exact(48).zip(image.chunks_exact_mut(3 * 32 * 32)) {
+                taxels_to_image(frame, 32, out);
+            }
+            Tensor::from_vec(image, (b, t, 3, 32, 32), &Device::Cpu).unwrap()
+        }
+        other => panic!("no frames {other}"),
+    };
+    Batch { frames, poses: e["poses"].clone(), context: CONTEXT, horizon: HORIZON }
+}
+
+/// The largest difference between `a` and `b` relative to `b`'s largest magnitude.
+fn relative_difference(a: &Tensor, b: &Tensor) -> f32 {
+    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+    a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max) / scale
 }
 
 /// Every value of `got` within 1e-5 of `want`'s largest magnitude.
@@ -56,10 +92,10 @@ fn assert_close(got: &Tensor, want: &Tensor, what: &str) {
     assert!(worst <= 1e-5 * scale, "{what}: largest difference {worst:e} against values up to {scale}");
 }
 
-/// Loads `file` into a fresh `model`, checks it predicts PyTorch's `key` on the window's
-/// `frames`, and returns what the import ignored.
+/// Loads `file` into a fresh `model` in the authors' conventions, checks it predicts
+/// PyTorch's `key` on the window's `frames`, and returns what the import ignored.
 fn loads_and_predicts(model: &str, options: &str, file: &str, frames: &str, key: &str) -> Vec<String> {
-    let m = build(model, options, 1);
+    let m = build_in(model, options, 1, Conventions::Authors);
     let before = m.forward(&batch(frames), Mode::Eval).unwrap();
     let imported = load_state_dict(m.as_ref(), &fixture(file)).unwrap();
     assert!(imported.layout.starts_with("a whole module (__main__."), "{}", imported.layout);
@@ -85,9 +121,33 @@ fn actp_saved_whole_from_the_gpu_predicts_as_pytorch_on_the_cpu() {
 }
 
 #[test]
+fn actvp_as_the_authors_class_predicts_as_pytorch_on_their_images() {
+    assert!(loads_and_predicts("actvp", "{}", "actvp.pt", "images", "actvp").is_empty());
+    let actvp = build_in("actvp", "{}", 1, Conventions::Authors);
+    assert_eq!(actvp.info().parameters, 50_124);
+    assert_eq!(build("actvp", "{}", 1).info().parameters, 66_123);
+    // In the harness's conventions ACTVP is STUDY's, with two output convolutions.
+    let err = load_state_dict(build("actvp", "{}", 1).as_ref(), &fixture("actvp.pt")).unwrap_err().to_string();
+    assert!(err.contains("does not fit model actvp: missing conv2.bias, conv2.weight"), "{err}");
+}
+
+#[test]
 fn pmn_loads_without_its_unused_encoder_and_predicts_as_pytorch() {
     let ignored = loads_and_predicts("pmn", "{}", "pmn.pt", "images", "pmn");
     assert_eq!(ignored, ["encoder.0.bias", "encoder.0.weight", "encoder.3.bias", "encoder.3.weight"]);
+}
+
+#[test]
+fn the_authors_weights_in_the_harness_orientation_predict_otherwise() {
+    // The same file and window in the harness's conventions: their images are ours mirrored,
+    // so the predictions differ (and mirroring those would not give PyTorch's either).
+    let e = expected();
+    let pmn = build("pmn", "{}", 1);
+    load_state_dict(pmn.as_ref(), &fixture("pmn.pt")).unwrap();
+    let got = pmn.forward(&batch("images"), Mode::Eval).unwrap();
+    assert!(relative_difference(&got, &e["pmn"]) > 1e-3);
+    // PyTorch's own layout of its predictions is the harness's mirrored.
+    assert!(relative_difference(&mirror_width(&e["pmn_authors"]).unwrap(), &e["pmn"]) < 1e-6);
 }
 
 #[test]
@@ -118,6 +178,39 @@ fn svgs_dict_of_modules_reads_as_one_model_under_svgs_parameter_names() {
     let err = load_state_dict(svg.as_ref(), &fixture("svg_small.pt")).unwrap_err().to_string();
     assert!(err.contains("shapes differ for") && err.contains("decoder.upc1.0.weight: the model has"), "{err}");
     assert!(!err.contains("missing") && !err.contains("unexpected"), "{err}");
+}
+
+/// SVG at the fixture's sizes (nf 4, g 8, z 2, LSTMs 8).
+const SMALL_SVG: &str = "{ nf: 4, g_dim: 8, z_dim: 2, rnn_size: 8 }";
+
+#[test]
+fn svg_in_the_authors_conventions_predicts_as_their_test_code_at_a_fixed_noise_draw() {
+    // Their tester: batch norm on the batch's statistics, the windows padded with zero windows
+    // to 16, [p_0, p_i], z from the prior with the fixture's noise; their images.
+    let e = expected();
+    let svg = Svg::new(&config(SMALL_SVG, 1, Conventions::Authors)).unwrap();
+    let imported = load_state_dict(&svg, &fixture("svg_small.pt")).unwrap();
+    assert_eq!(imported.ignored.len(), 7, "batch norm's counters: {:?}", imported.ignored);
+    let images = batch("images");
+    let theirs = Batch { frames: mirror_width(&images.frames).unwrap(), ..images };
+    let got = mirror_width(&svg.forward_with_noise(&theirs, Mode::Eval, &e["svg_eps"]).unwrap()).unwrap();
+    assert_close(&got, &e["svg"], "svg");
+    // Without the zero windows their batch statistics are not ours.
+    let eps = e["svg_eps"].narrow(1, 0, 2).unwrap();
+    let harness = Svg::new(&config(
+        &SMALL_SVG.replace(" }", ", batch_norm_at_test: batch, action: current }"),
+        1,
+        Conventions::Harness,
+    ))
+    .unwrap();
+    load_state_dict(&harness, &fixture("svg_small.pt")).unwrap();
+    let unpadded = mirror_width(&harness.forward_with_noise(&theirs, Mode::Eval, &eps).unwrap()).unwrap();
+    assert!(relative_difference(&unpadded, &e["svg"]) > 1e-3);
+    // Options that contradict the authors' conventions are refused.
+    for (option, says) in [("batch_norm_at_test: running", "never calls .eval()"), ("action: next", "input frame")] {
+        let err = Svg::new(&config(&format!("{{ {option} }}"), 1, Conventions::Authors)).err().unwrap().to_string();
+        assert!(err.contains(option) && err.contains(says), "{err}");
+    }
 }
 
 #[test]
@@ -248,11 +341,12 @@ fn only_the_known_unused_entries_are_ignored() {
     assert!(err.contains("unexpected bn.num_batches_tracked"), "{err}");
 }
 
-/// A synthetic-data spec scoring `model` (context 3, horizon 2) with `checkpoint`.
-fn spec_with_checkpoint(root: &Path, model: &str, checkpoint: &Path) -> PathBuf {
+/// A synthetic-data spec scoring `model` (context 3, horizon 2) with `checkpoint`, the
+/// model entry's further YAML keys `more` (`, key: value` each).
+fn spec_with_checkpoint(root: &Path, model: &str, checkpoint: &Path, more: &str) -> PathBuf {
     let yaml = format!(
         "name: authors\n{}preprocess: {{ scaler_fit: train, stride: 4, context: {CONTEXT}, horizon: {HORIZON} }}\n\
-         models:\n  - name: {model}\n    checkpoint: {}\n\
+         models:\n  - {{ name: {model}, checkpoint: {}{more} }}\n\
          evaluation: {{ table_steps: [1, 2], test_stride: 4 }}\nslip: {{ horizons: [2], forest: {{ trees: 5 }} }}\n\
          output: {{ dir: {} }}\n",
         common::synthetic_data_yaml(root),
@@ -263,16 +357,53 @@ fn spec_with_checkpoint(root: &Path, model: &str, checkpoint: &Path) -> PathBuf 
 }
 
 #[test]
-fn a_run_records_the_ignored_entries_of_the_authors_pmn() {
+fn a_run_in_the_authors_conventions_records_them_and_the_ignored_entries_of_their_pmn() {
     let tmp = tempfile::tempdir().unwrap();
-    let spec = spec_with_checkpoint(tmp.path(), "pmn", &fixture("pmn.pt"));
+    let spec = spec_with_checkpoint(tmp.path(), "pmn", &fixture("pmn.pt"), ", conventions: authors");
     let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
     let rec = ResultRecord::read(&out.dir.join("records/pmn-seed42.json")).unwrap();
+    assert_eq!(rec.provenance.conventions, Conventions::Authors);
     let Some(Training::Imported { checkpoint, ignored }) = rec.training else {
         panic!("a checkpoint is recorded: {:?}", rec.training)
     };
     assert!(checkpoint.ends_with("pmn.pt"), "{checkpoint:?}");
     assert_eq!(ignored, ["encoder.0.bias", "encoder.0.weight", "encoder.3.bias", "encoder.3.weight"]);
+    // The harness's conventions, the default, are left out of the record.
+    let json = std::fs::read_to_string(out.dir.join("records/pmn-seed42.json")).unwrap();
+    assert!(json.contains("\"conventions\": \"authors\""), "{json}");
+}
+
+#[test]
+fn the_authors_svg_and_actvp_score_in_a_run_in_their_conventions() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (model, file, more) in [
+        ("svg", "svg_small.pt", format!(", conventions: authors, options: {SMALL_SVG}")),
+        ("actvp", "actvp.pt", ", conventions: authors".to_string()),
+    ] {
+        let root = tmp.path().join(model);
+        std::fs::create_dir_all(&root).unwrap();
+        let spec = spec_with_checkpoint(&root, model, &fixture(file), &more);
+        let out = run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap();
+        let rec = ResultRecord::read(&out.dir.join(format!("records/{model}-seed42.json"))).unwrap();
+        assert_eq!(rec.provenance.conventions, Conventions::Authors, "{model}");
+        assert!(rec.trials.iter().all(|t| t.taxels.mae.iter().all(|v| v.is_finite())), "{model}");
+    }
+}
+
+#[test]
+fn the_authors_conventions_are_refused_for_a_model_they_never_wrote_and_for_a_residual_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = spec_with_checkpoint(tmp.path(), "ridge", &fixture("mlp.pt"), ", conventions: authors");
+    let err = format!("{:#}", run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err());
+    assert!(err.contains("models[0].conventions") && err.contains("\"ridge\" is not one of the study's"), "{err}");
+    let spec = spec_with_checkpoint(
+        tmp.path(),
+        "mlp",
+        &fixture("mlp.pt"),
+        ", conventions: authors, options: { residual: true }",
+    );
+    let err = format!("{:#}", run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err());
+    assert!(err.contains("models[0].conventions") && err.contains("not residual"), "{err}");
 }
 
 #[test]
@@ -281,7 +412,7 @@ fn a_run_with_a_damaged_checkpoint_fails_naming_it_and_writes_no_record() {
     let damaged = tmp.path().join("damaged.pt");
     let bytes = std::fs::read(fixture("mlp.pt")).unwrap();
     std::fs::write(&damaged, &bytes[..bytes.len() / 3]).unwrap();
-    let spec = spec_with_checkpoint(tmp.path(), "mlp", &damaged);
+    let spec = spec_with_checkpoint(tmp.path(), "mlp", &damaged, "");
     let err = format!("{:#}", run(&spec, &Registry::builtin(), &RunOptions::default()).unwrap_err());
     assert!(err.contains("damaged.pt") && err.contains("not a readable zip archive"), "{err}");
     let written = files_under(tmp.path());

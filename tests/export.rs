@@ -5,7 +5,7 @@ mod common;
 
 use std::path::Path;
 use std::process::Command;
-use tactile_bench::models::Registry;
+use tactile_bench::models::{Conventions, Registry};
 use tactile_bench::record::ResultRecord;
 use tactile_bench::runner::{run, RunOptions};
 
@@ -38,7 +38,10 @@ fn an_exported_cell_loaded_back_scores_bit_identically() {
     let exported = tmp.path().join("exported");
     let mut files = Vec::new();
     for model in ["mlp", "actp"] {
-        files.extend(tactile_bench::export::export(&out.dir, Some(model), &Registry::builtin(), &exported).unwrap());
+        files.extend(
+            tactile_bench::export::export(&out.dir, Some(model), &Registry::builtin(), &exported, Conventions::Harness)
+                .unwrap(),
+        );
     }
     let names: Vec<String> = files.iter().map(|f| f.file_name().unwrap().to_string_lossy().into_owned()).collect();
     assert_eq!(names, ["mlp-seed42.pt", "mlp-seed42.safetensors", "actp-seed42.pt", "actp-seed42.safetensors"]);
@@ -73,9 +76,15 @@ fn an_exported_cell_loaded_back_scores_bit_identically() {
     }
 
     // A cell without weights is named; nothing is written for it.
-    let err = tactile_bench::export::export(&out.dir, Some("persistence"), &Registry::builtin(), &exported)
-        .unwrap_err()
-        .to_string();
+    let err = tactile_bench::export::export(
+        &out.dir,
+        Some("persistence"),
+        &Registry::builtin(),
+        &exported,
+        Conventions::Authors,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("cell persistence-seed42") && err.contains("no weights to export"), "{err}");
     assert!(!exported.join("persistence-seed42.pt").exists());
 

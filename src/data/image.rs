@@ -180,6 +180,17 @@ pub fn image_to_taxels(image: &[f32], size: usize, out: &mut [f32]) {
     Bicubic::cached(size).downsample(image, out);
 }
 
+/// `t` mirrored along its last axis (an image's width, or a convolution kernel's): value j
+/// of that axis moves to n − 1 − j. The study's authors' images are the harness's mirrored
+/// so (their frames are `np.rot90` of the resized grid, permuted (1, 0, 4, 3, 2) by their
+/// trainers: taxel column k%4 lands at 3 − k%4); mirroring twice gives `t` back.
+pub fn mirror_width(t: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+    let last = t.rank().checked_sub(1).ok_or_else(|| candle_core::Error::Msg("mirror_width: a scalar".into()))?;
+    let n = t.dims()[last] as u32;
+    let reversed = candle_core::Tensor::from_vec((0..n).rev().collect::<Vec<u32>>(), n as usize, t.device())?;
+    t.index_select(&reversed, last)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -199,5 +210,23 @@ mod tests {
         let mut img = vec![0.0; 3 * 32 * 32];
         taxels_to_image(&taxels, 32, &mut img);
         assert!(img.iter().all(|v| (v - 0.25).abs() < 1e-6));
+    }
+
+    #[test]
+    fn a_mirrored_image_is_the_image_of_the_grid_with_its_columns_reversed() {
+        let taxels: Vec<f32> = (0..TACTILE_DIM).map(|i| ((i * 37) % 48) as f32 / 48.0).collect();
+        // Taxel k moves to the column 3 − k%4 of its row.
+        let reversed: Vec<f32> = (0..TACTILE_DIM).map(|i| taxels[i - i % GRID + (GRID - 1 - i % GRID)]).collect();
+        for size in [32, 64] {
+            let (mut ours, mut theirs) = (vec![0.0; 3 * size * size], vec![0.0; 3 * size * size]);
+            taxels_to_image(&taxels, size, &mut ours);
+            taxels_to_image(&reversed, size, &mut theirs);
+            let image = candle_core::Tensor::from_vec(ours, (3, size, size), &candle_core::Device::Cpu).unwrap();
+            let mirrored: Vec<f32> = mirror_width(&image).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let worst = mirrored.iter().zip(&theirs).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(worst < 1e-6, "size {size}: {worst}");
+            let back = mirror_width(&mirror_width(&image).unwrap()).unwrap();
+            assert_eq!(back.to_vec3::<f32>().unwrap(), image.to_vec3::<f32>().unwrap());
+        }
     }
 }

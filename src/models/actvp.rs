@@ -2,9 +2,15 @@
 //! PyTorch code, on 32×32 tactile images: ConvLSTM1 3 → 12 (3×3) on the input image; the
 //! 2·P values [state, action] tiled as constant planes; ConvLSTM2 (2·P + 12) → 24 (3×3) on
 //! concat(tile, h1); concat(h2, input image) → conv 5×5 (24 + 3) → 24 → conv 5×5 24 → 3, no
-//! activations. Driven by the shared [`rollout`](crate::nn::rollout::rollout).
+//! activations: 66,123 parameters, STUDY §4's count. Driven by the shared
+//! [`rollout`](crate::nn::rollout::rollout).
+//!
+//! Under `conventions: authors` it is the class of the authors' `ACTVP_model.py` instead: one
+//! conv 5×5 (24 + 3) → 3 after the ConvLSTMs (`conv1`, no `conv2`; their `ACTVP_double` is
+//! the two-conv form), 50,124 parameters, fed their mirrored images
+//! ([`Model::authors_images_mirrored`]).
 
-use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use super::model::{mirror_kernels, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::data::{Batch, Representation};
 use crate::nn::{
@@ -26,27 +32,33 @@ const LSTM_KERNEL: usize = 3;
 const OUT_KERNEL: usize = 5;
 
 /// The ACTVP model. Parameter names follow the PyTorch module: `convlstm1.conv.*`,
-/// `convlstm2.conv.*`, `conv1.*`, `conv2.*`.
+/// `convlstm2.conv.*`, `conv1.*`, `conv2.*` (no `conv2` in the authors' class).
 pub struct Actvp {
     info: ModelInfo,
     convlstm1: ConvLstmCell,
     convlstm2: ConvLstmCell,
     conv1: Conv2d,
-    conv2: Conv2d,
+    conv2: Option<Conv2d>,
     varmap: VarMap,
 }
 
 impl Actvp {
     /// Builds the model for `cfg.pose_dim` (tile of 2·P planes), weights drawn from `cfg.seed`
-    /// in the order convlstm1, convlstm2, conv1, conv2.
+    /// in the order convlstm1, convlstm2, conv1, conv2; the authors' class under
+    /// [`Conventions::Authors`].
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         cfg.no_options("actvp")?;
         let tile = 2 * cfg.pose_dim;
         let mut p = cfg.param_store();
         let convlstm1 = ConvLstmCell::new(&mut p, "convlstm1", CHANNELS, HIDDEN1, LSTM_KERNEL)?;
         let convlstm2 = ConvLstmCell::new(&mut p, "convlstm2", tile + HIDDEN1, HIDDEN2, LSTM_KERNEL)?;
-        let conv1 = Conv2d::new(&mut p, "conv1", HIDDEN2 + CHANNELS, HIDDEN2, OUT_KERNEL)?;
-        let conv2 = Conv2d::new(&mut p, "conv2", HIDDEN2, CHANNELS, OUT_KERNEL)?;
+        let (conv1, conv2) = match cfg.conventions {
+            Conventions::Harness => (
+                Conv2d::new(&mut p, "conv1", HIDDEN2 + CHANNELS, HIDDEN2, OUT_KERNEL)?,
+                Some(Conv2d::new(&mut p, "conv2", HIDDEN2, CHANNELS, OUT_KERNEL)?),
+            ),
+            Conventions::Authors => (Conv2d::new(&mut p, "conv1", HIDDEN2 + CHANNELS, CHANNELS, OUT_KERNEL)?, None),
+        };
         let info = ModelInfo {
             name: "actvp".into(),
             display_name: "ACTVP".into(),
@@ -66,7 +78,7 @@ struct ActvpCell {
     convlstm1: BoundConvLstmCell,
     convlstm2: BoundConvLstmCell,
     conv1: BoundConv2d,
-    conv2: BoundConv2d,
+    conv2: Option<BoundConv2d>,
 }
 
 impl RecurrentCell for ActvpCell {
@@ -81,7 +93,10 @@ impl RecurrentCell for ActvpCell {
         let tile = Tensor::cat(&[state_pose, action], 1)?;
         let s2 = self.convlstm2.step(&[Channels::Constant(&tile), Channels::Hidden(&s1)], &s.1)?;
         let y1 = self.conv1.forward(&[Channels::Hidden(&s2), Channels::All(x)])?;
-        let y = self.conv2.forward(&[Channels::All(&y1)])?;
+        let y = match &self.conv2 {
+            Some(conv2) => conv2.forward(&[Channels::All(&y1)])?,
+            None => y1,
+        };
         Ok((y, (s1, s2)))
     }
 }
@@ -96,12 +111,28 @@ impl Model for Actvp {
             convlstm1: self.convlstm1.bind(mode)?,
             convlstm2: self.convlstm2.bind(mode)?,
             conv1: self.conv1.bind(mode)?,
-            conv2: self.conv2.bind(mode)?,
+            conv2: self.conv2.as_ref().map(|c| c.bind(mode)).transpose()?,
         };
         rollout(&cell, batch)
     }
 
     fn varmap(&self) -> Option<&VarMap> {
         Some(&self.varmap)
+    }
+
+    fn authors_images_mirrored(&self) -> bool {
+        true
+    }
+
+    /// The kernels mirrored ([`mirror_kernels`]); STUDY's two output convolutions are refused:
+    /// the authors' class has one (27 → 3), which they cannot be written as.
+    fn authors_weights(&self, named: Vec<(String, Tensor)>) -> anyhow::Result<Vec<(String, Tensor)>> {
+        anyhow::ensure!(
+            self.conv2.is_none(),
+            "model actvp: trained with STUDY's two output convolutions (conv1 27 → 24, conv2 24 → 3, 66,123 \
+             parameters), which the authors' ACTVP class (one conv1 27 → 3, 50,124 parameters) cannot hold; \
+             train it with conventions: authors to run it in their code, or export with --conventions harness"
+        );
+        Ok(mirror_kernels(named)?)
     }
 }

@@ -7,6 +7,7 @@ pub mod actp;
 pub mod actvp;
 pub mod cdna;
 mod drift;
+mod mirrored;
 pub mod mlp;
 pub mod mlp_ac;
 pub mod model;
@@ -23,5 +24,7 @@ pub mod torch_import;
 
 pub use crate::data::{Batch, Representation};
 pub use crate::nn::Mode;
-pub use model::{parse_options, ClosedFormFit, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults};
+pub use model::{
+    parse_options, ClosedFormFit, Conventions, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults,
+};
 pub use registry::{Constructor, Registry};

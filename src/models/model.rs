@@ -94,6 +94,17 @@ pub struct ClosedFormFit {
     pub details: serde_json::Map<String, serde_json::Value>,
 }
 
+/// Whose conventions a model follows: the harness's own (the default) or the study's authors' code, so that their trained weights give their predictions (docs/checkpoints.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conventions {
+    #[default]
+    /// The harness's conventions.
+    Harness,
+    /// The authors' code's conventions.
+    Authors,
+}
+
 /// Everything a constructor needs to build a model for one cell.
 #[derive(Debug, Clone)]
 pub struct ModelConfig {
@@ -109,6 +120,8 @@ pub struct ModelConfig {
     pub device: Device,
     /// Model-specific options from the spec (`models[i].options`).
     pub options: serde_yaml_ng::Mapping,
+    /// Whose conventions the model follows (`models[i].conventions`).
+    pub conventions: Conventions,
 }
 
 impl ModelConfig {
@@ -135,6 +148,32 @@ impl ModelConfig {
             seed: 42,
             device: Device::Cpu,
             options: Default::default(),
+            conventions: Conventions::Harness,
+        }
+    }
+}
+
+/// `named` with every 4-D tensor (a convolution's or transposed convolution's kernel)
+/// mirrored along its last axis, its width. A net of same-padded odd convolutions, 2×2
+/// pooling, nearest upsampling and 4×4 stride-2 (transposed) convolutions with padding 1 on
+/// even sides, whose linear layers see no flattened space, then gives on mirrored images the
+/// mirror of what it gave on the images: the weights of a model trained on the harness's
+/// images, for the authors' mirrored ones.
+pub fn mirror_kernels(named: Vec<(String, Tensor)>) -> Result<Vec<(String, Tensor)>> {
+    named
+        .into_iter()
+        .map(|(name, t)| {
+            let t = if t.rank() == 4 { crate::data::image::mirror_width(&t)? } else { t };
+            Ok((name, t))
+        })
+        .collect()
+}
+
+impl From<crate::spec::ModelConventions> for Conventions {
+    fn from(c: crate::spec::ModelConventions) -> Self {
+        match c {
+            crate::spec::ModelConventions::Harness => Conventions::Harness,
+            crate::spec::ModelConventions::Authors => Conventions::Authors,
         }
     }
 }
@@ -200,6 +239,34 @@ pub trait Model: Send + Sync {
     /// counters are accepted for every model without being listed here. Empty by default.
     fn unused_checkpoint_entries(&self) -> Vec<(String, Vec<usize>)> {
         Vec::new()
+    }
+
+    /// Whether the study's authors' code feeds this model its images mirrored along their
+    /// width (taxel column k%4 at 3 − k%4: their frames are `np.rot90` of the resized grid,
+    /// permuted (1, 0, 4, 3, 2) by their trainers). Under `conventions: authors` the registry
+    /// then wraps the model so that it sees their images and gives its predictions back in
+    /// the harness's orientation, and `export` mirrors its kernels. `false` by default.
+    fn authors_images_mirrored(&self) -> bool {
+        false
+    }
+
+    /// The model's weights `named` (its variables by name) as the study's authors' classes
+    /// take them, for `export`. By default: a taxel model's as they are (its conventions are
+    /// the authors'); those of a model the authors fed mirrored images
+    /// ([`Model::authors_images_mirrored`]) with every convolution kernel mirrored along its
+    /// width ([`mirror_kernels`]); any other image model's are an error.
+    fn authors_weights(&self, named: Vec<(String, Tensor)>) -> anyhow::Result<Vec<(String, Tensor)>> {
+        let info = self.info();
+        if self.authors_images_mirrored() {
+            return Ok(mirror_kernels(named)?);
+        }
+        anyhow::ensure!(
+            info.representation == Representation::Taxels,
+            "model {}: its weights have no form in the authors' conventions here; export them with \
+             --conventions harness",
+            info.name
+        );
+        Ok(named)
     }
 
     /// A dedicated inference path for a recurrent model driven by the shared rollout: its

@@ -6,7 +6,9 @@
 //! tiled as 8×8 planes first, 2·P + 32 → 32); upconv1 32 → 32 ReLU, nearest ×2;
 //! concat(out1, ·) 64 → upconv2 → 32 ReLU, nearest ×2; outconv 32 → 3, tanh = the motion
 //! map M; the prediction is M + x_i (PMN, PMN-AC) or M alone (PMN-AC-NA). All kernels 3×3.
-//! Driven by the shared [`rollout`](crate::nn::rollout::rollout).
+//! Driven by the shared [`rollout`](crate::nn::rollout::rollout). Under `conventions:
+//! authors` the layers are the same, fed the authors' mirrored images
+//! ([`Model::authors_images_mirrored`]).
 
 use super::model::{Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
@@ -191,6 +193,10 @@ impl Model for Pmn {
 
     fn varmap(&self) -> Option<&VarMap> {
         Some(&self.varmap)
+    }
+
+    fn authors_images_mirrored(&self) -> bool {
+        true
     }
 
     /// The `encoder` the study's three PMN classes define and never call (`nn.Sequential`:

@@ -1,6 +1,6 @@
 //! The one place that names concrete models: spec names → constructors.
 
-use super::model::{Model, ModelConfig};
+use super::model::{Conventions, Model, ModelConfig};
 use crate::spec::{not_registered_reason, residual_option, STUDY_MODELS};
 
 /// Builds a model for one cell of a study.
@@ -71,11 +71,18 @@ impl Registry {
     /// default `false`) is the harness's, taken out of the options the constructor sees:
     /// `true` wraps a model with trainable variables so that it predicts the change from the
     /// last context frame (`src/models/residual.rs`); a model without them is an error.
+    /// Under `conventions: authors` an image model the authors fed mirrored images
+    /// ([`Model::authors_images_mirrored`]) is wrapped to see them so
+    /// (`src/models/mirrored.rs`); such a model cannot be residual.
     pub fn build(&self, name: &str, cfg: &ModelConfig) -> anyhow::Result<Box<dyn Model>> {
         let (_, build) = self.entries.iter().find(|(n, _)| n == name).ok_or_else(|| {
             anyhow::anyhow!("model {name:?} is not registered; registered: {}", self.names().join(", "))
         })?;
         let (residual, options) = residual_option(name, &cfg.options)?;
+        anyhow::ensure!(
+            !(residual && cfg.conventions == Conventions::Authors),
+            "model {name}: conventions: authors: the authors' models are not residual; drop options.residual"
+        );
         let model = build(&ModelConfig { options, ..cfg.clone() })?;
         anyhow::ensure!(
             model.info().name == name,
@@ -83,6 +90,9 @@ impl Registry {
              (records, tables and specs name a model by it)",
             model.info().name
         );
+        if cfg.conventions == Conventions::Authors && model.authors_images_mirrored() {
+            return Ok(Box::new(super::mirrored::AuthorsImages::new(model)));
+        }
         if !residual {
             return Ok(model);
         }

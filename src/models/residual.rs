@@ -83,4 +83,12 @@ impl Model for Residual {
     fn unused_checkpoint_entries(&self) -> Vec<(String, Vec<usize>)> {
         self.inner.unused_checkpoint_entries()
     }
+
+    /// None: the authors' models are not residual.
+    fn authors_weights(&self, _named: Vec<(String, Tensor)>) -> anyhow::Result<Vec<(String, Tensor)>> {
+        anyhow::bail!(
+            "model {}: a residual model has no authors' class; export it with --conventions harness",
+            self.info.name
+        )
+    }
 }

@@ -1,6 +1,7 @@
 //! SVG-LP (Denton & Fergus 2018, "Stochastic Video Generation with a Learned Prior") as the
 //! study configured it (STUDY §4, its `SVG.py` and `models/dcgan_32.py`), on 32×32×3
-//! tactile images. 7,745,003 parameters.
+//! tactile images. 7,745,003 parameters at the study's sizes, which options `nf` (32),
+//! `g_dim` (256), `z_dim` (10) and `rnn_size` (256) change (a small SVG for tests).
 //!
 //! - **Encoder** (DCGAN-32, nf = 32): `c1` conv 4×4 stride 2 pad 1 3 → 32 (32 → 16), `c2`
 //!   32 → 64 (→ 8), `c3` 64 → 128 (→ 4), each + batch norm + leaky ReLU 0.2; `c4` conv 4×4
@@ -48,6 +49,18 @@
 //! left SVG in training mode at test time (each step normalised with the statistics of the
 //! evaluation batch; the running statistics are not changed).
 //!
+//! **The authors' conventions** (`conventions: authors`, so that the authors' trained SVG
+//! gives their predictions): their test code (`universal_test_SVG.py`, `SVG_pass_through(...,
+//! test=True)`) never calls `.eval()` (batch norm on each evaluation batch's statistics:
+//! `batch_norm_at_test: batch`), feeds [p_0, p_i] (`action: current`), draws z from the
+//! learned prior, and runs batches of 16 windows (SVG.py's `batch_size`), padding the last
+//! one with zero windows (zero images and poses) that enter the batch statistics and are
+//! cut from the predictions ([`Svg::forward_with_noise`]). Our evaluation batches hold
+//! consecutive windows of one trial from its first, as their per-trial loader's, so the
+//! groups are theirs when `evaluation.batch_size` is a multiple of 16 (the default 32 is).
+//! Images are theirs, mirrored ([`Model::authors_images_mirrored`]). Contrary options are
+//! an error.
+//!
 //! **Noise** is never drawn from candle's generator. In evaluation, window w's ε for sample
 //! s is a ChaCha8 stream seeded by SHA-256(model seed, s, w's context frames and poses), so a
 //! window gets the same noise whatever batch, thread or order it is scored in. In training,
@@ -55,7 +68,7 @@
 //! in it): each epoch's reshuffled batches draw fresh noise, and a resumed run draws what an
 //! uninterrupted one would.
 
-use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use super::model::{parse_options, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::common::random::standard_normal;
 use crate::data::image::CHANNELS;
 use crate::data::{Batch, Representation};
@@ -73,14 +86,6 @@ use sha2::{Digest, Sha256};
 
 /// Side of SVG's tactile images.
 pub const IMAGE_SIZE: usize = 32;
-/// Base channel count of the DCGAN-32 encoder and decoder (the study's `nf`).
-const NF: usize = 32;
-/// Size of a frame's encoding g.
-pub const G_DIM: usize = 256;
-/// Size of the latent z.
-pub const Z_DIM: usize = 10;
-/// Hidden size of every LSTM cell.
-const RNN_SIZE: usize = 256;
 /// LSTM cells of the frame predictor.
 const PREDICTOR_LAYERS: usize = 4;
 /// LSTM cells of the posterior and of the prior.
@@ -91,6 +96,9 @@ pub const BETA: f64 = 0.1;
 const LEAK: f64 = 0.2;
 /// Denton's initialisation of convolutions, linear layers and batch norms.
 const INIT: Init = Init::Normal { std: 0.02 };
+/// Windows per evaluation batch of the authors' test code (`batch_size` of SVG.py's
+/// `features`), its last batch padded with zero windows.
+pub const AUTHORS_BATCH: usize = 16;
 
 /// How batch norm normalises at test time (option `batch_norm_at_test`).
 #[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
@@ -119,9 +127,50 @@ pub enum ActionPose {
 #[serde(deny_unknown_fields)]
 struct SvgOptions {
     #[serde(default)]
-    batch_norm_at_test: BatchNormAtTest,
+    batch_norm_at_test: Option<BatchNormAtTest>,
     #[serde(default)]
-    action: ActionPose,
+    action: Option<ActionPose>,
+    #[serde(default = "study_nf")]
+    nf: usize,
+    #[serde(default = "study_g_dim")]
+    g_dim: usize,
+    #[serde(default = "study_z_dim")]
+    z_dim: usize,
+    #[serde(default = "study_rnn_size")]
+    rnn_size: usize,
+}
+
+/// The study's `nf`: base channel count of the DCGAN-32 encoder and decoder.
+fn study_nf() -> usize {
+    32
+}
+
+/// The study's `g_dim`: size of a frame's encoding g.
+fn study_g_dim() -> usize {
+    256
+}
+
+/// The study's `z_dim`: size of the latent z.
+fn study_z_dim() -> usize {
+    10
+}
+
+/// The study's `rnn_size`: hidden size of every LSTM cell.
+fn study_rnn_size() -> usize {
+    256
+}
+
+/// SVG's sizes (options `nf`, `g_dim`, `z_dim`, `rnn_size`; the study's by default).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SvgSizes {
+    /// Base channel count of the encoder and decoder.
+    pub nf: usize,
+    /// Size of a frame's encoding g.
+    pub g: usize,
+    /// Size of the latent z.
+    pub z: usize,
+    /// Hidden size of every LSTM cell.
+    pub rnn: usize,
 }
 
 // ---- Convolutional blocks -------------------------------------------------------------------
@@ -198,20 +247,21 @@ struct Encoder {
     c4: Block,
 }
 
-/// A frame's encoding `[N, g]` and its skips h1 `[N, 32, 16, 16]`, h2 `[N, 64, 8, 8]`, h3
-/// `[N, 128, 4, 4]`.
+/// A frame's encoding `[N, g]` and its skips h1 `[N, nf, 16, 16]`, h2 `[N, 2·nf, 8, 8]`, h3
+/// `[N, 4·nf, 4, 4]`.
 struct Encoded {
     g: Tensor,
     skips: [Tensor; 3],
 }
 
 impl Encoder {
-    fn new(p: &mut ParamStore) -> Result<Self> {
+    fn new(p: &mut ParamStore, s: SvgSizes) -> Result<Self> {
+        let (nf, g) = (s.nf, s.g);
         Ok(Encoder {
-            c1: Block::new(p, "encoder.c1.main", k4(CHANNELS, NF, 2, 1), false, true, Act::Leaky)?,
-            c2: Block::new(p, "encoder.c2.main", k4(NF, 2 * NF, 2, 1), false, true, Act::Leaky)?,
-            c3: Block::new(p, "encoder.c3.main", k4(2 * NF, 4 * NF, 2, 1), false, true, Act::Leaky)?,
-            c4: Block::new(p, "encoder.c4", k4(4 * NF, G_DIM, 1, 0), false, true, Act::Tanh)?,
+            c1: Block::new(p, "encoder.c1.main", k4(CHANNELS, nf, 2, 1), false, true, Act::Leaky)?,
+            c2: Block::new(p, "encoder.c2.main", k4(nf, 2 * nf, 2, 1), false, true, Act::Leaky)?,
+            c3: Block::new(p, "encoder.c3.main", k4(2 * nf, 4 * nf, 2, 1), false, true, Act::Leaky)?,
+            c4: Block::new(p, "encoder.c4", k4(4 * nf, g, 1, 0), false, true, Act::Tanh)?,
         })
     }
 
@@ -234,19 +284,20 @@ struct Decoder {
 }
 
 impl Decoder {
-    fn new(p: &mut ParamStore) -> Result<Self> {
+    fn new(p: &mut ParamStore, s: SvgSizes) -> Result<Self> {
+        let (nf, g) = (s.nf, s.g);
         Ok(Decoder {
-            upc1: Block::new(p, "decoder.upc1", k4(G_DIM, 8 * NF, 1, 0), true, true, Act::Leaky)?,
-            upc2: Block::new(p, "decoder.upc2.main", k4(8 * NF + 4 * NF, 2 * NF, 2, 1), true, true, Act::Leaky)?,
-            upc3: Block::new(p, "decoder.upc3.main", k4(2 * NF + 2 * NF, NF, 2, 1), true, true, Act::Leaky)?,
-            upc4: Block::new(p, "decoder.upc4", k4(NF + NF, CHANNELS, 2, 1), true, false, Act::Sigmoid)?,
+            upc1: Block::new(p, "decoder.upc1", k4(g, 8 * nf, 1, 0), true, true, Act::Leaky)?,
+            upc2: Block::new(p, "decoder.upc2.main", k4(8 * nf + 4 * nf, 2 * nf, 2, 1), true, true, Act::Leaky)?,
+            upc3: Block::new(p, "decoder.upc3.main", k4(2 * nf + 2 * nf, nf, 2, 1), true, true, Act::Leaky)?,
+            upc4: Block::new(p, "decoder.upc4", k4(nf + nf, CHANNELS, 2, 1), true, false, Act::Sigmoid)?,
         })
     }
 
     /// Decodes `g` `[N, g]` with the skips of the input frames into `[N, 3, 32, 32]`.
     fn forward(&self, g: &Tensor, skips: &[Tensor; 3], stats: BatchStats, mode: Mode) -> Result<Tensor> {
-        let n = g.dims()[0];
-        let d1 = self.upc1.forward(&g.reshape((n, G_DIM, 1, 1))?, stats, mode)?;
+        let (n, g_dim) = g.dims2()?;
+        let d1 = self.upc1.forward(&g.reshape((n, g_dim, 1, 1))?, stats, mode)?;
         let d2 = self.upc2.forward(&Tensor::cat(&[&d1, &skips[2]], 1)?, stats, mode)?;
         let d3 = self.upc3.forward(&Tensor::cat(&[&d2, &skips[1]], 1)?, stats, mode)?;
         self.upc4.forward(&Tensor::cat(&[&d3, &skips[0]], 1)?, stats, mode)
@@ -263,11 +314,9 @@ struct LstmStack {
 }
 
 impl LstmStack {
-    fn new(p: &mut ParamStore, name: &str, input: usize, layers: usize) -> Result<Self> {
-        let embed = Linear::with_init(p, &format!("{name}.embed"), input, RNN_SIZE, INIT)?;
-        let cells = (0..layers)
-            .map(|k| Lstm::cell(p, &format!("{name}.lstm.{k}"), RNN_SIZE, RNN_SIZE))
-            .collect::<Result<_>>()?;
+    fn new(p: &mut ParamStore, name: &str, input: usize, rnn: usize, layers: usize) -> Result<Self> {
+        let embed = Linear::with_init(p, &format!("{name}.embed"), input, rnn, INIT)?;
+        let cells = (0..layers).map(|k| Lstm::cell(p, &format!("{name}.lstm.{k}"), rnn, rnn)).collect::<Result<_>>()?;
         Ok(LstmStack { embed, cells })
     }
 
@@ -291,7 +340,7 @@ impl BoundStack {
         self.cells.iter().map(|_| LstmState::zero()).collect()
     }
 
-    /// One step on `x` `[B, input]`: the top cell's output `[B, 256]` and the new states.
+    /// One step on `x` `[B, input]`: the top cell's output `[B, rnn]` and the new states.
     fn step(&self, x: &Tensor, states: &[LstmState]) -> Result<(Tensor, Vec<LstmState>)> {
         let mut h = self.embed.forward(x)?;
         let mut next = Vec::with_capacity(self.cells.len());
@@ -304,10 +353,12 @@ impl BoundStack {
     }
 
     /// The whole sequence `xs` `[T, B, input]` from the zero state, layer by layer (every
-    /// input known in advance): the top cell's outputs `[T, B, 256]`.
+    /// input known in advance): the top cell's outputs `[T, B, rnn]`.
     fn sequence(&self, xs: &Tensor) -> Result<Tensor> {
         let (t, b, input) = xs.dims3()?;
-        let mut h = self.embed.forward(&xs.reshape((t * b, input))?)?.reshape((t, b, RNN_SIZE))?;
+        let mut h = self.embed.forward(&xs.reshape((t * b, input))?)?;
+        let rnn = h.dims()[1];
+        h = h.reshape((t, b, rnn))?;
         for cell in &self.cells {
             h = cell.sequence(&h)?;
         }
@@ -323,11 +374,11 @@ struct GaussianLstm {
 }
 
 impl GaussianLstm {
-    fn new(p: &mut ParamStore, name: &str) -> Result<Self> {
+    fn new(p: &mut ParamStore, name: &str, s: SvgSizes) -> Result<Self> {
         Ok(GaussianLstm {
-            stack: LstmStack::new(p, name, G_DIM, GAUSSIAN_LAYERS)?,
-            mu: Linear::with_init(p, &format!("{name}.mu_net"), RNN_SIZE, Z_DIM, INIT)?,
-            logvar: Linear::with_init(p, &format!("{name}.logvar_net"), RNN_SIZE, Z_DIM, INIT)?,
+            stack: LstmStack::new(p, name, s.g, s.rnn, GAUSSIAN_LAYERS)?,
+            mu: Linear::with_init(p, &format!("{name}.mu_net"), s.rnn, s.z, INIT)?,
+            logvar: Linear::with_init(p, &format!("{name}.logvar_net"), s.rnn, s.z, INIT)?,
         })
     }
 
@@ -353,8 +404,10 @@ impl BoundGaussian {
     /// The whole sequence of encodings `[T, B, g]` from the zero state: (μ, log σ²) `[T, B, z]`.
     fn sequence(&self, g: &Tensor) -> Result<(Tensor, Tensor)> {
         let (t, b, _) = g.dims3()?;
-        let h = self.stack.sequence(g)?.reshape((t * b, RNN_SIZE))?;
-        Ok((self.mu.forward(&h)?.reshape((t, b, Z_DIM))?, self.logvar.forward(&h)?.reshape((t, b, Z_DIM))?))
+        let h = self.stack.sequence(g)?.flatten_to(1)?;
+        let (mu, logvar) = (self.mu.forward(&h)?, self.logvar.forward(&h)?);
+        let z = mu.dims()[1];
+        Ok((mu.reshape((t, b, z))?, logvar.reshape((t, b, z))?))
     }
 }
 
@@ -385,6 +438,8 @@ pub struct Svg {
     decoder: Decoder,
     bn_at_test: BatchNormAtTest,
     action: ActionPose,
+    sizes: SvgSizes,
+    conventions: Conventions,
     seed: u64,
     varmap: VarMap,
 }
@@ -394,14 +449,38 @@ impl Svg {
     /// `cfg.seed` in the study's order: frame predictor, posterior, prior, encoder, decoder.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         let options: SvgOptions = parse_options(cfg, "svg")?;
+        let (bn_at_test, action) = match cfg.conventions {
+            Conventions::Harness => {
+                (options.batch_norm_at_test.unwrap_or_default(), options.action.unwrap_or_default())
+            }
+            Conventions::Authors => {
+                let bn = options.batch_norm_at_test.unwrap_or(BatchNormAtTest::Batch);
+                let action = options.action.unwrap_or(ActionPose::Current);
+                anyhow::ensure!(
+                    bn == BatchNormAtTest::Batch,
+                    "options of model svg: batch_norm_at_test: running contradicts conventions: authors (the \
+                     authors' test code never calls .eval(): batch); drop the option"
+                );
+                anyhow::ensure!(
+                    action == ActionPose::Current,
+                    "options of model svg: action: next contradicts conventions: authors (their SVG feeds the \
+                     pose of the input frame: current); drop the option"
+                );
+                (bn, action)
+            }
+        };
+        let sizes = SvgSizes { nf: options.nf, g: options.g_dim, z: options.z_dim, rnn: options.rnn_size };
+        for (key, v) in [("nf", sizes.nf), ("g_dim", sizes.g), ("z_dim", sizes.z), ("rnn_size", sizes.rnn)] {
+            anyhow::ensure!(v >= 1, "options of model svg: {key}: must be >= 1, got {v}");
+        }
         let mut p = cfg.param_store();
-        let frame_predictor =
-            LstmStack::new(&mut p, "frame_predictor", G_DIM + Z_DIM + 2 * cfg.pose_dim, PREDICTOR_LAYERS)?;
-        let predictor_out = Linear::with_init(&mut p, "frame_predictor.output.0", RNN_SIZE, G_DIM, INIT)?;
-        let posterior = GaussianLstm::new(&mut p, "posterior")?;
-        let prior = GaussianLstm::new(&mut p, "prior")?;
-        let encoder = Encoder::new(&mut p)?;
-        let decoder = Decoder::new(&mut p)?;
+        let input = sizes.g + sizes.z + 2 * cfg.pose_dim;
+        let frame_predictor = LstmStack::new(&mut p, "frame_predictor", input, sizes.rnn, PREDICTOR_LAYERS)?;
+        let predictor_out = Linear::with_init(&mut p, "frame_predictor.output.0", sizes.rnn, sizes.g, INIT)?;
+        let posterior = GaussianLstm::new(&mut p, "posterior", sizes)?;
+        let prior = GaussianLstm::new(&mut p, "prior", sizes)?;
+        let encoder = Encoder::new(&mut p, sizes)?;
+        let decoder = Decoder::new(&mut p, sizes)?;
         let info = ModelInfo {
             name: "svg".into(),
             display_name: "SVG".into(),
@@ -426,8 +505,10 @@ impl Svg {
             prior,
             encoder,
             decoder,
-            bn_at_test: options.batch_norm_at_test,
-            action: options.action,
+            bn_at_test,
+            action,
+            sizes,
+            conventions: cfg.conventions,
             seed: cfg.seed,
             varmap: p.into_varmap(),
         })
@@ -456,9 +537,10 @@ impl Svg {
         let frames = batch.frames.narrow(1, 0, t)?;
         let image = &dims[2..];
         let enc = self.encoder.forward(&frames.reshape([&[b * t], image].concat())?, stats, mode)?;
+        let (g_dim, rnn) = (self.sizes.g, self.sizes.rnn);
         // Teacher forcing: every input of the three recurrent stacks is known before the
         // recurrence, so each runs layer by layer over all steps ([`BoundStack::sequence`]).
-        let g = enc.g.reshape((b, t, G_DIM))?.transpose(0, 1)?.contiguous()?; // [T, B, g]
+        let g = enc.g.reshape((b, t, g_dim))?.transpose(0, 1)?.contiguous()?; // [T, B, g]
         let (g_in, g_next) = (g.narrow(0, 0, steps)?, g.narrow(0, 1, steps)?);
         let poses = batch.poses.narrow(1, 0, t)?.transpose(0, 1)?.contiguous()?; // [T, B, P]
         let state_pose = poses.get(0)?.unsqueeze(0)?.broadcast_as((steps, b, poses.dims()[2]))?;
@@ -473,9 +555,9 @@ impl Svg {
         let h = fp.sequence(&Tensor::cat(&[&g_in, &z, &state_pose.contiguous()?, &actions], 2)?)?;
         // [steps, B, g] → window-major [B·steps, g], like the skips below.
         let g_pred = out
-            .forward(&h.reshape((steps * b, RNN_SIZE))?)?
+            .forward(&h.reshape((steps * b, rnn))?)?
             .tanh()?
-            .reshape((steps, b, G_DIM))?
+            .reshape((steps, b, g_dim))?
             .transpose(0, 1)?
             .contiguous()?;
         let kl = gaussian_kl(&mu, &logvar, &mu_p, &logvar_p)?.sum_all()?;
@@ -485,7 +567,7 @@ impl Svg {
             s.reshape((b, t, d[1], d[2], d[3]))?.narrow(1, 0, steps)?.reshape((b * steps, d[1], d[2], d[3]))
         });
         let [s1, s2, s3] = skips;
-        let pred = self.decoder.forward(&g_pred.reshape((b * steps, G_DIM))?, &[s1?, s2?, s3?], stats, mode)?;
+        let pred = self.decoder.forward(&g_pred.reshape((b * steps, g_dim))?, &[s1?, s2?, s3?], stats, mode)?;
         Ok((pred.reshape([&[b, steps], image].concat())?, kl))
     }
 
@@ -510,10 +592,10 @@ impl Svg {
             .map(|w| {
                 let mut rng = ChaCha8Rng::from_seed(seed);
                 rng.set_stream(w as u64);
-                normals(&mut rng, steps * Z_DIM)
+                normals(&mut rng, steps * self.sizes.z)
             })
             .collect();
-        noise_tensor(per_window, steps, batch)
+        noise_tensor(per_window, steps, self.sizes.z, batch)
     }
 
     /// Evaluation noise `[steps, B, z]` of `sample`: window w's generator is seeded by SHA-256
@@ -531,10 +613,75 @@ impl Svg {
                 hash_values(&mut hash, &context.get(w)?)?;
                 hash_values(&mut hash, &context_poses.get(w)?)?;
                 let seed: [u8; 32] = hash.finalize().into();
-                Ok(normals(&mut ChaCha8Rng::from_seed(seed), steps * Z_DIM))
+                Ok(normals(&mut ChaCha8Rng::from_seed(seed), steps * self.sizes.z))
             })
             .collect::<Result<_>>()?;
-        noise_tensor(per_window, steps, batch)
+        noise_tensor(per_window, steps, self.sizes.z, batch)
+    }
+
+    /// The closed-loop rollout of `batch` in `mode` with z from the learned prior and the
+    /// noise `eps` `[c+h−1, B', z]` (ε of step i and window w at `[i, w]`), for comparing
+    /// with another implementation at a fixed noise draw. Under the authors' conventions an
+    /// evaluation runs, as their test code, in groups of [`AUTHORS_BATCH`] windows in order,
+    /// the last group padded with zero windows (zero frames and poses, which enter its batch
+    /// statistics and are cut from the predictions): B' is then B rounded up to a multiple
+    /// of [`AUTHORS_BATCH`], the padding windows' noise after the windows'. Else B' = B.
+    pub fn forward_with_noise(&self, batch: &Batch, mode: Mode, eps: &Tensor) -> Result<Tensor> {
+        let padded = self.padded(batch, mode)?;
+        let (b, groups) = (padded.len(), self.group(mode).unwrap_or(padded.len().max(1)));
+        if eps.dims().get(1) != Some(&b) {
+            candle_core::bail!("svg: noise for {b} windows expected, got {:?}", eps.dims());
+        }
+        let outs = (0..b.div_ceil(groups))
+            .map(|k| {
+                let n = groups.min(b - k * groups);
+                let part = Batch {
+                    frames: padded.frames.narrow(0, k * groups, n)?,
+                    poses: padded.poses.narrow(0, k * groups, n)?,
+                    ..padded.clone()
+                };
+                self.rollout_with(&part, mode, &eps.narrow(1, k * groups, n)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        match outs.len() {
+            0 => self.rollout_with(batch, mode, eps),
+            _ => Tensor::cat(&outs, 0)?.narrow(0, 0, batch.len()),
+        }
+    }
+
+    /// Windows per evaluation group: [`AUTHORS_BATCH`] under the authors' conventions in
+    /// evaluation, else none (the batch as given).
+    fn group(&self, mode: Mode) -> Option<usize> {
+        (self.conventions == Conventions::Authors && mode == Mode::Eval).then_some(AUTHORS_BATCH)
+    }
+
+    /// `batch` padded with zero windows to a multiple of [`Svg::group`] (as it is otherwise).
+    fn padded(&self, batch: &Batch, mode: Mode) -> Result<Batch> {
+        let Some(group) = self.group(mode) else { return Ok(batch.clone()) };
+        let pad = batch.len().div_ceil(group) * group - batch.len();
+        if pad == 0 {
+            return Ok(batch.clone());
+        }
+        let zeros = |t: &Tensor| {
+            let mut dims = t.dims().to_vec();
+            dims[0] = pad;
+            Tensor::cat(&[t, &Tensor::zeros(dims, t.dtype(), t.device())?], 0)
+        };
+        Ok(Batch { frames: zeros(&batch.frames)?, poses: zeros(&batch.poses)?, ..batch.clone() })
+    }
+
+    /// The closed-loop rollout of `batch` with the noise `eps` `[c+h−1, B, z]`.
+    fn rollout_with(&self, batch: &Batch, mode: Mode, eps: &Tensor) -> Result<Tensor> {
+        let cell = SvgCell {
+            model: self,
+            fp: self.frame_predictor.bind(mode)?,
+            out: self.predictor_out.bind(mode)?,
+            prior: self.prior.bind(mode)?,
+            eps: eps.clone(),
+            stats: self.stats(mode),
+            mode,
+        };
+        rollout(&cell, batch)
     }
 }
 
@@ -552,10 +699,10 @@ fn normals(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 }
 
 /// Per-window draws (`steps · z` each, step-major) as a time-major `[steps, B, z]` tensor.
-fn noise_tensor(per_window: Vec<Vec<f32>>, steps: usize, batch: &Batch) -> Result<Tensor> {
+fn noise_tensor(per_window: Vec<Vec<f32>>, steps: usize, z: usize, batch: &Batch) -> Result<Tensor> {
     let b = per_window.len();
     let flat: Vec<f32> = per_window.into_iter().flatten().collect();
-    Tensor::from_vec(flat, (b, steps, Z_DIM), batch.frames.device())?.transpose(0, 1)?.contiguous()
+    Tensor::from_vec(flat, (b, steps, z), batch.frames.device())?.transpose(0, 1)?.contiguous()
 }
 
 /// SVG's layers bound for one closed-loop rollout.
@@ -608,23 +755,21 @@ impl Model for Svg {
         self.forward_sample(batch, mode, 0)
     }
 
-    /// The closed-loop rollout with z from the learned prior, noise of `sample`.
+    /// The closed-loop rollout with z from the learned prior, noise of `sample`
+    /// ([`Svg::forward_with_noise`]; the padding windows of the authors' conventions draw
+    /// theirs as the windows do).
     fn forward_sample(&self, batch: &Batch, mode: Mode, sample: u64) -> Result<Tensor> {
         let steps = batch.context + batch.horizon - 1;
-        let cell = SvgCell {
-            model: self,
-            fp: self.frame_predictor.bind(mode)?,
-            out: self.predictor_out.bind(mode)?,
-            prior: self.prior.bind(mode)?,
-            eps: self.eval_noise(batch, steps, sample)?,
-            stats: self.stats(mode),
-            mode,
-        };
-        rollout(&cell, batch)
+        let eps = self.eval_noise(&self.padded(batch, mode)?, steps, sample)?;
+        self.forward_with_noise(batch, mode, &eps)
     }
 
     fn varmap(&self) -> Option<&VarMap> {
         Some(&self.varmap)
+    }
+
+    fn authors_images_mirrored(&self) -> bool {
+        true
     }
 
     /// Σ over all c+h−1 teacher-forced steps of `kind` (mean per step) + 0.1·KL, the KL

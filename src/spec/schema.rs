@@ -440,9 +440,32 @@ pub struct ModelSpec {
     /// safetensors file ([`crate::models`]' `torch_import` reads them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<PathBuf>,
+    /// Whose conventions the model follows: `harness` (the default) or `authors`, those of the
+    /// study's code (its image orientation, its ACTVP class, SVG's test-time batch norm), so
+    /// that the authors' trained weights give their predictions (docs/checkpoints.md).
+    #[serde(default, skip_serializing_if = "ModelConventions::is_harness")]
+    pub conventions: ModelConventions,
     /// Model-specific options, passed to its constructor.
     #[serde(default, skip_serializing_if = "serde_yaml_ng::Mapping::is_empty")]
     pub options: serde_yaml_ng::Mapping,
+}
+
+/// Whose conventions a model entry follows (`models[].conventions`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelConventions {
+    /// The harness's own.
+    #[default]
+    Harness,
+    /// Those of the study's authors' code.
+    Authors,
+}
+
+impl ModelConventions {
+    /// Whether these are the harness's (the default, left out of a written spec).
+    pub fn is_harness(&self) -> bool {
+        *self == ModelConventions::Harness
+    }
 }
 
 /// Validation split of the train windows (STUDY §5).

@@ -178,6 +178,22 @@ fn check_models(spec: &Spec, registered: &[&str], f: &mut Findings) {
                 ),
             );
         }
+        if !m.conventions.is_harness() {
+            let at = format!("{path}.conventions");
+            if !STUDY_MODELS.contains(&m.name.as_str()) {
+                f.err(
+                    &at,
+                    format!(
+                        "authors: model {:?} is not one of the study's, so it has no authors' conventions; \
+                         the study's models are {}",
+                        m.name,
+                        STUDY_MODELS.join(", ")
+                    ),
+                );
+            } else if m.residual() {
+                f.err(&at, "authors: the authors' models are not residual; drop options.residual or this key".into());
+            }
+        }
         if let Some(ckpt) = &m.checkpoint {
             if !ckpt.exists() {
                 f.err(&format!("{path}.checkpoint"), format!("file {} does not exist", ckpt.display()));
