@@ -12,8 +12,9 @@
 //! `checkpoint:` under the cell's own conventions reads back bit for bit.
 
 use crate::models::torch_export::save_state_dict;
-use crate::models::{Conventions, Registry};
+use crate::models::{Conventions, Model, Registry};
 use crate::stream::TrainedCell;
+use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -37,17 +38,8 @@ pub fn export(
             cell.record.cell.model
         )
     };
-    let mut tensors = crate::train::checkpoint::named_weights(varmap);
-    if conventions == Conventions::Authors {
-        tensors = cell
-            .model
-            .authors_weights(tensors)
-            .map_err(|e| anyhow::anyhow!("cell {stem} of {}: {e:#}", dir.display()))?;
-        for (name, shape) in cell.model.unused_checkpoint_entries() {
-            tensors
-                .push((name, candle_core::Tensor::zeros(shape, candle_core::DType::F32, &candle_core::Device::Cpu)?));
-        }
-    }
+    let tensors = weights_in(cell.model.as_ref(), varmap, conventions)
+        .map_err(|e| anyhow::anyhow!("cell {stem} of {}: {e:#}", dir.display()))?;
     std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.display()))?;
     let pt = out.join(format!("{stem}.pt"));
     let safetensors = out.join(format!("{stem}.safetensors"));
@@ -60,4 +52,23 @@ pub fn export(
     ]);
     crate::common::tensors::save_tensors(&safetensors, &tensors, metadata)?;
     Ok(vec![pt, safetensors])
+}
+
+/// The weights `varmap` of `model` by name, in `conventions`: as held (the harness's), or as
+/// the authors' classes take them ([`Model::authors_weights`], and the entries those classes
+/// hold and never use, [`Model::unused_checkpoint_entries`], as zeros).
+pub fn weights_in(
+    model: &dyn Model,
+    varmap: &candle_nn::VarMap,
+    conventions: Conventions,
+) -> anyhow::Result<Vec<(String, Tensor)>> {
+    let named = crate::train::checkpoint::named_weights(varmap);
+    if conventions == Conventions::Harness {
+        return Ok(named);
+    }
+    let mut named = model.authors_weights(named)?;
+    for (name, shape) in model.unused_checkpoint_entries() {
+        named.push((name, Tensor::zeros(shape, DType::F32, &Device::Cpu)?));
+    }
+    Ok(named)
 }

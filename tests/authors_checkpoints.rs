@@ -15,7 +15,7 @@ mod common;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use tactile_bench::data::image::{mirror_width, taxels_to_image};
+use tactile_bench::data::image::mirror_width;
 use tactile_bench::models::svg::Svg;
 use tactile_bench::models::torch_import::{load_state_dict, read_checkpoint};
 use tactile_bench::models::{Batch, Conventions, Mode, Model, ModelConfig, Registry};
@@ -60,15 +60,7 @@ fn batch(frames: &str) -> Batch {
     let taxels = e["taxels"].clone();
     let frames = match frames {
         "taxels" => taxels,
-        "images" => {
-            let (b, t, _) = taxels.dims3().unwrap();
-            let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
-            let mut image = vec![0f32; b * t * 3 * 32 * 32];
-            for (frame, out) in values.chunks_exact(48).zip(image.chunks_exact_mut(3 * 32 * 32)) {
-                taxels_to_image(frame, 32, out);
-            }
-            Tensor::from_vec(image, (b, t, 3, 32, 32), &Device::Cpu).unwrap()
-        }
+        "images" => common::images_of(&taxels, 32),
         other => panic!("no frames {other}"),
     };
     Batch { frames, poses: e["poses"].clone(), context: CONTEXT, horizon: HORIZON }

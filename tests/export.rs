@@ -100,50 +100,125 @@ fn an_exported_cell_loaded_back_scores_bit_identically() {
     assert_eq!(std::fs::read(cli.join("mlp-seed42.pt")).unwrap(), std::fs::read(&files[0]).unwrap());
 }
 
-/// The study's taxel models at the sizes of the authors' fixtures (`tests/fixtures/authors/`:
-/// c = 3, h = 2, ACTP's hidden size 8), trained a few steps from their seeded weights, then
-/// exported: the state dict loads back into a fresh model with the same predictions, bit for
-/// bit. With `TACTILE_EXPORT_CHECK=DIR` each model's `DIR/<model>.pt` and its inputs and
-/// predictions (`DIR/<model>.safetensors`) are kept, for `tests/fixtures/authors/check_export.py`,
-/// which loads them into the authors' PyTorch classes.
+/// The study's learned models (CDNA aside) at the sizes of the authors' fixtures
+/// (`tests/fixtures/authors/`: c = 3, h = 2, ACTP's hidden size 8, SVG's nf 4, g 8, z 2,
+/// LSTMs 8), trained a few steps from their seeded weights on two windows, then written in
+/// the authors' conventions (what `export` writes by default). Read back through
+/// `checkpoint:`'s loader under `conventions: authors`, the file predicts what the trained
+/// model predicted: the taxel models bit for bit, the image models trained in the harness's
+/// orientation to float rounding (their kernels mirrored, their inputs and outputs mirrored
+/// back), ACTVP trained in the authors' conventions (STUDY's two output convolutions cannot
+/// be written as their one) bit for bit. SVG is compared at a fixed noise draw with the
+/// authors' test settings (batch statistics over the windows padded to 16, [p_0, p_i]). With
+/// `TACTILE_EXPORT_CHECK=DIR` each model's `DIR/<model>.pt` and its taxels, poses, noise and
+/// predictions (`DIR/<model>.safetensors`) are kept, for
+/// `tests/fixtures/authors/check_export.py`, which loads them into the authors' PyTorch
+/// classes and runs those on the authors' images.
 #[test]
-fn trained_taxel_models_export_for_the_authors_classes() {
-    use tactile_bench::models::{Mode, ModelConfig};
-    use tactile_bench::train::{adam::Adam, checkpoint::named_weights, train_step};
+fn trained_models_export_for_the_authors_classes() {
+    use candle_core::{Device, Tensor};
+    use rand::{RngExt, SeedableRng};
+    use tactile_bench::data::image::mirror_width;
+    use tactile_bench::export::weights_in;
+    use tactile_bench::models::svg::Svg;
+    use tactile_bench::models::torch_export::save_state_dict;
+    use tactile_bench::models::torch_import::load_state_dict;
+    use tactile_bench::models::{Batch, Mode, ModelConfig, Representation};
+    use tactile_bench::train::{adam::Adam, train_step};
     let tmp = tempfile::tempdir().unwrap();
     let dir = std::env::var_os("TACTILE_EXPORT_CHECK").map_or_else(|| tmp.path().to_path_buf(), Into::into);
     std::fs::create_dir_all(&dir).unwrap();
-    for (name, options) in [("mlp", "{}"), ("mlp_ac", "{}"), ("actp", "{hidden: 8}")] {
-        let cfg = |seed| ModelConfig {
-            context: 3,
-            horizon: 2,
-            seed,
-            options: serde_yaml_ng::from_str(options).unwrap(),
-            ..ModelConfig::study()
+    let cfg = |options: &str, seed, conventions| ModelConfig {
+        context: 3,
+        horizon: 2,
+        seed,
+        options: serde_yaml_ng::from_str(options).unwrap(),
+        conventions,
+        ..ModelConfig::study()
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut random = |dims: &[usize]| {
+        let values: Vec<f32> = (0..dims.iter().product()).map(|_| rng.random_range(0f32..1.0)).collect();
+        Tensor::from_vec(values, dims, &Device::Cpu).unwrap()
+    };
+    let (taxels, poses) = (random(&[2, 5, 48]), random(&[2, 5, 6]));
+    let eps = random(&[4, 16, 2]).affine(2.0, -1.0).unwrap();
+    let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let relative = |a: &Tensor, b: &Tensor| {
+        let (a, b) = (values(a), values(b));
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max) / scale
+    };
+    let (harness, authors) = (Conventions::Harness, Conventions::Authors);
+    let small_svg = "{ nf: 4, g_dim: 8, z_dim: 2, rnn_size: 8 }";
+    for (name, options, trained_in) in [
+        ("mlp", "{}", harness),
+        ("mlp_ac", "{}", harness),
+        ("actp", "{hidden: 8}", harness),
+        ("actvp", "{}", authors),
+        ("pmn", "{}", harness),
+        ("pmn_ac", "{}", harness),
+        ("pmn_ac_na", "{}", harness),
+        ("svg", small_svg, harness),
+    ] {
+        let model = Registry::builtin().build(name, &cfg(options, 42, trained_in)).unwrap();
+        let frames = match model.info().representation {
+            Representation::Taxels => taxels.clone(),
+            Representation::Image { size } => common::images_of(&taxels, size),
         };
-        let model = Registry::builtin().build(name, &cfg(42)).unwrap();
-        let batch = common::random_batch(model.as_ref(), &cfg(42), 2, 7);
+        let batch = Batch { frames, poses: poses.clone(), context: 3, horizon: 2 };
         let mut adam = Adam::new(model.varmap().unwrap(), 1e-2).unwrap();
         for _ in 0..3 {
             train_step(model.as_ref(), &mut adam, &batch, model.info().training.loss).unwrap();
         }
-        let predicted = model.forward(&batch, Mode::Eval).unwrap();
         let pt = dir.join(format!("{name}.pt"));
-        tactile_bench::models::torch_export::save_state_dict(&pt, &named_weights(model.varmap().unwrap())).unwrap();
-
-        let fresh = Registry::builtin().build(name, &cfg(7)).unwrap();
-        tactile_bench::models::torch_import::load_state_dict(fresh.as_ref(), &pt).unwrap();
-        let again = fresh.forward(&batch, Mode::Eval).unwrap();
-        let values = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(values(&again), values(&predicted), "{name}");
-
-        let tensors = [("frames", &batch.frames), ("poses", &batch.poses), ("predicted", &predicted)]
-            .map(|(k, t)| (k.to_string(), t.clone()));
+        save_state_dict(&pt, &weights_in(model.as_ref(), model.varmap().unwrap(), authors).unwrap()).unwrap();
+        let mut kept = vec![("taxels", taxels.clone()), ("poses", poses.clone())];
+        if name == "svg" {
+            // The trained weights as held, with the authors' test settings, on our images
+            // padded to 16 windows: the exported file in the authors' conventions on their
+            // images, mirrored back, predicts the same.
+            let held = tmp.path().join("svg-held.pt");
+            save_state_dict(&held, &weights_in(model.as_ref(), model.varmap().unwrap(), harness).unwrap()).unwrap();
+            let test_settings =
+                "{ nf: 4, g_dim: 8, z_dim: 2, rnn_size: 8, batch_norm_at_test: batch, action: current }";
+            let ours = Svg::new(&cfg(test_settings, 7, harness)).unwrap();
+            load_state_dict(&ours, &held).unwrap();
+            let pad = |t: &Tensor| {
+                let mut dims = t.dims().to_vec();
+                dims[0] = 14;
+                Tensor::cat(&[t, &Tensor::zeros(dims, t.dtype(), t.device()).unwrap()], 0).unwrap()
+            };
+            let padded = Batch { frames: pad(&batch.frames), poses: pad(&batch.poses), ..batch.clone() };
+            let trained = ours.forward_with_noise(&padded, Mode::Eval, &eps).unwrap().narrow(0, 0, 2).unwrap();
+            let theirs = Svg::new(&cfg(small_svg, 7, authors)).unwrap();
+            load_state_dict(&theirs, &pt).unwrap();
+            let mirrored = Batch { frames: mirror_width(&batch.frames).unwrap(), ..batch.clone() };
+            let again = mirror_width(&theirs.forward_with_noise(&mirrored, Mode::Eval, &eps).unwrap()).unwrap();
+            assert!(relative(&again, &trained) <= 1e-5, "{name}: {}", relative(&again, &trained));
+            kept.extend([("eps", eps.clone()), ("predicted", again)]);
+        } else {
+            let trained = model.forward(&batch, Mode::Eval).unwrap();
+            let fresh = Registry::builtin().build(name, &cfg(options, 7, authors)).unwrap();
+            load_state_dict(fresh.as_ref(), &pt).unwrap();
+            let again = fresh.forward(&batch, Mode::Eval).unwrap();
+            if model.info().representation == Representation::Taxels || trained_in == authors {
+                assert_eq!(values(&again), values(&trained), "{name}");
+            } else {
+                assert!(relative(&again, &trained) <= 1e-5, "{name}: {}", relative(&again, &trained));
+            }
+            kept.push(("predicted", again));
+        }
+        let kept: Vec<(String, Tensor)> = kept.into_iter().map(|(k, t)| (k.to_string(), t)).collect();
         tactile_bench::common::tensors::save_tensors(
             &dir.join(format!("{name}.safetensors")),
-            &tensors,
+            &kept,
             Default::default(),
         )
         .unwrap();
     }
+    // ACTVP with STUDY's two output convolutions has no form in the authors' class.
+    let actvp = Registry::builtin().build("actvp", &cfg("{}", 42, harness)).unwrap();
+    let err = weights_in(actvp.as_ref(), actvp.varmap().unwrap(), authors).unwrap_err().to_string();
+    assert!(err.contains("two output convolutions") && err.contains("cannot hold"), "{err}");
 }

@@ -141,6 +141,19 @@ pub fn random_batch(
     tactile_bench::models::Batch { frames, poses, context: cfg.context, horizon: cfg.horizon }
 }
 
+/// The `[B, T, 3, size, size]` images tactile-bench builds from the taxel windows `taxels`
+/// `[B, T, 48]` (its own orientation).
+#[allow(dead_code)]
+pub fn images_of(taxels: &candle_core::Tensor, size: usize) -> candle_core::Tensor {
+    let (b, t, _) = taxels.dims3().unwrap();
+    let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
+    let mut image = vec![0f32; b * t * 3 * size * size];
+    for (frame, out) in values.chunks_exact(48).zip(image.chunks_exact_mut(3 * size * size)) {
+        tactile_bench::data::image::taxels_to_image(frame, size, out);
+    }
+    candle_core::Tensor::from_vec(image, (b, t, 3, size, size), &candle_core::Device::Cpu).unwrap()
+}
+
 /// The table files (`table*`) of a results folder by name, with their bytes.
 pub fn table_files(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     std::fs::read_dir(dir)
