@@ -10,7 +10,7 @@
 //! the two-conv form), 50,124 parameters, fed their mirrored images
 //! ([`Model::authors_images_mirrored`]).
 
-use super::model::{mirror_kernels, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use super::model::{Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::data::{Batch, Representation};
 use crate::nn::{
@@ -124,8 +124,9 @@ impl Model for Actvp {
         true
     }
 
-    /// The kernels mirrored ([`mirror_kernels`]); STUDY's two output convolutions are refused:
-    /// the authors' class has one (27 → 3), which they cannot be written as.
+    /// The authors' class (no `conv2`) as held, its kernels in their orientation; STUDY's two
+    /// output convolutions are refused: the authors' class has one (27 → 3), which they cannot
+    /// be written as.
     fn authors_weights(&self, named: Vec<(String, Tensor)>) -> anyhow::Result<Vec<(String, Tensor)>> {
         anyhow::ensure!(
             self.conv2.is_none(),
@@ -133,6 +134,6 @@ impl Model for Actvp {
              parameters), which the authors' ACTVP class (one conv1 27 → 3, 50,124 parameters) cannot hold; \
              train it with conventions: authors to run it in their code, or export with --conventions harness"
         );
-        Ok(mirror_kernels(named)?)
+        Ok(named)
     }
 }
