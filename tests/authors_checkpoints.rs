@@ -424,3 +424,16 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+#[test]
+fn every_study_model_takes_the_authors_conventions_and_a_misspelt_value_is_named() {
+    use tactile_bench::spec::{parse_spec, validate, STUDY_MODELS};
+    let registry = Registry::builtin();
+    let models: String = STUDY_MODELS.iter().map(|m| format!("  - {{ name: {m}, conventions: authors }}\n")).collect();
+    let spec = parse_spec(&format!("name: all-authors\nmodels:\n{models}"), "all.yaml").unwrap();
+    assert!(spec.models.iter().all(|m| !m.conventions.is_harness()));
+    validate(&spec, &registry.names(), "all.yaml").unwrap();
+    let err = parse_spec("name: x\nmodels:\n  - { name: pmn, conventions: author }\n", "x.yaml").unwrap_err();
+    let err = format!("{err}");
+    assert!(err.contains("models[0].conventions") && err.contains("authors"), "{err}");
+}
