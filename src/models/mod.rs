@@ -23,5 +23,7 @@ pub mod torch_import;
 
 pub use crate::data::{Batch, Representation};
 pub use crate::nn::Mode;
-pub use model::{parse_options, ClosedFormFit, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults};
+pub use model::{
+    parse_options, ClosedFormFit, Conventions, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults,
+};
 pub use registry::{Constructor, Registry};

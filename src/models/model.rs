@@ -94,6 +94,17 @@ pub struct ClosedFormFit {
     pub details: serde_json::Map<String, serde_json::Value>,
 }
 
+/// Whose conventions a model follows: the harness's own (the default) or the study's authors' code, so that their trained weights give their predictions (docs/checkpoints.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conventions {
+    /// The harness's conventions.
+    #[default]
+    Harness,
+    /// The authors' code's conventions.
+    Authors,
+}
+
 /// Everything a constructor needs to build a model for one cell.
 #[derive(Debug, Clone)]
 pub struct ModelConfig {
@@ -109,6 +120,8 @@ pub struct ModelConfig {
     pub device: Device,
     /// Model-specific options from the spec (`models[i].options`).
     pub options: serde_yaml_ng::Mapping,
+    /// Whose conventions the model follows.
+    pub conventions: Conventions,
 }
 
 impl ModelConfig {
@@ -135,6 +148,7 @@ impl ModelConfig {
             seed: 42,
             device: Device::Cpu,
             options: Default::default(),
+            conventions: Conventions::Harness,
         }
     }
 }

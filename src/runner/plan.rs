@@ -90,7 +90,15 @@ impl<'a> Cell<'a> {
     /// How the cell's model is built: its window, the data's pose size, its seed and options.
     pub(super) fn model_config(&self, spec: &Spec, pose_dim: usize, device: Device) -> ModelConfig {
         let (context, horizon) = self.model.window(&spec.preprocess);
-        ModelConfig { context, horizon, pose_dim, seed: self.id.seed, device, options: self.model.options.clone() }
+        ModelConfig {
+            context,
+            horizon,
+            pose_dim,
+            seed: self.id.seed,
+            device,
+            options: self.model.options.clone(),
+            conventions: Default::default(),
+        }
     }
 
     /// The cell's training windows (validation ones included) on its fold's train trials,

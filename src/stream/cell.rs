@@ -70,6 +70,7 @@ impl TrainedCell {
             seed: record.cell.seed,
             device: Device::Cpu,
             options: model_spec.options.clone(),
+            conventions: Default::default(),
         };
         let built = registry.build(&model_spec.name, &cfg)?;
         let stem = record.cell.stem();
