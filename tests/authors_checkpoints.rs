@@ -13,8 +13,9 @@ mod common;
 use candle_core::{Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use tactile_bench::data::image::taxels_to_image;
 use tactile_bench::models::torch_import::{load_state_dict, read_checkpoint};
-use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
+use tactile_bench::models::{Batch, Conventions, Mode, Model, ModelConfig, Registry};
 use tactile_bench::record::{ResultRecord, Training};
 use tactile_bench::runner::{run, RunOptions};
 
@@ -127,11 +128,69 @@ fn a_chainer_npz_reads_with_its_paths_as_names() {
     assert_eq!(names, ["enc0.W", "enc0.b", "fc_stp.W", "lstm1.lateral.W"]);
     assert_eq!(ckpt.tensors["enc0.b"].to_vec1::<f32>().unwrap(), [0., 1., 2., 3.]);
     assert_eq!(ckpt.tensors["fc_stp.W"].dims(), [6, 5]);
-    // Its names are Chainer's, not tactile-bench's CDNA's: not mapped yet, so it does not fit.
+    // Its names are Chainer's, which the harness's CDNA layout does not take (the authors' does:
+    // see the tests below).
     let err = load_state_dict(build("cdna", "{ image_size: 16 }", 1).as_ref(), &fixture("cdna_chainer.npz"))
         .unwrap_err()
         .to_string();
     assert!(err.contains("cdna_chainer.npz") && err.contains("unexpected enc0.W"), "{err}");
+}
+
+/// CDNA in the authors' layout (context 3, horizon 2, 64×64 images).
+fn authors_cdna(seed: u64) -> Box<dyn Model> {
+    let cfg = ModelConfig {
+        context: CONTEXT,
+        horizon: HORIZON,
+        seed,
+        conventions: Conventions::Authors,
+        ..ModelConfig::study()
+    };
+    Registry::builtin().build("cdna", &cfg).unwrap()
+}
+
+#[test]
+fn the_authors_cdna_layout_has_their_classs_7_901_430_parameters() {
+    let cfg = ModelConfig { conventions: Conventions::Authors, ..ModelConfig::study() };
+    let cdna = Registry::builtin().build("cdna", &cfg).unwrap();
+    assert_eq!(cdna.info().parameters, 7_901_430);
+    let harness = Registry::builtin().build("cdna", &ModelConfig::study()).unwrap();
+    assert_eq!(harness.info().parameters, 7_001_334);
+}
+
+#[test]
+fn the_authors_cdna_saved_by_chainer_loads_and_predicts_as_chainer() {
+    // make_cdna_fixture.py: the authors' Chainer class, saved with serializers.save_npz, and
+    // its test-mode predictions on frames built by their formatter (cv2 + np.rot90), turned
+    // back to our orientation. Here the frames are built by ours from the same taxels.
+    let e = candle_core::safetensors::load(fixture("cdna_authors_expected.safetensors"), &Device::Cpu).unwrap();
+    let (taxels, poses) = (&e["taxels"], &e["poses"]);
+    let (b, t, _) = taxels.dims3().unwrap();
+    let mut frames = vec![0f32; b * t * 3 * 64 * 64];
+    let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
+    for (frame, out) in values.chunks(48).zip(frames.chunks_mut(3 * 64 * 64)) {
+        taxels_to_image(frame, 64, out);
+    }
+    let frames = Tensor::from_vec(frames, (b, t, 3, 64, 64), &Device::Cpu).unwrap();
+    let batch = Batch { frames, poses: poses.clone(), context: CONTEXT, horizon: HORIZON };
+
+    let cdna = authors_cdna(1);
+    let before = cdna.forward(&batch, Mode::Eval).unwrap();
+    let imported = load_state_dict(cdna.as_ref(), &fixture("cdna_authors.npz")).unwrap();
+    assert_eq!(imported.layout, "a numpy npz (Chainer's save_npz)");
+    assert!(imported.ignored.is_empty(), "{:?}", imported.ignored);
+    let got = cdna.forward(&batch, Mode::Eval).unwrap();
+    assert!(before.sub(&got).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 1e-3);
+    assert_close(&got, &e["cdna"], "cdna (authors)");
+}
+
+#[test]
+fn the_authors_cdna_file_does_not_fit_the_harness_layout() {
+    let harness = build("cdna", "{}", 1);
+    let err = load_state_dict(harness.as_ref(), &fixture("cdna_authors.npz")).unwrap_err().to_string();
+    assert!(
+        err.contains("cdna_authors.npz") && err.contains("unexpected current_state.W, current_state.b, enc0.W"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -77,13 +77,13 @@
 //! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
 //! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
 
-use super::model::{parse_options, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use super::model::{parse_options, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
 use crate::data::image::CHANNELS;
 use crate::data::{Batch, Representation};
 use crate::nn::{
     apply_kernels, rollout, rollout_scheduled, BoundConv2d, BoundConvLstmCell, BoundLinear, Channels, Conv2d,
-    ConvLstmCell, ConvLstmState, ConvShape, ConvTranspose2d, Init, LayerNorm, Linear, Mode, ParamStore, RecurrentCell,
-    StridedConv2d,
+    ConvLstmCell, ConvLstmState, ConvShape, ConvTranspose2d, GateOrder, Init, LayerNorm, Linear, Mode, ParamStore,
+    RecurrentCell, StridedConv2d,
 };
 use crate::ops::composite::composite;
 use crate::spec::LossKind;
@@ -101,6 +101,8 @@ const LSTM_SIZE: [usize; 7] = [32, 32, 64, 64, 128, 64, 32];
 const LSTM_KERNEL: usize = 5;
 /// TensorFlow's `layer_norm` ε.
 const LN_EPS: f64 = 1e-12;
+/// Chainer's `LayerNormalization` ε (the authors' layer norms).
+const CHAINER_LN_EPS: f64 = 1e-6;
 /// Lower bound of the kernel values before normalisation (Finn's `RELU_SHIFT`).
 const RELU_SHIFT: f64 = 1e-12;
 /// Weight of the state MSE in the training loss.
@@ -166,9 +168,80 @@ pub fn ground_truth_probability(k: f64, step: u64) -> f64 {
     }
 }
 
-/// The CDNA model. Parameter names follow Finn's scopes: `scale1_conv1.*`, `layer_norm1.*` ..
-/// `layer_norm9.*`, `state1.conv.*` .. `state7.conv.*`, `conv2.*` .. `conv4.*`, `convt1.*` ..
-/// `convt4.*`, `convt7.*`, `cdna_params.*`, `state_pred.*`.
+/// The names of CDNA's layers in one layout: Finn's TensorFlow scopes (the harness's) or the
+/// attribute paths of the authors' Chainer class.
+struct LayerNames {
+    enc0: &'static str,
+    lstms: [&'static str; 7],
+    /// The norms of enc0, the seven ConvLSTM outputs and enc6.
+    norms: [&'static str; 9],
+    conv2: &'static str,
+    conv3: &'static str,
+    conv4: &'static str,
+    convt: [&'static str; 3],
+    convt4: &'static str,
+    convt7: &'static str,
+    cdna_params: &'static str,
+    state_pred: &'static str,
+}
+
+/// Finn's scopes.
+const FINN_NAMES: LayerNames = LayerNames {
+    enc0: "scale1_conv1",
+    lstms: ["state1", "state2", "state3", "state4", "state5", "state6", "state7"],
+    norms: [
+        "layer_norm1",
+        "layer_norm2",
+        "layer_norm3",
+        "layer_norm4",
+        "layer_norm5",
+        "layer_norm6",
+        "layer_norm7",
+        "layer_norm8",
+        "layer_norm9",
+    ],
+    conv2: "conv2",
+    conv3: "conv3",
+    conv4: "conv4",
+    convt: ["convt1", "convt2", "convt3"],
+    convt4: "convt4",
+    convt7: "convt7",
+    cdna_params: "cdna_params",
+    state_pred: "state_pred",
+};
+
+/// The authors' Chainer attributes (TRAIN_CDNA.py's `Model`, its `model` a `StatelessCDNA`).
+const CHAINER_NAMES: LayerNames = LayerNames {
+    enc0: "enc0",
+    lstms: ["lstm1", "lstm2", "lstm3", "lstm4", "lstm5", "lstm6", "lstm7"],
+    norms: [
+        "norm_enc0.norm",
+        "hidden1.norm",
+        "hidden2.norm",
+        "hidden3.norm",
+        "hidden4.norm",
+        "hidden5.norm",
+        "hidden6.norm",
+        "hidden7.norm",
+        "norm_enc6.norm",
+    ],
+    conv2: "enc1",
+    conv3: "enc2",
+    conv4: "enc3",
+    convt: ["enc4", "enc5", "enc6"],
+    convt4: "model.enc7",
+    convt7: "masks",
+    cdna_params: "model.cdna_kerns",
+    state_pred: "current_state",
+};
+
+/// The CDNA model. In the harness's layout its parameter names follow Finn's scopes:
+/// `scale1_conv1.*`, `layer_norm1.*` .. `layer_norm9.*`, `state1.conv.*` .. `state7.conv.*`,
+/// `conv2.*` .. `conv4.*`, `convt1.*` .. `convt4.*`, `convt7.*`, `cdna_params.*`,
+/// `state_pred.*`; in the authors' ([`Conventions::Authors`]) they are the paths of their
+/// Chainer class as `save_npz` writes them, `/` read as `.`: `enc0.W`, `enc0.b`,
+/// `lstm1.conv.W`, `hidden1.norm.gamma`, `norm_enc6.norm.beta`, `model.enc7.W`,
+/// `model.cdna_kerns.W`, `masks.W`, `current_state.W`, ...
 pub struct Cdna {
     info: ModelInfo,
     enc0: StridedConv2d,
@@ -188,6 +261,7 @@ pub struct Cdna {
     kernels: usize,
     compositing: Compositing,
     schedsamp_k: f64,
+    conventions: Conventions,
     seed: u64,
     step: AtomicU64,
     varmap: VarMap,
@@ -198,9 +272,16 @@ fn shape(in_ch: usize, out_ch: usize, k: usize, stride: usize) -> ConvShape {
     ConvShape { in_ch, out_ch, k, stride, padding: 0, output_padding: 0 }
 }
 
+/// Renames `<name>.weight` and `<name>.bias` to Chainer's `<name>.<w>` and `<name>.<b>`
+/// (`W`, `b` for convolutions and linear layers; `gamma`, `beta` for layer norms).
+fn chainer_names(p: &mut ParamStore, name: &str, [w, b]: [&str; 2]) -> Result<()> {
+    p.rename(&format!("{name}.weight"), &format!("{name}.{w}"))?;
+    p.rename(&format!("{name}.bias"), &format!("{name}.{b}"))
+}
+
 impl Cdna {
     /// Builds the model for `cfg.pose_dim` (state and action of P values each), weights drawn
-    /// from `cfg.seed` in the order of Finn's graph.
+    /// from `cfg.seed` in the order of Finn's graph, in the layout of `cfg.conventions`.
     pub fn new(cfg: &ModelConfig) -> anyhow::Result<Self> {
         let o: CdnaOptions = parse_options(cfg, "cdna")?;
         anyhow::ensure!(
@@ -218,47 +299,93 @@ impl Cdna {
             o.schedsamp_k.is_finite() && o.schedsamp_k >= 0.0,
             "options of model cdna: schedsamp_k must be >= 0"
         );
+        let authors = cfg.conventions == Conventions::Authors;
+        anyhow::ensure!(
+            !(authors && o.compositing == Compositing::All),
+            "options of model cdna: compositing: all is not the authors' code's (their masks composite as Finn's)"
+        );
+        let names = if authors { &CHAINER_NAMES } else { &FINN_NAMES };
         let sa = 2 * cfg.pose_dim;
         let l = LSTM_SIZE;
+        let s = o.image_size;
         let mut p = cfg.param_store();
         let pt = Init::PyTorch;
+        // The authors' strided layers pad symmetrically and their transposed ones give 2H
+        // exactly; the harness pads as TensorFlow's "SAME" in the forward pass.
+        let (pad, out_pad) = if authors { (1, 1) } else { (0, 0) };
+        let down =
+            |in_ch, out_ch, k| ConvShape { padding: if authors { k / 2 } else { 0 }, ..shape(in_ch, out_ch, k, 2) };
+        let up = |ch| ConvShape { padding: pad, output_padding: out_pad, ..shape(ch, ch, 3, 2) };
         let mut lstms = Vec::new();
         let mut norms = Vec::new();
         let mut lstm = |p: &mut ParamStore, i: usize, input: usize| -> Result<()> {
-            lstms.push(ConvLstmCell::with_forget_bias(p, &format!("state{}", i + 1), input, l[i], LSTM_KERNEL, 1.0)?);
+            lstms.push(if authors {
+                ConvLstmCell::with_gates(p, names.lstms[i], input, l[i], LSTM_KERNEL, GateOrder::Jifo, 1.0)?
+            } else {
+                ConvLstmCell::with_forget_bias(p, names.lstms[i], input, l[i], LSTM_KERNEL, 1.0)?
+            });
             Ok(())
         };
-        let enc0 = StridedConv2d::new(&mut p, "scale1_conv1", shape(CHANNELS, 32, 5, 2), pt)?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm1", 32, LN_EPS)?);
+        // Norm `i` over `ch` channels of side `side`.
+        let mut norm = |p: &mut ParamStore, i: usize, ch: usize, side: usize| -> Result<()> {
+            norms.push(if authors {
+                LayerNorm::per_element(p, names.norms[i], &[ch, side, side], CHAINER_LN_EPS)?
+            } else {
+                LayerNorm::new(p, names.norms[i], ch, LN_EPS)?
+            });
+            Ok(())
+        };
+        let enc0 = StridedConv2d::new(&mut p, names.enc0, down(CHANNELS, 32, 5), pt)?;
+        norm(&mut p, 0, 32, s / 2)?;
         lstm(&mut p, 0, 32)?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm2", l[0], LN_EPS)?);
+        norm(&mut p, 1, l[0], s / 2)?;
         lstm(&mut p, 1, l[0])?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm3", l[1], LN_EPS)?);
-        let conv2 = StridedConv2d::new(&mut p, "conv2", shape(l[1], l[1], 3, 2), pt)?;
+        norm(&mut p, 2, l[1], s / 2)?;
+        let conv2 = StridedConv2d::new(&mut p, names.conv2, down(l[1], l[1], 3), pt)?;
         lstm(&mut p, 2, l[1])?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm4", l[2], LN_EPS)?);
+        norm(&mut p, 3, l[2], s / 4)?;
         lstm(&mut p, 3, l[2])?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm5", l[3], LN_EPS)?);
-        let conv3 = StridedConv2d::new(&mut p, "conv3", shape(l[3], l[3], 3, 2), pt)?;
-        let conv4 = Conv2d::new(&mut p, "conv4", sa + l[3], l[3], 1)?;
+        norm(&mut p, 4, l[3], s / 4)?;
+        let conv3 = StridedConv2d::new(&mut p, names.conv3, down(l[3], l[3], 3), pt)?;
+        let conv4 = Conv2d::new(&mut p, names.conv4, sa + l[3], l[3], 1)?;
         lstm(&mut p, 4, l[3])?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm6", l[4], LN_EPS)?);
-        let convt1 = ConvTranspose2d::new(&mut p, "convt1", shape(l[4], l[4], 3, 2), pt)?;
+        norm(&mut p, 5, l[4], s / 8)?;
+        let convt1 = ConvTranspose2d::new(&mut p, names.convt[0], up(l[4]), pt)?;
         lstm(&mut p, 5, l[4])?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm7", l[5], LN_EPS)?);
+        norm(&mut p, 6, l[5], s / 4)?;
         let skip1 = l[5] + l[1];
-        let convt2 = ConvTranspose2d::new(&mut p, "convt2", shape(skip1, skip1, 3, 2), pt)?;
+        let convt2 = ConvTranspose2d::new(&mut p, names.convt[1], up(skip1), pt)?;
         lstm(&mut p, 6, skip1)?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm8", l[6], LN_EPS)?);
+        norm(&mut p, 7, l[6], s / 2)?;
         let skip0 = l[6] + 32;
-        let convt3 = ConvTranspose2d::new(&mut p, "convt3", shape(skip0, skip0, 3, 2), pt)?;
-        norms.push(LayerNorm::new(&mut p, "layer_norm9", skip0, LN_EPS)?);
-        let convt4 = Conv2d::new(&mut p, "convt4", skip0, CHANNELS, 1)?;
-        let bottleneck = (o.image_size / 8).pow(2) * l[4];
-        let cdna_params = Linear::new(&mut p, "cdna_params", bottleneck, o.kernels * o.kernel_size * o.kernel_size)?;
+        let convt3 = ConvTranspose2d::new(&mut p, names.convt[2], up(skip0), pt)?;
+        norm(&mut p, 8, skip0, s)?;
+        // The authors' 1×1 output layers are Deconvolution2D: weights [in, out, 1, 1].
+        let one_by_one = |p: &mut ParamStore, name: &str, out_ch: usize| {
+            if authors {
+                Conv2d::transposed_1x1(p, name, skip0, out_ch)
+            } else {
+                Conv2d::new(p, name, skip0, out_ch, 1)
+            }
+        };
+        let convt4 = one_by_one(&mut p, names.convt4, CHANNELS)?;
+        let bottleneck = (s / 8).pow(2) * l[4];
+        let cdna_params =
+            Linear::new(&mut p, names.cdna_params, bottleneck, o.kernels * o.kernel_size * o.kernel_size)?;
         let masks = o.kernels + 1 + usize::from(o.compositing == Compositing::All);
-        let convt7 = Conv2d::new(&mut p, "convt7", skip0, masks, 1)?;
-        let state_pred = Linear::new(&mut p, "state_pred", sa, cfg.pose_dim)?;
+        let convt7 = one_by_one(&mut p, names.convt7, masks)?;
+        let state_pred = Linear::new(&mut p, names.state_pred, sa, cfg.pose_dim)?;
+        if authors {
+            let n = names;
+            let lstm_convs = n.lstms.map(|l| format!("{l}.conv"));
+            let layers = [n.enc0, n.conv2, n.conv3, n.conv4, n.convt4, n.convt7, n.cdna_params, n.state_pred];
+            for layer in layers.into_iter().chain(n.convt).chain(lstm_convs.iter().map(String::as_str)) {
+                chainer_names(&mut p, layer, ["W", "b"])?;
+            }
+            for layer in n.norms {
+                chainer_names(&mut p, layer, ["gamma", "beta"])?;
+            }
+        }
         let info = ModelInfo {
             name: "cdna".into(),
             display_name: "CDNA".into(),
@@ -288,10 +415,30 @@ impl Cdna {
             kernels: o.kernels,
             compositing: o.compositing,
             schedsamp_k: o.schedsamp_k,
+            conventions: cfg.conventions,
             seed: cfg.seed,
             step: AtomicU64::new(0),
             varmap: p.into_varmap(),
         })
+    }
+
+    /// A strided convolution `layer` (k×k, stride 2) on `x`: padded as TensorFlow's "SAME"
+    /// in the harness's layout, by the layer's own symmetric padding in the authors'.
+    fn down(&self, layer: &StridedConv2d, x: &Tensor, k: usize, mode: Mode) -> Result<Tensor> {
+        match self.conventions {
+            Conventions::Harness => layer.forward(&pad_same(x, k, 2)?, mode),
+            Conventions::Authors => layer.forward(x, mode),
+        }
+    }
+
+    /// A transposed convolution `layer` (3×3, stride 2) on `x` to twice its side: TensorFlow's
+    /// "SAME" crop in the harness's layout; the authors' layer (padding 1, output padding 1)
+    /// gives that side itself.
+    fn up(&self, layer: &ConvTranspose2d, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match self.conventions {
+            Conventions::Harness => transposed_same(layer, x, mode),
+            Conventions::Authors => layer.forward(x, mode),
+        }
     }
 
     /// The state chain s_0 = p_0, s_{i+1} = state_pred([p_{i+1}, s_i]) for i = 0 .. c+h-2:
@@ -382,6 +529,34 @@ pub fn softmax_channels(x: &Tensor) -> Result<Tensor> {
     e.broadcast_div(&e.sum_keepdim(1)?)
 }
 
+/// The authors' masks from their logits `[B, M, H, W]`: their code reshapes the NCHW array to
+/// `[B·H·W, M]` and takes the softmax of each row, so each softmax runs over M consecutive
+/// values in memory order (mostly along a row of one channel), not over the M channels at one
+/// pixel; reshaped back to `[B, M, H, W]`.
+pub fn authors_masks(logits: &Tensor) -> Result<Tensor> {
+    let (b, m, h, w) = logits.dims4()?;
+    softmax_channels(&logits.contiguous()?.reshape((b * h * w, m))?)?.reshape((b, m, h, w))
+}
+
+/// `x` `[B, C, S, S]` with its last axis reversed.
+fn flip_width(x: &Tensor) -> Result<Tensor> {
+    let w = x.dims()[3];
+    let reversed: Vec<u32> = (0..w as u32).rev().collect();
+    x.contiguous()?.index_select(&Tensor::from_vec(reversed, w, x.device())?, 3)
+}
+
+/// A frame `[B, C, S, S]` of ours as the authors' CDNA sees it: their formatter rotates the
+/// resized image by `np.rot90(k=1)` (their frame at row i, column j is ours at row j,
+/// column S − 1 − i) and their loader keeps that orientation.
+pub fn to_authors_frame(x: &Tensor) -> Result<Tensor> {
+    flip_width(x)?.transpose(2, 3)?.contiguous()
+}
+
+/// The inverse of [`to_authors_frame`]: the authors' frame back in ours.
+pub fn from_authors_frame(x: &Tensor) -> Result<Tensor> {
+    flip_width(&x.transpose(2, 3)?)
+}
+
 /// The CDNA kernels from the flattened bottleneck: `[B, N, k, k]`, each non-negative
 /// (relu(x − 1e-12) + 1e-12) and summing to 1.
 pub fn normalised_kernels(raw: &Tensor, kernels: usize, k: usize) -> Result<Tensor> {
@@ -422,22 +597,31 @@ impl RecurrentCell for CdnaCell<'_> {
 
     fn step(&self, x: &Tensor, action: &Tensor, _state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
         let (m, mode) = (self.model, self.mode);
+        let authors = m.conventions == Conventions::Authors;
+        let x = if authors { to_authors_frame(x)? } else { x.clone() };
         let (st, i) = s;
         let state_action = Tensor::cat(&[action, &self.states[i]], 1)?;
-        let enc0 = m.norms[0].forward(&m.enc0.forward(&pad_same(x, 5, 2)?, mode)?, mode)?.relu()?;
+        let enc0 = m.norms[0].forward(&m.down(&m.enc0, &x, 5, mode)?, mode)?.relu()?;
         let (hidden1, s1) = self.lstm(0, &enc0, &st[0])?;
         let (hidden2, s2) = self.lstm(1, &hidden1, &st[1])?;
-        let enc1 = m.conv2.forward(&pad_same(&hidden2, 3, 2)?, mode)?.relu()?;
+        let enc1 = m.down(&m.conv2, &hidden2, 3, mode)?.relu()?;
         let (hidden3, s3) = self.lstm(2, &enc1, &st[2])?;
         let (hidden4, s4) = self.lstm(3, &hidden3, &st[3])?;
-        let enc2 = m.conv3.forward(&pad_same(&hidden4, 3, 2)?, mode)?.relu()?;
-        let enc3 = self.conv4.forward_relu(&[Channels::Constant(&state_action), Channels::All(&enc2)])?;
+        let enc2 = m.down(&m.conv3, &hidden4, 3, mode)?.relu()?;
+        let enc3 = if authors {
+            // concat(enc2, smeared [action, state]), the image first, as their code.
+            let (b, n, (h, w)) = (enc2.dims()[0], state_action.dims()[1], (enc2.dims()[2], enc2.dims()[3]));
+            let smear = state_action.reshape((b, n, 1, 1))?.broadcast_as((b, n, h, w))?;
+            self.conv4.forward_relu(&[Channels::All(&Tensor::cat(&[&enc2, &smear], 1)?)])?
+        } else {
+            self.conv4.forward_relu(&[Channels::Constant(&state_action), Channels::All(&enc2)])?
+        };
         let (hidden5, s5) = self.lstm(4, &enc3, &st[4])?;
-        let enc4 = transposed_same(&m.convt1, &hidden5, mode)?.relu()?;
+        let enc4 = m.up(&m.convt1, &hidden5, mode)?.relu()?;
         let (hidden6, s6) = self.lstm(5, &enc4, &st[5])?;
-        let enc5 = transposed_same(&m.convt2, &Tensor::cat(&[&hidden6, &enc1], 1)?, mode)?.relu()?;
+        let enc5 = m.up(&m.convt2, &Tensor::cat(&[&hidden6, &enc1], 1)?, mode)?.relu()?;
         let (hidden7, s7) = self.lstm(6, &enc5, &st[6])?;
-        let enc6 = transposed_same(&m.convt3, &Tensor::cat(&[&hidden7, &enc0], 1)?, mode)?;
+        let enc6 = m.up(&m.convt3, &Tensor::cat(&[&hidden7, &enc0], 1)?, mode)?;
         let enc6 = m.norms[8].forward(&enc6, mode)?.relu()?;
         let generated = candle_nn::ops::sigmoid(&self.convt4.forward_relu(&[Channels::All(&enc6)])?)?;
 
@@ -448,15 +632,18 @@ impl RecurrentCell for CdnaCell<'_> {
             Compositing::Finn => m.kernels - 1,
             Compositing::All => m.kernels,
         };
-        let transformed = apply_kernels(x, &kernels.narrow(1, 0, used)?)?; // [B, used, 3, S, S]
+        let transformed = apply_kernels(&x, &kernels.narrow(1, 0, used)?)?; // [B, used, 3, S, S]
         let logits = self.convt7.forward_relu(&[Channels::All(&enc6)])?; // [B, used + 2, S, S]
         let candidates = Tensor::cat(&[&x.unsqueeze(1)?, &generated.unsqueeze(1)?, &transformed], 1)?;
-        let y = if crate::ops::path::fast(&candidates) {
+        let y = if authors {
+            candidates.broadcast_mul(&authors_masks(&logits)?.unsqueeze(2)?)?.sum(1)?
+        } else if crate::ops::path::fast(&candidates) {
             composite(&candidates, &logits)?
         } else {
             candidates.broadcast_mul(&softmax_channels(&logits)?.unsqueeze(2)?)?.sum(1)?
         };
         debug_assert_eq!(y.dims()[0], b);
+        let y = if authors { from_authors_frame(&y)? } else { y };
         Ok((y, (vec![s1, s2, s3, s4, s5, s6, s7], i + 1)))
     }
 }

@@ -15,6 +15,8 @@ pub struct Conv2d {
     bias: Tensor,
     in_ch: usize,
     k: usize,
+    /// The weight is stored `[in, out, 1, 1]` ([`Conv2d::transposed_1x1`]).
+    transposed: bool,
 }
 
 impl Conv2d {
@@ -27,12 +29,33 @@ impl Conv2d {
         let bound = 1.0 / ((in_ch * k * k) as f64).sqrt();
         let weight = p.uniform(&format!("{name}.weight"), &[out_ch, in_ch, k, k], bound)?;
         let bias = p.uniform(&format!("{name}.bias"), &[out_ch], bound)?;
-        Ok(Conv2d { weight, bias, in_ch, k })
+        Ok(Conv2d { weight, bias, in_ch, k, transposed: false })
+    }
+
+    /// A 1×1 convolution whose weight is stored as a transposed convolution's, `[in, out, 1,
+    /// 1]`: PyTorch's `nn.ConvTranspose2d(in, out, 1)` and Chainer's `Deconvolution2D(in, out,
+    /// 1)`, which with stride 1 are this convolution. Registers `<name>.weight` and
+    /// `<name>.bias` `[out]` with PyTorch's transposed fan_in (out).
+    pub fn transposed_1x1(p: &mut ParamStore, name: &str, in_ch: usize, out_ch: usize) -> Result<Self> {
+        let bound = 1.0 / (out_ch as f64).sqrt();
+        let weight = p.uniform(&format!("{name}.weight"), &[in_ch, out_ch, 1, 1], bound)?;
+        let bias = p.uniform(&format!("{name}.bias"), &[out_ch], bound)?;
+        Ok(Conv2d { weight, bias, in_ch, k: 1, transposed: true })
+    }
+
+    /// The weight `[out, in, k, k]` as used in `mode`.
+    fn weight(&self, mode: Mode) -> Result<Tensor> {
+        let w = weight_for(&self.weight, mode);
+        if self.transposed {
+            w.transpose(0, 1)?.contiguous()
+        } else {
+            Ok(w)
+        }
     }
 
     /// The layer as used in one forward pass (weight and bias packed into one matrix once).
     pub fn bind(&self, mode: Mode) -> Result<BoundConv2d> {
-        let wb = kernel_matrix(&weight_for(&self.weight, mode), &weight_for(&self.bias, mode))?;
+        let wb = kernel_matrix(&self.weight(mode)?, &weight_for(&self.bias, mode))?;
         Ok(BoundConv2d { wb, in_ch: self.in_ch, k: self.k })
     }
 }
@@ -57,20 +80,51 @@ impl BoundConv2d {
     }
 }
 
+/// The order of a ConvLSTM's gates in its convolution's output channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GateOrder {
+    /// i, f, o, g: the study's PyTorch `ConvLSTMCell` (`torch.split` order).
+    Ifog,
+    /// j, i, f, o (j = g): TensorFlow's `BasicConvLSTMCell` and its Chainer port in the
+    /// study's CDNA.
+    Jifo,
+}
+
 /// A ConvLSTM cell (STUDY §4): one convolution over concat(input, h) to 4·hidden channels,
 /// "same" padding, with bias; gates split i, f, o, g (PyTorch's `torch.split` order); σ on
 /// i, f, o, tanh on g; c' = f·c + i·g; h' = o·tanh(c'). Its convolution is `<name>.conv`, as
-/// in the study's PyTorch `ConvLSTMCell`.
+/// in the study's PyTorch `ConvLSTMCell`. [`ConvLstmCell::with_gates`] takes the gates in
+/// another order and adds a constant forget bias in the forward pass.
 pub struct ConvLstmCell {
     conv: Conv2d,
     hidden: usize,
+    gates: GateOrder,
+    /// Added to the forget gate's pre-activation at every step.
+    forget_bias: f64,
 }
 
 impl ConvLstmCell {
     /// Registers `<name>.conv.weight` `[4·hidden, input + hidden, k, k]` and
     /// `<name>.conv.bias` `[4·hidden]` (PyTorch's default initialisation).
     pub fn new(p: &mut ParamStore, name: &str, input: usize, hidden: usize, k: usize) -> Result<Self> {
-        Ok(ConvLstmCell { conv: Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?, hidden })
+        ConvLstmCell::with_gates(p, name, input, hidden, k, GateOrder::Ifog, 0.0)
+    }
+
+    /// [`ConvLstmCell::new`] with its gates in the convolution's outputs in `gates` order and
+    /// `forget_bias` added to f at every step, in the forward pass, as TensorFlow's
+    /// `BasicConvLSTMCell` and the study's Chainer port do (c' = c·σ(f + forget_bias) + ...):
+    /// their trained weights then give their function.
+    pub fn with_gates(
+        p: &mut ParamStore,
+        name: &str,
+        input: usize,
+        hidden: usize,
+        k: usize,
+        gates: GateOrder,
+        forget_bias: f64,
+    ) -> Result<Self> {
+        let conv = Conv2d::new(p, &format!("{name}.conv"), input + hidden, 4 * hidden, k)?;
+        Ok(ConvLstmCell { conv, hidden, gates, forget_bias })
     }
 
     /// [`ConvLstmCell::new`] with `forget_bias` added to the initial bias of the forget gate
@@ -90,9 +144,25 @@ impl ConvLstmCell {
         Ok(cell)
     }
 
-    /// The cell as used in one forward pass.
+    /// The cell as used in one forward pass: its convolution with the gates in i, f, o, g
+    /// order and the forget bias added to f's bias.
     pub fn bind(&self, mode: Mode) -> Result<BoundConvLstmCell> {
-        Ok(BoundConvLstmCell { conv: self.conv.bind(mode)?, hidden: self.hidden })
+        if self.gates == GateOrder::Ifog && self.forget_bias == 0.0 {
+            return Ok(BoundConvLstmCell { conv: self.conv.bind(mode)?, hidden: self.hidden });
+        }
+        let h = self.hidden;
+        let (mut w, mut b) = (self.conv.weight(mode)?, weight_for(&self.conv.bias, mode));
+        if self.gates == GateOrder::Jifo {
+            // [j, i, f, o] → [i, f, o, j]: the last three blocks, then the first.
+            w = Tensor::cat(&[&w.narrow(0, h, 3 * h)?, &w.narrow(0, 0, h)?], 0)?;
+            b = Tensor::cat(&[&b.narrow(0, h, 3 * h)?, &b.narrow(0, 0, h)?], 0)?;
+        }
+        let shift: Vec<f32> =
+            (0..4 * h).map(|i| if (h..2 * h).contains(&i) { self.forget_bias as f32 } else { 0.0 }).collect();
+        let shift = Tensor::from_vec(shift, 4 * h, b.device())?;
+        let b = (b + shift)?;
+        let conv = BoundConv2d { wb: kernel_matrix(&w, &b)?, in_ch: self.conv.in_ch, k: self.conv.k };
+        Ok(BoundConvLstmCell { conv, hidden: h })
     }
 }
 

@@ -29,7 +29,7 @@ pub use crate::ops::depthwise::apply_kernels;
 pub use crate::ops::norm::leaky_relu;
 pub use crate::ops::pool::{max_pool2, upsample_nearest2};
 pub use crate::ops::strided::ConvShape;
-pub use conv::{BoundConv2d, BoundConvLstmCell, Conv2d, ConvLstmCell};
+pub use conv::{BoundConv2d, BoundConvLstmCell, Conv2d, ConvLstmCell, GateOrder};
 pub use linear::{BoundLinear, HorizonHead, Linear};
 pub use loss::horizon_loss;
 pub use lstm::{BoundLstm, Lstm, LstmState};

@@ -7,7 +7,9 @@
 //!   but the channels, dim 1), with running statistics kept as buffers
 //!   (`<name>.running_mean`, `<name>.running_var`) that checkpoints save.
 //! - [`LayerNorm`]: normalisation over every dimension but the batch (dim 0), with a
-//!   per-channel scale and shift, as TensorFlow's `layer_norm` on NHWC images (CDNA's).
+//!   per-channel scale and shift, as TensorFlow's `layer_norm` on NHWC images (CDNA's), or
+//!   one per element ([`LayerNorm::per_element`], as Chainer's `LayerNormalization` on the
+//!   flattened image).
 
 use super::mode::{weight_for, Mode};
 use super::param::{Init, ParamStore};
@@ -133,12 +135,15 @@ impl BatchNorm {
 
 /// Layer normalisation of `[B, C, ...]` inputs over every dimension but the batch, with a
 /// per-channel scale γ (init 1) and shift β (init 0): TensorFlow's `layers.layer_norm` on an
-/// NHWC image (normalised over H, W, C; parameters per C), here in NCHW.
+/// NHWC image (normalised over H, W, C; parameters per C), here in NCHW. Built with
+/// [`LayerNorm::per_element`], γ and β have one value per element of an item instead.
 pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,
     channels: usize,
     eps: f64,
+    /// The shape of an item (`[C, ...]`) when γ and β are per element.
+    item: Option<Vec<usize>>,
 }
 
 impl LayerNorm {
@@ -147,12 +152,37 @@ impl LayerNorm {
     pub fn new(p: &mut ParamStore, name: &str, channels: usize, eps: f64) -> Result<Self> {
         let weight = p.constant(&format!("{name}.weight"), &[channels], 1.0)?;
         let bias = p.constant(&format!("{name}.bias"), &[channels], 0.0)?;
-        Ok(LayerNorm { weight, bias, channels, eps })
+        Ok(LayerNorm { weight, bias, channels, eps, item: None })
+    }
+
+    /// A layer norm whose γ (`<name>.weight`, 1) and β (`<name>.bias`, 0) have one value per
+    /// element of an item of shape `item` (`[C, H, W]`), flattened: Chainer's
+    /// `L.LayerNormalization()` applied to the image reshaped to `[B, C·H·W]` (the study's
+    /// CDNA), or PyTorch's `nn.LayerNorm([C, H, W])`.
+    pub fn per_element(p: &mut ParamStore, name: &str, item: &[usize], eps: f64) -> Result<Self> {
+        let n = item.iter().product();
+        let mut norm = LayerNorm::new(p, name, n, eps)?;
+        norm.item = Some(item.to_vec());
+        Ok(norm)
     }
 
     /// Normalises each item of `x` `[B, C, ...]` to zero mean and unit (biased) variance over
-    /// all its values, then applies γ and β per channel.
+    /// all its values, then applies γ and β per channel (per element with [`LayerNorm::per_element`]).
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        if let Some(item) = &self.item {
+            // Each element its own channel: [B, n, 1] normalised as n channels of one value.
+            let dims = x.dims();
+            if dims.len() < 2 || dims[1..] != item[..] {
+                candle_core::bail!("layer norm over items of shape {item:?} got an input of shape {dims:?}");
+            }
+            let flat = x.reshape((dims[0], self.channels, 1))?;
+            return self.forward_per_channel(&flat, mode)?.reshape(dims);
+        }
+        self.forward_per_channel(x, mode)
+    }
+
+    /// [`LayerNorm::forward`] with γ and β per channel (dim 1).
+    fn forward_per_channel(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
         let dims = x.dims();
         if dims.len() < 2 || dims[1] != self.channels {
             candle_core::bail!("layer norm over {} channels got an input of shape {dims:?}", self.channels);

@@ -101,6 +101,18 @@ impl ParamStore {
         var.set(&Tensor::from_vec(values, var.shape(), &self.device)?)
     }
 
+    /// Renames the registered variable `from` to `to` (a checkpoint layout whose names are
+    /// not PyTorch's, such as Chainer's `W` and `b`).
+    pub fn rename(&mut self, from: &str, to: &str) -> Result<()> {
+        let mut data = self.varmap.data().lock().expect("varmap lock");
+        if data.contains_key(to) {
+            candle_core::bail!("rename {from}: parameter {to} registered twice");
+        }
+        let var = data.remove(from).ok_or_else(|| candle_core::Error::Msg(format!("rename: no parameter {from}")))?;
+        data.insert(to.to_string(), var);
+        Ok(())
+    }
+
     /// Trainable scalars registered so far.
     pub fn parameter_count(&self) -> usize {
         self.count
