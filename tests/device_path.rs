@@ -13,7 +13,7 @@ mod common;
 
 use candle_core::Tensor;
 use std::sync::Mutex;
-use tactile_bench::models::{Mode, ModelConfig, Registry};
+use tactile_bench::models::{Conventions, Mode, ModelConfig, Registry};
 use tactile_bench::ops::path::set_composed_on_cpu;
 use tactile_bench::spec::LossKind;
 use tactile_bench::train::adam::Adam;
@@ -67,11 +67,10 @@ struct Pass {
     grads: Vec<(String, Option<Vec<f32>>)>,
 }
 
-fn pass(name: &str, composed: bool) -> Pass {
+fn pass(name: &str, cfg: &ModelConfig, composed: bool) -> Pass {
     on_path(composed, || {
-        let cfg = config(name);
-        let model = Registry::builtin().build(name, &cfg).unwrap();
-        let batch = common::random_batch(model.as_ref(), &cfg, 3, 11);
+        let model = Registry::builtin().build(name, cfg).unwrap();
+        let batch = common::random_batch(model.as_ref(), cfg, 3, 11);
         let prediction = flat(&model.forward(&batch, Mode::Eval).unwrap());
         let Some(varmap) = model.varmap() else { return Pass { prediction, loss: 0.0, grads: Vec::new() } };
         let loss = model.training_loss(&batch, LossKind::L1).unwrap();
@@ -88,22 +87,33 @@ fn pass(name: &str, composed: bool) -> Pass {
     })
 }
 
+/// Asserts that `name` built from `cfg` computes the same on both paths.
+fn agrees_on_both_paths(name: &str, cfg: &ModelConfig) {
+    let (fast, composed) = (pass(name, cfg, false), pass(name, cfg, true));
+    assert_close(&composed.prediction, &fast.prediction, 1e-4, &format!("{name}: prediction"));
+    assert_close(&[composed.loss], &[fast.loss], 1e-4, &format!("{name}: training loss"));
+    assert_eq!(composed.grads.len(), fast.grads.len(), "{name}: parameters");
+    for ((n, c), (_, f)) in composed.grads.iter().zip(&fast.grads) {
+        match (c, f) {
+            (Some(c), Some(f)) => assert_close(c, f, 2e-3, &format!("{name}: gradient of {n}")),
+            // Buffers (batch-norm running statistics) are never trained, on either path.
+            (None, None) => assert!(n.contains("running_"), "{name}: parameter {n} gets no gradient"),
+            _ => panic!("{name}: {n} gets a gradient on one path only"),
+        }
+    }
+}
+
 #[test]
 fn every_model_agrees_on_both_paths() {
     for name in Registry::builtin().names() {
-        let (fast, composed) = (pass(name, false), pass(name, true));
-        assert_close(&composed.prediction, &fast.prediction, 1e-4, &format!("{name}: prediction"));
-        assert_close(&[composed.loss], &[fast.loss], 1e-4, &format!("{name}: training loss"));
-        assert_eq!(composed.grads.len(), fast.grads.len(), "{name}: parameters");
-        for ((n, c), (_, f)) in composed.grads.iter().zip(&fast.grads) {
-            match (c, f) {
-                (Some(c), Some(f)) => assert_close(c, f, 2e-3, &format!("{name}: gradient of {n}")),
-                // Buffers (batch-norm running statistics) are never trained, on either path.
-                (None, None) => assert!(n.contains("running_"), "{name}: parameter {n} gets no gradient"),
-                _ => panic!("{name}: {n} gets a gradient on one path only"),
-            }
-        }
+        agrees_on_both_paths(name, &config(name));
     }
+}
+
+#[test]
+fn cdna_in_the_authors_layout_agrees_on_both_paths() {
+    let cfg = ModelConfig { conventions: Conventions::Authors, ..config("cdna") };
+    agrees_on_both_paths("cdna", &cfg);
 }
 
 #[test]

@@ -181,3 +181,75 @@ impl BoundConvLstmCell {
         conv_lstm_step(&conv.wb, conv.k, conv.in_ch, self.hidden, inputs, state)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{Conv2d, ConvLstmCell, GateOrder};
+    use crate::nn::mode::Mode;
+    use crate::nn::param::{Init, ParamStore};
+    use crate::nn::strided::ConvTranspose2d;
+    use crate::ops::conv::{Channels, ConvLstmState};
+    use crate::ops::strided::ConvShape;
+    use candle_core::{Device, Tensor};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    /// Sets the variable `name` of `vars` to `value`.
+    fn set(vars: &candle_nn::VarMap, name: &str, value: &Tensor) {
+        vars.data().lock().unwrap()[name].set(value).unwrap();
+    }
+
+    /// A standard normal input of `shape`.
+    fn normal(shape: &[usize]) -> Tensor {
+        ParamStore::new(9, &Device::Cpu).normal("x", shape, 0.0, 1.0).unwrap()
+    }
+
+    #[test]
+    fn jifo_gates_with_the_forget_bias_in_forward_are_the_ifog_cell_permuted() {
+        let (input, h) = (2, 3);
+        let mut p = ParamStore::new(3, &Device::Cpu);
+        let jifo = ConvLstmCell::with_gates(&mut p, "a", input, h, 3, GateOrder::Jifo, 1.0).unwrap();
+        let ifog = ConvLstmCell::new(&mut p, "b", input, h, 3).unwrap();
+        let p = p.into_varmap();
+        // b's gates [i, f, o, g] from a's [j, i, f, o], the forget bias moved into b's bias.
+        let (w, b) = (jifo.conv.weight.clone(), jifo.conv.bias.clone());
+        let reorder = |t: &Tensor| Tensor::cat(&[&t.narrow(0, h, 3 * h).unwrap(), &t.narrow(0, 0, h).unwrap()], 0);
+        set(&p, "b.conv.weight", &reorder(&w).unwrap());
+        let shifted = (reorder(&b).unwrap()
+            + Tensor::new(&[0f32, 0., 0., 1., 1., 1., 0., 0., 0., 0., 0., 0.], &Device::Cpu))
+        .unwrap();
+        set(&p, "b.conv.bias", &shifted);
+        let x = normal(&[2, input, 5, 4]);
+        let (mut sa, mut sb) = (ConvLstmState::zero(), ConvLstmState::zero());
+        let (ba, bb) = (jifo.bind(Mode::Eval).unwrap(), ifog.bind(Mode::Eval).unwrap());
+        for _ in 0..2 {
+            sa = ba.step(&[Channels::All(&x)], &sa).unwrap();
+            sb = bb.step(&[Channels::All(&x)], &sb).unwrap();
+        }
+        let (ha, hb) = (sa.h().unwrap().unwrap(), sb.h().unwrap().unwrap());
+        assert!(max_diff(&ha, &hb) < 1e-6, "{}", max_diff(&ha, &hb));
+        // Without the permutation the cells differ.
+        set(&p, "b.conv.weight", &w);
+        let hc = ifog.bind(Mode::Eval).unwrap().step(&[Channels::All(&x)], &ConvLstmState::zero()).unwrap();
+        let ha1 = ba.step(&[Channels::All(&x)], &ConvLstmState::zero()).unwrap();
+        assert!(max_diff(&ha1.h().unwrap().unwrap(), &hc.h().unwrap().unwrap()) > 1e-3);
+    }
+
+    #[test]
+    fn a_transposed_1x1_convolution_is_the_transposed_convolution() {
+        let mut p = ParamStore::new(5, &Device::Cpu);
+        let conv = Conv2d::transposed_1x1(&mut p, "a", 4, 3).unwrap();
+        let shape = ConvShape { in_ch: 4, out_ch: 3, k: 1, stride: 1, padding: 0, output_padding: 0 };
+        let reference = ConvTranspose2d::new(&mut p, "b", shape, Init::PyTorch).unwrap();
+        let p = p.into_varmap();
+        set(&p, "b.weight", &conv.weight);
+        set(&p, "b.bias", &conv.bias);
+        assert_eq!(conv.weight.dims(), [4, 3, 1, 1]);
+        let x = normal(&[2, 4, 3, 5]);
+        let got = conv.bind(Mode::Eval).unwrap().forward(&[Channels::All(&x)]).unwrap();
+        let want = reference.forward(&x, Mode::Eval).unwrap();
+        assert!(max_diff(&got, &want) < 1e-6, "{}", max_diff(&got, &want));
+    }
+}

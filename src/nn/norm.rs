@@ -202,3 +202,36 @@ impl LayerNorm {
         normed.broadcast_mul(&gamma)?.broadcast_add(&beta)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::LayerNorm;
+    use crate::nn::mode::Mode;
+    use crate::nn::param::ParamStore;
+    use candle_core::Device;
+
+    #[test]
+    fn a_per_element_layer_norm_scales_each_value_by_its_own_gamma() {
+        let mut p = ParamStore::new(2, &Device::Cpu);
+        let norm = LayerNorm::per_element(&mut p, "n", &[2, 3, 4], 1e-6).unwrap();
+        let gamma = p.normal("g", &[24], 1.0, 0.5).unwrap();
+        let beta = p.normal("b", &[24], 0.0, 0.5).unwrap();
+        let x = p.normal("x", &[3, 2, 3, 4], 0.3, 2.0).unwrap();
+        let vars = p.into_varmap();
+        vars.data().lock().unwrap()["n.weight"].set(&gamma).unwrap();
+        vars.data().lock().unwrap()["n.bias"].set(&beta).unwrap();
+        let got = norm.forward(&x, Mode::Eval).unwrap();
+        // Chainer's layer_normalization on the items flattened to [B, 24].
+        let flat = x.flatten_from(1).unwrap();
+        let mean = flat.mean_keepdim(1).unwrap();
+        let centred = flat.broadcast_sub(&mean).unwrap();
+        let var = centred.sqr().unwrap().mean_keepdim(1).unwrap();
+        let normed = centred.broadcast_div(&(var + 1e-6).unwrap().sqrt().unwrap()).unwrap();
+        let want = normed.broadcast_mul(&gamma).unwrap().broadcast_add(&beta).unwrap().reshape(x.dims()).unwrap();
+        let diff: f32 =
+            (got - want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        let err = norm.forward(&x.reshape((3, 2, 4, 3)).unwrap(), Mode::Eval).unwrap_err().to_string();
+        assert!(err.contains("items of shape [2, 3, 4] got an input of shape [3, 2, 4, 3]"), "{err}");
+    }
+}
