@@ -6,7 +6,9 @@
 //!
 //! Inputs are given to both sides as the same arrays (PyTorch's time-first layout is the same
 //! data transposed), so the image models are checked on the load path, not on the study's
-//! image orientation.
+//! image orientation. CDNA's fixture is made by `make_cdna_fixture.py` with Chainer from the
+//! authors' class, saved as their trainer saves it, on frames built as their formatter builds
+//! them: it checks CDNA's authors' layout (`Conventions::Authors`) and their orientation.
 
 mod common;
 

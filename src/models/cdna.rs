@@ -63,9 +63,53 @@
 //! enc0 included), the three transposed convolutions with biases (267,552), the two 1×1 output
 //! layers (910), the nine layer norms (γ and β per channel: 1,024), `cdna_params` (737,370) and
 //! `state_pred` (78). Finn's slim layers drop the bias of the two convolutions followed by a
-//! layer norm (96 fewer: 7,001,238). The study's "≈ 7.9 M" is reproduced exactly (7,901,430)
-//! by a PyTorch port that uses `nn.LayerNorm([C, H, W])`, whose γ and β are per element
-//! rather than per channel (900,192 more); we follow Finn's per-channel layer norm.
+//! layer norm (96 fewer: 7,001,238). The study's "≈ 7.9 M" is its authors' Chainer class
+//! (7,901,430), whose layer norms have γ and β per element rather than per channel (900,192
+//! more; see the authors' layout below); by default we follow Finn's per-channel layer norm.
+//!
+//! **The authors' layout** ([`Conventions::Authors`], the spec's `conventions: authors`). The
+//! study trained CDNA with its own Chainer port of Finn's model (code/CDNA/TP/TRAIN_CDNA.py:
+//! `Model`, `StatelessCDNA`, `BasicConvLSTMCell`, `LayerNormalizationConv2D`, saved by
+//! `serializers.save_npz`; TEST_CDNA.py predicts in Chainer's test mode, so without scheduled
+//! sampling). Built with the authors' conventions, this model is that class, so that their
+//! npz loads through `checkpoint:` name for name and predicts as their code:
+//!
+//! - names: their attribute paths (`enc0`..`enc6`, `lstm1`..`lstm7` with `.conv`,
+//!   `norm_enc0.norm`, `hidden1.norm`..`hidden7.norm`, `norm_enc6.norm`, `masks`,
+//!   `current_state`, `model.enc7`, `model.cdna_kerns`) with Chainer's `W`, `b`, `gamma`,
+//!   `beta`;
+//! - ConvLSTM gates j, i, f, o in the convolution's outputs and the forget bias +1 added in
+//!   the forward pass ([`GateOrder::Jifo`], [`ConvLstmCell::with_gates`]), not in the bias;
+//! - layer norms `L.LayerNormalization()` of the image flattened to `[B, C·H·W]`: γ and β
+//!   per element, ε = 1e-6 ([`LayerNorm::per_element`]);
+//! - symmetric padding: 5×5 stride 2 pad 2, 3×3 stride 2 pad 1, and deconvolutions 3×3
+//!   stride 2 pad 1 to `outsize` 2H (PyTorch's padding 1, output padding 1): their outputs
+//!   are shifted by a pixel against TensorFlow's "SAME";
+//! - the two 1×1 output layers (`model.enc7`, the generated image; `masks`) are
+//!   `Deconvolution2D`, weight `[in, out, 1, 1]` ([`Conv2d::transposed_1x1`]);
+//! - enc3 reads concat(enc2, smeared [action, state]), the image first (and the smear
+//!   carries gradients to the state chain, as in Chainer);
+//! - the masks: `F.reshape(masks, (-1, 11))` and a softmax over its rows on the NCHW array,
+//!   i.e. over runs of 11 consecutive values in memory order, not over the channels at a
+//!   pixel ([`authors_masks`]); so the masks at a pixel need not sum to 1 and predictions
+//!   leave [0, 1]. The compositing is Finn's (`compositing: all` is refused);
+//! - frames: their image formatter (code/data_formatting/gen_image_dataset_2.py,
+//!   `create_image`) builds the same 4×4 grid and bicubic resize as ours, then rotates it,
+//!   `np.rot90(image, k=1, axes=(0, 1))`, and TRAIN_CDNA's loader only moves the channel
+//!   axis (`np.rollaxis(img, 3, 1)`): their frame at row i, column j is ours at row j, column
+//!   S − 1 − i. The model is given frames in our orientation, rotates them into theirs
+//!   ([`to_authors_frame`]) and returns its predictions rotated back ([`from_authors_frame`]).
+//!
+//! The rest is the same function as the harness's layout and the same code: the state chain,
+//! kernels and their normalisation, the depthwise transformation (Chainer's
+//! `depthwise_convolution_2d` with the batch as channels is [`apply_kernels`]), σ(relu(·)) of
+//! the generated image, and closed-loop prediction after the context. Their class fixes the
+//! layer sizes for 64×64 images (`outsize`); here any `image_size` works, as in the harness's
+//! layout. Training uses the harness's trainer (not Chainer's Adam and `np.random` scheduled
+//! sampling); the initialisation is the harness's. Checked against Chainer 6.7.0 running the
+//! authors' class (`tests/fixtures/authors/make_cdna_fixture.py`, test
+//! `the_authors_cdna_saved_by_chainer_loads_and_predicts_as_chainer` in
+//! `tests/authors_checkpoints.rs`).
 //!
 //! **Training** (STUDY §5): MSE over the h predicted frames + 1e-4 · MSE of the predicted
 //! states s_{c} .. s_{c+h-1} against the true poses (Finn's loss), batch 8, lr 1e-3, and
