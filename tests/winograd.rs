@@ -51,3 +51,16 @@ fn winograd_gives_im2col_results_on_every_layer_of_the_image_models() {
     }
     assert_eq!(checked, LAYERS.len() + 2);
 }
+
+/// The measured choice (`results/winograd.md`): im2col for the layers where Winograd measured
+/// slower, Winograd for the others.
+#[test]
+fn the_measured_choice_takes_winograd_where_it_measured_faster() {
+    let slower = ["actvp conv2", "pmn conv1", "pmn upconv1", "pmn outconv"];
+    for s in &LAYERS {
+        // A ConvLSTM past its first step reads its input and its hidden planes.
+        let planes = s.planes + s.hidden;
+        let chosen = winograd::measured_faster(s.k, (s.size, s.size), planes, s.cout);
+        assert_eq!(chosen, !slower.contains(&s.name), "{}", s.name);
+    }
+}

@@ -62,7 +62,7 @@ const WIDE_COLUMNS: usize = 256;
 /// Patch-matrix values up to which images are put together in one block.
 const BLOCK_BUDGET: usize = 1 << 21;
 /// Tiles of a Winograd block's products, as many images as it takes to reach them.
-const WINOGRAD_TILES: usize = 128;
+const WINOGRAD_TILES: usize = 64;
 /// Values of a Winograd block's transformed tiles (inputs and outputs) up to which images
 /// are put together.
 const WINOGRAD_BUDGET: usize = 1 << 22;

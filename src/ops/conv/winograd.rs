@@ -563,7 +563,7 @@ pub const ENV: &str = "TACTILE_WINOGRAD";
 pub enum Choice {
     /// Never: im2col everywhere (`TACTILE_WINOGRAD=0`).
     Off,
-    /// Where it measured faster for the layer's shape ([`choose`]; the default).
+    /// Where it measured faster for the layer's shape ([`measured_faster`]; the default).
     Measured,
     /// Always (for tests and benchmarks).
     Always,
@@ -599,14 +599,18 @@ pub fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: usize) ->
     let take = match choice() {
         Choice::Off => false,
         Choice::Always => true,
-        Choice::Measured => faster(k, (h, w), channels, cout),
+        Choice::Measured => measured_faster(k, (h, w), channels, cout),
     };
     take.then(|| for_kernel(k)).flatten()
 }
 
-/// Whether the Winograd path measured faster than im2col for the shape.
-fn faster(_k: usize, (h, w): (usize, usize), channels: usize, _cout: usize) -> bool {
-    channels >= 4 && h * w >= 16
+/// Whether the Winograd path measured faster than im2col for the shape: `cargo bench --bench
+/// winograd` on every layer of the study's image models (`results/winograd.md`, one thread,
+/// 19 steps a binding) found it slower for few input planes (3), few outputs (3: the
+/// transforms then cost more than the products save) and 8×8 planes of a narrow layer
+/// (32 → 32), and faster for every other layer (0.55–0.91 of im2col's time).
+pub fn measured_faster(_k: usize, (h, w): (usize, usize), channels: usize, cout: usize) -> bool {
+    channels >= 8 && cout >= 8 && (h * w > 64 || cout >= 64)
 }
 
 /// The transform for a k×k kernel: F(4×4, 3×3) for k = 3, F(2×2, 5×5) for k = 5, none else.
