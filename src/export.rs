@@ -11,16 +11,18 @@
 //! In the harness's ([`Conventions::Harness`]) they are the cell's as it holds them, which
 //! `checkpoint:` under the cell's own conventions reads back bit for bit.
 
+use crate::models::npy::save_npz;
 use crate::models::torch_export::save_state_dict;
-use crate::models::{Conventions, Model, Registry};
+use crate::models::{AuthorsFormat, Conventions, Model, Registry};
 use crate::stream::TrainedCell;
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Writes cell `model` (may be left out when the folder holds one cell) of the results
-/// folder `dir` into the folder `out` as `<cell>.pt` and `<cell>.safetensors` in
-/// `conventions`, each atomically; returns the two files. A cell without weights, or one
+/// folder `dir` into the folder `out` as `<cell>.pt` (`<cell>.npz` for a model the authors
+/// kept in Chainer's npz, [`Model::authors_format`], in their conventions) and
+/// `<cell>.safetensors` in `conventions`, each atomically; returns the two files. A cell without weights, or one
 /// whose weights have no form in the authors' conventions, is an error naming it.
 pub fn export(
     dir: &Path,
@@ -41,9 +43,16 @@ pub fn export(
     let tensors = weights_in(cell.model.as_ref(), varmap, conventions)
         .map_err(|e| anyhow::anyhow!("cell {stem} of {}: {e:#}", dir.display()))?;
     std::fs::create_dir_all(out).map_err(|e| anyhow::anyhow!("creating {}: {e}", out.display()))?;
-    let pt = out.join(format!("{stem}.pt"));
     let safetensors = out.join(format!("{stem}.safetensors"));
-    save_state_dict(&pt, &tensors)?;
+    let first = if conventions == Conventions::Authors && cell.model.authors_format() == AuthorsFormat::ChainerNpz {
+        let npz = out.join(format!("{stem}.npz"));
+        save_npz(&npz, &tensors)?;
+        npz
+    } else {
+        let pt = out.join(format!("{stem}.pt"));
+        save_state_dict(&pt, &tensors)?;
+        pt
+    };
     let metadata = HashMap::from([
         ("model".to_string(), cell.record.cell.model.clone()),
         ("cell".to_string(), stem.clone()),
@@ -51,7 +60,7 @@ pub fn export(
         ("conventions".to_string(), format!("{conventions:?}").to_lowercase()),
     ]);
     crate::common::tensors::save_tensors(&safetensors, &tensors, metadata)?;
-    Ok(vec![pt, safetensors])
+    Ok(vec![first, safetensors])
 }
 
 /// The weights `varmap` of `model` by name, in `conventions`: as held (the harness's), or as

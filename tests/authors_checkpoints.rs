@@ -224,6 +224,22 @@ fn a_chainer_npz_reads_with_its_paths_as_names() {
 }
 
 /// CDNA in the authors' layout (context 3, horizon 2, 64×64 images).
+/// The window of CDNA's Chainer fixture with frames built by our image code from its taxels,
+/// and the fixture's expected values.
+fn cdna_window() -> (Batch, HashMap<String, Tensor>) {
+    let e = candle_core::safetensors::load(fixture("cdna_authors_expected.safetensors"), &Device::Cpu).unwrap();
+    let (taxels, poses) = (&e["taxels"], &e["poses"]);
+    let (b, t, _) = taxels.dims3().unwrap();
+    let mut frames = vec![0f32; b * t * 3 * 64 * 64];
+    let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
+    for (frame, out) in values.chunks(48).zip(frames.chunks_mut(3 * 64 * 64)) {
+        taxels_to_image(frame, 64, out);
+    }
+    let frames = Tensor::from_vec(frames, (b, t, 3, 64, 64), &Device::Cpu).unwrap();
+    let batch = Batch { frames, poses: poses.clone(), context: CONTEXT, horizon: HORIZON };
+    (batch, e)
+}
+
 fn authors_cdna(seed: u64) -> Box<dyn Model> {
     let cfg = ModelConfig {
         context: CONTEXT,
@@ -249,17 +265,7 @@ fn the_authors_cdna_saved_by_chainer_loads_and_predicts_as_chainer() {
     // make_cdna_fixture.py: the authors' Chainer class, saved with serializers.save_npz, and
     // its test-mode predictions on frames built by their formatter (cv2 + np.rot90), turned
     // back to our orientation. Here the frames are built by ours from the same taxels.
-    let e = candle_core::safetensors::load(fixture("cdna_authors_expected.safetensors"), &Device::Cpu).unwrap();
-    let (taxels, poses) = (&e["taxels"], &e["poses"]);
-    let (b, t, _) = taxels.dims3().unwrap();
-    let mut frames = vec![0f32; b * t * 3 * 64 * 64];
-    let values: Vec<f32> = taxels.flatten_all().unwrap().to_vec1().unwrap();
-    for (frame, out) in values.chunks(48).zip(frames.chunks_mut(3 * 64 * 64)) {
-        taxels_to_image(frame, 64, out);
-    }
-    let frames = Tensor::from_vec(frames, (b, t, 3, 64, 64), &Device::Cpu).unwrap();
-    let batch = Batch { frames, poses: poses.clone(), context: CONTEXT, horizon: HORIZON };
-
+    let (batch, e) = cdna_window();
     let cdna = authors_cdna(1);
     let before = cdna.forward(&batch, Mode::Eval).unwrap();
     let imported = load_state_dict(cdna.as_ref(), &fixture("cdna_authors.npz")).unwrap();
@@ -441,7 +447,37 @@ fn the_authors_svg_actvp_and_cdna_score_in_a_run_in_their_conventions() {
         let rec = ResultRecord::read(&out.dir.join(format!("records/{model}-seed42.json"))).unwrap();
         assert_eq!(rec.provenance.conventions, Conventions::Authors, "{model}");
         assert!(rec.trials.iter().all(|t| t.taxels.mae.iter().all(|v| v.is_finite())), "{model}");
+        if model == "cdna" {
+            cdna_exports_as_chainer_saves_it(&out.dir, &root.join("exported"));
+        }
     }
+}
+
+/// `export` of the authors' CDNA cell writes `<cell>.npz` as Chainer's `save_npz` does; read
+/// back, it predicts what the fixture does bit for bit. With `TACTILE_EXPORT_CHECK=DIR` the
+/// file is kept as `DIR/cdna.npz`, for `tests/fixtures/authors/check_export_chainer.py`,
+/// which loads it into the authors' Chainer class.
+fn cdna_exports_as_chainer_saves_it(results: &Path, out: &Path) {
+    let files =
+        tactile_bench::export::export(results, Some("cdna"), &Registry::builtin(), out, Conventions::Authors).unwrap();
+    assert!(files[0].ends_with("cdna-seed42.npz") && files[1].ends_with("cdna-seed42.safetensors"), "{files:?}");
+    let (batch, _) = cdna_window();
+    let (fixture_model, exported) = (authors_cdna(1), authors_cdna(2));
+    load_state_dict(fixture_model.as_ref(), &fixture("cdna_authors.npz")).unwrap();
+    let imported = load_state_dict(exported.as_ref(), &files[0]).unwrap();
+    assert_eq!(imported.layout, "a numpy npz (Chainer's save_npz)");
+    let values =
+        |m: &dyn Model| m.forward(&batch, Mode::Eval).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(values(exported.as_ref()) == values(fixture_model.as_ref()), "the exported npz predicts otherwise");
+    if let Some(dir) = std::env::var_os("TACTILE_EXPORT_CHECK") {
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(&files[0], Path::new(&dir).join("cdna.npz")).unwrap();
+    }
+    // In the harness's layout CDNA has no form in the authors' conventions: the error says why.
+    let harness = build("cdna", "{}", 1);
+    let named = tactile_bench::train::checkpoint::named_weights(harness.varmap().unwrap());
+    let err = harness.authors_weights(named).unwrap_err().to_string();
+    assert!(err.contains("cannot compute") && err.contains("conventions: authors"), "{err}");
 }
 
 #[test]

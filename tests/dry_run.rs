@@ -178,3 +178,25 @@ fn dry_run_estimates_the_time_left_from_measured_records_and_checkpoints() {
     assert_eq!(listing.matches("(timed now on cpu: ").count(), 2, "{listing}");
     assert!(listing.contains("mlp-seed1 to train ≤ "), "{listing}");
 }
+
+/// A `throughput` measurement at the spec's own settings comes before another study's record
+/// of the same model build, scaled to this one (but after the cell's own record).
+#[test]
+fn a_throughput_measurement_of_this_spec_comes_before_another_studys_record() {
+    use tactile_bench::runner::throughput::{measure, ThroughputOptions};
+    let tmp = tempfile::tempdir().unwrap();
+    let results = tmp.path().join("results");
+    let first = spec(tmp.path(), &results, 1, "[1]");
+    run(&first, &Registry::builtin(), &RunOptions::default()).unwrap();
+    let other = tmp.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    let beside = spec(&other, &results, 2, "[1]");
+    std::fs::write(&beside, std::fs::read_to_string(&beside).unwrap().replacen("name: d\n", "name: e\n", 1)).unwrap();
+    assert!(dry(&beside).contains("mlp-seed1 to train ≤ "), "{}", dry(&beside));
+    assert!(dry(&beside).contains("(the record d/mlp-seed1)"), "{}", dry(&beside));
+    let opts = ThroughputOptions { steps: 2, warmup: 0, max_seconds: 5.0, ..Default::default() };
+    measure(&beside, &Registry::builtin(), &opts).unwrap();
+    let listing = dry(&beside);
+    let line = listing.lines().find(|l| l.contains("mlp-seed1 to train")).unwrap();
+    assert!(line.contains("(measured throughput on cpu: "), "{listing}");
+}

@@ -121,7 +121,9 @@
 //! 22,000 iterations of batch 8 on the study's 35,800 train windows, which takes the schedule
 //! past p = 0.5 (t ≈ 6,100) and p < 1 % (t ≈ 10,300) and then trains closed-loop.
 
-use super::model::{parse_options, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults};
+use super::model::{
+    parse_options, AuthorsFormat, Conventions, Features, Model, ModelConfig, ModelInfo, TrainingDefaults,
+};
 use crate::data::image::{mirror_width, CHANNELS};
 use crate::data::{Batch, Representation};
 use crate::nn::{
@@ -711,6 +713,26 @@ impl Model for Cdna {
 
     fn set_training_step(&self, step: u64) {
         self.step.store(step, Ordering::Relaxed);
+    }
+
+    /// Chainer's npz: the authors' trainer saves CDNA with `serializers.save_npz`.
+    fn authors_format(&self) -> AuthorsFormat {
+        AuthorsFormat::ChainerNpz
+    }
+
+    /// In the authors' layout the weights are their class's, by its link paths. The
+    /// harness's layout (Finn's TensorFlow graph: asymmetric "SAME" padding of the strided
+    /// and transposed convolutions, layer norms per channel, gates i, f, o, g) computes
+    /// another function than any weights of their class, so it has no export in their
+    /// conventions.
+    fn authors_weights(&self, named: Vec<(String, Tensor)>) -> anyhow::Result<Vec<(String, Tensor)>> {
+        anyhow::ensure!(
+            self.conventions == Conventions::Authors,
+            "model cdna: trained in the harness's layout (Finn's TensorFlow graph: asymmetric \"SAME\" padding, \
+             layer norms per channel), which the authors' Chainer class cannot compute; train it with \
+             `conventions: authors` to run it in their code, or export it with --conventions harness"
+        );
+        Ok(named)
     }
 }
 

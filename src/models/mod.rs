@@ -25,6 +25,7 @@ pub mod torch_import;
 pub use crate::data::{Batch, Representation};
 pub use crate::nn::Mode;
 pub use model::{
-    parse_options, ClosedFormFit, Conventions, Features, FitWindows, Model, ModelConfig, ModelInfo, TrainingDefaults,
+    parse_options, AuthorsFormat, ClosedFormFit, Conventions, Features, FitWindows, Model, ModelConfig, ModelInfo,
+    TrainingDefaults,
 };
 pub use registry::{Constructor, Registry};

@@ -94,6 +94,16 @@ pub struct ClosedFormFit {
     pub details: serde_json::Map<String, serde_json::Value>,
 }
 
+/// The file in which the study's authors' code keeps a model's weights ([`Model::authors_format`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AuthorsFormat {
+    /// A PyTorch state dict, `model.load_state_dict(torch.load(path))` (`<cell>.pt`).
+    TorchStateDict,
+    /// Chainer's `serializers.save_npz`, read by `serializers.load_npz(path, model)`: one
+    /// array per parameter by its link path, `enc0/W` (`<cell>.npz`).
+    ChainerNpz,
+}
+
 /// Whose conventions a model follows: the harness's own (the default) or the study's authors' code, so that their trained weights give their predictions (docs/checkpoints.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -248,6 +258,12 @@ pub trait Model: Send + Sync {
     /// the harness's orientation, and `export` mirrors its kernels. `false` by default.
     fn authors_images_mirrored(&self) -> bool {
         false
+    }
+
+    /// How the study's authors' code saves and loads this model's weights, the file `export`
+    /// writes in their conventions: a PyTorch state dict by default.
+    fn authors_format(&self) -> AuthorsFormat {
+        AuthorsFormat::TorchStateDict
     }
 
     /// The model's weights `named` (its variables by name) as the study's authors' classes

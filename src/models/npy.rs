@@ -2,9 +2,46 @@
 //! `serializers.save_npz` writes) read into tensors: format versions 1 to 3, little-endian
 //! or single-byte numbers (`<f4`, `<f8`, `<f2`, `<i8`, `<i4`, `<i2`, `|i1`, `|u1`, `|b1`,
 //! `<u4`), C or Fortran order. Arrays of Python objects (`|O`, pickled) are refused: they would
-//! need running the pickle.
+//! need running the pickle. And the other way, [`save_npz`]: tensors as the npz Chainer's
+//! `serializers.load_npz` reads.
 
+use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
+use std::io::Write;
+use std::path::Path;
+
+/// The bytes of `t` as a version-1 `.npy` array of little-endian f32 (`<f4`, C order), its
+/// header padded to a multiple of 64 bytes as numpy writes it.
+pub fn npy_bytes(t: &Tensor) -> anyhow::Result<Vec<u8>> {
+    let values: Vec<f32> = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let shape = match t.dims() {
+        [n] => format!("({n},)"),
+        dims => format!("({})", dims.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")),
+    };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}");
+    let unpadded = 10 + header.len() + 1;
+    header += &" ".repeat(unpadded.next_multiple_of(64) - unpadded);
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&u16::try_from(header.len())?.to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.extend(values.iter().flat_map(|v| v.to_le_bytes()));
+    Ok(bytes)
+}
+
+/// Writes `tensors` to `path` as Chainer's `serializers.save_npz` does (one `<path>.npy` per
+/// parameter, its name's `.` read as `/`: `enc0.W` → `enc0/W.npy`), atomically; the values
+/// as f32.
+pub fn save_npz(path: &Path, tensors: &[(String, Tensor)]) -> anyhow::Result<()> {
+    let mut zip = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let options = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for (name, t) in tensors {
+        zip.start_file(format!("{}.npy", name.replace('.', "/")), options)?;
+        zip.write_all(&npy_bytes(t).with_context(|| format!("{}: entry {name}", path.display()))?)?;
+    }
+    let bytes = zip.finish()?.into_inner();
+    crate::common::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
+}
 
 /// The array in the bytes of one `.npy` file, as a CPU tensor (16-bit and 32-bit integers
 /// and booleans widened to `i64` and `u8`).
@@ -124,6 +161,28 @@ mod tests {
         assert_eq!(f.to_vec2::<f32>().unwrap(), [[1., 3., 5.], [2., 4., 6.]]);
         let scalar = read_npy(&npy("<i4", false, "()", &7i32.to_le_bytes())).unwrap();
         assert_eq!((scalar.dims().len(), scalar.to_scalar::<i64>().unwrap()), (0, 7));
+    }
+
+    #[test]
+    fn written_arrays_read_back() {
+        for dims in [vec![3usize], vec![2, 3], vec![4, 1, 2, 2]] {
+            let n: usize = dims.iter().product();
+            let t = Tensor::from_vec(
+                (0..n).map(|i| i as f32 * 0.5 - 1.0).collect::<Vec<_>>(),
+                dims.as_slice(),
+                &Device::Cpu,
+            )
+            .unwrap();
+            let bytes = npy_bytes(&t).unwrap();
+            let header_end = 10 + u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+            assert_eq!(header_end % 64, 0, "{dims:?}");
+            let back = read_npy(&bytes).unwrap();
+            assert_eq!(back.dims(), t.dims());
+            assert_eq!(
+                back.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            );
+        }
     }
 
     #[test]

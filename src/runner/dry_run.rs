@@ -9,17 +9,19 @@
 //!    interrupted, after an epoch or at a mid-epoch checkpoint; or it finished, and only the
 //!    evaluation is left): the pace it measured, times the windows it has left to train at
 //!    most, plus the evaluation time 2. gives;
-//! 2. an earlier record of the same cell (same model and seed, another key: the spec changed),
-//!    else of the same model build (options, input size) in another cell of this results
-//!    folder (another seed or fold), else in another study's folder beside it
-//!    (`results/quick` for `results/all`): its training throughput (windows per second)
-//!    times this cell's windows (train and validation) and maximum epochs, and its evaluation
-//!    time scaled by the windows this cell scores against the ones it scored;
+//! 2. an earlier record of the same cell (same model and seed, another key: the spec changed):
+//!    its training throughput (windows per second) times this cell's windows (train and
+//!    validation) and maximum epochs, and its evaluation time scaled by the windows this cell
+//!    scores against the ones it scored;
 //! 3. a measurement of the same model build by `tactile-bench throughput` in this results
-//!    folder (`throughput.json`): training windows per second × this cell's windows and
-//!    maximum epochs, plus its scored windows at the measured evaluation pace (the model's
-//!    forward passes only: metrics and slip forests not counted);
-//! 4. failing all of these, the dry run times the cell's model itself, as `throughput` would
+//!    folder (`throughput.json`), taken at this spec's own settings: training windows per
+//!    second × this cell's windows and maximum epochs, plus its scored windows at the
+//!    measured evaluation pace (the model's forward passes only: metrics and slip forests not
+//!    counted);
+//! 4. a record of the same model build (options, input size) in another cell of this results
+//!    folder (another seed or fold), else in another study's folder beside it
+//!    (`results/quick` for `results/all`), scaled as in 2.;
+//! 5. failing all of these, the dry run times the cell's model itself, as `throughput` would
 //!    but for [`TIMED_NOW`]'s few steps (seconds for most models; it says so, and writes
 //!    nothing), once per model build.
 //!
@@ -275,6 +277,12 @@ fn estimate(dir: &Path, cell: &PendingCell, paces: &[Throughput]) -> Option<Cell
         .state()
         .filter(|s| s.stop_reason.is_none() && (s.epochs_done > 0 || s.partial.is_some_and(|p| p.windows > 0)));
     let reference = reference_record(dir, cell);
+    let own = reference.as_ref().is_some_and(|(_, name)| name == OWN_RECORD);
+    if state.is_none() && !own {
+        if let Some(measured) = from_throughput(cell, paces, "measured throughput") {
+            return Some(measured);
+        }
+    }
     let eval = reference.as_ref().map(|(r, _)| {
         let scored: usize = r.trials.iter().map(|t| t.windows).sum();
         r.timings.eval_s * if scored > 0 { cell.scored_windows as f64 / scored as f64 } else { 1.0 }
@@ -347,6 +355,9 @@ fn epoch_seconds(r: &ResultRecord, windows: usize) -> Option<f64> {
     Some(r.timings.train_s / epochs as f64)
 }
 
+/// How an estimate names the cell's own earlier record.
+const OWN_RECORD: &str = "an earlier record of this cell";
+
 /// The record that measured the cell best, with how to name it: its own earlier record, else
 /// the first record of the same model build (by file name) in `dir`, else in the study folders
 /// beside it.
@@ -354,7 +365,7 @@ fn reference_record(dir: &Path, cell: &PendingCell) -> Option<(ResultRecord, Str
     let same_build = |r: &ResultRecord| r.model == cell.model && r.provenance.machine.device == cell.device;
     let own = ResultRecord::read(&dir.join("records").join(format!("{}.json", cell.stem)));
     if let Some(r) = own.ok().filter(same_build) {
-        return Some((r, "an earlier record of this cell".into()));
+        return Some((r, OWN_RECORD.into()));
     }
     let same_model = |study: &Path| {
         sorted_entries(&study.join("records")).into_iter().find_map(|p| {
