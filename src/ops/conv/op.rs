@@ -69,7 +69,9 @@ const WINOGRAD_BUDGET: usize = 1 << 22;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
-/// (row o: the PyTorch kernel `[cin, k, k]` of output o flattened, then its bias).
+/// (row o: the PyTorch kernel `[cin, k, k]` of output o flattened, then its bias) or, on the
+/// Winograd path, that matrix's values followed by the transformed kernels `[36][cout][cin]`
+/// in one vector ([`ConvWeights`]).
 struct ConvOp {
     groups: Vec<Group>,
     kind: Kind,
