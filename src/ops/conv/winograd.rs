@@ -651,6 +651,7 @@ mod tests {
             let others = POINTS.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| b);
             let row: Vec<f32> = poly_from_roots(others).into_iter().map(|c| c as f32).collect();
             assert_eq!(&BT[j][..5], &row[..], "Bᵀ row {j}");
+            assert_eq!(BT[j][5], 0.0, "Bᵀ row {j}: a finite point's row has no ∞ term");
             for (i, at_row) in AT43.iter().enumerate() {
                 assert_eq!(at_row[j], a.powi(i as i32) as f32);
             }
