@@ -34,7 +34,6 @@ fn winograd_gives_im2col_results_on_every_layer_of_the_image_models() {
             batch: 2,
         },
     ];
-    let mut checked = 0;
     for s in LAYERS.iter().chain(&edges) {
         let batch = s.batch.min(8);
         winograd::set_choice(Choice::Off);
@@ -47,9 +46,7 @@ fn winograd_gives_im2col_results_on_every_layer_of_the_image_models() {
         }
         // Rounding differs between the paths: equal outputs would mean one path ran twice.
         assert!(relative(&tiled[0].1, &im2col[0].1) > 0.0, "{}: the paths gave the same bits", s.name);
-        checked += 1;
     }
-    assert_eq!(checked, LAYERS.len() + 2);
 }
 
 /// The measured choice (`results/winograd.md`): im2col for the layers where Winograd measured

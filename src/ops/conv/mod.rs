@@ -31,7 +31,7 @@
 //!   kernels are transformed once per binding of the layer's weights ([`ConvWeights`]).
 //!
 //! Kernels use PyTorch's layout `[out, in, k, k]`, packed with the bias into one kernel matrix
-//! `[out, in·k·k + 1]` ([`kernel_matrix`]). Work is split over the images (or blocks of images)
+//! `[out, in·k·k + 1]` ([`ConvWeights`]). Work is split over the images (or blocks of images)
 //! of a batch with rayon (`RAYON_NUM_THREADS` threads), each block's matrix multiplies on one
 //! thread (gemm's own threading measured slower for these small products, so a batch of one
 //! image uses one thread), unless the whole batch is one block of several images. The blocks

@@ -123,14 +123,12 @@ impl ConvOp {
     /// Checks the arguments' sizes against the op.
     fn check(&self, dims: &[&[usize]]) -> Result<()> {
         let wb = dims.last().copied().unwrap_or(&[]);
-        if wb != [self.weights_len()] && self.winograd.is_some()
-            || wb != [self.cout, self.k_full + 1] && self.winograd.is_none()
-        {
-            candle_core::bail!(
-                "conv op: weights {wb:?}, expected [{}, {}] (or Winograd's)",
-                self.cout,
-                self.k_full + 1
-            );
+        let expected = match self.winograd {
+            Some(_) => vec![self.weights_len()],
+            None => vec![self.cout, self.k_full + 1],
+        };
+        if wb != expected.as_slice() {
+            candle_core::bail!("conv op: weights {wb:?}, expected {expected:?}");
         }
         for g in &self.groups {
             if let Group::Planes { arg, total, .. } = g {
@@ -896,7 +894,7 @@ fn run(
 /// `[Cout, Cin, k, k]` (k odd), `bias` `[Cout]` → `[B, Cout, H, W]`. Gradients flow to all
 /// three arguments.
 pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let (cout, cin, k, k2) = weight.dims4()?;
+    let (cout, _, k, k2) = weight.dims4()?;
     if k != k2 || k % 2 == 0 || bias.dims() != [cout] {
         candle_core::bail!(
             "conv2d_same: weight {:?} and bias {:?} (odd square kernel, [out] bias)",
@@ -904,7 +902,6 @@ pub fn conv2d_same(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor>
             bias.dims()
         );
     }
-    let _ = cin;
     run(&ConvWeights::new(weight, bias)?, &[Channels::All(x)], None, false)
 }
 

@@ -136,7 +136,7 @@ fn linear_combination<'a>(coefficients: &[f32], rows: impl Fn(usize) -> &'a [f32
 type MatrixKernel = fn(&[f32], usize, &mut [f32], usize, usize);
 
 /// The transform matrices of F(m×m, r×r) on 6×6 tiles.
-pub struct Transform {
+pub(super) struct Transform {
     /// Output tile side.
     pub m: usize,
     /// Kernel side.
@@ -422,7 +422,7 @@ impl Transform {
 }
 
 /// The tile grid of a block of images (see [`Transform::grid`]).
-pub struct Grid {
+pub(super) struct Grid {
     h: usize,
     w: usize,
     nty: usize,
@@ -451,7 +451,7 @@ impl Grid {
 /// The transformed kernels of one layer as a block's products read them: `u`
 /// (`[36][cout][in_ch]`) and the first channel `c0` of the block's planes in it.
 #[derive(Clone, Copy)]
-pub struct Kernels<'a> {
+pub(super) struct Kernels<'a> {
     /// `[36][cout][in_ch]`.
     pub u: &'a [f32],
     /// Output channels.
@@ -464,7 +464,7 @@ pub struct Kernels<'a> {
 
 /// One input-gradient target of a block: the planes of channels `channel .. channel + count`
 /// of `u`, written (added) at plane `first` of each image of `dst` (`per_image` values apart).
-pub struct InputGradient<'a> {
+pub(super) struct InputGradient<'a> {
     /// First channel in the transformed kernels.
     pub channel: usize,
     /// Channels.
@@ -500,7 +500,13 @@ fn channels(planes: &[Vec<(&[f32], usize)>]) -> usize {
 
 /// The Winograd convolution of a block of images: adds to `out` (`[g, cout, h, w]`, holding
 /// the bias already) the convolution of each image's `planes` with the kernels `k`.
-pub fn forward_block(t: &Transform, planes: &[Vec<(&[f32], usize)>], hw: (usize, usize), k: Kernels, out: &mut [f32]) {
+pub(super) fn forward_block(
+    t: &Transform,
+    planes: &[Vec<(&[f32], usize)>],
+    hw: (usize, usize),
+    k: Kernels,
+    out: &mut [f32],
+) {
     let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
     let tiles = grid.tiles();
     with_scratch(TT * channels * tiles, |v| {
@@ -519,7 +525,7 @@ pub fn forward_block(t: &Transform, planes: &[Vec<(&[f32], usize)>], hw: (usize,
 /// (`[g, cout, h, w]`): writes the kernels' gradient `[36][cout][in_ch]` into `du` (the
 /// block's channels; the others are left as they are) and adds the input gradients to
 /// `targets`.
-pub fn backward_block(
+pub(super) fn backward_block(
     t: &Transform,
     planes: &[Vec<(&[f32], usize)>],
     hw: (usize, usize),
@@ -595,7 +601,7 @@ pub fn choice() -> Choice {
 
 /// The transform a k×k convolution of `channels` input planes (those read from tensors;
 /// constant planes need none) to `cout` outputs on `h×w` images takes, or `None` for im2col.
-pub fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: usize) -> Option<&'static Transform> {
+pub(super) fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: usize) -> Option<&'static Transform> {
     let take = match choice() {
         Choice::Off => false,
         Choice::Always => true,
@@ -614,7 +620,7 @@ pub fn measured_faster(_k: usize, (h, w): (usize, usize), channels: usize, cout:
 }
 
 /// The transform for a k×k kernel: F(4×4, 3×3) for k = 3, F(2×2, 5×5) for k = 5, none else.
-pub fn for_kernel(k: usize) -> Option<&'static Transform> {
+pub(super) fn for_kernel(k: usize) -> Option<&'static Transform> {
     static F43: OnceLock<Transform> = OnceLock::new();
     static F25: OnceLock<Transform> = OnceLock::new();
     match k {
