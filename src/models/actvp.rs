@@ -71,6 +71,16 @@ impl Actvp {
         };
         Ok(Actvp { info, convlstm1, convlstm2, conv1, conv2, varmap: p.into_varmap() })
     }
+
+    /// The layers bound for one forward pass in `mode`.
+    fn cell(&self, mode: Mode) -> Result<ActvpCell> {
+        Ok(ActvpCell {
+            convlstm1: self.convlstm1.bind(mode)?,
+            convlstm2: self.convlstm2.bind(mode)?,
+            conv1: self.conv1.bind(mode)?,
+            conv2: self.conv2.as_ref().map(|c| c.bind(mode)).transpose()?,
+        })
+    }
 }
 
 /// ACTVP's layers bound for one forward pass.
@@ -89,15 +99,21 @@ impl RecurrentCell for ActvpCell {
     }
 
     fn step(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
-        let s1 = self.convlstm1.step(&[Channels::All(x)], &s.0)?;
-        let tile = Tensor::cat(&[state_pose, action], 1)?;
-        let s2 = self.convlstm2.step(&[Channels::Constant(&tile), Channels::Hidden(&s1)], &s.1)?;
+        let (s1, s2) = self.advance(x, action, state_pose, s)?;
         let y1 = self.conv1.forward(&[Channels::Hidden(&s2), Channels::All(x)])?;
         let y = match &self.conv2 {
             Some(conv2) => conv2.forward(&[Channels::All(&y1)])?,
             None => y1,
         };
         Ok((y, (s1, s2)))
+    }
+
+    /// The two ConvLSTMs; the output convolutions only in [`RecurrentCell::step`].
+    fn advance(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<Self::State> {
+        let s1 = self.convlstm1.step(&[Channels::All(x)], &s.0)?;
+        let tile = Tensor::cat(&[state_pose, action], 1)?;
+        let s2 = self.convlstm2.step(&[Channels::Constant(&tile), Channels::Hidden(&s1)], &s.1)?;
+        Ok((s1, s2))
     }
 }
 
@@ -107,13 +123,7 @@ impl Model for Actvp {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<Tensor> {
-        let cell = ActvpCell {
-            convlstm1: self.convlstm1.bind(mode)?,
-            convlstm2: self.convlstm2.bind(mode)?,
-            conv1: self.conv1.bind(mode)?,
-            conv2: self.conv2.as_ref().map(|c| c.bind(mode)).transpose()?,
-        };
-        rollout(&cell, batch)
+        rollout(&self.cell(mode)?, batch)
     }
 
     fn varmap(&self) -> Option<&VarMap> {
@@ -135,5 +145,22 @@ impl Model for Actvp {
              train it with conventions: authors to run it in their code, or export with --conventions harness"
         );
         Ok(named)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Actvp;
+    use crate::models::model::{Conventions, ModelConfig};
+    use crate::nn::rollout::checks::{assert_advance_is_step, batch};
+    use crate::nn::Mode;
+
+    #[test]
+    fn context_steps_without_the_output_convolutions_change_nothing() {
+        for conventions in [Conventions::Harness, Conventions::Authors] {
+            let model = Actvp::new(&ModelConfig { conventions, ..ModelConfig::study() }).unwrap();
+            let batch = batch(2, &[3, 8, 8], 6, 1);
+            assert_advance_is_step(&model.cell(Mode::Train).unwrap(), &batch, Some(&model.varmap));
+        }
     }
 }

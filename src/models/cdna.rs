@@ -523,16 +523,7 @@ impl Cdna {
     fn run(&self, batch: &Batch, mode: Mode) -> Result<(Tensor, Vec<Tensor>)> {
         let fc = self.state_pred.bind(mode)?;
         let states = self.states(batch, &fc)?;
-        let cell = CdnaCell {
-            model: self,
-            mode,
-            lstms: self.lstms.iter().map(|l| l.bind(mode)).collect::<Result<_>>()?,
-            conv4: self.conv4.bind(mode)?,
-            convt4: self.convt4.bind(mode)?,
-            convt7: self.convt7.bind(mode)?,
-            cdna_params: self.cdna_params.bind(mode)?,
-            states: &states,
-        };
+        let cell = self.cell(mode, &states)?;
         let frames = match mode {
             Mode::Train if self.schedsamp_k > 0.0 => {
                 let masks = self.truth_masks(batch.len(), batch.horizon, batch.frames.device())?;
@@ -541,6 +532,20 @@ impl Cdna {
             _ => rollout(&cell, batch)?,
         };
         Ok((frames, states))
+    }
+
+    /// The image layers bound for one rollout in `mode`, with the state chain `states`.
+    fn cell<'a>(&'a self, mode: Mode, states: &'a [Tensor]) -> Result<CdnaCell<'a>> {
+        Ok(CdnaCell {
+            model: self,
+            mode,
+            lstms: self.lstms.iter().map(|l| l.bind(mode)).collect::<Result<_>>()?,
+            conv4: self.conv4.bind(mode)?,
+            convt4: self.convt4.bind(mode)?,
+            convt7: self.convt7.bind(mode)?,
+            cdna_params: self.cdna_params.bind(mode)?,
+            states,
+        })
     }
 
     /// The predicted states s_c .. s_{c+h-1} `[B, h, P]` of a chain from [`Cdna::run`].
@@ -624,23 +629,23 @@ impl CdnaCell<'_> {
         let h = next.h()?.expect("a ConvLSTM step gives a non-zero state");
         Ok((self.model.norms[i + 1].forward(&h, self.mode)?, next))
     }
-}
 
-impl RecurrentCell for CdnaCell<'_> {
-    /// The seven ConvLSTM states and the step index (into the state chain).
-    type State = (Vec<ConvLstmState>, usize);
-
-    fn zero_state(&self, _batch: usize) -> Result<Self::State> {
-        Ok((vec![ConvLstmState::zero(); LSTM_SIZE.len()], 0))
+    /// The input frame in the model's orientation (rotated under the authors' conventions).
+    fn oriented(&self, x: &Tensor) -> Result<Tensor> {
+        match self.model.conventions {
+            Conventions::Authors => to_authors_frame(x),
+            Conventions::Harness => Ok(x.clone()),
+        }
     }
 
-    fn step(&self, x: &Tensor, action: &Tensor, _state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
+    /// One step's recurrent part on `x` (in the model's orientation): the encoder's first
+    /// output, the normalised h of ConvLSTMs 5 and 7 and the new state.
+    fn recur(&self, x: &Tensor, action: &Tensor, s: (Vec<ConvLstmState>, usize)) -> Result<Recurrence> {
         let (m, mode) = (self.model, self.mode);
         let authors = m.conventions == Conventions::Authors;
-        let x = if authors { to_authors_frame(x)? } else { x.clone() };
         let (st, i) = s;
         let state_action = Tensor::cat(&[action, &self.states[i]], 1)?;
-        let enc0 = m.norms[0].forward(&m.down(&m.enc0, &x, 5, mode)?, mode)?.relu()?;
+        let enc0 = m.norms[0].forward(&m.down(&m.enc0, x, 5, mode)?, mode)?.relu()?;
         let (hidden1, s1) = self.lstm(0, &enc0, &st[0])?;
         let (hidden2, s2) = self.lstm(1, &hidden1, &st[1])?;
         let enc1 = m.down(&m.conv2, &hidden2, 3, mode)?.relu()?;
@@ -660,6 +665,31 @@ impl RecurrentCell for CdnaCell<'_> {
         let (hidden6, s6) = self.lstm(5, &enc4, &st[5])?;
         let enc5 = m.up(&m.convt2, &Tensor::cat(&[&hidden6, &enc1], 1)?, mode)?.relu()?;
         let (hidden7, s7) = self.lstm(6, &enc5, &st[6])?;
+        Ok(Recurrence { enc0, hidden5, hidden7, state: (vec![s1, s2, s3, s4, s5, s6, s7], i + 1) })
+    }
+}
+
+/// What [`CdnaCell::recur`] gives the rest of a step.
+struct Recurrence {
+    enc0: Tensor,
+    hidden5: Tensor,
+    hidden7: Tensor,
+    state: (Vec<ConvLstmState>, usize),
+}
+
+impl RecurrentCell for CdnaCell<'_> {
+    /// The seven ConvLSTM states and the step index (into the state chain).
+    type State = (Vec<ConvLstmState>, usize);
+
+    fn zero_state(&self, _batch: usize) -> Result<Self::State> {
+        Ok((vec![ConvLstmState::zero(); LSTM_SIZE.len()], 0))
+    }
+
+    fn step(&self, x: &Tensor, action: &Tensor, _state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
+        let (m, mode) = (self.model, self.mode);
+        let authors = m.conventions == Conventions::Authors;
+        let x = self.oriented(x)?;
+        let Recurrence { enc0, hidden5, hidden7, state } = self.recur(&x, action, s)?;
         let enc6 = m.up(&m.convt3, &Tensor::cat(&[&hidden7, &enc0], 1)?, mode)?;
         let enc6 = m.norms[8].forward(&enc6, mode)?.relu()?;
         let generated = candle_nn::ops::sigmoid(&self.convt4.forward_relu(&[Channels::All(&enc6)])?)?;
@@ -683,7 +713,13 @@ impl RecurrentCell for CdnaCell<'_> {
         };
         debug_assert_eq!(y.dims()[0], b);
         let y = if authors { from_authors_frame(&y)? } else { y };
-        Ok((y, (vec![s1, s2, s3, s4, s5, s6, s7], i + 1)))
+        Ok((y, state))
+    }
+
+    /// The encoder, the seven ConvLSTMs and the decoder up to ConvLSTM 7; the image, the
+    /// kernels and the masks only in [`RecurrentCell::step`].
+    fn advance(&self, x: &Tensor, action: &Tensor, _state_pose: &Tensor, s: Self::State) -> Result<Self::State> {
+        Ok(self.recur(&self.oriented(x)?, action, s)?.state)
     }
 }
 
@@ -738,7 +774,10 @@ impl Model for Cdna {
 
 #[cfg(test)]
 mod tests {
-    use super::softmax_channels;
+    use super::{softmax_channels, Cdna};
+    use crate::models::model::{Conventions, ModelConfig};
+    use crate::nn::rollout::checks::{assert_advance_is_step, batch};
+    use crate::nn::Mode;
     use crate::ops::composite::composite;
     use candle_core::{Device, Tensor, Var};
 
@@ -769,6 +808,18 @@ mod tests {
         for v in [&cand, &logits] {
             let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
             assert!(max_diff(a, b) < 1e-5, "gradient differs by {}", max_diff(a, b));
+        }
+    }
+
+    #[test]
+    fn context_steps_without_the_image_and_masks_change_nothing() {
+        for conventions in [Conventions::Harness, Conventions::Authors] {
+            let mut options = serde_yaml_ng::Mapping::new();
+            options.insert("image_size".into(), 8.into());
+            let model = Cdna::new(&ModelConfig { conventions, options, ..ModelConfig::study() }).unwrap();
+            let batch = batch(2, &[3, 8, 8], 6, 3);
+            let states = model.states(&batch, &model.state_pred.bind(Mode::Train).unwrap()).unwrap();
+            assert_advance_is_step(&model.cell(Mode::Train, &states).unwrap(), &batch, Some(&model.varmap));
         }
     }
 

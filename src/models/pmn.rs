@@ -125,6 +125,20 @@ impl Pmn {
             varmap: p.into_varmap(),
         })
     }
+
+    /// The layers bound for one forward pass in `mode`.
+    fn cell(&self, mode: Mode) -> Result<PmnCell> {
+        Ok(PmnCell {
+            variant: self.variant,
+            conv1: self.conv1.bind(mode)?,
+            conv2: self.conv2.bind(mode)?,
+            convlstm1: self.convlstm1.bind(mode)?,
+            convlstm2: self.convlstm2.bind(mode)?,
+            upconv1: self.upconv1.bind(mode)?,
+            upconv2: self.upconv2.bind(mode)?,
+            outconv: self.outconv.bind(mode)?,
+        })
+    }
 }
 
 /// A PMN-family model's layers bound for one forward pass.
@@ -147,6 +161,30 @@ impl RecurrentCell for PmnCell {
     }
 
     fn step(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<(Tensor, Self::State)> {
+        let (out1, s1, s2) = self.encode(x, action, state_pose, s)?;
+        let out3 = upsample_nearest2(&self.upconv1.forward_relu(&[Channels::Hidden(&s2)])?)?;
+        let out4 = upsample_nearest2(&self.upconv2.forward_relu(&[Channels::All(&out1), Channels::All(&out3)])?)?;
+        let motion = self.outconv.forward(&[Channels::All(&out4)])?.tanh()?;
+        let y = if self.variant.adds_input() { (motion + x)? } else { motion };
+        Ok((y, (s1, s2)))
+    }
+
+    /// The encoder and the ConvLSTMs; the decoder only in [`RecurrentCell::step`].
+    fn advance(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: Self::State) -> Result<Self::State> {
+        let (_, s1, s2) = self.encode(x, action, state_pose, s)?;
+        Ok((s1, s2))
+    }
+}
+
+impl PmnCell {
+    /// The first convolution's pooled output (the decoder's skip) and the new states.
+    fn encode(
+        &self,
+        x: &Tensor,
+        action: &Tensor,
+        state_pose: &Tensor,
+        s: (ConvLstmState, ConvLstmState),
+    ) -> Result<(Tensor, ConvLstmState, ConvLstmState)> {
         let out1 = max_pool2(&self.conv1.forward_relu(&[Channels::All(x)])?)?;
         let out2 = max_pool2(&self.conv2.forward_relu(&[Channels::All(&out1)])?)?;
         let s1 = self.convlstm1.step(&[Channels::All(&out2)], &s.0)?;
@@ -156,11 +194,7 @@ impl RecurrentCell for PmnCell {
         } else {
             self.convlstm2.step(&[Channels::Hidden(&s1)], &s.1)?
         };
-        let out3 = upsample_nearest2(&self.upconv1.forward_relu(&[Channels::Hidden(&s2)])?)?;
-        let out4 = upsample_nearest2(&self.upconv2.forward_relu(&[Channels::All(&out1), Channels::All(&out3)])?)?;
-        let motion = self.outconv.forward(&[Channels::All(&out4)])?.tanh()?;
-        let y = if self.variant.adds_input() { (motion + x)? } else { motion };
-        Ok((y, (s1, s2)))
+        Ok((out1, s1, s2))
     }
 }
 
@@ -178,17 +212,7 @@ impl Model for Pmn {
                 );
             }
         }
-        let cell = PmnCell {
-            variant: self.variant,
-            conv1: self.conv1.bind(mode)?,
-            conv2: self.conv2.bind(mode)?,
-            convlstm1: self.convlstm1.bind(mode)?,
-            convlstm2: self.convlstm2.bind(mode)?,
-            upconv1: self.upconv1.bind(mode)?,
-            upconv2: self.upconv2.bind(mode)?,
-            outconv: self.outconv.bind(mode)?,
-        };
-        rollout(&cell, batch)
+        rollout(&self.cell(mode)?, batch)
     }
 
     fn varmap(&self) -> Option<&VarMap> {
@@ -212,5 +236,22 @@ impl Model for Pmn {
         .into_iter()
         .map(|(n, s)| (n.to_string(), s))
         .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Pmn, PmnVariant};
+    use crate::models::model::ModelConfig;
+    use crate::nn::rollout::checks::{assert_advance_is_step, batch};
+    use crate::nn::Mode;
+
+    #[test]
+    fn context_steps_without_the_decoder_change_nothing() {
+        for variant in [PmnVariant::Pmn, PmnVariant::PmnAc, PmnVariant::PmnAcNa] {
+            let model = Pmn::new(&ModelConfig::study(), variant).unwrap();
+            let batch = batch(2, &[3, 8, 8], 6, 2);
+            assert_advance_is_step(&model.cell(Mode::Train).unwrap(), &batch, Some(&model.varmap));
+        }
     }
 }

@@ -672,7 +672,12 @@ impl Svg {
 
     /// The closed-loop rollout of `batch` with the noise `eps` `[c+h−1, B, z]`.
     fn rollout_with(&self, batch: &Batch, mode: Mode, eps: &Tensor) -> Result<Tensor> {
-        let cell = SvgCell {
+        rollout(&self.cell(mode, eps)?, batch)
+    }
+
+    /// The layers bound for one closed-loop rollout in `mode` with the noise `eps`.
+    fn cell(&self, mode: Mode, eps: &Tensor) -> Result<SvgCell<'_>> {
+        Ok(SvgCell {
             model: self,
             fp: self.frame_predictor.bind(mode)?,
             out: self.predictor_out.bind(mode)?,
@@ -680,8 +685,7 @@ impl Svg {
             eps: eps.clone(),
             stats: self.stats(mode),
             mode,
-        };
-        rollout(&cell, batch)
+        })
     }
 }
 
@@ -733,6 +737,31 @@ impl RecurrentCell for SvgCell<'_> {
     }
 
     fn step(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: SvgState) -> Result<(Tensor, SvgState)> {
+        let (enc, h, next) = self.recur(x, action, state_pose, s)?;
+        let y = self.model.decoder.forward(&self.out.forward(&h)?.tanh()?, &enc.skips, self.stats, self.mode)?;
+        Ok((y, next))
+    }
+
+    /// The encoder and the recurrent stacks; the decoder only in [`RecurrentCell::step`],
+    /// unless its batch norms update their running statistics (a rollout in training mode),
+    /// which every step's decoder call moves.
+    fn advance(&self, x: &Tensor, action: &Tensor, state_pose: &Tensor, s: SvgState) -> Result<SvgState> {
+        if matches!(self.stats, BatchStats::Batch) {
+            return Ok(self.step(x, action, state_pose, s)?.1);
+        }
+        Ok(self.recur(x, action, state_pose, s)?.2)
+    }
+}
+
+impl SvgCell<'_> {
+    /// The encoding of `x`, the frame predictor's output h and the new state.
+    fn recur(
+        &self,
+        x: &Tensor,
+        action: &Tensor,
+        state_pose: &Tensor,
+        s: SvgState,
+    ) -> Result<(Encoded, Tensor, SvgState)> {
         let enc = self.model.encoder.forward(x, self.stats, self.mode)?;
         let (mu_p, logvar_p, prior) = self.prior.step(&enc.g, &s.prior)?;
         let z = reparameterise(&mu_p, &logvar_p, &self.eps.get(s.step)?)?;
@@ -741,8 +770,7 @@ impl RecurrentCell for SvgCell<'_> {
             ActionPose::Current => s.pose.as_ref().unwrap_or(state_pose),
         };
         let (h, fp) = self.fp.step(&Tensor::cat(&[&enc.g, &z, state_pose, a], 1)?, &s.fp)?;
-        let y = self.model.decoder.forward(&self.out.forward(&h)?.tanh()?, &enc.skips, self.stats, self.mode)?;
-        Ok((y, SvgState { fp, prior, step: s.step + 1, pose: Some(action.clone()) }))
+        Ok((enc, h, SvgState { fp, prior, step: s.step + 1, pose: Some(action.clone()) }))
     }
 }
 
@@ -785,5 +813,29 @@ impl Model for Svg {
         let target = batch.frames.narrow(1, 1, t - 1)?;
         let recon = (crate::nn::loss::horizon_loss(kind, &pred, &target)? * (t - 1) as f64)?;
         recon + (kl * (BETA / batch.len() as f64))?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Svg;
+    use crate::models::model::{Conventions, ModelConfig};
+    use crate::nn::rollout::checks::{assert_advance_is_step, batch};
+    use crate::nn::Mode;
+
+    #[test]
+    fn context_steps_without_the_decoder_change_nothing() {
+        for conventions in [Conventions::Harness, Conventions::Authors] {
+            let mut options = serde_yaml_ng::Mapping::new();
+            for (key, value) in [("nf", 4), ("g_dim", 8), ("z_dim", 2), ("rnn_size", 8)] {
+                options.insert(key.into(), value.into());
+            }
+            let model = Svg::new(&ModelConfig { conventions, options, ..ModelConfig::study() }).unwrap();
+            let batch = batch(2, &[3, 32, 32], 6, 4);
+            let eps = model.eval_noise(&batch, 4, 0).unwrap();
+            // Evaluation: the decoder's batch norms use this batch's statistics without
+            // updating the running ones, so the context steps skip the decoder.
+            assert_advance_is_step(&model.cell(Mode::Eval, &eps).unwrap(), &batch, None);
+        }
     }
 }
