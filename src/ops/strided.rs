@@ -115,11 +115,12 @@ impl Geometry {
     /// `start` counted from the image's first plane.
     fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize, usize, usize)) {
         let (k, s, p) = (self.k, self.stride, self.pad);
+        // The valid ranges depend on the tap only, not on the channel.
+        let rows: Vec<(usize, usize)> = (0..k).map(|ky| self.valid(ky, self.hs, self.hl)).collect();
+        let cols: Vec<(usize, usize)> = (0..k).map(|kx| self.valid(kx, self.ws, self.wl)).collect();
         for c in 0..self.cl {
-            for ky in 0..k {
-                let (ilo, ihi) = self.valid(ky, self.hs, self.hl);
-                for kx in 0..k {
-                    let (jlo, jhi) = self.valid(kx, self.ws, self.wl);
+            for (ky, &(ilo, ihi)) in rows.iter().enumerate() {
+                for (kx, &(jlo, jhi)) in cols.iter().enumerate() {
                     let row = (c * k + ky) * k + kx;
                     if jlo == jhi {
                         continue;
@@ -371,10 +372,11 @@ impl CustomOp3 for StridedOp {
             (cpu_f32(s1, l1, "strided conv")?, cpu_f32(s2, l2, "strided conv")?, cpu_f32(s3, l3, "strided conv")?);
         let mut y = self.apply(wm, x, false);
         let po = self.sides().1 .1.max(1);
-        let co = bias.len();
-        y.par_chunks_mut(po).enumerate().for_each(|(i, plane)| {
-            let b = bias[i % co];
-            plane.iter_mut().for_each(|v| *v += b);
+        // One task per output image: planes can be as small as one pixel.
+        y.par_chunks_mut(po * bias.len()).for_each(|image| {
+            for (plane, &b) in image.chunks_mut(po).zip(bias) {
+                plane.iter_mut().for_each(|v| *v += b);
+            }
         });
         Ok((CpuStorage::F32(y), self.out_shape()))
     }
