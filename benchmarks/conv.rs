@@ -8,7 +8,7 @@
 //!   bias), at ACTVP's two largest shapes with batch 32 on 32×32 images: ConvLSTM2's
 //!   48 → 96 channels 3×3, and conv1's 27 → 24 channels 5×5; tactile-bench's `conv2d_same`
 //!   against candle's `conv2d` (+ bias).
-//! - `actvp`, `pmn`: one training step (forward, backward, Adam) on a batch of 32 windows of
+//! - `actvp`, `pmn`, `pmn_ac`, `pmn_ac_na`: one training step (forward, backward, Adam) on a batch of 32 windows of
 //!   20 frames 32×32×3 (10 context + 10 predicted), and inference at batch 1 and 32.
 
 use candle_core::{Device, Tensor, Var};
@@ -92,5 +92,13 @@ fn pmn(c: &mut Criterion) {
     model_steps(c, "pmn");
 }
 
-criterion_group!(benches, conv, actvp, pmn);
+fn pmn_ac(c: &mut Criterion) {
+    model_steps(c, "pmn_ac");
+}
+
+fn pmn_ac_na(c: &mut Criterion) {
+    model_steps(c, "pmn_ac_na");
+}
+
+criterion_group!(benches, conv, actvp, pmn, pmn_ac, pmn_ac_na);
 criterion_main!(benches);

@@ -6,7 +6,8 @@
 # One Adam training step (lr 1e-3) on a batch of 32 windows of 20 frames 32x32x3 (10 context + 10
 # predicted), closed loop as the Rust training runs it (steps i >= 10 see the model's own previous
 # prediction, gradients flowing through it), L1 loss over the 10 predictions; the timed step is
-# what `cargo bench --bench conv` times as "pmn/train step b32". usage: pytorch_pmn_bench.py THREADS
+# what `cargo bench --bench conv` times as "pmn/train step b32" (and "pmn_ac/...", "pmn_ac_na/..."; PMN-AC-NA
+# is PMN-AC without the added input, output M). usage: pytorch_pmn_bench.py THREADS [STEPS]
 import time, sys, torch, torch.nn as nn, torch.nn.functional as F
 torch.manual_seed(0)
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 1
@@ -71,11 +72,11 @@ def bench_train(m, frames, poses, n, warm=2):
         ts.append(time.perf_counter() - t0)
     ts = sorted(ts[warm:]); return ts[len(ts)//2] * 1000, ts
 
-pmn, pmn_ac = PMN(), PMN(ac=True)
+pmn, pmn_ac, pmn_ac_na = PMN(), PMN(ac=True), PMN(ac=True, adds_input=False)
 print(f"torch {torch.__version__} threads={threads} PMN params={count(pmn)} PMN-AC params={count(pmn_ac)} "
-      f"(tactile-bench: 232547 and 246371)")
+      f"PMN-AC-NA params={count(pmn_ac_na)} (tactile-bench: 232547, 246371 and 246371)")
 frames = torch.rand(20, 32, 3, 32, 32); poses = torch.rand(20, 32, 6) * 2 - 1
 n = int(sys.argv[2]) if len(sys.argv) > 2 else 7
-for name, m in (("PMN", pmn), ("PMN-AC", pmn_ac)):
+for name, m in (("PMN", pmn), ("PMN-AC", pmn_ac), ("PMN-AC-NA", pmn_ac_na)):
     med, ts = bench_train(m, frames, poses, n)
     print(f"{name} train step b=32: {med:.1f} ms  (median of {n}; all: {' '.join(f'{t*1000:.0f}' for t in ts)})", flush=True)
