@@ -165,13 +165,8 @@ pub struct Provenance {
     pub alignment: Option<AlignmentDrop>,
     /// Whose conventions the model followed (`models[].conventions`): absent for the
     /// harness's own, `authors` for those of the study's code.
-    #[serde(default, skip_serializing_if = "is_harness")]
+    #[serde(default, skip_serializing_if = "Conventions::is_harness")]
     pub conventions: Conventions,
-}
-
-/// Whether `c` is the harness's conventions (left out of a record).
-fn is_harness(c: &Conventions) -> bool {
-    *c == Conventions::Harness
 }
 
 /// Frames the loader dropped to align the trials' streams (each cut to the shortest).

@@ -5,6 +5,7 @@ use crate::data::{Batch, Representation, WindowRef};
 use crate::nn::fast::FastRecurrent;
 use crate::nn::loss;
 use crate::nn::{Mode, ParamStore};
+pub use crate::spec::Conventions;
 use crate::spec::LossKind;
 use candle_core::{Device, Result, Tensor};
 use serde::de::DeserializeOwned;
@@ -104,17 +105,6 @@ pub enum AuthorsFormat {
     ChainerNpz,
 }
 
-/// Whose conventions a model follows: the harness's own (the default) or the study's authors' code, so that their trained weights give their predictions (docs/checkpoints.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Conventions {
-    #[default]
-    /// The harness's conventions.
-    Harness,
-    /// The authors' code's conventions.
-    Authors,
-}
-
 /// Everything a constructor needs to build a model for one cell.
 #[derive(Debug, Clone)]
 pub struct ModelConfig {
@@ -177,15 +167,6 @@ pub fn mirror_kernels(named: Vec<(String, Tensor)>) -> Result<Vec<(String, Tenso
             Ok((name, t))
         })
         .collect()
-}
-
-impl From<crate::spec::ModelConventions> for Conventions {
-    fn from(c: crate::spec::ModelConventions) -> Self {
-        match c {
-            crate::spec::ModelConventions::Harness => Conventions::Harness,
-            crate::spec::ModelConventions::Authors => Conventions::Authors,
-        }
-    }
 }
 
 /// Reads a model's `options` mapping into `T` (use `#[serde(deny_unknown_fields)]` on `T`

@@ -126,7 +126,7 @@ fn provenance(study: &Study, c: &Cell, weights: Option<&Path>) -> Provenance {
         machine: Machine { device: study.plan.device_label.map(str::to_string), ..Machine::current() },
         created_unix: SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         alignment: record::AlignmentDrop::of(ds, spec.data.max_misalignment),
-        conventions: c.model.conventions.into(),
+        conventions: c.model.conventions,
     }
 }
 

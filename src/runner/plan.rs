@@ -97,7 +97,7 @@ impl<'a> Cell<'a> {
             seed: self.id.seed,
             device,
             options: self.model.options.clone(),
-            conventions: self.model.conventions.into(),
+            conventions: self.model.conventions,
         }
     }
 

@@ -443,17 +443,20 @@ pub struct ModelSpec {
     /// Whose conventions the model follows: `harness` (the default) or `authors`, those of the
     /// study's code (its image orientation, its ACTVP class, SVG's test-time batch norm), so
     /// that the authors' trained weights give their predictions (docs/checkpoints.md).
-    #[serde(default, skip_serializing_if = "ModelConventions::is_harness")]
-    pub conventions: ModelConventions,
+    #[serde(default, skip_serializing_if = "Conventions::is_harness")]
+    pub conventions: Conventions,
     /// Model-specific options, passed to its constructor.
     #[serde(default, skip_serializing_if = "serde_yaml_ng::Mapping::is_empty")]
     pub options: serde_yaml_ng::Mapping,
 }
 
-/// Whose conventions a model entry follows (`models[].conventions`).
+/// Whose conventions a model follows (`models[].conventions`): the harness's own (the
+/// default) or the study's authors' code, so that their trained weights give their
+/// predictions (docs/checkpoints.md). Models read it from their `ModelConfig`; records keep
+/// it in their provenance.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
-pub enum ModelConventions {
+pub enum Conventions {
     /// The harness's own.
     #[default]
     Harness,
@@ -461,10 +464,10 @@ pub enum ModelConventions {
     Authors,
 }
 
-impl ModelConventions {
-    /// Whether these are the harness's (the default, left out of a written spec).
+impl Conventions {
+    /// Whether these are the harness's (the default, left out of a written spec or record).
     pub fn is_harness(&self) -> bool {
-        *self == ModelConventions::Harness
+        *self == Conventions::Harness
     }
 }
 

@@ -70,7 +70,7 @@ impl TrainedCell {
             seed: record.cell.seed,
             device: Device::Cpu,
             options: model_spec.options.clone(),
-            conventions: model_spec.conventions.into(),
+            conventions: model_spec.conventions,
         };
         let built = registry.build(&model_spec.name, &cfg)?;
         let stem = record.cell.stem();
