@@ -17,12 +17,15 @@
 //! multiply per chunk, its columns the chunk's pixels), chunks in parallel with rayon. The
 //! weight and bias gradients are summed in a fixed order that depends only on the batch and
 //! the layer's sizes (fixed groups of consecutive images, each summed in image order, then the
-//! groups in order), never on the thread count.
+//! groups in order), never on the thread count. A layer that is a fully connected map (a
+//! one-pixel small side, such as DCGAN's 4×4 bottleneck) is instead one product over the whole
+//! batch, split over output blocks.
 
-use super::gemm::{gemm_into, sum_blocks_in_order, with_scratch, Mat};
+use super::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
 use super::path;
 use super::storage::{cpu_f32, values};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
 use rayon::prelude::*;
 
 /// The size arguments of a convolution.
@@ -241,6 +244,13 @@ impl Geometry {
         });
     }
 
+    /// Whether the layer is a fully connected map: a one-pixel small side whose one patch is
+    /// the whole large-side image, unpadded (SVG's encoder c4 and decoder upc1). Then
+    /// im2col(L) is the large-side images as columns, and the batch is one matrix product.
+    fn is_dense(&self) -> bool {
+        (self.hs, self.ws, self.pad) == (1, 1, 0) && (self.hl, self.wl) == (self.k, self.k)
+    }
+
     /// Images per patch matrix: as many as fit [`CHUNK_BUDGET`], at most `limit`.
     fn images_per_matrix(&self, limit: usize) -> usize {
         (CHUNK_BUDGET / (self.patch() * self.ps()).max(1)).clamp(1, limit.max(1))
@@ -285,9 +295,13 @@ impl StridedOp {
     /// up for a transposed one) or its adjoint to every image of `x` (`[batch, ...]`).
     fn apply(&self, wm: &[f32], x: &[f32], adjoint: bool) -> Vec<f32> {
         let ((ci, pi), (co, po)) = if adjoint { (self.sides().1, self.sides().0) } else { self.sides() };
-        let g = self.chunk();
         let mut out = vec![0f32; self.batch * co * po];
         let up = self.transposed != adjoint;
+        if self.geo.is_dense() {
+            self.dense_apply(wm, x, up, &mut out);
+            return out;
+        }
+        let g = self.chunk();
         out.par_chunks_mut((g * co * po).max(1)).zip(x.par_chunks((g * ci * pi).max(1))).for_each(|(o, xi)| {
             let n = xi.len() / (ci * pi).max(1);
             if up {
@@ -299,10 +313,45 @@ impl StridedOp {
         out
     }
 
+    /// [`StridedOp::apply`] of a dense layer ([`Geometry::is_dense`]): with the small side S
+    /// `[batch, cs]` and the large side L `[batch, cl·k·k]` as matrices, `up` is L = S · Wm and
+    /// down is S = L · Wmᵀ, one product over the batch split over output blocks by gemm.
+    fn dense_apply(&self, wm: &[f32], x: &[f32], up: bool, out: &mut [f32]) {
+        let (b, cs, patch) = (self.batch, self.geo.cs, self.geo.patch());
+        let par = Parallelism::Rayon(0);
+        if up {
+            let (lhs, rhs) = (Mat { data: x, rs: cs, cs: 1 }, Mat { data: wm, rs: patch, cs: 1 });
+            gemm_with(b, patch, cs, out, patch, false, lhs, rhs, par);
+        } else {
+            let (lhs, rhs) = (Mat { data: x, rs: patch, cs: 1 }, Mat { data: wm, rs: 1, cs: patch });
+            gemm_with(b, cs, patch, out, cs, false, lhs, rhs, par);
+        }
+    }
+
+    /// [`StridedOp::param_grads`] of a dense layer: the kernel-matrix gradient Sᵀ · L, one
+    /// product over the whole batch split over output blocks by gemm, and the bias gradient
+    /// summed in image order.
+    fn dense_param_grads(&self, x: &[f32], dy: &[f32]) -> Vec<f32> {
+        let (cs, patch) = (self.geo.cs, self.geo.patch());
+        let (s, l) = if self.transposed { (x, dy) } else { (dy, x) };
+        let (co, po) = self.sides().1;
+        let mut all = vec![0f32; cs * patch + co];
+        let (dw, db) = all.split_at_mut(cs * patch);
+        let (lhs, rhs) = (Mat { data: s, rs: 1, cs }, Mat { data: l, rs: patch, cs: 1 });
+        gemm_with(cs, patch, self.batch, dw, patch, false, lhs, rhs, Parallelism::Rayon(0));
+        for (plane, d) in dy.chunks(po.max(1)).zip((0..co).cycle()) {
+            db[d] += plane.iter().sum::<f32>();
+        }
+        all
+    }
+
     /// The kernel-matrix and bias gradients `[cs·cl·k·k + out]` from the input `x` and the
     /// output gradient `dy`, summed over fixed groups of consecutive images in image order,
     /// then over the groups in order.
     fn param_grads(&self, x: &[f32], dy: &[f32]) -> Vec<f32> {
+        if self.geo.is_dense() {
+            return self.dense_param_grads(x, dy);
+        }
         let geo = self.geo;
         let ((ci, pi), (co, po)) = self.sides();
         let wlen = geo.cs * geo.patch();
