@@ -19,7 +19,9 @@
 //! the layer's sizes (fixed groups of consecutive images, each summed in image order, then the
 //! groups in order), never on the thread count. A layer that is a fully connected map (a
 //! one-pixel small side, such as DCGAN's 4×4 bottleneck) is instead one product over the whole
-//! batch, split over output blocks.
+//! batch, split over output blocks. im2col and col2im go through zero-bordered copies of
+//! each channel plane, so that their inner loops are regular strided copies with no border
+//! tests (stride-2 rows four values at a time).
 
 use super::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
 use super::path;
@@ -104,68 +106,27 @@ impl Geometry {
         self.cl * self.k * self.k
     }
 
-    /// The small-side positions `[lo, hi)` (of `n`) whose large-side position
-    /// `i·stride + tap − pad` lies inside `0..size`.
-    fn valid(&self, tap: usize, n: usize, size: usize) -> (usize, usize) {
-        let lo = self.pad.saturating_sub(tap).div_ceil(self.stride).min(n);
-        let hi = (size + self.pad).saturating_sub(tap).div_ceil(self.stride).min(n);
-        (lo, hi.max(lo))
+    /// Writes the patch matrix of the `g` large-side images `l` (`[g, cl, hl·wl]`) into `cols`
+    /// (`[cl·k·k, g·hs·ws]`, image b's columns from b·hs·ws), zeros where it reads padding.
+    fn im2col(&self, l: &[f32], g: usize, cols: &mut [f32]) {
+        let (hp, wp) = self.padded();
+        // The slack lets the last plane's row gathers read past its end.
+        with_scratch(g * hp * wp + GATHER_SLACK, |planes| im2col_padded(self, l, g, planes, cols));
     }
 
-    /// Calls `f(row, i, jlo, jhi, start)` for every patch row `row` (channel, ky, kx) and
-    /// small-side image row `i` whose source row lies inside the image: small-side columns
-    /// `jlo..jhi` read the large-side plane values `start + t·stride` (t = 0..jhi − jlo),
-    /// `start` counted from the image's first plane.
-    fn for_each_tap(&self, mut f: impl FnMut(usize, usize, usize, usize, usize)) {
-        let (k, s, p) = (self.k, self.stride, self.pad);
-        // The valid ranges depend on the tap only, not on the channel.
-        let rows: Vec<(usize, usize)> = (0..k).map(|ky| self.valid(ky, self.hs, self.hl)).collect();
-        let cols: Vec<(usize, usize)> = (0..k).map(|kx| self.valid(kx, self.ws, self.wl)).collect();
-        for c in 0..self.cl {
-            for (ky, &(ilo, ihi)) in rows.iter().enumerate() {
-                for (kx, &(jlo, jhi)) in cols.iter().enumerate() {
-                    let row = (c * k + ky) * k + kx;
-                    if jlo == jhi {
-                        continue;
-                    }
-                    for i in ilo..ihi {
-                        let start = c * self.pl() + (i * s + ky - p) * self.wl + jlo * s + kx - p;
-                        f(row, i, jlo, jhi, start);
-                    }
-                }
-            }
-        }
+    /// The sides of a large-side plane with its padding: every tap of every small-side
+    /// position reads inside it.
+    fn padded(&self) -> (usize, usize) {
+        let side = |n: usize, size: usize| (size + 2 * self.pad).max((n - 1) * self.stride + self.k);
+        (side(self.hs, self.hl), side(self.ws, self.wl))
     }
 
-    /// Writes the patches of one large-side image `l` (`[cl, hl·wl]`) into columns
-    /// `col0..col0 + hs·ws` of `cols` (`[cl·k·k, ld]`).
-    fn im2col(&self, l: &[f32], cols: &mut [f32], ld: usize, col0: usize) {
-        let (ps, ws, s) = (self.ps(), self.ws, self.stride);
-        for row in 0..self.patch() {
-            cols[row * ld + col0..][..ps].fill(0.0);
-        }
-        self.for_each_tap(|row, i, jlo, jhi, start| {
-            let dst = &mut cols[row * ld + col0 + i * ws..][jlo..jhi];
-            if s == 1 {
-                dst.copy_from_slice(&l[start..start + dst.len()]);
-            } else {
-                dst.iter_mut().zip(l[start..].iter().step_by(s)).for_each(|(d, &v)| *d = v);
-            }
-        });
-    }
-
-    /// The adjoint of [`Geometry::im2col`]: adds columns `col0..col0 + hs·ws` of `cols` onto
-    /// the large-side image `l`.
-    fn col2im(&self, cols: &[f32], ld: usize, col0: usize, l: &mut [f32]) {
-        let (ws, s) = (self.ws, self.stride);
-        self.for_each_tap(|row, i, jlo, jhi, start| {
-            let src = &cols[row * ld + col0 + i * ws..][jlo..jhi];
-            if s == 1 {
-                l[start..start + src.len()].iter_mut().zip(src).for_each(|(d, &v)| *d += v);
-            } else {
-                l[start..].iter_mut().step_by(s).zip(src).for_each(|(d, &v)| *d += v);
-            }
-        });
+    /// The adjoint of [`Geometry::im2col`]: the `g` large-side images `l` (`[g, cl, hl·wl]`,
+    /// overwritten) whose values are the sums of the entries of `cols` (`[cl·k·k, g·hs·ws]`)
+    /// that im2col reads from them.
+    fn col2im(&self, cols: &[f32], g: usize, l: &mut [f32]) {
+        let (hp, wp) = self.padded();
+        with_scratch(g * hp * wp + GATHER_SLACK, |planes| col2im_padded(self, cols, g, planes, l));
     }
 
     /// Lays `g` small-side images (`[g, cs, ps]`) out as the matrix `[cs, g·ps]` into `dst`.
@@ -194,9 +155,7 @@ impl Geometry {
     fn down(&self, wm: &[f32], l: &[f32], g: usize, out: &mut [f32]) {
         let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
-            for b in 0..g {
-                self.im2col(&l[b * self.cl * self.pl()..][..self.cl * self.pl()], cols, n, b * ps);
-            }
+            self.im2col(l, g, cols);
             let (lhs, rhs) = (Mat { data: wm, rs: patch, cs: 1 }, Mat { data: cols, rs: n, cs: 1 });
             if g == 1 {
                 gemm_into(self.cs, n, patch, out, n, false, lhs, rhs);
@@ -216,27 +175,21 @@ impl Geometry {
     /// up: the large-side images `out` (`[g, cl, pl]`, overwritten) of the `g` small-side
     /// images `s`.
     fn up(&self, wm: &[f32], s: &[f32], g: usize, out: &mut [f32]) {
-        let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
+        let (patch, n) = (self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
             self.as_matrix(s, g, |sm| {
                 let lhs = Mat { data: wm, rs: 1, cs: patch };
                 gemm_into(patch, n, self.cs, cols, n, false, lhs, Mat { data: sm, rs: n, cs: 1 });
             });
-            out.fill(0.0);
-            let per = self.cl * self.pl();
-            for b in 0..g {
-                self.col2im(cols, n, b * ps, &mut out[b * per..][..per]);
-            }
+            self.col2im(cols, g, out);
         });
     }
 
     /// Adds G(s, l) = S · im2col(L)ᵀ of `g` image pairs to `dwm` (`[cs, cl·k·k]`).
     fn weight_grad(&self, s: &[f32], l: &[f32], g: usize, dwm: &mut [f32]) {
-        let (ps, patch, n) = (self.ps(), self.patch(), g * self.ps());
+        let (patch, n) = (self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
-            for b in 0..g {
-                self.im2col(&l[b * self.cl * self.pl()..][..self.cl * self.pl()], cols, n, b * ps);
-            }
+            self.im2col(l, g, cols);
             self.as_matrix(s, g, |sm| {
                 let (lhs, rhs) = (Mat { data: sm, rs: n, cs: 1 }, Mat { data: cols, rs: 1, cs: n });
                 gemm_into(self.cs, patch, n, dwm, patch, true, lhs, rhs);
@@ -498,27 +451,170 @@ fn run(x: &Tensor, weight: &Tensor, bias: &Tensor, shape: ConvShape, transposed:
     x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
+/// Values past the last padded plane that the last rows' gathers and scatters may touch
+/// (their stride-2 rows span 2·ws values from the tap's column).
+const GATHER_SLACK: usize = 16;
+
+crate::ops::fastmath::multiversion! {
+    /// [`Geometry::im2col`] of `g` images through `planes` (`g·hp·wp + GATHER_SLACK` values,
+    /// hp × wp from [`Geometry::padded`]): channel by channel, each image's plane is copied
+    /// into the middle of a zero-bordered plane, then each patch row is written from left to
+    /// right by regular strided gathers from those planes, with no border tests.
+    fn im2col_padded(geo: &Geometry, l: &[f32], g: usize, planes: &mut [f32], cols: &mut [f32]) => im2col_padded_kernel
+}
+
+#[inline(always)]
+fn im2col_padded_kernel(geo: &Geometry, l: &[f32], g: usize, planes: &mut [f32], cols: &mut [f32]) {
+    let (k, s, p, ws, pl) = (geo.k, geo.stride, geo.pad, geo.ws, geo.pl());
+    let (hp, wp) = geo.padded();
+    let (n, image) = (g * geo.ps(), geo.cl * pl);
+    planes.fill(0.0);
+    for c in 0..geo.cl {
+        for b in 0..g {
+            let (src, plane) = (&l[b * image + c * pl..][..pl], &mut planes[b * hp * wp..]);
+            for (y, row) in src.chunks_exact(geo.wl).enumerate() {
+                plane[(y + p) * wp + p..][..geo.wl].copy_from_slice(row);
+            }
+        }
+        for ky in 0..k {
+            for kx in 0..k {
+                let dst = &mut cols[((c * k + ky) * k + kx) * n..][..n];
+                for (r, d) in dst.chunks_exact_mut(ws).enumerate() {
+                    let (b, i) = (r / geo.hs, r % geo.hs);
+                    gather_row(&planes[b * hp * wp + (i * s + ky) * wp + kx..], d, s);
+                }
+            }
+        }
+    }
+}
+
+crate::ops::fastmath::multiversion! {
+    /// [`Geometry::col2im`] of `g` images through `planes` (as for [`im2col_padded`]):
+    /// channel by channel, each patch row is added onto zeroed padded planes by regular
+    /// strided scatters, in the order of the rows, then the planes' middles are copied out.
+    fn col2im_padded(geo: &Geometry, cols: &[f32], g: usize, planes: &mut [f32], l: &mut [f32]) => col2im_padded_kernel
+}
+
+#[inline(always)]
+fn col2im_padded_kernel(geo: &Geometry, cols: &[f32], g: usize, planes: &mut [f32], l: &mut [f32]) {
+    let (k, s, p, ws, pl) = (geo.k, geo.stride, geo.pad, geo.ws, geo.pl());
+    let (hp, wp) = geo.padded();
+    let (n, image) = (g * geo.ps(), geo.cl * pl);
+    for c in 0..geo.cl {
+        planes.fill(0.0);
+        for ky in 0..k {
+            for kx in 0..k {
+                let src = &cols[((c * k + ky) * k + kx) * n..][..n];
+                for (r, v) in src.chunks_exact(ws).enumerate() {
+                    let (b, i) = (r / geo.hs, r % geo.hs);
+                    scatter_add_row(v, &mut planes[b * hp * wp + (i * s + ky) * wp + kx..], s);
+                }
+            }
+        }
+        for b in 0..g {
+            let (dst, plane) = (&mut l[b * image + c * pl..][..pl], &planes[b * hp * wp..]);
+            for (y, row) in dst.chunks_exact_mut(geo.wl).enumerate() {
+                row.copy_from_slice(&plane[(y + p) * wp + p..][..geo.wl]);
+            }
+        }
+    }
+}
+
+/// `dst[j] = src[j·step]` for every j.
+#[inline(always)]
+fn gather_row(src: &[f32], dst: &mut [f32], step: usize) {
+    match step {
+        1 => dst.copy_from_slice(&src[..dst.len()]),
+        2 => gather_every_second(&src[..2 * dst.len()], dst),
+        _ => dst.iter_mut().zip(src.iter().step_by(step)).for_each(|(d, &v)| *d = v),
+    }
+}
+
+/// `dst[j] = src[2j]` for every j (`src` holds 2·`dst.len()` values): four at a time from
+/// two vector loads and one shuffle.
+#[inline(always)]
+fn gather_every_second(src: &[f32], dst: &mut [f32]) {
+    assert!(src.len() >= 2 * dst.len());
+    let mut j = 0;
+    #[cfg(target_arch = "x86_64")]
+    while j + 4 <= dst.len() {
+        use std::arch::x86_64::{_mm_loadu_ps, _mm_shuffle_ps, _mm_storeu_ps};
+        // SAFETY: SSE is part of x86_64; the loads read src[2j .. 2j + 8) and the store writes
+        // dst[j .. j + 4), inside the slices since j + 4 ≤ dst.len() and src.len() ≥ 2·dst.len().
+        unsafe {
+            let (a, b) = (_mm_loadu_ps(src.as_ptr().add(2 * j)), _mm_loadu_ps(src.as_ptr().add(2 * j + 4)));
+            _mm_storeu_ps(dst.as_mut_ptr().add(j), _mm_shuffle_ps::<0b10_00_10_00>(a, b));
+        }
+        j += 4;
+    }
+    for (d, &v) in dst[j..].iter_mut().zip(src[2 * j..].iter().step_by(2)) {
+        *d = v;
+    }
+}
+
+/// `dst[j·step] += src[j]` for every j.
+#[inline(always)]
+fn scatter_add_row(src: &[f32], dst: &mut [f32], step: usize) {
+    match step {
+        1 => dst[..src.len()].iter_mut().zip(src).for_each(|(d, &v)| *d += v),
+        2 => scatter_add_every_second(src, &mut dst[..2 * src.len()]),
+        _ => dst.iter_mut().step_by(step).zip(src).for_each(|(d, &v)| *d += v),
+    }
+}
+
+/// `dst[2j] += src[j]` for every j (`dst` holds 2·`src.len()` values): four at a time, the
+/// values interleaved with zeros and added to two vectors (which leaves the odd entries as
+/// they are).
+#[inline(always)]
+fn scatter_add_every_second(src: &[f32], dst: &mut [f32]) {
+    assert!(dst.len() >= 2 * src.len());
+    let mut j = 0;
+    #[cfg(target_arch = "x86_64")]
+    while j + 4 <= src.len() {
+        use std::arch::x86_64::{
+            _mm_add_ps, _mm_loadu_ps, _mm_setzero_ps, _mm_storeu_ps, _mm_unpackhi_ps, _mm_unpacklo_ps,
+        };
+        // SAFETY: SSE is part of x86_64; the load reads src[j .. j + 4) and the loads and
+        // stores of dst touch dst[2j .. 2j + 8), inside the slices since j + 4 ≤ src.len() and
+        // dst.len() ≥ 2·src.len().
+        unsafe {
+            let (v, zero) = (_mm_loadu_ps(src.as_ptr().add(j)), _mm_setzero_ps());
+            let (lo, hi) = (dst.as_mut_ptr().add(2 * j), dst.as_mut_ptr().add(2 * j + 4));
+            _mm_storeu_ps(lo, _mm_add_ps(_mm_loadu_ps(lo), _mm_unpacklo_ps(v, zero)));
+            _mm_storeu_ps(hi, _mm_add_ps(_mm_loadu_ps(hi), _mm_unpackhi_ps(v, zero)));
+        }
+        j += 4;
+    }
+    for (d, &v) in dst[2 * j..].iter_mut().step_by(2).zip(&src[j..]) {
+        *d += v;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn valid_ranges_match_the_definition() {
-        for (k, stride, pad, n, size) in
-            [(4, 2, 1, 4, 8), (3, 2, 1, 8, 16), (4, 1, 0, 1, 4), (5, 2, 2, 5, 9), (1, 1, 0, 3, 3), (3, 2, 1, 8, 15)]
-        {
+    fn every_second_value_is_gathered_and_scattered() {
+        for n in 0..11 {
+            let src: Vec<f32> = (0..2 * n).map(|v| v as f32 + 0.5).collect();
+            let mut dst = vec![-1f32; n];
+            gather_every_second(&src, &mut dst);
+            assert!((0..n).all(|j| dst[j] == src[2 * j]), "gather of {n}");
+            let mut acc: Vec<f32> = (0..2 * n).map(|v| -(v as f32)).collect();
+            scatter_add_every_second(&dst, &mut acc);
+            let want = |v: usize| if v.is_multiple_of(2) { src[v] - v as f32 } else { -(v as f32) };
+            assert!((0..2 * n).all(|v| acc[v] == want(v)), "scatter of {n}");
+        }
+    }
+
+    #[test]
+    fn padded_planes_hold_every_tap() {
+        // DCGAN down (16 → 8), its transpose (8 → 16) and CDNA's 3×3 upsampling (8 → 15).
+        for (k, stride, pad, n, size) in [(4, 2, 1, 8, 16), (3, 2, 1, 8, 15), (5, 2, 2, 5, 9), (4, 1, 0, 1, 4)] {
             let g = Geometry { cs: 1, cl: 1, k, stride, pad, hs: n, ws: n, hl: size, wl: size };
-            for tap in 0..k {
-                let (lo, hi) = g.valid(tap, n, size);
-                for i in 0..n {
-                    let pos = (i * stride + tap) as isize - pad as isize;
-                    assert_eq!(
-                        (lo..hi).contains(&i),
-                        pos >= 0 && pos < size as isize,
-                        "k {k} s {stride} p {pad} tap {tap} i {i}"
-                    );
-                }
-            }
+            let (hp, wp) = g.padded();
+            assert!(hp >= size + 2 * pad && (n - 1) * stride + k <= hp && hp == wp, "{k} {stride} {pad}");
         }
     }
 }
