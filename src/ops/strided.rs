@@ -198,7 +198,7 @@ impl Geometry {
     }
 
     /// Whether the layer is a fully connected map: a one-pixel small side whose one patch is
-    /// the whole large-side image, unpadded (SVG's encoder c4 and decoder upc1). Then
+    /// the whole large-side image, unpadded (DCGAN's 4×4 bottleneck, both ways). Then
     /// im2col(L) is the large-side images as columns, and the batch is one matrix product.
     fn is_dense(&self) -> bool {
         (self.hs, self.ws, self.pad) == (1, 1, 0) && (self.hl, self.wl) == (self.k, self.k)
@@ -610,7 +610,8 @@ mod tests {
 
     #[test]
     fn padded_planes_hold_every_tap() {
-        // DCGAN down (16 → 8), its transpose (8 → 16) and CDNA's 3×3 upsampling (8 → 15).
+        // DCGAN down (16 → 8) or up, a 3×3 stride-2 upsampling (8 → 15), a 5×5 stride-2 layer
+        // (9 → 5) and DCGAN's bottleneck (4 → 1).
         for (k, stride, pad, n, size) in [(4, 2, 1, 8, 16), (3, 2, 1, 8, 15), (5, 2, 2, 5, 9), (4, 1, 0, 1, 4)] {
             let g = Geometry { cs: 1, cl: 1, k, stride, pad, hs: n, ws: n, hl: size, wl: size };
             let (hp, wp) = g.padded();
