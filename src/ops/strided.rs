@@ -465,9 +465,9 @@ crate::ops::fastmath::multiversion! {
 
 #[inline(always)]
 fn im2col_padded_kernel(geo: &Geometry, l: &[f32], g: usize, planes: &mut [f32], cols: &mut [f32]) {
-    let (k, s, p, ws, pl) = (geo.k, geo.stride, geo.pad, geo.ws, geo.pl());
+    let (s, p, ws, pl) = (geo.stride, geo.pad, geo.ws, geo.pl());
     let (hp, wp) = geo.padded();
-    let (n, image) = (g * geo.ps(), geo.cl * pl);
+    let image = geo.cl * pl;
     planes.fill(0.0);
     for c in 0..geo.cl {
         for b in 0..g {
@@ -476,15 +476,7 @@ fn im2col_padded_kernel(geo: &Geometry, l: &[f32], g: usize, planes: &mut [f32],
                 plane[(y + p) * wp + p..][..geo.wl].copy_from_slice(row);
             }
         }
-        for ky in 0..k {
-            for kx in 0..k {
-                let dst = &mut cols[((c * k + ky) * k + kx) * n..][..n];
-                for (r, d) in dst.chunks_exact_mut(ws).enumerate() {
-                    let (b, i) = (r / geo.hs, r % geo.hs);
-                    gather_row(&planes[b * hp * wp + (i * s + ky) * wp + kx..], d, s);
-                }
-            }
-        }
+        for_each_patch_row(geo, g, c, |col, at| gather_row(&planes[at..], &mut cols[col..][..ws], s));
     }
 }
 
@@ -497,24 +489,36 @@ crate::ops::fastmath::multiversion! {
 
 #[inline(always)]
 fn col2im_padded_kernel(geo: &Geometry, cols: &[f32], g: usize, planes: &mut [f32], l: &mut [f32]) {
-    let (k, s, p, ws, pl) = (geo.k, geo.stride, geo.pad, geo.ws, geo.pl());
+    let (s, p, ws, pl) = (geo.stride, geo.pad, geo.ws, geo.pl());
     let (hp, wp) = geo.padded();
-    let (n, image) = (g * geo.ps(), geo.cl * pl);
+    let image = geo.cl * pl;
     for c in 0..geo.cl {
         planes.fill(0.0);
-        for ky in 0..k {
-            for kx in 0..k {
-                let src = &cols[((c * k + ky) * k + kx) * n..][..n];
-                for (r, v) in src.chunks_exact(ws).enumerate() {
-                    let (b, i) = (r / geo.hs, r % geo.hs);
-                    scatter_add_row(v, &mut planes[b * hp * wp + (i * s + ky) * wp + kx..], s);
-                }
-            }
-        }
+        for_each_patch_row(geo, g, c, |col, at| scatter_add_row(&cols[col..][..ws], &mut planes[at..], s));
         for b in 0..g {
             let (dst, plane) = (&mut l[b * image + c * pl..][..pl], &planes[b * hp * wp..]);
             for (y, row) in dst.chunks_exact_mut(geo.wl).enumerate() {
                 row.copy_from_slice(&plane[(y + p) * wp + p..][..geo.wl]);
+            }
+        }
+    }
+}
+
+/// Calls `f(col, at)` for every small-side image row of every patch row of channel `c`, for
+/// the `g` images of a chunk: `col` is the row's first index in the patch matrix
+/// (`[cl·k·k, g·hs·ws]`), `at` the index in the chunk's padded planes of the value its first
+/// column reads (its others follow `stride` apart).
+#[inline(always)]
+fn for_each_patch_row(geo: &Geometry, g: usize, c: usize, mut f: impl FnMut(usize, usize)) {
+    let (k, s, hs, ws) = (geo.k, geo.stride, geo.hs, geo.ws);
+    let ((hp, wp), n) = (geo.padded(), g * geo.ps());
+    for ky in 0..k {
+        for kx in 0..k {
+            let row = ((c * k + ky) * k + kx) * n;
+            for b in 0..g {
+                for i in 0..hs {
+                    f(row + (b * hs + i) * ws, b * hp * wp + (i * s + ky) * wp + kx);
+                }
             }
         }
     }
