@@ -234,58 +234,47 @@ impl Transform {
         let (nty, ntx, m) = (self.tiles(h), self.tiles(w), self.m);
         // Padded rows are whole phases of m columns: the last tile's window fits in.
         let phase = ntx + (T - m).div_ceil(m);
-        Grid { h, w, nty, ntx, images, ph: nty * m + T - m, pw: phase * m, phase }
+        let (ph, pw) = (nty * m + T - m, phase * m);
+        let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
+        let window = match m >= GATHER_FROM {
+            true => tiles
+                .clone()
+                .flat_map(|(y, x)| (0..TT).map(move |kl| ((y + kl / T) * pw + x + kl % T) as u32))
+                .collect(),
+            false => Vec::new(),
+        };
+        let pixel = |(y, x): (usize, usize)| if y < h && x < w { (y * w + x) as u32 } else { OUTSIDE };
+        let output = tiles.flat_map(|(y, x)| (0..m * m).map(move |ij| pixel((y + ij / m, x + ij % m)))).collect();
+        Grid { h, w, m, nty, ntx, images, ph, pw, phase, window, output }
     }
 
-    /// Copies `plane` (`h×w`) into `padded` (`ph×pw`, zero around it): pixel (y, x) at
-    /// (y + pad, x + pad).
+    /// Copies `plane` (`h×w`) into the middle of `padded` (`ph×pw`, whose border is zero
+    /// and stays so): pixel (y, x) at (y + pad, x + pad).
     fn pad(&self, g: &Grid, plane: &[f32], padded: &mut [f32]) {
         let pad = self.r / 2;
-        padded.fill(0.0);
         for (y, row) in plane.chunks(g.w).take(g.h).enumerate() {
-            padded[(y + pad) * g.pw + pad..][..g.w].copy_from_slice(row);
-        }
-    }
-
-    /// Splits `padded` (`ph×pw`) into its m column phases, `[m][ph][phase]`.
-    fn split(&self, g: &Grid, padded: &[f32], phases: &mut [f32]) {
-        let (m, plane) = (self.m, g.ph * g.phase);
-        for (y, row) in padded.chunks(g.pw).enumerate() {
-            for q in 0..m {
-                let dst = &mut phases[q * plane + y * g.phase..][..g.phase];
-                dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
-            }
+            copy_row(row, &mut padded[(y + pad) * g.pw + pad..][..g.w]);
         }
     }
 
     /// The transformed input tiles `Bᵀ d B` of a block's images (`planes[i]`: image i's plane
     /// groups with their channel counts, `channels` in all) into `v` (`[36][channels][tiles]`).
     ///
-    /// Each image plane is padded and split into m column phases, so that the windows' values
-    /// d[k][l] of one tile row are contiguous in a phase; the two passes then run on vectors
-    /// over all tiles of the block.
+    /// Each image plane is padded and its tiles' windows gathered ([`Grid::gather`]); the two
+    /// passes then run on vectors over all tiles of the block.
     pub fn inputs(&self, g: &Grid, planes: &[Vec<(&[f32], usize)>], channels: usize, v: &mut [f32]) {
-        let (tiles, plane_len, m, ntx) = (g.tiles(), g.h * g.w, self.m, g.ntx);
-        let phase_plane = g.ph * g.phase;
+        let (tiles, plane_len, per_image) = (g.tiles(), g.h * g.w, g.per_image());
         with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
             let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
             let (d, tmp) = rest.split_at_mut(TT * tiles);
+            padded.fill(0.0);
             let mut c = 0;
             for group in 0..planes.first().map_or(0, Vec::len) {
                 for cc in 0..planes[0][group].1 {
                     for (img, groups) in planes.iter().enumerate() {
                         self.pad(g, &groups[group].0[cc * plane_len..][..plane_len], padded);
-                        self.split(g, padded, phases);
-                        for k in 0..T {
-                            for l in 0..T {
-                                let src = &phases[(l % m) * phase_plane + l / m..];
-                                let dst = &mut d[(k * T + l) * tiles + img * g.per_image()..][..g.per_image()];
-                                for (ty, dst) in dst.chunks_mut(ntx).enumerate() {
-                                    dst.copy_from_slice(&src[(ty * m + k) * g.phase..][..ntx]);
-                                }
-                            }
-                        }
+                        g.gather(padded, phases, &mut d[img * per_image..], tiles);
                     }
                     // tmp = Bᵀ d (over the tiles' rows), then V = tmp B (over their columns).
                     for l in 0..T {
@@ -306,8 +295,7 @@ impl Transform {
     /// `dv` (`[36][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
     /// each image's planes in `target`.
     pub fn inputs_adjoint(&self, g: &Grid, dv: &[f32], target: &mut InputGradient) {
-        let (tiles, plane_len, m, ntx, pad, count) = (g.tiles(), g.h * g.w, self.m, g.ntx, self.r / 2, target.count);
-        let phase_plane = g.ph * g.phase;
+        let (tiles, plane_len, per_image, pad, count) = (g.tiles(), g.h * g.w, g.per_image(), self.r / 2, target.count);
         with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
             let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
@@ -322,23 +310,7 @@ impl Transform {
                     by_b(&tmp[k * T * tiles..], tiles, &mut dd[k * T * tiles..], tiles, tiles);
                 }
                 for img in 0..g.images {
-                    phases.fill(0.0);
-                    for k in 0..T {
-                        for l in 0..T {
-                            let dst = &mut phases[(l % m) * phase_plane + l / m..];
-                            let src = &dd[(k * T + l) * tiles + img * g.per_image()..][..g.per_image()];
-                            for (ty, src) in src.chunks(ntx).enumerate() {
-                                let d = &mut dst[(ty * m + k) * g.phase..][..ntx];
-                                d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
-                            }
-                        }
-                    }
-                    for (y, row) in padded.chunks_mut(g.pw).enumerate() {
-                        for q in 0..m {
-                            let src = &phases[q * phase_plane + y * g.phase..][..g.phase];
-                            row[q..].iter_mut().step_by(m).zip(src).for_each(|(d, &v)| *d = v);
-                        }
-                    }
+                    g.scatter_add(&dd[img * per_image..], tiles, phases, padded);
                     let plane = &mut target.dst[img * target.per_image + (target.first + c) * plane_len..][..plane_len];
                     for (y, row) in plane.chunks_mut(g.w).enumerate() {
                         let src = &padded[(y + pad) * g.pw + pad..][..g.w];
@@ -352,7 +324,7 @@ impl Transform {
     /// Adds the output tiles `Aᵀ M A` of `mm` (`[36][cout][tiles]`) to the block's output
     /// planes `out` (`[images, cout, h, w]`), cut off at the image border.
     pub fn outputs(&self, g: &Grid, mm: &[f32], cout: usize, out: &mut [f32]) {
-        let (tiles, m, plane_len) = (g.tiles(), self.m, g.h * g.w);
+        let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
         with_scratch(2 * m * T * tiles, |buf| {
             let (tmp, y) = buf.split_at_mut(m * T * tiles);
             for o in 0..cout {
@@ -371,15 +343,10 @@ impl Transform {
                 }
                 for img in 0..g.images {
                     let plane = &mut out[(img * cout + o) * plane_len..][..plane_len];
-                    let p0 = img * g.per_image();
-                    for ty in 0..g.nty {
-                        for i in 0..m.min(g.h - ty * m) {
-                            let row = &mut plane[(ty * m + i) * g.w..][..g.w];
-                            for j in 0..m.min(g.w) {
-                                let src = &y[(i * m + j) * tiles + p0 + ty * g.ntx..][..g.ntx];
-                                let n = (g.w + m - 1 - j) / m; // tiles whose column j lies inside
-                                row[j..].iter_mut().step_by(m).zip(&src[..n]).for_each(|(d, &v)| *d += v);
-                            }
+                    for (t, at) in g.output.chunks_exact(m * m).enumerate() {
+                        let src = &y[img * per_image + t..];
+                        for (ij, &i) in at.iter().enumerate().filter(|&(_, &i)| i != OUTSIDE) {
+                            plane[i as usize] += src[ij * tiles];
                         }
                     }
                 }
@@ -390,22 +357,16 @@ impl Transform {
     /// The adjoint of [`Transform::outputs`]: writes `A dY Aᵀ` of the output gradient `dy`
     /// (`[images, cout, h, w]`, zero beyond the border) into `dm` (`[36][cout][tiles]`).
     pub fn outputs_adjoint(&self, g: &Grid, dy: &[f32], cout: usize, dm: &mut [f32]) {
-        let (tiles, m, plane_len) = (g.tiles(), self.m, g.h * g.w);
+        let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
         with_scratch(2 * T * T * tiles, |buf| {
             let (s, tmp) = buf.split_at_mut(TT * tiles);
             for o in 0..cout {
-                s[..m * m * tiles].fill(0.0);
                 for img in 0..g.images {
                     let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
-                    let p0 = img * g.per_image();
-                    for ty in 0..g.nty {
-                        for i in 0..m.min(g.h - ty * m) {
-                            let row = &plane[(ty * m + i) * g.w..][..g.w];
-                            for j in 0..m.min(g.w) {
-                                let dst = &mut s[(i * m + j) * tiles + p0 + ty * g.ntx..][..g.ntx];
-                                dst.iter_mut().zip(row[j..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
-                            }
-                        }
+                    for (t, at) in g.output.chunks_exact(m * m).enumerate() {
+                        let dst = &mut s[img * per_image + t..];
+                        let value = |i: u32| if i == OUTSIDE { 0.0 } else { plane[i as usize] };
+                        at.iter().enumerate().for_each(|(ij, &i)| dst[ij * tiles] = value(i));
                     }
                 }
                 // tmp = A dY ([T, m]), then dM = tmp Aᵀ ([T, T]).
@@ -425,6 +386,8 @@ impl Transform {
 pub(super) struct Grid {
     h: usize,
     w: usize,
+    /// Output tile side.
+    m: usize,
     nty: usize,
     ntx: usize,
     images: usize,
@@ -434,6 +397,32 @@ pub(super) struct Grid {
     pw: usize,
     /// Columns of a padded row in each of its m phases.
     phase: usize,
+    /// `[tiles of an image][36]`: the index in the padded plane of each tile's window value
+    /// d[k][l] (k·6 + l); empty where the windows are copied from phases instead.
+    window: Vec<u32>,
+    /// `[tiles of an image][m·m]`: the index in the image plane of each tile's output (i, j)
+    /// (i·m + j), or [`OUTSIDE`] past the border.
+    output: Vec<u32>,
+}
+
+/// An output tile's pixel past the image border.
+const OUTSIDE: u32 = u32::MAX;
+
+/// Output tiles of at least this side gather their input windows through a table of
+/// indices ([`Grid::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times, and
+/// on small planes (the PMN family's 8×8 and 16×16) copying rows of column phases was mostly
+/// calls to `memcpy` for one or two values; F(2×2, 5×5)'s read each value 9 times, so their
+/// contiguous phase rows stay (`results/performance-log.md`, 2026-12-24).
+const GATHER_FROM: usize = 4;
+
+/// `dst.copy_from_slice(src)` in blocks of four values, so that the short rows of small
+/// planes (4–16 values) need no call to `memcpy`.
+#[inline(always)]
+fn copy_row(src: &[f32], dst: &mut [f32]) {
+    let mut d = dst.chunks_exact_mut(4);
+    let mut s = src.chunks_exact(4);
+    (&mut d).zip(&mut s).for_each(|(d, s)| d.copy_from_slice(s));
+    d.into_remainder().iter_mut().zip(s.remainder()).for_each(|(d, &v)| *d = v);
 }
 
 impl Grid {
@@ -445,6 +434,60 @@ impl Grid {
     /// Tiles of the block.
     pub fn tiles(&self) -> usize {
         self.images * self.per_image()
+    }
+
+    /// Writes window value kl of each tile t of an image's `padded` plane to `d[kl·tiles + t]`:
+    /// through [`Grid::window`], or by splitting the plane into its m column phases
+    /// (`phases`), where the windows' values d[k][l] of one tile row are contiguous.
+    fn gather(&self, padded: &[f32], phases: &mut [f32], d: &mut [f32], tiles: usize) {
+        if !self.window.is_empty() {
+            for (t, at) in self.window.chunks_exact(TT).enumerate() {
+                at.iter().enumerate().for_each(|(kl, &i)| d[kl * tiles + t] = padded[i as usize]);
+            }
+            return;
+        }
+        let (m, plane) = (self.m, self.ph * self.phase);
+        for (y, row) in padded.chunks(self.pw).enumerate() {
+            for q in 0..m {
+                let dst = &mut phases[q * plane + y * self.phase..][..self.phase];
+                dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
+            }
+        }
+        for kl in 0..TT {
+            let src = &phases[(kl % T % m) * plane + kl % T / m..];
+            let dst = &mut d[kl * tiles..][..self.per_image()];
+            for (ty, dst) in dst.chunks_mut(self.ntx).enumerate() {
+                copy_row(&src[(ty * m + kl / T) * self.phase..][..self.ntx], dst);
+            }
+        }
+    }
+
+    /// The adjoint of [`Grid::gather`]: sets `padded` to the sum of each tile t's window
+    /// values `dd[kl·tiles + t]` at their pixels, kl by kl, each in tile order.
+    fn scatter_add(&self, dd: &[f32], tiles: usize, phases: &mut [f32], padded: &mut [f32]) {
+        if !self.window.is_empty() {
+            padded.fill(0.0);
+            for kl in 0..TT {
+                let at = self.window[kl..].iter().step_by(TT);
+                at.zip(&dd[kl * tiles..][..self.per_image()]).for_each(|(&i, &v)| padded[i as usize] += v);
+            }
+            return;
+        }
+        let (m, plane) = (self.m, self.ph * self.phase);
+        phases.fill(0.0);
+        for kl in 0..TT {
+            let dst = &mut phases[(kl % T % m) * plane + kl % T / m..];
+            for (ty, src) in dd[kl * tiles..][..self.per_image()].chunks(self.ntx).enumerate() {
+                let d = &mut dst[(ty * m + kl / T) * self.phase..][..self.ntx];
+                d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+            }
+        }
+        for (y, row) in padded.chunks_mut(self.pw).enumerate() {
+            for q in 0..m {
+                let src = &phases[q * plane + y * self.phase..][..self.phase];
+                row[q..].iter_mut().step_by(m).zip(src).for_each(|(d, &v)| *d = v);
+            }
+        }
     }
 }
 
