@@ -53,7 +53,7 @@ fn winograd_gives_im2col_results_on_every_layer_of_the_image_models() {
 /// slower, Winograd for the others.
 #[test]
 fn the_measured_choice_takes_winograd_where_it_measured_faster() {
-    let slower = ["actvp conv2", "pmn conv1", "pmn upconv1", "pmn outconv"];
+    let slower = ["actvp conv2", "pmn conv1", "pmn outconv"];
     for s in &LAYERS {
         // A ConvLSTM past its first step reads its input and its hidden planes.
         let planes = s.planes + s.hidden;

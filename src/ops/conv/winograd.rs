@@ -655,11 +655,12 @@ pub(super) fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: us
 
 /// Whether the Winograd path measured faster than im2col for the shape: `cargo bench --bench
 /// winograd` on every layer of the study's image models (`results/winograd.md`, one thread,
-/// 19 steps a binding) found it slower for few input planes (3), few outputs (3: the
-/// transforms then cost more than the products save) and 8×8 planes of a narrow layer
-/// (32 → 32), and faster for every other layer (0.55–0.91 of im2col's time).
-pub fn measured_faster(_k: usize, (h, w): (usize, usize), channels: usize, cout: usize) -> bool {
-    channels >= 8 && cout >= 8 && (h * w > 64 || cout >= 64)
+/// 19 steps a binding) found it slower for few input planes (3) and few outputs (3: the
+/// transforms then cost more than the products save), and faster for every other layer
+/// (0.55–0.91 of im2col's time; PMN's upconv1, 32 → 32 on 8×8, at 0.68–0.74 since the
+/// windows go through index tables).
+pub fn measured_faster(_k: usize, _hw: (usize, usize), channels: usize, cout: usize) -> bool {
+    channels >= 8 && cout >= 8
 }
 
 /// The transform for a k×k kernel: F(4×4, 3×3) for k = 3, F(2×2, 5×5) for k = 5, none else.
