@@ -1,13 +1,13 @@
 # Peer timing: every stride-1 "same" 3x3 / 5x5 convolution of the study's image models, layer by
-# layer, as tactile-bench's benchmarks/winograd.rs times them (benchmarks/layer_shapes.rs, the same
-# list): the forward and backward pass through STEPS uses of one binding of the weights, at the
+# layer, as tactile-bench's benchmarks/winograd.rs times them (the layers of benchmarks/layer_shapes.rs,
+# read from that file): the forward and backward pass through STEPS uses of one binding of the weights, at the
 # model's batch. A convolution is applied STEPS times to one input and the outputs summed; a
 # ConvLSTM runs STEPS steps from the zero state (gates i, f, o, g; the first step's conv reads no
 # hidden planes; constant planes, the tiled [state, action], come first), its output the last h
 # and c. The backward pass is the gradient of sum(r * output) with respect to input, weight and
 # bias. Prints a Markdown table of the median wall-clock time of ROUNDS runs after one untimed run.
 # usage: pytorch_layers_bench.py THREADS [ROUNDS] [STEPS]
-import sys, time, torch, torch.nn.functional as F
+import os, re, sys, time, torch, torch.nn.functional as F
 
 torch.manual_seed(0)
 threads = int(sys.argv[1]) if len(sys.argv) > 1 else 1
@@ -16,35 +16,25 @@ steps = int(sys.argv[3]) if len(sys.argv) > 3 else 19
 torch.set_num_threads(threads)
 
 
-def conv(name, k, planes, cout, size, batch):
-    return (name, k, 0, planes, cout, size, 0, batch)
+def read_layers():
+    """The layers of benchmarks/layer_shapes.rs (its `LAYERS` list, so that the two never
+    differ): (name, k, constants, planes, cout, size, hidden, batch)."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "layer_shapes.rs")
+    text = open(path).read()
+    body = text[text.index("pub const LAYERS"):]
+    layers = []
+    for kind, name, args in re.findall(r'(conv|lstm)\("([^"]+)", ([\d, ]+)\)', body[: body.index("];")]):
+        a = [int(v) for v in args.split(",")]
+        if kind == "conv":  # conv(name, k, planes, cout, size, batch)
+            k, planes, cout, size, batch = a
+            layers.append((name, k, 0, planes, cout, size, 0, batch))
+        else:  # lstm(name, k, constants, planes, hidden, size, batch)
+            k, consts, planes, hidden, size, batch = a
+            layers.append((name, k, consts, planes, 4 * hidden, size, hidden, batch))
+    return layers
 
 
-def lstm(name, k, constants, planes, hidden, size, batch):
-    return (name, k, constants, planes, 4 * hidden, size, hidden, batch)
-
-
-LAYERS = [
-    lstm("actvp convlstm1", 3, 0, 3, 12, 32, 32),
-    lstm("actvp convlstm2", 3, 12, 12, 24, 32, 32),
-    conv("actvp conv1", 5, 27, 24, 32, 32),
-    conv("actvp conv2", 5, 24, 3, 32, 32),
-    conv("pmn conv1", 3, 3, 32, 32, 32),
-    conv("pmn conv2", 3, 32, 64, 16, 32),
-    lstm("pmn convlstm1", 3, 0, 64, 32, 8, 32),
-    lstm("pmn convlstm2", 3, 0, 32, 32, 8, 32),
-    lstm("pmn-ac convlstm2", 3, 12, 32, 32, 8, 32),
-    conv("pmn upconv1", 3, 32, 32, 8, 32),
-    conv("pmn upconv2", 3, 64, 32, 16, 32),
-    conv("pmn outconv", 3, 32, 3, 32, 32),
-    lstm("cdna state1", 5, 0, 32, 32, 32, 8),
-    lstm("cdna state2", 5, 0, 32, 32, 32, 8),
-    lstm("cdna state3", 5, 0, 32, 64, 16, 8),
-    lstm("cdna state4", 5, 0, 64, 64, 16, 8),
-    lstm("cdna state5", 5, 0, 64, 128, 8, 8),
-    lstm("cdna state6", 5, 0, 128, 64, 16, 8),
-    lstm("cdna state7", 5, 0, 96, 32, 32, 8),
-]
+LAYERS = read_layers()
 
 
 def forward_backward(layer):

@@ -22,7 +22,7 @@
 use crate::ops::gemm::{gemm_into, with_scratch, Mat};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// Side of every tile here.
 pub(super) const T: usize = 6;
@@ -147,6 +147,21 @@ pub(super) struct Transform {
     by_a: MatrixKernel,
     /// G, `[T, r]`.
     g: Vec<f32>,
+    /// The index tables of each image size met so far (they depend on the size only).
+    tables: Mutex<Vec<SizedTables>>,
+}
+
+/// An image size (h, w) and its index tables.
+type SizedTables = ((usize, usize), Arc<Tables>);
+
+/// The index tables of a tile grid on one image size.
+struct Tables {
+    /// `[tiles of an image][36]`: the index in the padded plane of each tile's window value
+    /// d[k][l] (k·6 + l); empty where the windows are copied from phases ([`GATHER_FROM`]).
+    window: Vec<u32>,
+    /// `[tiles of an image][m·m]`: the index in the image plane of each tile's output (i, j)
+    /// (i·m + j), or [`OUTSIDE`] past the border.
+    output: Vec<u32>,
 }
 
 impl Transform {
@@ -162,7 +177,7 @@ impl Transform {
             }
         }
         g[(T - 1) * r + r - 1] = 1.0;
-        Transform { m, r, by_at, by_a, g }
+        Transform { m, r, by_at, by_a, g, tables: Mutex::new(Vec::new()) }
     }
 
     /// Tiles along a side of `size` pixels (edge tiles are cut off at the image border).
@@ -235,6 +250,21 @@ impl Transform {
         // Padded rows are whole phases of m columns: the last tile's window fits in.
         let phase = ntx + (T - m).div_ceil(m);
         let (ph, pw) = (nty * m + T - m, phase * m);
+        let mut cache = self.tables.lock().unwrap_or_else(|e| e.into_inner());
+        let tables = match cache.iter().find(|(size, _)| *size == (h, w)) {
+            Some((_, tables)) => tables.clone(),
+            None => {
+                let tables = Arc::new(self.build_tables((h, w), (nty, ntx), pw));
+                cache.push(((h, w), tables.clone()));
+                tables
+            }
+        };
+        Grid { h, w, m, nty, ntx, images, ph, pw, phase, tables }
+    }
+
+    /// The [`Tables`] of `h×w` images with `nty × ntx` tiles and padded rows of `pw`.
+    fn build_tables(&self, (h, w): (usize, usize), (nty, ntx): (usize, usize), pw: usize) -> Tables {
+        let m = self.m;
         let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
         let window = match m >= GATHER_FROM {
             true => tiles
@@ -245,7 +275,7 @@ impl Transform {
         };
         let pixel = |(y, x): (usize, usize)| if y < h && x < w { (y * w + x) as u32 } else { OUTSIDE };
         let output = tiles.flat_map(|(y, x)| (0..m * m).map(move |ij| pixel((y + ij / m, x + ij % m)))).collect();
-        Grid { h, w, m, nty, ntx, images, ph, pw, phase, window, output }
+        Tables { window, output }
     }
 
     /// Copies `plane` (`h×w`) into the middle of `padded` (`ph×pw`, whose border is zero
@@ -343,7 +373,7 @@ impl Transform {
                 }
                 for img in 0..g.images {
                     let plane = &mut out[(img * cout + o) * plane_len..][..plane_len];
-                    for (t, at) in g.output.chunks_exact(m * m).enumerate() {
+                    for (t, at) in g.tables.output.chunks_exact(m * m).enumerate() {
                         let src = &y[img * per_image + t..];
                         for (ij, &i) in at.iter().enumerate().filter(|&(_, &i)| i != OUTSIDE) {
                             plane[i as usize] += src[ij * tiles];
@@ -363,7 +393,7 @@ impl Transform {
             for o in 0..cout {
                 for img in 0..g.images {
                     let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
-                    for (t, at) in g.output.chunks_exact(m * m).enumerate() {
+                    for (t, at) in g.tables.output.chunks_exact(m * m).enumerate() {
                         let dst = &mut s[img * per_image + t..];
                         let value = |i: u32| if i == OUTSIDE { 0.0 } else { plane[i as usize] };
                         at.iter().enumerate().for_each(|(ij, &i)| dst[ij * tiles] = value(i));
@@ -397,19 +427,15 @@ pub(super) struct Grid {
     pw: usize,
     /// Columns of a padded row in each of its m phases.
     phase: usize,
-    /// `[tiles of an image][36]`: the index in the padded plane of each tile's window value
-    /// d[k][l] (k·6 + l); empty where the windows are copied from phases instead.
-    window: Vec<u32>,
-    /// `[tiles of an image][m·m]`: the index in the image plane of each tile's output (i, j)
-    /// (i·m + j), or [`OUTSIDE`] past the border.
-    output: Vec<u32>,
+    /// The index tables of the image size.
+    tables: Arc<Tables>,
 }
 
 /// An output tile's pixel past the image border.
 const OUTSIDE: u32 = u32::MAX;
 
 /// Output tiles of at least this side gather their input windows through a table of
-/// indices ([`Grid::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times, and
+/// indices ([`Tables::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times, and
 /// on small planes (the PMN family's 8×8 and 16×16) copying rows of column phases was mostly
 /// calls to `memcpy` for one or two values; F(2×2, 5×5)'s read each value 9 times, so their
 /// contiguous phase rows stay (`results/performance-log.md`, 2026-12-24).
@@ -437,11 +463,11 @@ impl Grid {
     }
 
     /// Writes window value kl of each tile t of an image's `padded` plane to `d[kl·tiles + t]`:
-    /// through [`Grid::window`], or by splitting the plane into its m column phases
+    /// through [`Tables::window`], or by splitting the plane into its m column phases
     /// (`phases`), where the windows' values d[k][l] of one tile row are contiguous.
     fn gather(&self, padded: &[f32], phases: &mut [f32], d: &mut [f32], tiles: usize) {
-        if !self.window.is_empty() {
-            for (t, at) in self.window.chunks_exact(TT).enumerate() {
+        if self.m >= GATHER_FROM {
+            for (t, at) in self.tables.window.chunks_exact(TT).enumerate() {
                 at.iter().enumerate().for_each(|(kl, &i)| d[kl * tiles + t] = padded[i as usize]);
             }
             return;
@@ -465,10 +491,10 @@ impl Grid {
     /// The adjoint of [`Grid::gather`]: sets `padded` to the sum of each tile t's window
     /// values `dd[kl·tiles + t]` at their pixels, kl by kl, each in tile order.
     fn scatter_add(&self, dd: &[f32], tiles: usize, phases: &mut [f32], padded: &mut [f32]) {
-        if !self.window.is_empty() {
+        if self.m >= GATHER_FROM {
             padded.fill(0.0);
             for kl in 0..TT {
-                let at = self.window[kl..].iter().step_by(TT);
+                let at = self.tables.window[kl..].iter().step_by(TT);
                 at.zip(&dd[kl * tiles..][..self.per_image()]).for_each(|(&i, &v)| padded[i as usize] += v);
             }
             return;
