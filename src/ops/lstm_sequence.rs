@@ -59,6 +59,14 @@ impl CustomOp3 for Sequence {
         let (g4, row) = (4 * hd, 6 * hd);
         let mut out = vec![0f32; t * b * row];
         let mut gates = vec![vec![0f32; b * hd]; 4]; // gate q of row r at [q][r·H ..]
+                                                     // Each gate's block of W_hh transposed once, so that the step products read it in the
+                                                     // layout gemm multiplies from (read as it is, gemm would repack it every step).
+        let mut w_t = vec![0f32; g4 * hd];
+        for (q, block) in w_t.chunks_mut(hd * hd).enumerate() {
+            for (j, row) in block.chunks_mut(hd).enumerate() {
+                row.iter_mut().enumerate().for_each(|(i, v)| *v = w_hh[(q * hd + i) * hd + j]);
+            }
+        }
         for step in 0..t {
             let (done, rest) = out.split_at_mut(step * b * row);
             let prev = (step > 0).then(|| &done[(step - 1) * b * row..]);
@@ -74,7 +82,7 @@ impl CustomOp3 for Sequence {
                 if let Some(prev) = prev {
                     // gate += h_prev [B, H] · W_hh[q·H .. (q+1)·H]ᵀ [H, H]
                     let h_prev = Mat { data: &prev[5 * hd..], rs: row, cs: 1 };
-                    let w = Mat { data: &w_hh[q * hd * hd..], rs: 1, cs: hd };
+                    let w = Mat { data: &w_t[q * hd * hd..], rs: hd, cs: 1 };
                     gemm_into(b, hd, hd, gate, hd, true, h_prev, w);
                 }
                 if q == 2 {

@@ -185,14 +185,15 @@ impl Geometry {
         });
     }
 
-    /// Adds G(s, l) = S · im2col(L)ᵀ of `g` image pairs to `dwm` (`[cs, cl·k·k]`).
-    fn weight_grad(&self, s: &[f32], l: &[f32], g: usize, dwm: &mut [f32]) {
+    /// Adds G(s, l)ᵀ = im2col(L) · Sᵀ of `g` image pairs to `dwmt` (`[cl·k·k, cs]`, the
+    /// kernel-matrix gradient transposed: gemm then packs the small side S, not the patches).
+    fn weight_grad_transposed(&self, s: &[f32], l: &[f32], g: usize, dwmt: &mut [f32]) {
         let (patch, n) = (self.patch(), g * self.ps());
         with_scratch(patch * n, |cols| {
             self.im2col(l, g, cols);
             self.as_matrix(s, g, |sm| {
-                let (lhs, rhs) = (Mat { data: sm, rs: n, cs: 1 }, Mat { data: cols, rs: 1, cs: n });
-                gemm_into(self.cs, patch, n, dwm, patch, true, lhs, rhs);
+                let (lhs, rhs) = (Mat { data: cols, rs: n, cs: 1 }, Mat { data: sm, rs: 1, cs: n });
+                gemm_into(patch, self.cs, n, dwmt, self.cs, true, lhs, rhs);
             });
         });
     }
@@ -300,7 +301,7 @@ impl StridedOp {
 
     /// The kernel-matrix and bias gradients `[cs·cl·k·k + out]` from the input `x` and the
     /// output gradient `dy`, summed over fixed groups of consecutive images in image order,
-    /// then over the groups in order.
+    /// then over the groups in order (the kernel matrix transposed until the end).
     fn param_grads(&self, x: &[f32], dy: &[f32]) -> Vec<f32> {
         if self.geo.is_dense() {
             return self.dense_param_grads(x, dy);
@@ -322,9 +323,9 @@ impl StridedOp {
                 let xs = &x[b0 * ci * pi..][..n * ci * pi];
                 let dys = &dy[b0 * co * po..][..n * co * po];
                 if self.transposed {
-                    geo.weight_grad(xs, dys, n, dw)
+                    geo.weight_grad_transposed(xs, dys, n, dw)
                 } else {
-                    geo.weight_grad(dys, xs, n, dw)
+                    geo.weight_grad_transposed(dys, xs, n, dw)
                 }
                 for (plane, d) in dys.chunks(po.max(1)).zip((0..co).cycle()) {
                     db[d] += plane.iter().sum::<f32>();
@@ -332,7 +333,12 @@ impl StridedOp {
                 b0 += n;
             }
         });
-        sum_blocks_in_order(&partials, len)
+        let mut sums = sum_blocks_in_order(&partials, len);
+        let dwmt = sums[..wlen].to_vec();
+        for (r, row) in sums[..wlen].chunks_mut(geo.patch()).enumerate() {
+            row.iter_mut().zip(dwmt[r..].iter().step_by(geo.cs)).for_each(|(v, &t)| *v = t);
+        }
+        sums
     }
 
     /// Checks the three arguments' dimensions.
