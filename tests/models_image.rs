@@ -513,6 +513,34 @@ fn pooling_and_upsampling_match_candle_and_their_definitions() {
     assert_close(&flat(grads.get(x.as_tensor()).unwrap()), &want, 1e-6, "upsampling gradient");
 }
 
+/// Ties and NaN as PyTorch's max-pooling: a window's gradient goes to its first maximum
+/// (order top-left, top-right, bottom-left, bottom-right); a NaN counts as the maximum, the
+/// last NaN taking the gradient. The four windows side by side (pooled four at a time) and
+/// each alone.
+#[test]
+fn max_pooling_breaks_ties_and_nans_as_pytorch() {
+    let nan = f32::NAN;
+    // Windows: all equal; top-right = bottom-left; NaN top-left and bottom-left; NaN top-right.
+    let top = [1., 1., 0., 2., nan, 5., 3., nan];
+    let bottom = [1., 1., 2., 1., nan, 1., 0., 0.];
+    let pooled_want = [1., 2., nan, nan];
+    let grad_want = [[1., 0., 0., 2., 0., 0., 0., 4.], [0., 0., 0., 0., 3., 0., 0., 0.]];
+    let windows = |r: std::ops::Range<usize>| (r.start / 2..r.end / 2, r);
+    for (pooled_at, at) in std::iter::once(windows(0..8)).chain((0..8).step_by(2).map(|j| windows(j..j + 2))) {
+        let (t, b) = (&top[at.clone()], &bottom[at.clone()]);
+        let x = Var::from_vec([t, b].concat(), (1, 1, 2, at.len()), &Device::Cpu).unwrap();
+        let pooled = max_pool2(x.as_tensor()).unwrap();
+        let p = flat(&pooled);
+        let same = |a: f32, b: f32| a == b || (a.is_nan() && b.is_nan());
+        assert!(p.iter().zip(&pooled_want[pooled_at.clone()]).all(|(&a, &b)| same(a, b)), "{at:?}: {p:?}");
+        let probe: Vec<f32> = pooled_at.clone().map(|j| j as f32 + 1.0).collect();
+        let probe = Tensor::from_vec(probe, (1, 1, 1, pooled_at.len()), &Device::Cpu).unwrap();
+        let grads = (pooled * probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let want = [&grad_want[0][at.clone()], &grad_want[1][at.clone()]].concat();
+        assert_eq!(flat(grads.get(x.as_tensor()).unwrap()), want, "{at:?}");
+    }
+}
+
 /// On odd sizes the last row and column are dropped, as PyTorch's `MaxPool2d(2)`: values as
 /// candle's, and no gradient reaches the dropped edges.
 #[test]

@@ -18,27 +18,113 @@ fn planes(dims: &[usize], what: &str) -> Result<(usize, usize, usize)> {
 /// the gradient goes to the first maximum of each window, as in PyTorch.
 struct MaxPool2;
 
-impl MaxPool2 {
-    /// Which of a window's values `[top-left, top-right, bottom-left, bottom-right]` is its
-    /// first maximum (a NaN counts as the maximum, as in PyTorch), and its value.
-    #[inline(always)]
-    fn first_max(v: [f32; 4]) -> (usize, f32) {
-        let (mut k, mut best) = (0, v[0]);
-        for (i, &x) in v.iter().enumerate().skip(1) {
-            if x > best || x.is_nan() {
-                (k, best) = (i, x);
-            }
-        }
-        (k, best)
+/// PyTorch's running maximum over a window: `x` replaces `best` if it is larger or NaN (a
+/// NaN counts as the maximum). A select, so that the row loops below vectorise.
+#[inline(always)]
+fn running_max(best: f32, x: f32) -> f32 {
+    if x > best || x.is_nan() {
+        x
+    } else {
+        best
     }
+}
 
-    /// The windows of output row `oy` of `plane` (`h×w`, `ow` windows a row), as
-    /// (top row pair, bottom row pair).
-    fn windows(plane: &[f32], w: usize, ow: usize, oy: usize) -> impl Iterator<Item = [f32; 4]> + '_ {
-        let top = plane[2 * oy * w..][..2 * ow].chunks_exact(2);
-        let bottom = plane[(2 * oy + 1) * w..][..2 * ow].chunks_exact(2);
-        top.zip(bottom).map(|(a, b)| [a[0], a[1], b[0], b[1]])
+/// The windows' maxima of one output row: `top` and `bottom` hold the window rows' first
+/// 2·`out.len()` values.
+#[inline(always)]
+fn pool_row_kernel(top: &[f32], bottom: &[f32], out: &mut [f32]) {
+    let n = out.len();
+    let (top, bottom) = (&top[..2 * n], &bottom[..2 * n]);
+    for (j, o) in out.iter_mut().enumerate() {
+        let best = running_max(running_max(top[2 * j], top[2 * j + 1]), bottom[2 * j]);
+        *o = running_max(best, bottom[2 * j + 1]);
     }
+}
+
+/// The gradient of one output row's windows: `dy`'s value goes to the window's first
+/// maximum in the order top-left, top-right, bottom-left, bottom-right (the one
+/// [`running_max`] keeps: the first value equal to the window's maximum `max`, or where the
+/// maximum is NaN, the last NaN), 0 to the others; `dtop` and `dbottom` are the window rows.
+/// Four windows at a time on x86_64 ([`pool_backward_four`]).
+fn pool_row_backward(top: &[f32], bottom: &[f32], max: &[f32], dy: &[f32], dtop: &mut [f32], dbottom: &mut [f32]) {
+    let n = dy.len();
+    let (top, bottom, max) = (&top[..2 * n], &bottom[..2 * n], &max[..n]);
+    let (dtop, dbottom) = (&mut dtop[..2 * n], &mut dbottom[..2 * n]);
+    let mut j = 0;
+    #[cfg(target_arch = "x86_64")]
+    while j + 4 <= n {
+        let (w, at) = (j..j + 4, 2 * j..2 * j + 8);
+        pool_backward_four(
+            &top[at.clone()],
+            &bottom[at.clone()],
+            &max[w.clone()],
+            &dy[w],
+            &mut dtop[at.clone()],
+            &mut dbottom[at],
+        );
+        j += 4;
+    }
+    for j in j..n {
+        let (a, b, c, d, m) = (top[2 * j], top[2 * j + 1], bottom[2 * j], bottom[2 * j + 1], max[j]);
+        // A corner takes the gradient if it equals the maximum (or is NaN, where the maximum is):
+        // the first such corner, or with a NaN maximum the last.
+        let hit = |x: f32| x == m || x.is_nan();
+        let k = match m.is_nan() {
+            false => [hit(a), hit(b), hit(c), hit(d)].iter().position(|&h| h).unwrap_or(3),
+            true => [hit(a), hit(b), hit(c), hit(d)].iter().rposition(|&h| h).unwrap_or(0),
+        };
+        let mut g = [0f32; 4];
+        g[k] = dy[j];
+        (dtop[2 * j], dtop[2 * j + 1], dbottom[2 * j], dbottom[2 * j + 1]) = (g[0], g[1], g[2], g[3]);
+    }
+}
+
+/// [`pool_row_backward`] for four windows (slices of 8, 8, 4, 4, 8 and 8 values): the
+/// corners split apart with two shuffles a row, the choice made with masks, the gradients
+/// interleaved back.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn pool_backward_four(top: &[f32], bottom: &[f32], max: &[f32], dy: &[f32], dtop: &mut [f32], dbottom: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(top.len() == 8 && bottom.len() == 8 && max.len() == 4 && dy.len() == 4);
+    assert!(dtop.len() == 8 && dbottom.len() == 8);
+    // SAFETY: SSE is part of x86_64; every load and store is of 4 values inside a slice whose
+    // length was asserted above.
+    unsafe {
+        let load = |s: &[f32], at: usize| _mm_loadu_ps(s.as_ptr().add(at));
+        let (t0, t1, b0, b1) = (load(top, 0), load(top, 4), load(bottom, 0), load(bottom, 4));
+        let (m, d) = (load(max, 0), load(dy, 0));
+        let corners = [
+            _mm_shuffle_ps::<0b10_00_10_00>(t0, t1),
+            _mm_shuffle_ps::<0b11_01_11_01>(t0, t1),
+            _mm_shuffle_ps::<0b10_00_10_00>(b0, b1),
+            _mm_shuffle_ps::<0b11_01_11_01>(b0, b1),
+        ];
+        let hit = corners.map(|x| _mm_or_ps(_mm_cmpeq_ps(x, m), _mm_cmpunord_ps(x, x)));
+        let nan = _mm_cmpunord_ps(m, m);
+        // First hit (the maximum is a number) or last hit (it is NaN), as masks.
+        let (mut first, mut last) = ([_mm_setzero_ps(); 4], [_mm_setzero_ps(); 4]);
+        let (mut seen_first, mut seen_last) = (_mm_setzero_ps(), _mm_setzero_ps());
+        for k in 0..4 {
+            first[k] = _mm_andnot_ps(seen_first, if k == 3 { _mm_castsi128_ps(_mm_set1_epi32(-1)) } else { hit[k] });
+            seen_first = _mm_or_ps(seen_first, first[k]);
+            let r = 3 - k;
+            last[r] = _mm_andnot_ps(seen_last, if r == 0 { _mm_castsi128_ps(_mm_set1_epi32(-1)) } else { hit[r] });
+            seen_last = _mm_or_ps(seen_last, last[r]);
+        }
+        let g: [__m128; 4] =
+            std::array::from_fn(|k| _mm_and_ps(d, _mm_or_ps(_mm_and_ps(nan, last[k]), _mm_andnot_ps(nan, first[k]))));
+        let store = |s: &mut [f32], at: usize, v: __m128| _mm_storeu_ps(s.as_mut_ptr().add(at), v);
+        store(dtop, 0, _mm_unpacklo_ps(g[0], g[1]));
+        store(dtop, 4, _mm_unpackhi_ps(g[0], g[1]));
+        store(dbottom, 0, _mm_unpacklo_ps(g[2], g[3]));
+        store(dbottom, 4, _mm_unpackhi_ps(g[2], g[3]));
+    }
+}
+
+crate::ops::fastmath::multiversion! {
+    /// [`pool_row_kernel`] with the widest vectors the CPU has.
+    fn pool_row(top: &[f32], bottom: &[f32], out: &mut [f32]) => pool_row_kernel
 }
 
 impl CustomOp1 for MaxPool2 {
@@ -54,42 +140,31 @@ impl CustomOp1 for MaxPool2 {
         out.par_chunks_mut((oh * ow).max(1)).enumerate().for_each(|(p, out_p)| {
             let plane = &x[p * h * w..][..h * w];
             for (oy, row) in out_p.chunks_mut(ow.max(1)).enumerate().take(oh) {
-                row.iter_mut().zip(Self::windows(plane, w, ow, oy)).for_each(|(o, v)| *o = Self::first_max(v).1);
+                pool_row(&plane[2 * oy * w..], &plane[(2 * oy + 1) * w..], row);
             }
         });
         let d = l.dims();
         Ok((CpuStorage::F32(out), Shape::from((d[0], d[1], oh, ow))))
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (n, h, w) = planes(arg.dims(), "max_pool2")?;
         let (oh, ow) = (h / 2, w / 2);
         values!(x = arg, "pool");
+        values!(y = res, "pool");
         values!(dy = grad, "pool");
         let mut dx = vec![0f32; n * h * w];
         dx.par_chunks_mut((h * w).max(1)).enumerate().for_each(|(p, dx_p)| {
             let plane = &x[p * h * w..][..h * w];
-            let dy_p = &dy[p * oh * ow..][..oh * ow];
+            let (dy_p, y_p) = (&dy[p * oh * ow..][..oh * ow], &y[p * oh * ow..][..oh * ow]);
             for oy in 0..oh {
-                let (top, bottom) = dx_p[2 * oy * w..][..2 * w].split_at_mut(w);
-                let windows = Self::windows(plane, w, ow, oy).zip(&dy_p[oy * ow..][..ow]);
-                for ((v, &d), (t, b)) in windows.zip(top.chunks_exact_mut(2).zip(bottom.chunks_exact_mut(2))) {
-                    let k = Self::first_max(v).0;
-                    (t[0], t[1], b[0], b[1]) = (sel(k == 0, d), sel(k == 1, d), sel(k == 2, d), sel(k == 3, d));
-                }
+                let (dtop, dbottom) = dx_p[2 * oy * w..][..2 * w].split_at_mut(w);
+                let (top, bottom) = (&plane[2 * oy * w..], &plane[(2 * oy + 1) * w..]);
+                let row = oy * ow..(oy + 1) * ow;
+                pool_row_backward(top, bottom, &y_p[row.clone()], &dy_p[row], dtop, dbottom);
             }
         });
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
-    }
-}
-
-/// `d` where `on`, else 0.
-#[inline(always)]
-fn sel(on: bool, d: f32) -> f32 {
-    if on {
-        d
-    } else {
-        0.0
     }
 }
 
