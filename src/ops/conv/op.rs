@@ -88,6 +88,12 @@ struct ConvOp {
     /// The Winograd transform the planes are convolved with (the weights argument then
     /// holds the transformed kernels after the kernel matrix), or `None` for im2col.
     winograd: Option<&'static Transform>,
+    /// Whether the forward pass keeps its transformed input tiles for the weight gradient:
+    /// on F(4×4, 3×3) under tracked weights (its tiles hold 2.25 values per input value;
+    /// F(2×2, 5×5)'s 9 would multiply CDNA's memory).
+    keep_tiles: bool,
+    /// The kept tiles, `[image blocks][36][plane channels][tiles]` ([`winograd::tiles_len`]).
+    tiles: OnceLock<Vec<f32>>,
 }
 
 impl ConvOp {
@@ -104,6 +110,20 @@ impl ConvOp {
     /// Kernel columns of the constant groups, which come first in a kernel row.
     fn constant_columns(&self) -> usize {
         self.groups.iter().filter(|g| matches!(g, Group::Constant { .. })).map(|g| g.count() * self.kk()).sum()
+    }
+
+    /// Values of the kept transformed tiles of `images` images.
+    fn kept_len(&self, images: usize) -> usize {
+        self.winograd.map_or(0, |t| winograd::tiles_len(t, (self.h, self.w), images, self.plane_channels()))
+    }
+
+    /// Per block of [`ConvOp::images_per_block`] images: its share of a buffer for the kept
+    /// transformed tiles, `None` where none are kept.
+    fn kept_blocks<'a>(&self, kept: &'a mut [f32]) -> Vec<Option<&'a mut [f32]>> {
+        let (g, blocks) = (self.images_per_block(), self.batch.div_ceil(self.images_per_block()));
+        let mut chunks: Vec<_> = kept.chunks_mut(self.kept_len(g).max(1)).map(Some).collect();
+        chunks.resize_with(blocks, || None);
+        chunks
     }
 
     /// Planes channels per image (rows of the patch matrix / kk).
@@ -302,6 +322,7 @@ impl ConvOp {
         wb: &[f32],
         b0: usize,
         out: &'o mut [MaybeUninit<f32>],
+        kept: Option<&mut [f32]>,
     ) -> &'o mut [f32] {
         let (hw, kk, rs) = (self.pixels(), self.kk(), self.k_full + 1);
         let per_image = (self.cout * hw).max(1);
@@ -326,7 +347,7 @@ impl ConvOp {
         }
         let planes: Vec<_> = (0..g).map(|i| self.image_planes(args, b0 + i)).collect();
         if let Some(t) = self.winograd {
-            winograd::forward_block(t, &planes, (self.h, self.w), self.kernels(wb), out);
+            winograd::forward_block(t, &planes, (self.h, self.w), self.kernels(wb), out, kept);
             return out;
         }
         let lhs = Mat { data: &wb[self.constant_columns()..], rs, cs: 1 };
@@ -350,10 +371,13 @@ impl ConvOp {
         let total = self.batch * per_image;
         let g = self.images_per_block();
         let mut out: Vec<f32> = Vec::with_capacity(total);
-        let blocks = out.spare_capacity_mut()[..total].par_chunks_mut((g * per_image).max(1)).enumerate();
+        let mut kept = vec![0f32; if self.keep_tiles { self.kept_len(self.batch) } else { 0 }];
+        let kept_blocks = self.kept_blocks(&mut kept).into_par_iter();
+        let blocks =
+            out.spare_capacity_mut()[..total].par_chunks_mut((g * per_image).max(1)).zip(kept_blocks).enumerate();
         match self.kind {
-            Kind::Conv { relu } => blocks.for_each(|(blk, out_b)| {
-                let out_b = self.convolve_block(args, wb, blk * g, out_b);
+            Kind::Conv { relu } => blocks.for_each(|(blk, (out_b, kept))| {
+                let out_b = self.convolve_block(args, wb, blk * g, out_b, kept);
                 if relu {
                     out_b.iter_mut().for_each(|v| *v = v.max(0.0));
                 }
@@ -362,8 +386,8 @@ impl ConvOp {
                 let n = hidden * self.pixels();
                 let mut gates: Vec<f32> = Vec::with_capacity(self.batch * 4 * n);
                 let gate_blocks = gates.spare_capacity_mut()[..self.batch * 4 * n].par_chunks_mut((g * 4 * n).max(1));
-                blocks.zip(gate_blocks).for_each(|((blk, out_b), g_b)| {
-                    let g_b = self.convolve_block(args, wb, blk * g, g_b);
+                blocks.zip(gate_blocks).for_each(|((blk, (out_b, kept)), g_b)| {
+                    let g_b = self.convolve_block(args, wb, blk * g, g_b, kept);
                     for (i, (out_i, g_i)) in out_b.chunks_mut(2 * n).zip(g_b.chunks(4 * n)).enumerate() {
                         let (h_new, c_new) = out_i.split_at_mut(n);
                         match state {
@@ -384,6 +408,10 @@ impl ConvOp {
         // SAFETY: every image's output was written above (by `convolve_block`, or by
         // `gates_forward` for both halves of a ConvLSTM state).
         unsafe { out.set_len(total) };
+        if self.keep_tiles {
+            // An op instance runs forward once; the tiles serve its backward.
+            let _ = self.tiles.set(kept);
+        }
         Ok((CpuStorage::F32(out), shape))
     }
 
@@ -523,7 +551,8 @@ impl ConvOp {
                         dy_buf
                     }
                 };
-                self.block_backward(&data, wb, b0, images, dy, &mut im, patch, input_grad);
+                let kept = self.tiles.get().map(|v| &v[self.kept_len(b0)..][..self.kept_len(images)]);
+                self.block_backward(&data, wb, (b0, images), dy, &mut im, patch, input_grad, kept);
                 Ok(())
             })
         })?;
@@ -597,12 +626,12 @@ impl ConvOp {
         &self,
         data: &[&[f32]],
         wb: &[f32],
-        b0: usize,
-        g: usize,
+        (b0, g): (usize, usize),
         dy: &[f32],
         im: &mut Block,
         patch: usize,
         input_grad: &InputGrad,
+        kept: Option<&[f32]>,
     ) {
         let (hw, kk, rs, w) = (self.pixels(), self.kk(), self.k_full + 1, self.w);
         let dy_len = self.cout * hw;
@@ -632,7 +661,8 @@ impl ConvOp {
                     targets.push(InputGradient { channel, count, dst, per_image, first });
                 }
             }
-            winograd::backward_block(t, &planes, (self.h, w), self.kernels(wb), dy, im.partial_u, &mut targets);
+            let k = self.kernels(wb);
+            winograd::backward_block(t, &planes, (self.h, w), k, dy, im.partial_u, &mut targets, kept);
             return;
         }
         let par = self.parallelism(g);
@@ -876,11 +906,14 @@ fn run(
         k_full: in_ch * k * k,
         gates: OnceLock::new(),
         winograd: transform,
+        keep_tiles: false,
+        tiles: OnceLock::new(),
     };
     let wb = match transform {
         Some(t) => weights.winograd(t)?.clone(),
         None => wb.contiguous()?,
     };
+    let op = ConvOp { keep_tiles: transform.is_some_and(|t| t.m == 4) && wb.track_op(), ..op };
     match args.as_slice() {
         [] => wb.apply_op1(op),
         [a] => a.apply_op2(&wb, op),

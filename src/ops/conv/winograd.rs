@@ -147,18 +147,19 @@ pub(super) struct Transform {
     by_a: MatrixKernel,
     /// G, `[T, r]`.
     g: Vec<f32>,
-    /// The index tables of each image size met so far (they depend on the size only).
+    /// The index tables of each block shape met so far (they depend on the sizes only).
     tables: Mutex<Vec<SizedTables>>,
 }
 
-/// An image size (h, w) and its index tables.
-type SizedTables = ((usize, usize), Arc<Tables>);
+/// A block shape (h, w, images) and its index tables.
+type SizedTables = ((usize, usize, usize), Arc<Tables>);
 
-/// The index tables of a tile grid on one image size.
+/// The index tables of a tile grid on a block of images of one size.
 struct Tables {
-    /// `[tiles of an image][36]`: the index in the padded plane of each tile's window value
-    /// d[k][l] (k·6 + l); empty where the windows are copied from phases ([`GATHER_FROM`]).
-    window: Vec<u32>,
+    /// `[36][tiles of the block]`: the index in the block's padded planes (image i's from
+    /// i·ph·pw) of each tile's window value d[k][l] (k·6 + l); empty where the windows are
+    /// copied from phases ([`GATHER_FROM`]).
+    window: Indices,
     /// `[tiles of an image][m·m]`: the index in the image plane of each tile's output (i, j)
     /// (i·m + j), or [`OUTSIDE`] past the border.
     output: Vec<u32>,
@@ -251,28 +252,36 @@ impl Transform {
         let phase = ntx + (T - m).div_ceil(m);
         let (ph, pw) = (nty * m + T - m, phase * m);
         let mut cache = self.tables.lock().unwrap_or_else(|e| e.into_inner());
-        let tables = match cache.iter().find(|(size, _)| *size == (h, w)) {
+        let tables = match cache.iter().find(|(shape, _)| *shape == (h, w, images)) {
             Some((_, tables)) => tables.clone(),
             None => {
-                let tables = Arc::new(self.build_tables((h, w), (nty, ntx), pw));
-                cache.push(((h, w), tables.clone()));
+                let tables = Arc::new(self.build_tables((h, w), (nty, ntx), (ph, pw), images));
+                cache.push(((h, w, images), tables.clone()));
                 tables
             }
         };
         Grid { h, w, m, nty, ntx, images, ph, pw, phase, tables }
     }
 
-    /// The [`Tables`] of `h×w` images with `nty × ntx` tiles and padded rows of `pw`.
-    fn build_tables(&self, (h, w): (usize, usize), (nty, ntx): (usize, usize), pw: usize) -> Tables {
+    /// The [`Tables`] of a block of `images` images of `h×w` with `nty × ntx` tiles each and
+    /// padded planes of `ph × pw`.
+    fn build_tables(
+        &self,
+        (h, w): (usize, usize),
+        (nty, ntx): (usize, usize),
+        (ph, pw): (usize, usize),
+        images: usize,
+    ) -> Tables {
         let m = self.m;
         let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
-        let window = match m >= GATHER_FROM {
-            true => tiles
-                .clone()
-                .flat_map(|(y, x)| (0..TT).map(move |kl| ((y + kl / T) * pw + x + kl % T) as u32))
-                .collect(),
-            false => Vec::new(),
+        let block = |kl: usize| {
+            let tiles = tiles.clone();
+            (0..images).flat_map(move |i| tiles.clone().map(move |(y, x)| i * ph * pw + (y + kl / T) * pw + x + kl % T))
         };
+        let window = Indices::new(match m >= GATHER_FROM {
+            true => (0..TT).flat_map(block).collect(),
+            false => Vec::new(),
+        });
         let pixel = |(y, x): (usize, usize)| if y < h && x < w { (y * w + x) as u32 } else { OUTSIDE };
         let output = tiles.flat_map(|(y, x)| (0..m * m).map(move |ij| pixel((y + ij / m, x + ij % m)))).collect();
         Tables { window, output }
@@ -293,19 +302,19 @@ impl Transform {
     /// Each image plane is padded and its tiles' windows gathered ([`Grid::gather`]); the two
     /// passes then run on vectors over all tiles of the block.
     pub fn inputs(&self, g: &Grid, planes: &[Vec<(&[f32], usize)>], channels: usize, v: &mut [f32]) {
-        let (tiles, plane_len, per_image) = (g.tiles(), g.h * g.w, g.per_image());
-        with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
-            let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
-            let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
+        let (tiles, plane_len, padded_len) = (g.tiles(), g.h * g.w, g.ph * g.pw);
+        with_scratch((g.images + 1) * padded_len + 2 * TT * tiles, |buf| {
+            let (padded, rest) = buf.split_at_mut(g.images * padded_len);
+            let (phases, rest) = rest.split_at_mut(padded_len);
             let (d, tmp) = rest.split_at_mut(TT * tiles);
             padded.fill(0.0);
             let mut c = 0;
             for group in 0..planes.first().map_or(0, Vec::len) {
                 for cc in 0..planes[0][group].1 {
-                    for (img, groups) in planes.iter().enumerate() {
-                        self.pad(g, &groups[group].0[cc * plane_len..][..plane_len], padded);
-                        g.gather(padded, phases, &mut d[img * per_image..], tiles);
+                    for (groups, slot) in planes.iter().zip(padded.chunks_mut(padded_len)) {
+                        self.pad(g, &groups[group].0[cc * plane_len..][..plane_len], slot);
                     }
+                    g.gather(padded, phases, d);
                     // tmp = Bᵀ d (over the tiles' rows), then V = tmp B (over their columns).
                     for l in 0..T {
                         by_bt(&d[l * tiles..], T * tiles, &mut tmp[l * tiles..], T * tiles, tiles);
@@ -325,10 +334,11 @@ impl Transform {
     /// `dv` (`[36][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
     /// each image's planes in `target`.
     pub fn inputs_adjoint(&self, g: &Grid, dv: &[f32], target: &mut InputGradient) {
-        let (tiles, plane_len, per_image, pad, count) = (g.tiles(), g.h * g.w, g.per_image(), self.r / 2, target.count);
-        with_scratch(2 * g.ph * g.pw + 2 * TT * tiles, |buf| {
-            let (padded, rest) = buf.split_at_mut(g.ph * g.pw);
-            let (phases, rest) = rest.split_at_mut(g.ph * g.pw);
+        let (tiles, plane_len, pad, count) = (g.tiles(), g.h * g.w, self.r / 2, target.count);
+        let padded_len = g.ph * g.pw;
+        with_scratch((g.images + 1) * padded_len + 2 * TT * tiles, |buf| {
+            let (padded, rest) = buf.split_at_mut(g.images * padded_len);
+            let (phases, rest) = rest.split_at_mut(padded_len);
             let (dd, tmp) = rest.split_at_mut(TT * tiles);
             for c in 0..count {
                 // tmp = B dV, then dD = tmp Bᵀ.
@@ -339,11 +349,11 @@ impl Transform {
                 for k in 0..T {
                     by_b(&tmp[k * T * tiles..], tiles, &mut dd[k * T * tiles..], tiles, tiles);
                 }
-                for img in 0..g.images {
-                    g.scatter_add(&dd[img * per_image..], tiles, phases, padded);
+                g.scatter_add(dd, phases, padded);
+                for (img, slot) in padded.chunks(padded_len).enumerate() {
                     let plane = &mut target.dst[img * target.per_image + (target.first + c) * plane_len..][..plane_len];
                     for (y, row) in plane.chunks_mut(g.w).enumerate() {
-                        let src = &padded[(y + pad) * g.pw + pad..][..g.w];
+                        let src = &slot[(y + pad) * g.pw + pad..][..g.w];
                         row.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
                     }
                 }
@@ -451,6 +461,58 @@ fn copy_row(src: &[f32], dst: &mut [f32]) {
     d.into_remainder().iter_mut().zip(s.remainder()).for_each(|(d, &v)| *d = v);
 }
 
+/// A table of indices, each below `end` and 2³¹ (known when it is built, so that the
+/// vector gathers and scatters through it need no check per value).
+struct Indices {
+    at: Vec<u32>,
+    end: usize,
+}
+
+impl Indices {
+    /// The table of `at`.
+    fn new(at: Vec<usize>) -> Indices {
+        let end = at.iter().max().map_or(0, |&i| i + 1);
+        assert!(end <= 1 << 31, "Winograd: a block of {end} padded values is too large");
+        Indices { at: at.into_iter().map(|i| i as u32).collect(), end }
+    }
+
+    /// `dst[j] = src[at[from + j]]` for every j < `dst.len()`: with AVX-512's gathers where the
+    /// CPU has them, 16 values at a time.
+    fn gather(&self, from: usize, src: &[f32], dst: &mut [f32]) {
+        assert!(self.end <= src.len(), "Winograd: gather out of bounds");
+        let at = &self.at[from..][..dst.len()];
+        let mut j = 0;
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            #[target_feature(enable = "avx512f")]
+            fn sixteens(src: &[f32], at: &[u32], dst: &mut [f32]) -> usize {
+                use std::arch::x86_64::*;
+                let mut j = 0;
+                while j + 16 <= dst.len() {
+                    // SAFETY: j + 16 ≤ dst.len() = at.len(); every index is below src.len()
+                    // and 2³¹ (`Indices::new`, and the assertion above).
+                    unsafe {
+                        let idx = _mm512_loadu_si512(at.as_ptr().add(j).cast());
+                        _mm512_storeu_ps(dst.as_mut_ptr().add(j), _mm512_i32gather_ps::<4>(idx, src.as_ptr()));
+                    }
+                    j += 16;
+                }
+                j
+            }
+            // SAFETY: the CPU has AVX-512F.
+            j = unsafe { sixteens(src, at, dst) };
+        }
+        dst[j..].iter_mut().zip(&at[j..]).for_each(|(d, &i)| *d = src[i as usize]);
+    }
+
+    /// `dst[at[from + j]] += src[j]` for every j < `src.len()`, in order (one by one: AVX-512's
+    /// scatters measured slower here, `results/performance-log.md`, 2026-12-25).
+    fn scatter_add(&self, from: usize, src: &[f32], dst: &mut [f32]) {
+        let at = &self.at[from..][..src.len()];
+        at.iter().zip(src).for_each(|(&i, &v)| dst[i as usize] += v);
+    }
+}
+
 impl Grid {
     /// Tiles per image.
     fn per_image(&self) -> usize {
@@ -462,56 +524,63 @@ impl Grid {
         self.images * self.per_image()
     }
 
-    /// Writes window value kl of each tile t of an image's `padded` plane to `d[kl·tiles + t]`:
-    /// through [`Tables::window`], or by splitting the plane into its m column phases
-    /// (`phases`), where the windows' values d[k][l] of one tile row are contiguous.
-    fn gather(&self, padded: &[f32], phases: &mut [f32], d: &mut [f32], tiles: usize) {
+    /// Writes window value kl of each tile t of the block's `padded` planes (image i's from
+    /// i·ph·pw) to `d[kl·tiles + t]`: through [`Tables::window`], or by splitting each plane
+    /// into its m column phases (`phases`), where the windows' values d[k][l] of one tile row
+    /// are contiguous.
+    fn gather(&self, padded: &[f32], phases: &mut [f32], d: &mut [f32]) {
+        let tiles = self.tiles();
         if self.m >= GATHER_FROM {
-            for (t, at) in self.tables.window.chunks_exact(TT).enumerate() {
-                at.iter().enumerate().for_each(|(kl, &i)| d[kl * tiles + t] = padded[i as usize]);
+            for (kl, dst) in d.chunks_mut(tiles).enumerate() {
+                self.tables.window.gather(kl * tiles, padded, dst);
             }
             return;
         }
         let (m, plane) = (self.m, self.ph * self.phase);
-        for (y, row) in padded.chunks(self.pw).enumerate() {
-            for q in 0..m {
-                let dst = &mut phases[q * plane + y * self.phase..][..self.phase];
-                dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
+        for (img, padded) in padded.chunks(self.ph * self.pw).enumerate() {
+            for (y, row) in padded.chunks(self.pw).enumerate() {
+                for q in 0..m {
+                    let dst = &mut phases[q * plane + y * self.phase..][..self.phase];
+                    dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
+                }
             }
-        }
-        for kl in 0..TT {
-            let src = &phases[(kl % T % m) * plane + kl % T / m..];
-            let dst = &mut d[kl * tiles..][..self.per_image()];
-            for (ty, dst) in dst.chunks_mut(self.ntx).enumerate() {
-                copy_row(&src[(ty * m + kl / T) * self.phase..][..self.ntx], dst);
+            for kl in 0..TT {
+                let src = &phases[(kl % T % m) * plane + kl % T / m..];
+                let dst = &mut d[kl * tiles + img * self.per_image()..][..self.per_image()];
+                for (ty, dst) in dst.chunks_mut(self.ntx).enumerate() {
+                    copy_row(&src[(ty * m + kl / T) * self.phase..][..self.ntx], dst);
+                }
             }
         }
     }
 
-    /// The adjoint of [`Grid::gather`]: sets `padded` to the sum of each tile t's window
-    /// values `dd[kl·tiles + t]` at their pixels, kl by kl, each in tile order.
-    fn scatter_add(&self, dd: &[f32], tiles: usize, phases: &mut [f32], padded: &mut [f32]) {
+    /// The adjoint of [`Grid::gather`]: sets the block's `padded` planes to the sum of each
+    /// tile t's window values `dd[kl·tiles + t]` at their pixels, kl by kl, each in tile order.
+    fn scatter_add(&self, dd: &[f32], phases: &mut [f32], padded: &mut [f32]) {
+        let tiles = self.tiles();
         if self.m >= GATHER_FROM {
             padded.fill(0.0);
-            for kl in 0..TT {
-                let at = self.tables.window[kl..].iter().step_by(TT);
-                at.zip(&dd[kl * tiles..][..self.per_image()]).for_each(|(&i, &v)| padded[i as usize] += v);
+            for (kl, src) in dd.chunks(tiles).enumerate() {
+                self.tables.window.scatter_add(kl * tiles, src, padded);
             }
             return;
         }
         let (m, plane) = (self.m, self.ph * self.phase);
-        phases.fill(0.0);
-        for kl in 0..TT {
-            let dst = &mut phases[(kl % T % m) * plane + kl % T / m..];
-            for (ty, src) in dd[kl * tiles..][..self.per_image()].chunks(self.ntx).enumerate() {
-                let d = &mut dst[(ty * m + kl / T) * self.phase..][..self.ntx];
-                d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+        for (img, padded) in padded.chunks_mut(self.ph * self.pw).enumerate() {
+            phases.fill(0.0);
+            for kl in 0..TT {
+                let dst = &mut phases[(kl % T % m) * plane + kl % T / m..];
+                let src = &dd[kl * tiles + img * self.per_image()..][..self.per_image()];
+                for (ty, src) in src.chunks(self.ntx).enumerate() {
+                    let d = &mut dst[(ty * m + kl / T) * self.phase..][..self.ntx];
+                    d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+                }
             }
-        }
-        for (y, row) in padded.chunks_mut(self.pw).enumerate() {
-            for q in 0..m {
-                let src = &phases[q * plane + y * self.phase..][..self.phase];
-                row[q..].iter_mut().step_by(m).zip(src).for_each(|(d, &v)| *d = v);
+            for (y, row) in padded.chunks_mut(self.pw).enumerate() {
+                for q in 0..m {
+                    let src = &phases[q * plane + y * self.phase..][..self.phase];
+                    row[q..].iter_mut().step_by(m).zip(src).for_each(|(d, &v)| *d = v);
+                }
             }
         }
     }
@@ -567,18 +636,26 @@ fn channels(planes: &[Vec<(&[f32], usize)>]) -> usize {
     planes.first().map_or(0, |p| p.iter().map(|g| g.1).sum())
 }
 
+/// Values of a block's transformed input tiles (`[36][channels][tiles]`): what
+/// [`forward_block`] can keep for [`backward_block`].
+pub(super) fn tiles_len(t: &Transform, (h, w): (usize, usize), images: usize, channels: usize) -> usize {
+    TT * channels * images * t.tiles(h) * t.tiles(w)
+}
+
 /// The Winograd convolution of a block of images: adds to `out` (`[g, cout, h, w]`, holding
-/// the bias already) the convolution of each image's `planes` with the kernels `k`.
+/// the bias already) the convolution of each image's `planes` with the kernels `k`. The
+/// transformed input tiles are left in `kept` ([`tiles_len`] values) if it is given.
 pub(super) fn forward_block(
     t: &Transform,
     planes: &[Vec<(&[f32], usize)>],
     hw: (usize, usize),
     k: Kernels,
     out: &mut [f32],
+    kept: Option<&mut [f32]>,
 ) {
     let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
     let tiles = grid.tiles();
-    with_scratch(TT * channels * tiles, |v| {
+    let mut convolve = |v: &mut [f32]| {
         t.inputs(&grid, planes, channels, v);
         with_scratch(TT * k.cout * tiles, |mm| {
             let lhs = |xi: usize| Mat { data: &k.u[xi * k.cout * k.in_ch + k.c0..], rs: k.in_ch, cs: 1 };
@@ -587,13 +664,19 @@ pub(super) fn forward_block(
             products((k.cout, tiles, channels), mm, lhs, rhs);
             t.outputs(&grid, mm, k.cout, out);
         })
-    })
+    };
+    match kept {
+        Some(v) => convolve(&mut v[..TT * channels * tiles]),
+        None => with_scratch(TT * channels * tiles, convolve),
+    }
 }
 
 /// The backward pass of [`forward_block`] from the gradient `dy` of its output
 /// (`[g, cout, h, w]`): writes the kernels' gradient `[36][cout][in_ch]` into `du` (the
 /// block's channels; the others are left as they are) and adds the input gradients to
-/// `targets`.
+/// `targets`. `kept`: the transformed input tiles the forward pass kept, else they are
+/// computed again.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn backward_block(
     t: &Transform,
     planes: &[Vec<(&[f32], usize)>],
@@ -602,22 +685,27 @@ pub(super) fn backward_block(
     dy: &[f32],
     du: &mut [f32],
     targets: &mut [InputGradient],
+    kept: Option<&[f32]>,
 ) {
     let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
     let tiles = grid.tiles();
     with_scratch(TT * k.cout * tiles, |dm| {
         t.outputs_adjoint(&grid, dy, k.cout, dm);
         let dm = &*dm;
-        if channels > 0 {
-            with_scratch(TT * channels * tiles, |v| {
+        let mut weight_gradient = |v: &[f32]| {
+            du.par_chunks_mut((k.cout * k.in_ch).max(1)).enumerate().for_each(|(xi, d)| {
+                let lhs = Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
+                let rhs = Mat { data: &v[xi * channels * tiles..], rs: 1, cs: tiles };
+                gemm_into(k.cout, channels, tiles, &mut d[k.c0..], k.in_ch, false, lhs, rhs);
+            })
+        };
+        match kept {
+            _ if channels == 0 => {}
+            Some(v) => weight_gradient(&v[..TT * channels * tiles]),
+            None => with_scratch(TT * channels * tiles, |v| {
                 t.inputs(&grid, planes, channels, v);
-                let v = &*v;
-                du.par_chunks_mut((k.cout * k.in_ch).max(1)).enumerate().for_each(|(xi, d)| {
-                    let lhs = Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
-                    let rhs = Mat { data: &v[xi * channels * tiles..], rs: 1, cs: tiles };
-                    gemm_into(k.cout, channels, tiles, &mut d[k.c0..], k.in_ch, false, lhs, rhs);
-                });
-            });
+                weight_gradient(v)
+            }),
         }
         for target in targets.iter_mut() {
             with_scratch(TT * target.count * tiles, |dv| {
@@ -807,11 +895,17 @@ mod tests {
                     }
                 })
                 .collect();
-            let mut y = vec![0f32; images * cout * hw];
-            forward_block(t, &planes, (h, w), kernels, &mut y);
+            let (mut y, mut kept) = (vec![0f32; images * cout * hw], vec![0f32; tiles_len(t, (h, w), images, cin)]);
+            forward_block(t, &planes, (h, w), kernels, &mut y, Some(&mut kept));
+            let mut y_again = vec![0f32; images * cout * hw];
+            forward_block(t, &planes, (h, w), kernels, &mut y_again, None);
+            assert_eq!(y, y_again, "keeping the tiles changes nothing");
             let (mut du, mut dx) = (vec![0f32; TT * cout * cin], vec![0f32; images * cin * hw]);
             let mut targets = [InputGradient { channel: 0, count: cin, dst: &mut dx, per_image: cin * hw, first: 0 }];
-            backward_block(t, &planes, (h, w), kernels, &dy, &mut du, &mut targets);
+            backward_block(t, &planes, (h, w), kernels, &dy, &mut du, &mut targets, None);
+            let mut du_kept = vec![0f32; TT * cout * cin];
+            backward_block(t, &planes, (h, w), kernels, &dy, &mut du_kept, &mut [], Some(&kept));
+            assert_eq!(du, du_kept, "the kept tiles give the same weight gradient");
             let mut dk = vec![0f32; cout * cin * kk];
             t.kernels_adjoint(&du, cout, cin, &mut dk, cin * kk);
 
