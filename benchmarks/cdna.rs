@@ -20,6 +20,7 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
+use tactile_bench::common::threads::on_pool;
 use tactile_bench::models::cdna::normalised_kernels;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
 use tactile_bench::nn::{
@@ -56,9 +57,11 @@ fn train_step(c: &mut Criterion, group: &str, name: &str, cfg: &ModelConfig, tra
     model.set_training_step(0);
     g.bench_function(format!("train step b{} {}", train.len(), threads()), |bench| {
         bench.iter(|| {
-            let loss = model.training_loss(train, kind).unwrap();
-            adam.step(&loss.backward().unwrap()).unwrap();
-            black_box(loss)
+            black_box(on_pool(|| {
+                let loss = model.training_loss(train, kind).unwrap();
+                adam.step(&loss.backward().unwrap()).unwrap();
+                loss
+            }))
         })
     });
     if group == "cdna" {
@@ -66,7 +69,7 @@ fn train_step(c: &mut Criterion, group: &str, name: &str, cfg: &ModelConfig, tra
         for b in [1, 8] {
             let data = batch(b, 64);
             g.bench_function(format!("inference b{b} {}", threads()), |bench| {
-                bench.iter(|| black_box(model.forward(&data, Mode::Eval).unwrap()))
+                bench.iter(|| black_box(on_pool(|| model.forward(&data, Mode::Eval).unwrap())))
             });
         }
     }

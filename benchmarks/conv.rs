@@ -15,6 +15,7 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
+use tactile_bench::common::threads::on_pool;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
 use tactile_bench::ops::conv::conv2d_same;
 use tactile_bench::train::adam::Adam;
@@ -69,16 +70,18 @@ fn model_steps(c: &mut Criterion, name: &str) {
     let kind = model.info().training.loss;
     g.bench_function(format!("train step b32 {}", threads()), |bench| {
         bench.iter(|| {
-            let loss = model.training_loss(&train, kind).unwrap();
-            adam.step(&loss.backward().unwrap()).unwrap();
-            black_box(loss)
+            black_box(on_pool(|| {
+                let loss = model.training_loss(&train, kind).unwrap();
+                adam.step(&loss.backward().unwrap()).unwrap();
+                loss
+            }))
         })
     });
     g.measurement_time(Duration::from_secs(8));
     for b in [1, 32] {
         let data = batch(b);
         g.bench_function(format!("inference b{b} {}", threads()), |bench| {
-            bench.iter(|| black_box(model.forward(&data, Mode::Eval).unwrap()))
+            bench.iter(|| black_box(on_pool(|| model.forward(&data, Mode::Eval).unwrap())))
         });
     }
     g.finish();

@@ -12,6 +12,7 @@ use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 use std::time::Duration;
+use tactile_bench::common::threads::on_pool;
 use tactile_bench::models::{Batch, Mode, Model, ModelConfig, Registry};
 use tactile_bench::nn::{ConvShape, ConvTranspose2d, StridedConv2d};
 use tactile_bench::nn::{Init, ParamStore};
@@ -40,9 +41,11 @@ fn train_step(c: &mut Criterion, name: &str, b: usize) {
     let mut adam = Adam::new(model.varmap().unwrap(), info.training.learning_rate).unwrap();
     g.bench_function(format!("train step b{b} {}", threads()), |bench| {
         bench.iter(|| {
-            let loss = model.training_loss(&train, info.training.loss).unwrap();
-            adam.step(&loss.backward().unwrap()).unwrap();
-            black_box(loss)
+            black_box(on_pool(|| {
+                let loss = model.training_loss(&train, info.training.loss).unwrap();
+                adam.step(&loss.backward().unwrap()).unwrap();
+                loss
+            }))
         })
     });
     if name == "svg" {
@@ -50,7 +53,7 @@ fn train_step(c: &mut Criterion, name: &str, b: usize) {
         for b in [1, 16] {
             let data = batch(b);
             g.bench_function(format!("inference b{b} {}", threads()), |bench| {
-                bench.iter(|| black_box(model.forward(&data, Mode::Eval).unwrap()))
+                bench.iter(|| black_box(on_pool(|| model.forward(&data, Mode::Eval).unwrap())))
             });
         }
     }

@@ -5,6 +5,7 @@ pub mod figure;
 mod files;
 pub mod random;
 pub mod tensors;
+pub mod threads;
 
 pub use files::{damaged, hostname, is_damaged, sha256_hex, temp_path, write_atomic, DamagedFile};
 

@@ -6,6 +6,7 @@ pub mod metrics;
 mod scores;
 pub mod ssim;
 
+use crate::common::threads::on_pool;
 use crate::data::image::{image_to_taxels, taxels_to_image};
 use crate::data::splits::Role;
 use crate::data::windows::{build_batch, window_starts};
@@ -279,7 +280,8 @@ pub fn score_trial(
         // Per sample: the chunk's predicted taxels [B, h, 48] and (image models) images.
         let mut drawn: Vec<Drawn> = Vec::with_capacity(samples);
         for sample in 0..samples {
-            let pred = model.forward_sample(&batch, Mode::Eval, sample as u64)?.flatten_all()?.to_vec1::<f32>()?;
+            let pred =
+                on_pool(|| model.forward_sample(&batch, Mode::Eval, sample as u64)?.flatten_all()?.to_vec1::<f32>())?;
             drawn.push(match repr {
                 Representation::Image { size } => {
                     let per_frame = pred.len() / (chunk.len() * h);

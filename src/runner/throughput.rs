@@ -7,6 +7,7 @@
 
 use super::plan::{device_label, load_validated_on, registered, Cell};
 use super::study::scale;
+use crate::common::threads::on_pool;
 use crate::data::splits::Fold;
 use crate::data::{Batch, Dataset, ScaledTrial};
 use crate::models::{Mode, Model, ModelInfo, Registry};
@@ -236,7 +237,7 @@ impl Bench<'_> {
         let (started, mut scored) = (Instant::now(), 0);
         for b in 0..20 {
             let batch = make_batch(b * eval_batch, eval_batch)?;
-            model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>()?;
+            on_pool(|| model.forward(&batch, Mode::Eval)?.flatten_all()?.to_vec1::<f32>())?;
             scored += eval_batch;
             if started.elapsed().as_secs_f64() > self.opts.max_seconds / 4.0 {
                 break;

@@ -11,6 +11,7 @@ mod progress;
 
 pub use progress::Progress;
 
+use crate::common::threads::on_pool;
 use crate::data::WindowRef;
 use crate::models::{Batch, Mode, Model, TrainingDefaults};
 use crate::spec::{LossKind, TrainingOverrides, TrainingSpec, Validation};
@@ -37,12 +38,15 @@ pub fn set_threads(n: usize) {
 }
 
 /// One optimiser step of `model` on `batch`: the training loss, its gradients and Adam's
-/// update. Returns the loss (reading it waits for the device to finish the step).
+/// update, on rayon's pool ([`on_pool`]). Returns the loss (reading it waits for the device
+/// to finish the step).
 pub fn train_step(model: &dyn Model, adam: &mut Adam, batch: &Batch, loss: LossKind) -> candle_core::Result<f32> {
-    model.set_training_step(adam.steps());
-    let loss = model.training_loss(batch, loss)?;
-    adam.step(&loss.backward()?)?;
-    loss.to_scalar::<f32>()
+    on_pool(|| {
+        model.set_training_step(adam.steps());
+        let loss = model.training_loss(batch, loss)?;
+        adam.step(&loss.backward()?)?;
+        loss.to_scalar::<f32>()
+    })
 }
 
 /// Everything [`fit`] needs to know about one training run.
@@ -500,9 +504,11 @@ pub fn validation_loss(
     let (mut sum, mut n) = (0.0f64, 0usize);
     for chunk in windows.chunks(batch_size) {
         let batch = make_batch(chunk)?;
-        let pred = model.forward(&batch, Mode::Eval)?;
-        let loss = crate::nn::loss::horizon_loss(kind, &pred, &batch.target()?)?;
-        sum += loss.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+        let loss = on_pool(|| {
+            let pred = model.forward(&batch, Mode::Eval)?;
+            crate::nn::loss::horizon_loss(kind, &pred, &batch.target()?)?.to_scalar::<f32>()
+        })?;
+        sum += loss as f64 * chunk.len() as f64;
         n += chunk.len();
     }
     Ok(sum / n as f64)
