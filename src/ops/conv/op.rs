@@ -895,6 +895,10 @@ fn run(
     let cout = wb.dims2()?.0;
     let plane_channels = channels - skipped - constants.iter().map(|c| c.1).sum::<usize>();
     let transform = winograd_for(k, (h, w), plane_channels, cout);
+    let wb = match transform {
+        Some(t) => weights.winograd(t)?.clone(),
+        None => wb.contiguous()?,
+    };
     let op = ConvOp {
         groups,
         kind,
@@ -906,14 +910,9 @@ fn run(
         k_full: in_ch * k * k,
         gates: OnceLock::new(),
         winograd: transform,
-        keep_tiles: false,
+        keep_tiles: transform.is_some_and(|t| t.m == 4) && wb.track_op(),
         tiles: OnceLock::new(),
     };
-    let wb = match transform {
-        Some(t) => weights.winograd(t)?.clone(),
-        None => wb.contiguous()?,
-    };
-    let op = ConvOp { keep_tiles: transform.is_some_and(|t| t.m == 4) && wb.track_op(), ..op };
     match args.as_slice() {
         [] => wb.apply_op1(op),
         [a] => a.apply_op2(&wb, op),

@@ -462,7 +462,7 @@ fn copy_row(src: &[f32], dst: &mut [f32]) {
 }
 
 /// A table of indices, each below `end` and 2³¹ (known when it is built, so that the
-/// vector gathers and scatters through it need no check per value).
+/// vector gathers through it need no check per value).
 struct Indices {
     at: Vec<u32>,
     end: usize,
