@@ -59,8 +59,9 @@ impl CustomOp3 for Sequence {
         let (g4, row) = (4 * hd, 6 * hd);
         let mut out = vec![0f32; t * b * row];
         let mut gates = vec![vec![0f32; b * hd]; 4]; // gate q of row r at [q][r·H ..]
-                                                     // Each gate's block of W_hh transposed once, so that the step products read it in the
-                                                     // layout gemm multiplies from (read as it is, gemm would repack it every step).
+
+        // Each gate's block of W_hh transposed once, so that the step products read it in the
+        // layout gemm multiplies from (read as it is, gemm would repack it every step).
         let mut w_t = vec![0f32; g4 * hd];
         for (q, block) in w_t.chunks_mut(hd * hd).enumerate() {
             for (j, row) in block.chunks_mut(hd).enumerate() {

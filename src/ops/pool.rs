@@ -68,10 +68,10 @@ fn pool_row_backward(top: &[f32], bottom: &[f32], max: &[f32], dy: &[f32], dtop:
         let (a, b, c, d, m) = (top[2 * j], top[2 * j + 1], bottom[2 * j], bottom[2 * j + 1], max[j]);
         // A corner takes the gradient if it equals the maximum (or is NaN, where the maximum is):
         // the first such corner, or with a NaN maximum the last.
-        let hit = |x: f32| x == m || x.is_nan();
+        let hits = [a, b, c, d].map(|x| x == m || x.is_nan());
         let k = match m.is_nan() {
-            false => [hit(a), hit(b), hit(c), hit(d)].iter().position(|&h| h).unwrap_or(3),
-            true => [hit(a), hit(b), hit(c), hit(d)].iter().rposition(|&h| h).unwrap_or(0),
+            false => hits.iter().position(|&h| h).unwrap_or(3),
+            true => hits.iter().rposition(|&h| h).unwrap_or(0),
         };
         let mut g = [0f32; 4];
         g[k] = dy[j];
@@ -102,14 +102,16 @@ fn pool_backward_four(top: &[f32], bottom: &[f32], max: &[f32], dy: &[f32], dtop
         ];
         let hit = corners.map(|x| _mm_or_ps(_mm_cmpeq_ps(x, m), _mm_cmpunord_ps(x, x)));
         let nan = _mm_cmpunord_ps(m, m);
-        // First hit (the maximum is a number) or last hit (it is NaN), as masks.
+        // First hit (the maximum is a number) or last hit (it is NaN), as masks; the last
+        // corner (the first, for NaN) takes what no other did.
+        let all = _mm_castsi128_ps(_mm_set1_epi32(-1));
         let (mut first, mut last) = ([_mm_setzero_ps(); 4], [_mm_setzero_ps(); 4]);
         let (mut seen_first, mut seen_last) = (_mm_setzero_ps(), _mm_setzero_ps());
         for k in 0..4 {
-            first[k] = _mm_andnot_ps(seen_first, if k == 3 { _mm_castsi128_ps(_mm_set1_epi32(-1)) } else { hit[k] });
+            first[k] = _mm_andnot_ps(seen_first, if k == 3 { all } else { hit[k] });
             seen_first = _mm_or_ps(seen_first, first[k]);
             let r = 3 - k;
-            last[r] = _mm_andnot_ps(seen_last, if r == 0 { _mm_castsi128_ps(_mm_set1_epi32(-1)) } else { hit[r] });
+            last[r] = _mm_andnot_ps(seen_last, if r == 0 { all } else { hit[r] });
             seen_last = _mm_or_ps(seen_last, last[r]);
         }
         let g: [__m128; 4] =

@@ -90,7 +90,7 @@ struct ConvOp {
     winograd: Option<&'static Transform>,
     /// Whether the forward pass keeps its transformed input tiles for the weight gradient:
     /// on F(4×4, 3×3) under tracked weights (its tiles hold 2.25 values per input value;
-    /// F(2×2, 5×5)'s 9 would multiply CDNA's memory).
+    /// F(2×2, 5×5)'s hold 9, and CDNA's 5×5 ConvLSTMs compute theirs again).
     keep_tiles: bool,
     /// The kept tiles, `[image blocks][36][plane channels][tiles]` ([`winograd::tiles_len`]).
     tiles: OnceLock<Vec<f32>>,
