@@ -1,17 +1,15 @@
 //! Allocator settings for training and evaluation runs.
 //!
 //! A training step of the image models allocates and frees gigabytes in buffers of a few
-//! megabytes (activations, patch matrices, gradients). glibc's defaults serve such buffers
-//! with `mmap` and return freed heap memory to the kernel, so every batch faults the same
-//! memory back in page by page (about 6 % of an ACTVP step in `perf`). [`keep_freed_memory`]
-//! raises both thresholds once per process, which made an ACTVP training step 6–10 % and an
-//! ACTP step about 10 % faster here (results/conv_performance.md, results/performance-log.md).
-//! The numbers computed do not change. `TACTILE_MALLOC=default` leaves glibc's defaults.
-
-/// Buffers up to this size come from the heap, not `mmap` (glibc's upper limit for the
-/// threshold on 64-bit systems).
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-const MMAP_THRESHOLD: libc::c_int = 32 * 1024 * 1024;
+//! to a few hundred megabytes (activations, patch matrices, gradients). glibc's defaults
+//! serve such buffers with `mmap` and return freed heap memory to the kernel, so every batch
+//! faults the same memory back in page by page (about 6 % of an ACTVP step in `perf`).
+//! [`keep_freed_memory`] serves every buffer from the heap and keeps freed memory there for
+//! reuse, once per process. Raising the `mmap` threshold to glibc's largest (32 MiB) made an
+//! ACTVP training step 6–10 % and an ACTP step about 10 % faster; CDNA's buffers at 64×64
+//! are larger than that, and not mapping them at all made its step about 18 % faster again
+//! (results/performance-log.md). The numbers computed do not change.
+//! `TACTILE_MALLOC=default` leaves glibc's defaults.
 
 /// Freed heap memory is returned to the kernel only above this much at the top of the heap.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
@@ -31,8 +29,8 @@ pub fn keep_freed_memory() -> bool {
 fn apply() -> bool {
     // SAFETY: mallopt only changes allocator parameters; it is safe to call at any time.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
-            && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+        // No buffer is mapped on its own (glibc then takes every size from the heap).
+        libc::mallopt(libc::M_MMAP_MAX, 0) == 1 && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
     }
 }
 
