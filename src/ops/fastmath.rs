@@ -1,5 +1,5 @@
 //! Branch-free f32 maths that vectorises in loops over slices, shared by the fused LSTM and
-//! convolution kernels: eˣ, the logistic function and tanh.
+//! convolution kernels: eˣ, the logistic function, tanh and sums.
 //!
 //! tanh has two forms here, each the one its kernels were measured and recorded with: the
 //! ConvLSTM gates use 2·σ(2x) − 1 ([`tanh`]), the LSTM gates 1 − 2 / (1 + e^(2x))
@@ -37,6 +37,20 @@ pub fn sigmoid(x: f32) -> f32 {
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
     2.0 / (1.0 + exp(-2.0 * x)) - 1.0
+}
+
+/// Σ v in 16 interleaved partial sums (lane i adds v[i], v[i + 16], …), then the lanes and
+/// the tail in order: it vectorises, where a sum in order is one long chain of additions,
+/// and it gives the same bits on every machine and thread count.
+#[inline(always)]
+pub fn sum(v: &[f32]) -> f32 {
+    const LANES: usize = 16;
+    let mut lanes = [0f32; LANES];
+    let mut chunks = v.chunks_exact(LANES);
+    for chunk in &mut chunks {
+        lanes.iter_mut().zip(chunk).for_each(|(s, &x)| *s += x);
+    }
+    chunks.remainder().iter().fold(lanes.iter().sum(), |s, &x| s + x)
 }
 
 /// σ(x) = 1 / (1 + e^(−x)) for every element of `v`, in place.
@@ -94,7 +108,21 @@ pub(crate) use multiversion;
 #[cfg(test)]
 mod tests {
     use super::exp as exp_fast;
-    use super::{exp, sigmoid, tanh};
+    use super::{exp, sigmoid, sum, tanh};
+
+    /// The lanes' sum is the sum (exact on integers), the tail included, in the lanes' order.
+    #[test]
+    fn sums_add_every_value_in_sixteen_lanes() {
+        for n in [0usize, 1, 15, 16, 17, 1000] {
+            let v: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            assert_eq!(sum(&v), (n * n.saturating_sub(1) / 2) as f32, "{n} values");
+        }
+        // 1e8 + 1 + … : in order every 1 is lost; in lanes, lane 1 adds the seventeen ones.
+        let mut v = vec![0f32; 17 * 16];
+        v[0] = 1e8;
+        v.iter_mut().skip(1).step_by(16).for_each(|x| *x = 1.0);
+        assert_eq!(sum(&v), 1e8 + 16.0, "lane 1's ones are added before the large value");
+    }
 
     #[test]
     fn exp_fast_is_within_two_ulp() {

@@ -1,7 +1,7 @@
 //! The raw f32 kernels behind the convolution ops: patch matrices (im2col), constant planes
 //! and the ConvLSTM gates.
 
-use crate::ops::fastmath::{sigmoid, tanh};
+use crate::ops::fastmath::{self, sigmoid, tanh};
 use std::mem::MaybeUninit;
 
 /// Patch-matrix size (f32 values) above which im2col works in chunks of image rows.
@@ -231,7 +231,7 @@ pub(super) fn constant_planes_weight_grad(
             let row = &plane[y * w..][..w];
             for (kx, s) in per_kx.iter_mut().enumerate() {
                 let (lo, hi) = valid_outputs(kx, w, k);
-                *s = row[lo..hi].iter().sum();
+                *s = fastmath::sum(&row[lo..hi]);
             }
             let (ky0, ky1) = valid_taps(y, h, k);
             for ky in ky0..ky1 {

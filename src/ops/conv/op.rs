@@ -9,6 +9,7 @@ use super::kernels::{
 };
 use super::weights::ConvWeights;
 use super::winograd::{self, choose as winograd_for, InputGradient, Kernels, Transform, TT};
+use crate::ops::fastmath;
 use crate::ops::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
 use crate::ops::path;
 use crate::ops::storage::{cpu_f32, storage_f32, values};
@@ -66,6 +67,11 @@ const WINOGRAD_TILES: usize = 64;
 /// Values of a Winograd block's transformed tiles (inputs and outputs) up to which images
 /// are put together.
 const WINOGRAD_BUDGET: usize = 1 << 22;
+/// The backward pass adds the weight gradients of consecutive blocks into at most this many
+/// partial sums, summed in order at the end: a fixed number, so that the result does not
+/// depend on the thread count, and few, since each is as large as the weights (ACTVP's 32
+/// blocks once wrote, zeroed and summed 32, about 6 % of its training step).
+const PARTIALS: usize = 4;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
@@ -475,93 +481,101 @@ impl ConvOp {
             )
         };
 
-        // Per-block outputs: kernel-matrix partials and input-gradient slices.
-        // Zeroed by each block in the parallel loop below.
+        // Per run of blocks: kernel-matrix partials and input-gradient slices.
         let g = self.images_per_block();
         let blocks_count = self.batch.div_ceil(g);
-        let partial_len = blocks_count * self.cout * rs;
+        let per_run = blocks_count.div_ceil(PARTIALS).max(1);
+        let runs = blocks_count.div_ceil(per_run);
+        let partial_len = runs * self.cout * rs;
         let mut partial: Vec<f32> = Vec::with_capacity(partial_len);
         let u_len = self.weights_len() - self.cout * rs;
-        let mut partial_u: Vec<f32> = Vec::with_capacity(blocks_count * u_len);
-        let mut u_chunks = partial_u.spare_capacity_mut()[..blocks_count * u_len].chunks_mut(u_len.max(1));
+        let mut partial_u: Vec<f32> = Vec::with_capacity(runs * u_len);
+        let mut u_chunks = partial_u.spare_capacity_mut()[..runs * u_len].chunks_mut(u_len.max(1));
         let mut dx: Vec<Option<Vec<f32>>> =
             (0..tensor_args).map(|a| wanted[a].then(|| Vec::with_capacity(args[a].elem_count()))).collect();
-        let mut blocks: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
+        let mut shares: Vec<Uninit> = partial.spare_capacity_mut()[..partial_len]
             .chunks_mut((self.cout * rs).max(1))
             .map(|p| Uninit { partial: p, partial_u: u_chunks.next().unwrap_or_default(), dx: Vec::new() })
             .collect();
+        let per_image: Vec<usize> = (0..tensor_args).map(|a| args[a].elem_count() / self.batch.max(1)).collect();
         for (a, buf) in dx.iter_mut().enumerate() {
             match buf {
                 Some(buf) => {
                     let len = args[a].elem_count();
-                    let per = (len / self.batch.max(1)).max(1);
-                    blocks
+                    shares
                         .iter_mut()
-                        .zip(buf.spare_capacity_mut()[..len].chunks_mut(g * per))
-                        .for_each(|(blk, chunk)| blk.dx.push(Some(chunk)));
+                        .zip(buf.spare_capacity_mut()[..len].chunks_mut((per_run * g * per_image[a]).max(1)))
+                        .for_each(|(share, chunk)| share.dx.push(Some(chunk)));
                 }
-                None => blocks.iter_mut().for_each(|blk| blk.dx.push(None)),
+                None => shares.iter_mut().for_each(|share| share.dx.push(None)),
             }
         }
 
         let patch = self.plane_channels() * kk;
         let input_grad = &input_grad;
-        blocks.into_par_iter().enumerate().try_for_each(|(blk, im)| -> Result<()> {
-            let mut im = Block {
-                partial: zeroed(im.partial),
-                partial_u: zeroed(im.partial_u),
-                dx: im.dx.into_iter().map(|d| d.map(zeroed)).collect(),
-            };
-            let (b0, dy_len) = (blk * g, self.cout * hw);
-            let images = g.min(self.batch - b0);
-            with_scratch(images * dy_len, |dy_buf| -> Result<()> {
-                // The gradient of the convolution outputs of the block's images.
-                let dy: &[f32] = match self.kind {
-                    Kind::Conv { relu: false } => &dout[b0 * per_out..][..images * dy_len],
-                    Kind::Conv { relu: true } => {
-                        let at = b0 * per_out..(b0 + images) * per_out;
-                        let (o, d) = (&out[at.clone()], &dout[at]);
-                        dy_buf
-                            .iter_mut()
-                            .zip(o.iter().zip(d))
-                            .for_each(|(g, (&o, &d))| *g = if o > 0.0 { d } else { 0.0 });
-                        dy_buf
-                    }
-                    Kind::Lstm { hidden, state } => {
-                        let n = hidden * hw;
-                        for (i, dy_i) in dy_buf.chunks_mut(dy_len).enumerate() {
-                            let b = b0 + i;
-                            let pre = &gates.expect("ConvLSTM pre-activations")[b * 4 * n..][..4 * n];
-                            let (d_h, d_c) = dout[b * 2 * n..][..2 * n].split_at(n);
-                            let c_new = &out[(2 * b + 1) * n..][..n];
-                            match state {
-                                Some(s) => {
-                                    let c_old = &data[s][(2 * b + 1) * n..][..n];
-                                    let dstate = im.dx[s].as_deref_mut().expect("state gradient");
-                                    let dc_old = &mut dstate[(2 * i + 1) * n..][..n];
-                                    gates_backward(pre, c_old, c_new, d_h, d_c, dy_i, dc_old);
-                                }
-                                None => with_scratch(2 * n, |tmp| {
-                                    let (zeros, dc) = tmp.split_at_mut(n);
-                                    zeros.fill(0.0);
-                                    gates_backward(pre, zeros, c_new, d_h, d_c, dy_i, dc);
-                                }),
-                            }
+        shares.into_par_iter().enumerate().try_for_each(|(run, share)| -> Result<()> {
+            let (partial, partial_u) = (zeroed(share.partial), zeroed(share.partial_u));
+            let mut dx: Vec<Option<&mut [f32]>> = share.dx.into_iter().map(|d| d.map(zeroed)).collect();
+            for blk in run * per_run..((run + 1) * per_run).min(blocks_count) {
+                let (b0, dy_len) = (blk * g, self.cout * hw);
+                let images = g.min(self.batch - b0);
+                let local = (blk - run * per_run) * g;
+                let dx = dx
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(a, d)| d.as_deref_mut().map(|d| &mut d[local * per_image[a]..][..images * per_image[a]]))
+                    .collect();
+                let mut im = Block { partial: &mut *partial, partial_u: &mut *partial_u, dx };
+                with_scratch(images * dy_len, |dy_buf| -> Result<()> {
+                    // The gradient of the convolution outputs of the block's images.
+                    let dy: &[f32] = match self.kind {
+                        Kind::Conv { relu: false } => &dout[b0 * per_out..][..images * dy_len],
+                        Kind::Conv { relu: true } => {
+                            let at = b0 * per_out..(b0 + images) * per_out;
+                            let (o, d) = (&out[at.clone()], &dout[at]);
+                            dy_buf
+                                .iter_mut()
+                                .zip(o.iter().zip(d))
+                                .for_each(|(g, (&o, &d))| *g = if o > 0.0 { d } else { 0.0 });
+                            dy_buf
                         }
-                        dy_buf
-                    }
-                };
-                let kept = self.tiles.get().map(|v| &v[self.kept_len(b0)..][..self.kept_len(images)]);
-                self.block_backward(&data, wb, (b0, images), dy, &mut im, patch, input_grad, kept);
-                Ok(())
-            })
+                        Kind::Lstm { hidden, state } => {
+                            let n = hidden * hw;
+                            for (i, dy_i) in dy_buf.chunks_mut(dy_len).enumerate() {
+                                let b = b0 + i;
+                                let pre = &gates.expect("ConvLSTM pre-activations")[b * 4 * n..][..4 * n];
+                                let (d_h, d_c) = dout[b * 2 * n..][..2 * n].split_at(n);
+                                let c_new = &out[(2 * b + 1) * n..][..n];
+                                match state {
+                                    Some(s) => {
+                                        let c_old = &data[s][(2 * b + 1) * n..][..n];
+                                        let dstate = im.dx[s].as_deref_mut().expect("state gradient");
+                                        let dc_old = &mut dstate[(2 * i + 1) * n..][..n];
+                                        gates_backward(pre, c_old, c_new, d_h, d_c, dy_i, dc_old);
+                                    }
+                                    None => with_scratch(2 * n, |tmp| {
+                                        let (zeros, dc) = tmp.split_at_mut(n);
+                                        zeros.fill(0.0);
+                                        gates_backward(pre, zeros, c_new, d_h, d_c, dy_i, dc);
+                                    }),
+                                }
+                            }
+                            dy_buf
+                        }
+                    };
+                    let kept = self.tiles.get().map(|v| &v[self.kept_len(b0)..][..self.kept_len(images)]);
+                    self.block_backward(&data, wb, (b0, images), dy, &mut im, patch, input_grad, kept);
+                    Ok(())
+                })?;
+            }
+            Ok(())
         })?;
 
-        // SAFETY: every block zeroed its chunks of `partial` and of each `dx` buffer (the
-        // chunks cover the buffers) before writing gradients into them.
+        // SAFETY: every run of blocks zeroed its chunks of `partial` and of each `dx` buffer
+        // (the chunks cover the buffers) before adding gradients to them.
         unsafe {
             partial.set_len(partial_len);
-            partial_u.set_len(blocks_count * u_len);
+            partial_u.set_len(runs * u_len);
             for (a, d) in dx.iter_mut().enumerate() {
                 if let Some(d) = d {
                     d.set_len(args[a].elem_count());
@@ -602,15 +616,16 @@ enum InputGrad {
     Winograd(Vec<(usize, usize, usize, usize)>),
 }
 
-/// One block's share of the backward pass before it is zeroed.
+/// One run of blocks' share of the backward pass before it is zeroed: its partial sums and
+/// its images' input gradients.
 struct Uninit<'a> {
     partial: &'a mut [MaybeUninit<f32>],
     partial_u: &'a mut [MaybeUninit<f32>],
     dx: Vec<Option<&'a mut [MaybeUninit<f32>]>>,
 }
 
-/// One block's share of the backward pass: kernel-matrix partial (and on the Winograd path
-/// the transformed kernels' partial) and input gradients.
+/// One block's share of the backward pass: its run's kernel-matrix partial (and on the
+/// Winograd path the transformed kernels' partial) and its images' input gradients.
 struct Block<'a> {
     partial: &'a mut [f32],
     partial_u: &'a mut [f32],
@@ -619,8 +634,8 @@ struct Block<'a> {
 
 impl ConvOp {
     /// The backward pass of the `g` images from image `b0`, from the gradients `dy`
-    /// (`[g, cout, h·w]`) of their convolution outputs: bias and kernel gradients into
-    /// `im.partial` (summed in image order), input gradients into `im.dx`.
+    /// (`[g, cout, h·w]`) of their convolution outputs: bias and kernel gradients added to
+    /// `im.partial` and `im.partial_u` (in image order), input gradients into `im.dx`.
     #[allow(clippy::too_many_arguments)]
     fn block_backward(
         &self,
@@ -637,9 +652,7 @@ impl ConvOp {
         let dy_len = self.cout * hw;
         for (i, dy_i) in dy.chunks(dy_len.max(1)).enumerate() {
             for (o, plane) in dy_i.chunks(hw).enumerate() {
-                let sum: f32 = plane.iter().sum();
-                let bias = &mut im.partial[o * rs + self.k_full];
-                *bias = if i == 0 { sum } else { *bias + sum };
+                im.partial[o * rs + self.k_full] += fastmath::sum(plane);
             }
             let mut col = 0;
             for group in &self.groups {

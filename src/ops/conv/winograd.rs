@@ -160,9 +160,6 @@ struct Tables {
     /// i·ph·pw) of each tile's window value d[k][l] (k·6 + l); empty where the windows are
     /// copied from phases ([`GATHER_FROM`]).
     window: Indices,
-    /// `[tiles of an image][m·m]`: the index in the image plane of each tile's output (i, j)
-    /// (i·m + j), or [`OUTSIDE`] past the border.
-    output: Vec<u32>,
 }
 
 impl Transform {
@@ -255,7 +252,7 @@ impl Transform {
         let tables = match cache.iter().find(|(shape, _)| *shape == (h, w, images)) {
             Some((_, tables)) => tables.clone(),
             None => {
-                let tables = Arc::new(self.build_tables((h, w), (nty, ntx), (ph, pw), images));
+                let tables = Arc::new(self.build_tables((nty, ntx), (ph, pw), images));
                 cache.push(((h, w, images), tables.clone()));
                 tables
             }
@@ -263,15 +260,9 @@ impl Transform {
         Grid { h, w, m, nty, ntx, images, ph, pw, phase, tables }
     }
 
-    /// The [`Tables`] of a block of `images` images of `h×w` with `nty × ntx` tiles each and
-    /// padded planes of `ph × pw`.
-    fn build_tables(
-        &self,
-        (h, w): (usize, usize),
-        (nty, ntx): (usize, usize),
-        (ph, pw): (usize, usize),
-        images: usize,
-    ) -> Tables {
+    /// The [`Tables`] of a block of `images` images with `nty × ntx` tiles each and padded
+    /// planes of `ph × pw`.
+    fn build_tables(&self, (nty, ntx): (usize, usize), (ph, pw): (usize, usize), images: usize) -> Tables {
         let m = self.m;
         let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
         let block = |kl: usize| {
@@ -282,9 +273,7 @@ impl Transform {
             true => (0..TT).flat_map(block).collect(),
             false => Vec::new(),
         });
-        let pixel = |(y, x): (usize, usize)| if y < h && x < w { (y * w + x) as u32 } else { OUTSIDE };
-        let output = tiles.flat_map(|(y, x)| (0..m * m).map(move |ij| pixel((y + ij / m, x + ij % m)))).collect();
-        Tables { window, output }
+        Tables { window }
     }
 
     /// Copies `plane` (`h×w`) into the middle of `padded` (`ph×pw`, whose border is zero
@@ -383,12 +372,7 @@ impl Transform {
                 }
                 for img in 0..g.images {
                     let plane = &mut out[(img * cout + o) * plane_len..][..plane_len];
-                    for (t, at) in g.tables.output.chunks_exact(m * m).enumerate() {
-                        let src = &y[img * per_image + t..];
-                        for (ij, &i) in at.iter().enumerate().filter(|&(_, &i)| i != OUTSIDE) {
-                            plane[i as usize] += src[ij * tiles];
-                        }
-                    }
+                    g.add_tiles(&y[img * per_image..], tiles, plane);
                 }
             }
         })
@@ -403,11 +387,7 @@ impl Transform {
             for o in 0..cout {
                 for img in 0..g.images {
                     let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
-                    for (t, at) in g.tables.output.chunks_exact(m * m).enumerate() {
-                        let dst = &mut s[img * per_image + t..];
-                        let value = |i: u32| if i == OUTSIDE { 0.0 } else { plane[i as usize] };
-                        at.iter().enumerate().for_each(|(ij, &i)| dst[ij * tiles] = value(i));
-                    }
+                    g.tiles_of(plane, &mut s[img * per_image..], tiles);
                 }
                 // tmp = A dY ([T, m]), then dM = tmp Aᵀ ([T, T]).
                 for j in 0..m {
@@ -440,9 +420,6 @@ pub(super) struct Grid {
     /// The index tables of the image size.
     tables: Arc<Tables>,
 }
-
-/// An output tile's pixel past the image border.
-const OUTSIDE: u32 = u32::MAX;
 
 /// Output tiles of at least this side gather their input windows through a table of
 /// indices ([`Tables::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times, and
@@ -522,6 +499,59 @@ impl Grid {
     /// Tiles of the block.
     pub fn tiles(&self) -> usize {
         self.images * self.per_image()
+    }
+
+    /// Adds one image's output tiles to its `plane` (`h×w`), cut off at the border: output
+    /// (i, j) of tile (ty, tx) is `y[(i·m + j)·tiles + ty·ntx + tx]`.
+    fn add_tiles(&self, y: &[f32], tiles: usize, plane: &mut [f32]) {
+        match self.m {
+            4 => self.add_tiles_of::<4>(y, tiles, plane),
+            _ => self.add_tiles_of::<2>(y, tiles, plane),
+        }
+    }
+
+    /// [`Grid::add_tiles`] for output tiles of side `M`: each plane row from the `M` rows of
+    /// `y` that hold its columns, `M` values at a time.
+    fn add_tiles_of<const M: usize>(&self, y: &[f32], tiles: usize, plane: &mut [f32]) {
+        let (full, ntx) = (self.w / M, self.ntx);
+        for (r, row) in plane.chunks_exact_mut(self.w).enumerate() {
+            let first = (r % M * M) * tiles + r / M * ntx;
+            let src: [&[f32]; M] = std::array::from_fn(|j| &y[first + j * tiles..][..ntx]);
+            let (body, tail) = row.split_at_mut(full * M);
+            for (tx, out) in body.chunks_exact_mut(M).enumerate() {
+                (0..M).for_each(|j| out[j] += src[j][tx]);
+            }
+            tail.iter_mut().enumerate().for_each(|(j, v)| *v += src[j][full]);
+        }
+    }
+
+    /// The adjoint of [`Grid::add_tiles`]: writes one image's `plane` into its output tiles'
+    /// places in `s`, zero past the border.
+    fn tiles_of(&self, plane: &[f32], s: &mut [f32], tiles: usize) {
+        match self.m {
+            4 => self.tiles_of_side::<4>(plane, s, tiles),
+            _ => self.tiles_of_side::<2>(plane, s, tiles),
+        }
+    }
+
+    /// [`Grid::tiles_of`] for output tiles of side `M`.
+    fn tiles_of_side<const M: usize>(&self, plane: &[f32], s: &mut [f32], tiles: usize) {
+        let (w, full, ntx) = (self.w, self.w / M, self.ntx);
+        for r in 0..self.nty * M {
+            let mut rows = s[(r % M * M) * tiles + r / M * ntx..].chunks_mut(tiles);
+            let mut dst: [&mut [f32]; M] = std::array::from_fn(|_| &mut rows.next().expect("tile rows")[..ntx]);
+            if r >= self.h {
+                dst.iter_mut().for_each(|d| d.fill(0.0));
+                continue;
+            }
+            let row = &plane[r * w..][..w];
+            for (tx, inp) in row.chunks_exact(M).enumerate() {
+                (0..M).for_each(|j| dst[j][tx] = inp[j]);
+            }
+            if full < ntx {
+                (0..M).for_each(|j| dst[j][full] = row.get(full * M + j).copied().unwrap_or(0.0));
+            }
+        }
     }
 
     /// Writes window value kl of each tile t of the block's `padded` planes (image i's from
@@ -672,9 +702,8 @@ pub(super) fn forward_block(
 }
 
 /// The backward pass of [`forward_block`] from the gradient `dy` of its output
-/// (`[g, cout, h, w]`): writes the kernels' gradient `[36][cout][in_ch]` into `du` (the
-/// block's channels; the others are left as they are) and adds the input gradients to
-/// `targets`. `kept`: the transformed input tiles the forward pass kept, else they are
+/// (`[g, cout, h, w]`): adds the kernels' gradient `[36][cout][in_ch]` to `du` (the block's
+/// channels; the others are left as they are) and the input gradients to `targets`. `kept`: the transformed input tiles the forward pass kept, else they are
 /// computed again.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn backward_block(
@@ -696,7 +725,7 @@ pub(super) fn backward_block(
             du.par_chunks_mut((k.cout * k.in_ch).max(1)).enumerate().for_each(|(xi, d)| {
                 let lhs = Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
                 let rhs = Mat { data: &v[xi * channels * tiles..], rs: 1, cs: tiles };
-                gemm_into(k.cout, channels, tiles, &mut d[k.c0..], k.in_ch, false, lhs, rhs);
+                gemm_into(k.cout, channels, tiles, &mut d[k.c0..], k.in_ch, true, lhs, rhs);
             })
         };
         match kept {
