@@ -70,7 +70,7 @@ const WINOGRAD_BUDGET: usize = 1 << 22;
 /// The backward pass adds the weight gradients of consecutive blocks into at most this many
 /// partial sums, summed in order at the end: a fixed number, so that the result does not
 /// depend on the thread count, and few, since each is as large as the weights (ACTVP's 32
-/// blocks once wrote, zeroed and summed 32, about 6 % of its training step).
+/// blocks each wrote, zeroed and summed one of their own).
 const PARTIALS: usize = 4;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'

@@ -505,14 +505,14 @@ impl Grid {
     /// (i, j) of tile (ty, tx) is `y[(i·m + j)·tiles + ty·ntx + tx]`.
     fn add_tiles(&self, y: &[f32], tiles: usize, plane: &mut [f32]) {
         match self.m {
-            4 => self.add_tiles_of::<4>(y, tiles, plane),
-            _ => self.add_tiles_of::<2>(y, tiles, plane),
+            4 => self.add_tiles_sized::<4>(y, tiles, plane),
+            _ => self.add_tiles_sized::<2>(y, tiles, plane),
         }
     }
 
     /// [`Grid::add_tiles`] for output tiles of side `M`: each plane row from the `M` rows of
     /// `y` that hold its columns, `M` values at a time.
-    fn add_tiles_of<const M: usize>(&self, y: &[f32], tiles: usize, plane: &mut [f32]) {
+    fn add_tiles_sized<const M: usize>(&self, y: &[f32], tiles: usize, plane: &mut [f32]) {
         let (full, ntx) = (self.w / M, self.ntx);
         for (r, row) in plane.chunks_exact_mut(self.w).enumerate() {
             let first = (r % M * M) * tiles + r / M * ntx;
@@ -529,13 +529,13 @@ impl Grid {
     /// places in `s`, zero past the border.
     fn tiles_of(&self, plane: &[f32], s: &mut [f32], tiles: usize) {
         match self.m {
-            4 => self.tiles_of_side::<4>(plane, s, tiles),
-            _ => self.tiles_of_side::<2>(plane, s, tiles),
+            4 => self.tiles_of_sized::<4>(plane, s, tiles),
+            _ => self.tiles_of_sized::<2>(plane, s, tiles),
         }
     }
 
     /// [`Grid::tiles_of`] for output tiles of side `M`.
-    fn tiles_of_side<const M: usize>(&self, plane: &[f32], s: &mut [f32], tiles: usize) {
+    fn tiles_of_sized<const M: usize>(&self, plane: &[f32], s: &mut [f32], tiles: usize) {
         let (w, full, ntx) = (self.w, self.w / M, self.ntx);
         for r in 0..self.nty * M {
             let mut rows = s[(r % M * M) * tiles + r / M * ntx..].chunks_mut(tiles);
