@@ -70,7 +70,10 @@ const WINOGRAD_BUDGET: usize = 1 << 22;
 /// The backward pass adds the weight gradients of consecutive blocks into at most this many
 /// partial sums, summed in order at the end: a fixed number, so that the result does not
 /// depend on the thread count, and few, since each is as large as the weights (ACTVP's 32
-/// blocks each wrote, zeroed and summed one of their own).
+/// blocks each wrote, zeroed and summed one of their own). The runs are the backward pass's
+/// outer parallel loop: on more than four cores an im2col layer's backward uses four (the
+/// Winograd path's products split over the 36 tile positions inside each run), which was
+/// not measured.
 const PARTIALS: usize = 4;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
