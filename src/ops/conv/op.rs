@@ -8,7 +8,7 @@ use super::kernels::{
     zeroed,
 };
 use super::weights::ConvWeights;
-use super::winograd::{self, choose as winograd_for, InputGradient, Kernels, Transform, TT};
+use super::winograd::{self, choose as winograd_for, InputGradient, Kernels, Transform};
 use crate::ops::fastmath;
 use crate::ops::gemm::{gemm_into, gemm_with, sum_blocks_in_order, with_scratch, Mat};
 use crate::ops::path;
@@ -72,14 +72,14 @@ const WINOGRAD_BUDGET: usize = 1 << 22;
 /// depend on the thread count, and few, since each is as large as the weights (ACTVP's 32
 /// blocks each wrote, zeroed and summed one of their own). The runs are the backward pass's
 /// outer parallel loop: on more than four cores an im2col layer's backward uses four (the
-/// Winograd path's products split over the 36 tile positions inside each run), which was
+/// Winograd path's products split over the tile positions inside each run), which was
 /// not measured.
 const PARTIALS: usize = 4;
 
 /// The convolution (or ConvLSTM step) custom op: tensor arguments are the planes groups'
 /// tensors, then (ConvLSTM) the old state, then the kernel-and-bias matrix `[cout, K + 1]`
 /// (row o: the PyTorch kernel `[cin, k, k]` of output o flattened, then its bias) or, on the
-/// Winograd path, that matrix's values followed by the transformed kernels `[36][cout][cin]`
+/// Winograd path, that matrix's values followed by the transformed kernels `[s²][cout][cin]`
 /// in one vector ([`ConvWeights`]).
 struct ConvOp {
     groups: Vec<Group>,
@@ -99,9 +99,10 @@ struct ConvOp {
     winograd: Option<&'static Transform>,
     /// Whether the forward pass keeps its transformed input tiles for the weight gradient:
     /// on F(4×4, 3×3) under tracked weights (its tiles hold 2.25 values per input value;
-    /// F(2×2, 5×5)'s hold 9, and CDNA's 5×5 ConvLSTMs compute theirs again).
+    /// F(4×4, 5×5)'s hold 4 and F(2×2, 5×5)'s 9, and CDNA's 5×5 ConvLSTMs compute theirs
+    /// again: kept, CDNA's would take about 0.9 GB more).
     keep_tiles: bool,
-    /// The kept tiles, `[image blocks][36][plane channels][tiles]` ([`winograd::tiles_len`]).
+    /// The kept tiles, `[image blocks][s²][plane channels][tiles]` ([`winograd::tiles_len`]).
     tiles: OnceLock<Vec<f32>>,
 }
 
@@ -204,9 +205,9 @@ impl ConvOp {
         }
     }
 
-    /// Values of the weights argument: the kernel matrix, then (Winograd) `[36][cout][in]`.
+    /// Values of the weights argument: the kernel matrix, then (Winograd) `[s²][cout][in]`.
     fn weights_len(&self) -> usize {
-        self.cout * (self.k_full + 1) + self.winograd.map_or(0, |_| TT * self.cout * self.k_full / self.kk())
+        self.cout * (self.k_full + 1) + self.winograd.map_or(0, |t| t.positions() * self.cout * self.k_full / self.kk())
     }
 
     /// The transformed kernels in the weights argument `weights`, for a block's products.
@@ -232,7 +233,7 @@ impl ConvOp {
     fn images_per_block(&self) -> usize {
         if let Some(t) = self.winograd {
             let per_image = (t.tiles(self.h) * t.tiles(self.w)).max(1);
-            let per_tile = TT * (self.plane_channels() + self.cout);
+            let per_tile = t.positions() * (self.plane_channels() + self.cout);
             let fit = WINOGRAD_BUDGET / (per_tile * per_image).max(1);
             return WINOGRAD_TILES.div_ceil(per_image).min(fit).clamp(1, self.batch.max(1));
         }
@@ -926,7 +927,7 @@ fn run(
         k_full: in_ch * k * k,
         gates: OnceLock::new(),
         winograd: transform,
-        keep_tiles: transform.is_some_and(|t| t.m == 4) && wb.track_op(),
+        keep_tiles: transform.is_some_and(|t| t.m == 4 && t.side == 6) && wb.track_op(),
         tiles: OnceLock::new(),
     };
     match args.as_slice() {

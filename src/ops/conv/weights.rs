@@ -1,7 +1,7 @@
 //! A convolution's weights as its op reads them: the kernel matrix, and (built on first use,
 //! once per forward pass) its Winograd transform.
 
-use super::winograd::{Transform, TT};
+use super::winograd::Transform;
 use crate::ops::storage::{cpu_f32, values};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use std::sync::OnceLock;
@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 /// The weights of one stride-1 "same" convolution in one forward pass: the kernel matrix
 /// `[out, in·k·k + 1]` (row o: the PyTorch kernel `[in, k, k]` of output o flattened, then
 /// its bias) and, when a call takes the Winograd path, the kernel matrix followed by the
-/// transformed kernels `[36][out][in]`, computed once however many steps use the layer (so
+/// transformed kernels `[s²][out][in]`, computed once however many steps use the layer (so
 /// once per optimiser step in training, with one gradient back to the kernel matrix).
 pub struct ConvWeights {
     wb: Tensor,
@@ -51,7 +51,7 @@ impl ConvWeights {
     }
 }
 
-/// The op behind [`ConvWeights::winograd`]: `[out, K + 1]` → `[out·(K + 1) + 36·out·in]`,
+/// The op behind [`ConvWeights::winograd`]: `[out, K + 1]` → `[out·(K + 1) + s²·out·in]` (s² tile positions),
 /// the matrix's values then `U = G g Gᵀ` of every kernel; its gradient adds `Gᵀ dU G` to the
 /// kernel's.
 struct Transformed {
@@ -67,9 +67,9 @@ impl CustomOp1 for Transformed {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let wb = cpu_f32(s, l, "winograd-kernels")?;
         let (cout, rs) = l.shape().dims2()?;
-        let mut out = Vec::with_capacity(wb.len() + TT * cout * self.in_ch);
+        let mut out = Vec::with_capacity(wb.len() + self.t.positions() * cout * self.in_ch);
         out.extend_from_slice(wb);
-        out.resize(wb.len() + TT * cout * self.in_ch, 0.0);
+        out.resize(wb.len() + self.t.positions() * cout * self.in_ch, 0.0);
         self.t.kernels(wb, rs, cout, self.in_ch, &mut out[wb.len()..]);
         let len = out.len();
         Ok((CpuStorage::F32(out), Shape::from(len)))

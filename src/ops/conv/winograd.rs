@@ -1,18 +1,21 @@
 //! Winograd's minimal filtering (Lavin & Gray 2016, "Fast Algorithms for Convolutional Neural
-//! Networks") for the stride-1 "same" convolutions: F(4×4, 3×3) and F(2×2, 5×5), both on
-//! 6×6 tiles (larger tiles lose too much fp32 accuracy).
+//! Networks") for the stride-1 "same" convolutions: F(4×4, 3×3) and F(2×2, 5×5) on 6×6
+//! tiles, and F(4×4, 5×5) on 8×8 tiles for 5×5 kernels on planes of 16×16 and more.
 //!
 //! A convolution Y = X ⋆ g becomes, per output tile of m×m pixels and its input tile d of
-//! 6×6 (the tile's pixels and the kernel's reach around them, zero outside the image),
-//! `Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`. Summed over input channels, the element-wise product is
-//! 36 independent matrix products, one per tile position ξ: `M_ξ = U_ξ · V_ξ` with
-//! `U_ξ [out, in]` the transformed kernels and `V_ξ [in, tiles]` the transformed input tiles.
-//! That is 4× fewer multiplies than the direct 3×3 convolution and 2.78× fewer than 5×5.
+//! s×s, s = m + r − 1 (the tile's pixels and the kernel's reach around them, zero outside
+//! the image), `Y = Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A`. Summed over input channels, the element-wise
+//! product is s² independent matrix products, one per tile position ξ: `M_ξ = U_ξ · V_ξ`
+//! with `U_ξ [out, in]` the transformed kernels and `V_ξ [in, tiles]` the transformed input
+//! tiles. That is 4× fewer multiplies than the direct 3×3 convolution, and 2.78× (6×6
+//! tiles) or 6.25× (8×8 tiles) fewer than 5×5.
 //!
-//! The matrices come from the interpolation points 0, 1, −1, 2, −2 and ∞ (the Toom-Cook
-//! construction, scaled so that Bᵀ has integer entries and the fractions sit in G, which is
-//! applied to the kernels once per forward pass). Buffers of transformed tiles are laid out
-//! `[36][rows][tiles]`: position ξ's matrix is `rows × tiles`, row-major.
+//! The matrices come from the interpolation points 0, 1, −1, 2, −2 and ∞, with ½ and −½ on
+//! 8×8 tiles (the Toom-Cook construction, scaled so that Bᵀ's entries are exact in f32 and
+//! the fractions sit in G, which is applied to the kernels once per forward pass). Larger
+//! tiles lose fp32 accuracy: on the 8×8 tiles the study's 5×5 layers stay within 1.5e-5 of
+//! im2col (`results/winograd.md`), as F(4×4, 3×3) does on 6×6. Buffers of transformed tiles
+//! are laid out `[s²][rows][tiles]`: position ξ's matrix is `rows × tiles`, row-major.
 //!
 //! The backward pass uses the adjoints of the same maps: the output gradient's tiles go
 //! through `A dY Aᵀ` (dM), the weight gradient is `dU_ξ = dM_ξ · V_ξᵀ` (taken back to the
@@ -24,15 +27,13 @@ use rayon::prelude::*;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
-/// Side of every tile here.
-pub(super) const T: usize = 6;
-/// Positions in a tile: the number of independent products.
-pub(super) const TT: usize = T * T;
-/// The finite interpolation points (the sixth is ∞).
-const POINTS: [f64; T - 1] = [0.0, 1.0, -1.0, 2.0, -2.0];
+/// The finite interpolation points of 6×6 tiles (the sixth is ∞).
+const POINTS6: [f64; 5] = [0.0, 1.0, -1.0, 2.0, -2.0];
+/// The finite interpolation points of 8×8 tiles (the eighth is ∞).
+const POINTS8: [f64; 7] = [0.0, 1.0, -1.0, 2.0, -2.0, 0.5, -0.5];
 
-/// Bᵀ of every transform here (it depends on the points only), Lavin & Gray's for F(4, 3).
-const BT: [[f32; T]; T] = [
+/// Bᵀ of 6×6 tiles (it depends on the points only), Lavin & Gray's for F(4, 3).
+const BT6: [[f32; 6]; 6] = [
     [4., 0., -5., 0., 1., 0.],
     [0., -4., -4., 1., 1., 0.],
     [0., 4., -4., -1., 1., 0.],
@@ -40,11 +41,29 @@ const BT: [[f32; T]; T] = [
     [0., 2., -1., -2., 1., 0.],
     [0., 4., 0., -5., 0., 1.],
 ];
+/// Bᵀ of 8×8 tiles (every entry a multiple of 1/4, so exact in f32).
+const BT8: [[f32; 8]; 8] = [
+    [-1., 0., 5.25, 0., -5.25, 0., 1., 0.],
+    [0., 1., 1., -4.25, -4.25, 1., 1., 0.],
+    [0., -1., 1., 4.25, -4.25, -1., 1., 0.],
+    [0., 0.5, 0.25, -2.5, -1.25, 2., 1., 0.],
+    [0., -0.5, 0.25, 2.5, -1.25, -2., 1., 0.],
+    [0., 2., 4., -2.5, -5., 0.5, 1., 0.],
+    [0., -2., 4., 2.5, -5., -0.5, 1., 0.],
+    [0., -1., 0., 5.25, 0., -5.25, 0., 1.],
+];
 /// Aᵀ of F(4×4, 3×3): row i holds the points' i-th powers (and ∞'s column).
-const AT43: [[f32; T]; 4] =
+const AT43: [[f32; 6]; 4] =
     [[1., 1., 1., 1., 1., 0.], [0., 1., -1., 2., -2., 0.], [0., 1., 1., 4., 4., 0.], [0., 1., -1., 8., -8., 1.]];
 /// Aᵀ of F(2×2, 5×5).
-const AT25: [[f32; T]; 2] = [[1., 1., 1., 1., 1., 0.], [0., 1., -1., 2., -2., 1.]];
+const AT25: [[f32; 6]; 2] = [[1., 1., 1., 1., 1., 0.], [0., 1., -1., 2., -2., 1.]];
+/// Aᵀ of F(4×4, 5×5).
+const AT45: [[f32; 8]; 4] = [
+    [1., 1., 1., 1., 1., 1., 1., 0.],
+    [0., 1., -1., 2., -2., 0.5, -0.5, 0.],
+    [0., 1., 1., 4., 4., 0.25, 0.25, 0.],
+    [0., 1., -1., 8., -8., 0.125, -0.125, 1.],
+];
 
 /// The transpose of a matrix.
 const fn transpose<const R: usize, const C: usize>(m: &[[f32; C]; R]) -> [[f32; R]; C] {
@@ -100,11 +119,19 @@ macro_rules! matrix_kernel {
 
 matrix_kernel!(
     /// Bᵀ on six vectors.
-    by_bt, by_bt_kernel, BT
+    by_bt6, by_bt6_kernel, BT6
 );
 matrix_kernel!(
     /// B on six vectors.
-    by_b, by_b_kernel, transpose(&BT)
+    by_b6, by_b6_kernel, transpose(&BT6)
+);
+matrix_kernel!(
+    /// Bᵀ on eight vectors.
+    by_bt8, by_bt8_kernel, BT8
+);
+matrix_kernel!(
+    /// B on eight vectors.
+    by_b8, by_b8_kernel, transpose(&BT8)
 );
 matrix_kernel!(
     /// F(4, 3)'s Aᵀ on six vectors.
@@ -122,6 +149,14 @@ matrix_kernel!(
     /// F(2, 5)'s A on two vectors.
     by_a25, by_a25_kernel, transpose(&AT25)
 );
+matrix_kernel!(
+    /// F(4, 5)'s Aᵀ on eight vectors.
+    by_at45, by_at45_kernel, AT45
+);
+matrix_kernel!(
+    /// F(4, 5)'s A on four vectors.
+    by_a45, by_a45_kernel, transpose(&AT45)
+);
 
 /// `dst = Σ_k coefficients[k] · rows(k)` (vectors of `dst.len()`).
 fn linear_combination<'a>(coefficients: &[f32], rows: impl Fn(usize) -> &'a [f32], dst: &mut [f32]) {
@@ -135,17 +170,36 @@ fn linear_combination<'a>(coefficients: &[f32], rows: impl Fn(usize) -> &'a [f32
 /// A small matrix applied to vectors: `(src, ss, dst, ds, n)` as [`apply`].
 type MatrixKernel = fn(&[f32], usize, &mut [f32], usize, usize);
 
-/// The transform matrices of F(m×m, r×r) on 6×6 tiles.
+/// The tiles of one side: their interpolation points and the input transforms.
+struct Tile {
+    /// The finite points (the last one is ∞).
+    points: &'static [f64],
+    /// Bᵀ on `side` vectors.
+    by_bt: MatrixKernel,
+    /// B on `side` vectors.
+    by_b: MatrixKernel,
+}
+
+/// 6×6 tiles.
+const TILE6: Tile = Tile { points: &POINTS6, by_bt: by_bt6, by_b: by_b6 };
+/// 8×8 tiles.
+const TILE8: Tile = Tile { points: &POINTS8, by_bt: by_bt8, by_b: by_b8 };
+
+/// The transform matrices of F(m×m, r×r) on tiles of side m + r − 1.
 pub(super) struct Transform {
     /// Output tile side.
     pub m: usize,
     /// Kernel side.
     pub r: usize,
-    /// Aᵀ on six vectors.
+    /// Tile side, m + r − 1.
+    pub side: usize,
+    /// The tiles' points and input transforms.
+    tile: &'static Tile,
+    /// Aᵀ on `side` vectors.
     by_at: MatrixKernel,
     /// A on m vectors.
     by_a: MatrixKernel,
-    /// G, `[T, r]`.
+    /// G, `[side, r]`.
     g: Vec<f32>,
     /// The index tables of each block shape met so far (they depend on the sizes only).
     tables: Mutex<Vec<SizedTables>>,
@@ -156,26 +210,32 @@ type SizedTables = ((usize, usize, usize), Arc<Tables>);
 
 /// The index tables of a tile grid on a block of images of one size.
 struct Tables {
-    /// `[36][tiles of the block]`: the index in the block's padded planes (image i's from
-    /// i·ph·pw) of each tile's window value d[k][l] (k·6 + l); empty where the windows are
+    /// `[side²][tiles of the block]`: the index in the block's padded planes (image i's from
+    /// i·ph·pw) of each tile's window value d[k][l] (k·side + l); empty where the windows are
     /// copied from phases ([`GATHER_FROM`]).
     window: Indices,
 }
 
 impl Transform {
-    /// The Toom-Cook matrices of F(m×m, r×r), m + r − 1 = 6 (see the module doc): G's row
-    /// for point a is (1, a, a², …) / Π_{b ≠ a} (a − b), ∞'s row picks the last tap.
-    fn new(m: usize, r: usize, by_at: MatrixKernel, by_a: MatrixKernel) -> Transform {
-        assert_eq!(m + r - 1, T, "Winograd: F({m}, {r}) is not a 6×6 tile");
-        let mut g = vec![0f32; T * r];
-        for (j, &a) in POINTS.iter().enumerate() {
-            let scale: f64 = POINTS.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| a - b).product();
+    /// The Toom-Cook matrices of F(m×m, r×r) on `tile` (see the module doc): G's row for
+    /// point a is (1, a, a², …) / Π_{b ≠ a} (a − b), ∞'s row picks the last tap.
+    fn new(m: usize, r: usize, tile: &'static Tile, by_at: MatrixKernel, by_a: MatrixKernel) -> Transform {
+        let (side, points) = (m + r - 1, tile.points);
+        assert_eq!(points.len() + 1, side, "Winograd: F({m}, {r}) is not on tiles of {} points", points.len() + 1);
+        let mut g = vec![0f32; side * r];
+        for (j, &a) in points.iter().enumerate() {
+            let scale: f64 = points.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| a - b).product();
             for i in 0..r {
                 g[j * r + i] = (a.powi(i as i32) / scale) as f32;
             }
         }
-        g[(T - 1) * r + r - 1] = 1.0;
-        Transform { m, r, by_at, by_a, g, tables: Mutex::new(Vec::new()) }
+        g[(side - 1) * r + r - 1] = 1.0;
+        Transform { m, r, side, tile, by_at, by_a, g, tables: Mutex::new(Vec::new()) }
+    }
+
+    /// Positions in a tile (side²): the number of independent products.
+    pub fn positions(&self) -> usize {
+        self.side * self.side
     }
 
     /// Tiles along a side of `size` pixels (edge tiles are cut off at the image border).
@@ -183,12 +243,13 @@ impl Transform {
         size.div_ceil(self.m)
     }
 
-    /// The transformed kernels `u` (`[36][cout][cin]`) of the PyTorch kernels in the rows of
+    /// The transformed kernels `u` (`[s²][cout][cin]`) of the PyTorch kernels in the rows of
     /// `wb` (row o, `rs` apart: `[cin, r, r]` from column 0): `U = G g Gᵀ`, on vectors over
     /// all (o, c) pairs.
     pub fn kernels(&self, wb: &[f32], rs: usize, cout: usize, cin: usize, u: &mut [f32]) {
+        let side = self.side;
         let (r, n) = (self.r, cout * cin);
-        with_scratch(r * r * n + T * r * n, |buf| {
+        with_scratch(r * r * n + side * r * n, |buf| {
             let (taps, tmp) = buf.split_at_mut(r * r * n);
             // taps[a·r + b][o·cin + c] = g[o][c][a][b].
             for o in 0..cout {
@@ -197,40 +258,41 @@ impl Transform {
                 }
             }
             // tmp[i][b] = Σ_a G[i][a] g[a][b], then U[i][j] = Σ_b G[j][b] tmp[i][b].
-            for i in 0..T {
+            for i in 0..side {
                 for b in 0..r {
                     let rows = |a: usize| &taps[(a * r + b) * n..][..n];
                     linear_combination(&self.g[i * r..][..r], rows, &mut tmp[(i * r + b) * n..][..n]);
                 }
             }
-            for i in 0..T {
-                for j in 0..T {
+            for i in 0..side {
+                for j in 0..side {
                     let rows = |b: usize| &tmp[(i * r + b) * n..][..n];
-                    linear_combination(&self.g[j * r..][..r], rows, &mut u[(i * T + j) * n..][..n]);
+                    linear_combination(&self.g[j * r..][..r], rows, &mut u[(i * side + j) * n..][..n]);
                 }
             }
         })
     }
 
-    /// The adjoint of [`Transform::kernels`]: adds `Gᵀ dU G` of `du` (`[36][cout][cin]`) to
+    /// The adjoint of [`Transform::kernels`]: adds `Gᵀ dU G` of `du` (`[s²][cout][cin]`) to
     /// the kernels in the rows of `dwb` (row o `rs` apart, `[cin, r, r]` from column 0).
     pub fn kernels_adjoint(&self, du: &[f32], cout: usize, cin: usize, dwb: &mut [f32], rs: usize) {
+        let side = self.side;
         let (r, n) = (self.r, cout * cin);
-        let g_col = |a: usize| -> Vec<f32> { (0..T).map(|i| self.g[i * r + a]).collect() };
-        with_scratch(r * T * n + r * r * n, |buf| {
-            let (tmp, taps) = buf.split_at_mut(r * T * n);
+        let g_col = |a: usize| -> Vec<f32> { (0..side).map(|i| self.g[i * r + a]).collect() };
+        with_scratch(r * side * n + r * r * n, |buf| {
+            let (tmp, taps) = buf.split_at_mut(r * side * n);
             // tmp[a][j] = Σ_i G[i][a] dU[i][j], then dg[a][b] = Σ_j G[j][b] tmp[a][j].
             for a in 0..r {
                 let col = g_col(a);
-                for j in 0..T {
-                    let rows = |i: usize| &du[(i * T + j) * n..][..n];
-                    linear_combination(&col, rows, &mut tmp[(a * T + j) * n..][..n]);
+                for j in 0..side {
+                    let rows = |i: usize| &du[(i * side + j) * n..][..n];
+                    linear_combination(&col, rows, &mut tmp[(a * side + j) * n..][..n]);
                 }
             }
             for b in 0..r {
                 let col = g_col(b);
                 for a in 0..r {
-                    let rows = |j: usize| &tmp[(a * T + j) * n..][..n];
+                    let rows = |j: usize| &tmp[(a * side + j) * n..][..n];
                     linear_combination(&col, rows, &mut taps[(a * r + b) * n..][..n]);
                 }
             }
@@ -244,10 +306,11 @@ impl Transform {
 
     /// The tile grid of a block of `images` images of `h×w`.
     pub fn grid(&self, (h, w): (usize, usize), images: usize) -> Grid {
+        let side = self.side;
         let (nty, ntx, m) = (self.tiles(h), self.tiles(w), self.m);
         // Padded rows are whole phases of m columns: the last tile's window fits in.
-        let phase = ntx + (T - m).div_ceil(m);
-        let (ph, pw) = (nty * m + T - m, phase * m);
+        let phase = ntx + (side - m).div_ceil(m);
+        let (ph, pw) = (nty * m + side - m, phase * m);
         let mut cache = self.tables.lock().unwrap_or_else(|e| e.into_inner());
         let tables = match cache.iter().find(|(shape, _)| *shape == (h, w, images)) {
             Some((_, tables)) => tables.clone(),
@@ -257,20 +320,22 @@ impl Transform {
                 tables
             }
         };
-        Grid { h, w, m, nty, ntx, images, ph, pw, phase, tables }
+        Grid { h, w, m, side, nty, ntx, images, ph, pw, phase, tables }
     }
 
     /// The [`Tables`] of a block of `images` images with `nty × ntx` tiles each and padded
     /// planes of `ph × pw`.
     fn build_tables(&self, (nty, ntx): (usize, usize), (ph, pw): (usize, usize), images: usize) -> Tables {
+        let side = self.side;
         let m = self.m;
         let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
         let block = |kl: usize| {
             let tiles = tiles.clone();
-            (0..images).flat_map(move |i| tiles.clone().map(move |(y, x)| i * ph * pw + (y + kl / T) * pw + x + kl % T))
+            (0..images)
+                .flat_map(move |i| tiles.clone().map(move |(y, x)| i * ph * pw + (y + kl / side) * pw + x + kl % side))
         };
         let window = Indices::new(match m >= GATHER_FROM {
-            true => (0..TT).flat_map(block).collect(),
+            true => (0..side * side).flat_map(block).collect(),
             false => Vec::new(),
         });
         Tables { window }
@@ -286,16 +351,17 @@ impl Transform {
     }
 
     /// The transformed input tiles `Bᵀ d B` of a block's images (`planes[i]`: image i's plane
-    /// groups with their channel counts, `channels` in all) into `v` (`[36][channels][tiles]`).
+    /// groups with their channel counts, `channels` in all) into `v` (`[s²][channels][tiles]`).
     ///
     /// Each image plane is padded and its tiles' windows gathered ([`Grid::gather`]); the two
     /// passes then run on vectors over all tiles of the block.
     pub fn inputs(&self, g: &Grid, planes: &[Vec<(&[f32], usize)>], channels: usize, v: &mut [f32]) {
+        let side = self.side;
         let (tiles, plane_len, padded_len) = (g.tiles(), g.h * g.w, g.ph * g.pw);
-        with_scratch((g.images + 1) * padded_len + 2 * TT * tiles, |buf| {
+        with_scratch((g.images + 1) * padded_len + 2 * side * side * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.images * padded_len);
             let (phases, rest) = rest.split_at_mut(padded_len);
-            let (d, tmp) = rest.split_at_mut(TT * tiles);
+            let (d, tmp) = rest.split_at_mut(side * side * tiles);
             padded.fill(0.0);
             let mut c = 0;
             for group in 0..planes.first().map_or(0, Vec::len) {
@@ -305,12 +371,12 @@ impl Transform {
                     }
                     g.gather(padded, phases, d);
                     // tmp = Bᵀ d (over the tiles' rows), then V = tmp B (over their columns).
-                    for l in 0..T {
-                        by_bt(&d[l * tiles..], T * tiles, &mut tmp[l * tiles..], T * tiles, tiles);
+                    for l in 0..side {
+                        (self.tile.by_bt)(&d[l * tiles..], side * tiles, &mut tmp[l * tiles..], side * tiles, tiles);
                     }
-                    for i in 0..T {
-                        let dst = &mut v[(i * T * channels + c) * tiles..];
-                        by_bt(&tmp[i * T * tiles..], tiles, dst, channels * tiles, tiles);
+                    for i in 0..side {
+                        let dst = &mut v[(i * side * channels + c) * tiles..];
+                        (self.tile.by_bt)(&tmp[i * side * tiles..], tiles, dst, channels * tiles, tiles);
                     }
                     c += 1;
                 }
@@ -320,23 +386,24 @@ impl Transform {
     }
 
     /// The adjoint of [`Transform::inputs`] for channels `channel .. channel + count` of
-    /// `dv` (`[36][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
+    /// `dv` (`[s²][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
     /// each image's planes in `target`.
     pub fn inputs_adjoint(&self, g: &Grid, dv: &[f32], target: &mut InputGradient) {
+        let side = self.side;
         let (tiles, plane_len, pad, count) = (g.tiles(), g.h * g.w, self.r / 2, target.count);
         let padded_len = g.ph * g.pw;
-        with_scratch((g.images + 1) * padded_len + 2 * TT * tiles, |buf| {
+        with_scratch((g.images + 1) * padded_len + 2 * side * side * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.images * padded_len);
             let (phases, rest) = rest.split_at_mut(padded_len);
-            let (dd, tmp) = rest.split_at_mut(TT * tiles);
+            let (dd, tmp) = rest.split_at_mut(side * side * tiles);
             for c in 0..count {
                 // tmp = B dV, then dD = tmp Bᵀ.
-                for j in 0..T {
+                for j in 0..side {
                     let src = &dv[(j * count + c) * tiles..];
-                    by_b(src, T * count * tiles, &mut tmp[j * tiles..], T * tiles, tiles);
+                    (self.tile.by_b)(src, side * count * tiles, &mut tmp[j * tiles..], side * tiles, tiles);
                 }
-                for k in 0..T {
-                    by_b(&tmp[k * T * tiles..], tiles, &mut dd[k * T * tiles..], tiles, tiles);
+                for k in 0..side {
+                    (self.tile.by_b)(&tmp[k * side * tiles..], tiles, &mut dd[k * side * tiles..], tiles, tiles);
                 }
                 g.scatter_add(dd, phases, padded);
                 for (img, slot) in padded.chunks(padded_len).enumerate() {
@@ -350,25 +417,26 @@ impl Transform {
         })
     }
 
-    /// Adds the output tiles `Aᵀ M A` of `mm` (`[36][cout][tiles]`) to the block's output
+    /// Adds the output tiles `Aᵀ M A` of `mm` (`[s²][cout][tiles]`) to the block's output
     /// planes `out` (`[images, cout, h, w]`), cut off at the image border.
     pub fn outputs(&self, g: &Grid, mm: &[f32], cout: usize, out: &mut [f32]) {
+        let side = self.side;
         let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
-        with_scratch(2 * m * T * tiles, |buf| {
-            let (tmp, y) = buf.split_at_mut(m * T * tiles);
+        with_scratch(2 * m * side * tiles, |buf| {
+            let (tmp, y) = buf.split_at_mut(m * side * tiles);
             for o in 0..cout {
-                // tmp = Aᵀ M ([m, T]), then Y = tmp A ([m, m]).
-                for l in 0..T {
+                // tmp = Aᵀ M ([m, side]), then Y = tmp A ([m, m]).
+                for l in 0..side {
                     (self.by_at)(
                         &mm[(l * cout + o) * tiles..],
-                        T * cout * tiles,
+                        side * cout * tiles,
                         &mut tmp[l * tiles..],
-                        T * tiles,
+                        side * tiles,
                         tiles,
                     );
                 }
                 for i in 0..m {
-                    (self.by_at)(&tmp[i * T * tiles..], tiles, &mut y[i * m * tiles..], tiles, tiles);
+                    (self.by_at)(&tmp[i * side * tiles..], tiles, &mut y[i * m * tiles..], tiles, tiles);
                 }
                 for img in 0..g.images {
                     let plane = &mut out[(img * cout + o) * plane_len..][..plane_len];
@@ -379,22 +447,23 @@ impl Transform {
     }
 
     /// The adjoint of [`Transform::outputs`]: writes `A dY Aᵀ` of the output gradient `dy`
-    /// (`[images, cout, h, w]`, zero beyond the border) into `dm` (`[36][cout][tiles]`).
+    /// (`[images, cout, h, w]`, zero beyond the border) into `dm` (`[s²][cout][tiles]`).
     pub fn outputs_adjoint(&self, g: &Grid, dy: &[f32], cout: usize, dm: &mut [f32]) {
+        let side = self.side;
         let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
-        with_scratch(2 * T * T * tiles, |buf| {
-            let (s, tmp) = buf.split_at_mut(TT * tiles);
+        with_scratch(2 * side * side * tiles, |buf| {
+            let (s, tmp) = buf.split_at_mut(side * side * tiles);
             for o in 0..cout {
                 for img in 0..g.images {
                     let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
                     g.tiles_of(plane, &mut s[img * per_image..], tiles);
                 }
-                // tmp = A dY ([T, m]), then dM = tmp Aᵀ ([T, T]).
+                // tmp = A dY ([side, m]), then dM = tmp Aᵀ ([side, side]).
                 for j in 0..m {
                     (self.by_a)(&s[j * tiles..], m * tiles, &mut tmp[j * tiles..], m * tiles, tiles);
                 }
-                for k in 0..T {
-                    let dst = &mut dm[(k * T * cout + o) * tiles..];
+                for k in 0..side {
+                    let dst = &mut dm[(k * side * cout + o) * tiles..];
                     (self.by_a)(&tmp[k * m * tiles..], tiles, dst, cout * tiles, tiles);
                 }
             }
@@ -408,6 +477,8 @@ pub(super) struct Grid {
     w: usize,
     /// Output tile side.
     m: usize,
+    /// Tile side.
+    side: usize,
     nty: usize,
     ntx: usize,
     images: usize,
@@ -422,10 +493,11 @@ pub(super) struct Grid {
 }
 
 /// Output tiles of at least this side gather their input windows through a table of
-/// indices ([`Tables::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times, and
-/// on small planes (the PMN family's 8×8 and 16×16) copying rows of column phases was mostly
-/// calls to `memcpy` for one or two values; F(2×2, 5×5)'s read each value 9 times, so their
-/// contiguous phase rows stay (`results/performance-log.md`, 2026-12-24).
+/// indices ([`Tables::window`]). F(4×4, 3×3)'s windows read each input value 2.25 times
+/// (F(4×4, 5×5)'s 4 times), and on small planes (the PMN family's 8×8 and 16×16) copying rows
+/// of column phases was mostly calls to `memcpy` for one or two values; F(2×2, 5×5)'s read
+/// each value 9 times, so their contiguous phase rows stay (`results/performance-log.md`,
+/// 2026-12-24).
 const GATHER_FROM: usize = 4;
 
 /// `dst.copy_from_slice(src)` in blocks of four values, so that the short rows of small
@@ -574,11 +646,11 @@ impl Grid {
                     dst.iter_mut().zip(row[q..].iter().step_by(m)).for_each(|(d, &v)| *d = v);
                 }
             }
-            for kl in 0..TT {
-                let src = &phases[(kl % T % m) * plane + kl % T / m..];
+            for kl in 0..self.side * self.side {
+                let src = &phases[(kl % self.side % m) * plane + kl % self.side / m..];
                 let dst = &mut d[kl * tiles + img * self.per_image()..][..self.per_image()];
                 for (ty, dst) in dst.chunks_mut(self.ntx).enumerate() {
-                    copy_row(&src[(ty * m + kl / T) * self.phase..][..self.ntx], dst);
+                    copy_row(&src[(ty * m + kl / self.side) * self.phase..][..self.ntx], dst);
                 }
             }
         }
@@ -598,11 +670,11 @@ impl Grid {
         let (m, plane) = (self.m, self.ph * self.phase);
         for (img, padded) in padded.chunks_mut(self.ph * self.pw).enumerate() {
             phases.fill(0.0);
-            for kl in 0..TT {
-                let dst = &mut phases[(kl % T % m) * plane + kl % T / m..];
+            for kl in 0..self.side * self.side {
+                let dst = &mut phases[(kl % self.side % m) * plane + kl % self.side / m..];
                 let src = &dd[kl * tiles + img * self.per_image()..][..self.per_image()];
                 for (ty, src) in src.chunks(self.ntx).enumerate() {
-                    let d = &mut dst[(ty * m + kl / T) * self.phase..][..self.ntx];
+                    let d = &mut dst[(ty * m + kl / self.side) * self.phase..][..self.ntx];
                     d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
                 }
             }
@@ -617,10 +689,10 @@ impl Grid {
 }
 
 /// The transformed kernels of one layer as a block's products read them: `u`
-/// (`[36][cout][in_ch]`) and the first channel `c0` of the block's planes in it.
+/// (`[s²][cout][in_ch]`) and the first channel `c0` of the block's planes in it.
 #[derive(Clone, Copy)]
 pub(super) struct Kernels<'a> {
-    /// `[36][cout][in_ch]`.
+    /// `[s²][cout][in_ch]`.
     pub u: &'a [f32],
     /// Output channels.
     pub cout: usize,
@@ -645,16 +717,17 @@ pub(super) struct InputGradient<'a> {
     pub first: usize,
 }
 
-/// The 36 products `dst_ξ = lhs(ξ) · rhs(ξ)` (`[m, k]` times `[k, n]`, `dst_ξ` the ξ-th
+/// The `positions` products `dst_ξ = lhs(ξ) · rhs(ξ)` (`[m, k]` times `[k, n]`, `dst_ξ` the ξ-th
 /// `m·n` values of `dst`), on rayon's threads: they are independent, so the bits do not
 /// depend on the thread count.
 fn products<'a>(
+    positions: usize,
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     lhs: impl Fn(usize) -> Mat<'a> + Sync,
     rhs: impl Fn(usize) -> Mat<'a> + Sync,
 ) {
-    dst[..TT * m * n]
+    dst[..positions * m * n]
         .par_chunks_mut((m * n).max(1))
         .enumerate()
         .for_each(|(xi, d)| gemm_into(m, n, k, d, n, false, lhs(xi), rhs(xi)));
@@ -666,10 +739,10 @@ fn channels(planes: &[Vec<(&[f32], usize)>]) -> usize {
     planes.first().map_or(0, |p| p.iter().map(|g| g.1).sum())
 }
 
-/// Values of a block's transformed input tiles (`[36][channels][tiles]`): what
+/// Values of a block's transformed input tiles (`[s²][channels][tiles]`): what
 /// [`forward_block`] can keep for [`backward_block`].
 pub(super) fn tiles_len(t: &Transform, (h, w): (usize, usize), images: usize, channels: usize) -> usize {
-    TT * channels * images * t.tiles(h) * t.tiles(w)
+    t.positions() * channels * images * t.tiles(h) * t.tiles(w)
 }
 
 /// The Winograd convolution of a block of images: adds to `out` (`[g, cout, h, w]`, holding
@@ -687,22 +760,22 @@ pub(super) fn forward_block(
     let tiles = grid.tiles();
     let mut convolve = |v: &mut [f32]| {
         t.inputs(&grid, planes, channels, v);
-        with_scratch(TT * k.cout * tiles, |mm| {
+        with_scratch(t.positions() * k.cout * tiles, |mm| {
             let lhs = |xi: usize| Mat { data: &k.u[xi * k.cout * k.in_ch + k.c0..], rs: k.in_ch, cs: 1 };
             let v = &*v;
             let rhs = |xi: usize| Mat { data: &v[xi * channels * tiles..], rs: tiles, cs: 1 };
-            products((k.cout, tiles, channels), mm, lhs, rhs);
+            products(t.positions(), (k.cout, tiles, channels), mm, lhs, rhs);
             t.outputs(&grid, mm, k.cout, out);
         })
     };
     match kept {
-        Some(v) => convolve(&mut v[..TT * channels * tiles]),
-        None => with_scratch(TT * channels * tiles, convolve),
+        Some(v) => convolve(&mut v[..t.positions() * channels * tiles]),
+        None => with_scratch(t.positions() * channels * tiles, convolve),
     }
 }
 
 /// The backward pass of [`forward_block`] from the gradient `dy` of its output
-/// (`[g, cout, h, w]`): adds the kernels' gradient `[36][cout][in_ch]` to `du` (the block's
+/// (`[g, cout, h, w]`): adds the kernels' gradient `[s²][cout][in_ch]` to `du` (the block's
 /// channels; the others are left as they are) and the input gradients to `targets`. `kept`: the transformed input tiles the forward pass kept, else they are
 /// computed again.
 #[allow(clippy::too_many_arguments)]
@@ -718,7 +791,7 @@ pub(super) fn backward_block(
 ) {
     let (grid, channels) = (t.grid(hw, planes.len()), channels(planes));
     let tiles = grid.tiles();
-    with_scratch(TT * k.cout * tiles, |dm| {
+    with_scratch(t.positions() * k.cout * tiles, |dm| {
         t.outputs_adjoint(&grid, dy, k.cout, dm);
         let dm = &*dm;
         let mut weight_gradient = |v: &[f32]| {
@@ -730,17 +803,17 @@ pub(super) fn backward_block(
         };
         match kept {
             _ if channels == 0 => {}
-            Some(v) => weight_gradient(&v[..TT * channels * tiles]),
-            None => with_scratch(TT * channels * tiles, |v| {
+            Some(v) => weight_gradient(&v[..t.positions() * channels * tiles]),
+            None => with_scratch(t.positions() * channels * tiles, |v| {
                 t.inputs(&grid, planes, channels, v);
                 weight_gradient(v)
             }),
         }
         for target in targets.iter_mut() {
-            with_scratch(TT * target.count * tiles, |dv| {
+            with_scratch(t.positions() * target.count * tiles, |dv| {
                 let lhs = |xi: usize| Mat { data: &k.u[xi * k.cout * k.in_ch + target.channel..], rs: 1, cs: k.in_ch };
                 let rhs = |xi: usize| Mat { data: &dm[xi * k.cout * tiles..], rs: tiles, cs: 1 };
-                products((target.count, tiles, k.cout), dv, lhs, rhs);
+                products(t.positions(), (target.count, tiles, k.cout), dv, lhs, rhs);
                 t.inputs_adjoint(&grid, dv, target);
             });
         }
@@ -793,7 +866,7 @@ pub(super) fn choose(k: usize, (h, w): (usize, usize), channels: usize, cout: us
         Choice::Always => true,
         Choice::Measured => measured_faster(k, (h, w), channels, cout),
     };
-    take.then(|| for_kernel(k)).flatten()
+    take.then(|| for_kernel(k, (h, w))).flatten()
 }
 
 /// Whether the Winograd path measured faster than im2col for the shape: `cargo bench --bench
@@ -806,13 +879,35 @@ pub fn measured_faster(_k: usize, _hw: (usize, usize), channels: usize, cout: us
     channels >= 8 && cout >= 8
 }
 
-/// The transform for a k×k kernel: F(4×4, 3×3) for k = 3, F(2×2, 5×5) for k = 5, none else.
-pub(super) fn for_kernel(k: usize) -> Option<&'static Transform> {
-    static F43: OnceLock<Transform> = OnceLock::new();
-    static F25: OnceLock<Transform> = OnceLock::new();
+/// F(4×4, 3×3) on 6×6 tiles.
+fn f43() -> &'static Transform {
+    static F: OnceLock<Transform> = OnceLock::new();
+    F.get_or_init(|| Transform::new(4, 3, &TILE6, by_at43, by_a43))
+}
+
+/// F(2×2, 5×5) on 6×6 tiles.
+fn f25() -> &'static Transform {
+    static F: OnceLock<Transform> = OnceLock::new();
+    F.get_or_init(|| Transform::new(2, 5, &TILE6, by_at25, by_a25))
+}
+
+/// F(4×4, 5×5) on 8×8 tiles.
+fn f45() -> &'static Transform {
+    static F: OnceLock<Transform> = OnceLock::new();
+    F.get_or_init(|| Transform::new(4, 5, &TILE8, by_at45, by_a45))
+}
+
+/// Planes of 5×5 kernels at least this many pixels high and wide take F(4×4, 5×5), smaller
+/// ones F(2×2, 5×5).
+const LARGE_TILES_FROM: usize = 16;
+
+/// The transform for a k×k kernel on `h×w` planes: F(4×4, 3×3) for k = 3; for k = 5
+/// F(4×4, 5×5) from [`LARGE_TILES_FROM`] pixels a side, else F(2×2, 5×5); none else.
+pub(super) fn for_kernel(k: usize, (h, w): (usize, usize)) -> Option<&'static Transform> {
     match k {
-        3 => Some(F43.get_or_init(|| Transform::new(4, 3, by_at43, by_a43))),
-        5 => Some(F25.get_or_init(|| Transform::new(2, 5, by_at25, by_a25))),
+        3 => Some(f43()),
+        5 if h.min(w) >= LARGE_TILES_FROM => Some(f45()),
+        5 => Some(f25()),
         _ => None,
     }
 }
@@ -835,27 +930,30 @@ mod tests {
         p
     }
 
-    /// The constant Bᵀ and Aᵀ are the Toom-Cook matrices of the points: Bᵀ's row for a point
-    /// the coefficients of Π (x − b) over the other finite points (∞'s: over all of them),
-    /// Aᵀ's column for a point its powers; and G is Lavin & Gray's for F(4, 3).
+    /// The constant Bᵀ and Aᵀ are the Toom-Cook matrices of their points: Bᵀ's row for a
+    /// point the coefficients of Π (x − b) over the other finite points (∞'s: over all of
+    /// them), Aᵀ's column for a point its powers; and G is Lavin & Gray's for F(4, 3).
     #[test]
     fn matrices_are_toom_cooks() {
-        for (j, &a) in POINTS.iter().enumerate() {
-            let others = POINTS.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| b);
-            let row: Vec<f32> = poly_from_roots(others).into_iter().map(|c| c as f32).collect();
-            assert_eq!(&BT[j][..5], &row[..], "Bᵀ row {j}");
-            assert_eq!(BT[j][5], 0.0, "Bᵀ row {j}: a finite point's row has no ∞ term");
-            for (i, at_row) in AT43.iter().enumerate() {
-                assert_eq!(at_row[j], a.powi(i as i32) as f32);
+        fn check<const S: usize, const M: usize>(points: &[f64], bt: &[[f32; S]; S], at: &[[f32; S]; M]) {
+            assert_eq!(points.len() + 1, S);
+            for (j, &a) in points.iter().enumerate() {
+                let others = points.iter().enumerate().filter(|&(l, _)| l != j).map(|(_, &b)| b);
+                let row: Vec<f32> = poly_from_roots(others).into_iter().map(|c| c as f32).collect();
+                assert_eq!(&bt[j][..S - 1], &row[..], "Bᵀ row {j} of {S}×{S} tiles");
+                assert_eq!(bt[j][S - 1], 0.0, "Bᵀ row {j}: a finite point's row has no ∞ term");
+                for (i, at_row) in at.iter().enumerate() {
+                    assert_eq!(at_row[j], a.powi(i as i32) as f32);
+                }
             }
-            for (i, at_row) in AT25.iter().enumerate() {
-                assert_eq!(at_row[j], a.powi(i as i32) as f32);
-            }
+            let last: Vec<f32> = poly_from_roots(points.iter().copied()).into_iter().map(|c| c as f32).collect();
+            assert_eq!(&bt[S - 1][..], &last[..]);
+            assert_eq!(at[M - 1][S - 1], 1.0);
+            assert!(at[..M - 1].iter().all(|row| row[S - 1] == 0.0));
         }
-        let last: Vec<f32> = poly_from_roots(POINTS.into_iter()).into_iter().map(|c| c as f32).collect();
-        assert_eq!(&BT[5][..], &last[..]);
-        assert_eq!(AT43[3][5], 1.0);
-        assert_eq!(AT25[1][5], 1.0);
+        check(&POINTS6, &BT6, &AT43);
+        check(&POINTS6, &BT6, &AT25);
+        check(&POINTS8, &BT8, &AT45);
         let g = [
             [0.25, 0., 0.],
             [-1. / 6., -1. / 6., -1. / 6.],
@@ -864,7 +962,7 @@ mod tests {
             [1. / 24., -1. / 12., 1. / 6.],
             [0., 0., 1.],
         ];
-        let t = for_kernel(3).unwrap();
+        let t = f43();
         t.g.iter().zip(g.concat()).for_each(|(&a, b)| assert_eq!(a, b as f32));
     }
 
@@ -902,14 +1000,13 @@ mod tests {
     /// groups) against the direct convolution and its exact gradients.
     #[test]
     fn blocks_give_the_convolution_and_its_gradients() {
-        for (r, cin, cout, h, w) in
-            [(3, 2, 3, 8, 8), (3, 3, 2, 7, 5), (3, 1, 1, 1, 1), (5, 2, 3, 6, 9), (5, 3, 2, 3, 2), (5, 1, 2, 1, 4)]
-        {
-            let t = for_kernel(r).unwrap();
+        let shapes = [(2, 3, 8, 8), (3, 2, 7, 5), (1, 1, 1, 1), (2, 3, 6, 9), (3, 2, 3, 2), (1, 2, 1, 4)];
+        for (t, (cin, cout, h, w)) in [f43(), f25(), f45()].into_iter().flat_map(|t| shapes.map(|s| (t, s))) {
+            let r = t.r;
             let images = 2;
             let (hw, kk) = (h * w, r * r);
             let (x, k, dy) = (values(images * cin * hw, 1), values(cout * cin * kk, 2), values(images * cout * hw, 3));
-            let mut u = vec![0f32; TT * cout * cin];
+            let mut u = vec![0f32; t.positions() * cout * cin];
             t.kernels(&k, cin * kk, cout, cin, &mut u);
             let kernels = Kernels { u: &u, cout, in_ch: cin, c0: 0 };
             // Image i's planes as two groups: channel 0, then the rest.
@@ -929,10 +1026,10 @@ mod tests {
             let mut y_again = vec![0f32; images * cout * hw];
             forward_block(t, &planes, (h, w), kernels, &mut y_again, None);
             assert_eq!(y, y_again, "keeping the tiles changes nothing");
-            let (mut du, mut dx) = (vec![0f32; TT * cout * cin], vec![0f32; images * cin * hw]);
+            let (mut du, mut dx) = (vec![0f32; t.positions() * cout * cin], vec![0f32; images * cin * hw]);
             let mut targets = [InputGradient { channel: 0, count: cin, dst: &mut dx, per_image: cin * hw, first: 0 }];
             backward_block(t, &planes, (h, w), kernels, &dy, &mut du, &mut targets, None);
-            let mut du_kept = vec![0f32; TT * cout * cin];
+            let mut du_kept = vec![0f32; t.positions() * cout * cin];
             backward_block(t, &planes, (h, w), kernels, &dy, &mut du_kept, &mut [], Some(&kept));
             assert_eq!(du, du_kept, "the kept tiles give the same weight gradient");
             let mut dk = vec![0f32; cout * cin * kk];
