@@ -34,6 +34,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    tactile_bench::allocator::keep_freed_memory(); // as the CLI runs (TACTILE_MALLOC=default: off)
     let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
     let rounds: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(3);
     let steps: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(19);

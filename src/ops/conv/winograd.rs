@@ -1,6 +1,6 @@
 //! Winograd's minimal filtering (Lavin & Gray 2016, "Fast Algorithms for Convolutional Neural
 //! Networks") for the stride-1 "same" convolutions: F(4×4, 3×3) and F(2×2, 5×5) on 6×6
-//! tiles, and F(4×4, 5×5) on 8×8 tiles for 5×5 kernels on planes of 16×16 and more.
+//! tiles, and F(4×4, 5×5) on 8×8 tiles for 5×5 kernels on planes of 8×8 and more.
 //!
 //! A convolution Y = X ⋆ g becomes, per output tile of m×m pixels and its input tile d of
 //! s×s, s = m + r − 1 (the tile's pixels and the kernel's reach around them, zero outside
@@ -898,8 +898,11 @@ fn f45() -> &'static Transform {
 }
 
 /// Planes of 5×5 kernels at least this many pixels high and wide take F(4×4, 5×5), smaller
-/// ones F(2×2, 5×5).
-const LARGE_TILES_FROM: usize = 16;
+/// ones F(2×2, 5×5) (only the quick configurations' 16×16 images have such planes). On
+/// CDNA's 8×8 state5 (4 tiles an image, 32 in its batch of 8) F(4×4, 5×5) measured 0.60–0.65×
+/// im2col's time against F(2×2, 5×5)'s 0.78–0.79×, its 16×16 and 32×32 layers 0.34–0.44×
+/// (`results/winograd.md`, 2026-12-25).
+const LARGE_TILES_FROM: usize = 8;
 
 /// The transform for a k×k kernel on `h×w` planes: F(4×4, 3×3) for k = 3; for k = 5
 /// F(4×4, 5×5) from [`LARGE_TILES_FROM`] pixels a side, else F(2×2, 5×5); none else.
