@@ -927,7 +927,7 @@ fn run(
         k_full: in_ch * k * k,
         gates: OnceLock::new(),
         winograd: transform,
-        keep_tiles: transform.is_some_and(|t| t.m == 4 && t.side == 6) && wb.track_op(),
+        keep_tiles: transform.is_some_and(|t| t.r == 3) && wb.track_op(),
         tiles: OnceLock::new(),
     };
     match args.as_slice() {

@@ -9,8 +9,9 @@ use std::sync::OnceLock;
 /// The weights of one stride-1 "same" convolution in one forward pass: the kernel matrix
 /// `[out, in·k·k + 1]` (row o: the PyTorch kernel `[in, k, k]` of output o flattened, then
 /// its bias) and, when a call takes the Winograd path, the kernel matrix followed by the
-/// transformed kernels `[s²][out][in]`, computed once however many steps use the layer (so
-/// once per optimiser step in training, with one gradient back to the kernel matrix).
+/// transformed kernels `[s²][out][in]` (one matrix per position of the s×s tiles), computed
+/// once however many steps use the layer (so once per optimiser step in training, with one
+/// gradient back to the kernel matrix).
 pub struct ConvWeights {
     wb: Tensor,
     k: usize,
@@ -51,7 +52,7 @@ impl ConvWeights {
     }
 }
 
-/// The op behind [`ConvWeights::winograd`]: `[out, K + 1]` → `[out·(K + 1) + s²·out·in]` (s² tile positions),
+/// The op behind [`ConvWeights::winograd`]: `[out, K + 1]` → `[out·(K + 1) + s²·out·in]`,
 /// the matrix's values then `U = G g Gᵀ` of every kernel; its gradient adds `Gᵀ dU G` to the
 /// kernel's.
 struct Transformed {
