@@ -28,8 +28,8 @@
 //! - 3×3 and 5×5 layers take Winograd's F(4×4, 3×3) / F(2×2, 5×5) / F(4×4, 5×5) instead of
 //!   im2col where it measured faster for the layer's shape ([`winograd`]): the same op, its
 //!   patch products replaced by 36 or 64 products of transformed tiles per block, forward and
-//!   backward; the
-//!   kernels are transformed once per binding of the layer's weights ([`ConvWeights`]).
+//!   backward; the kernels are transformed once per binding of the layer's weights
+//!   ([`ConvWeights`]).
 //!
 //! Kernels use PyTorch's layout `[out, in, k, k]`, packed with the bias into one kernel matrix
 //! `[out, in·k·k + 1]` ([`ConvWeights`]). Work is split over the images (or blocks of images)

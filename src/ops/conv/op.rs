@@ -100,7 +100,7 @@ struct ConvOp {
     /// Whether the forward pass keeps its transformed input tiles for the weight gradient:
     /// on F(4×4, 3×3) under tracked weights (its tiles hold 2.25 values per input value;
     /// F(4×4, 5×5)'s hold 4 and F(2×2, 5×5)'s 9, and CDNA's 5×5 ConvLSTMs compute theirs
-    /// again: kept, CDNA's would take about 0.9 GB more).
+    /// again: kept, CDNA's would take about 0.9 GB more, counted from its shapes, not measured).
     keep_tiles: bool,
     /// The kept tiles, `[image blocks][s²][plane channels][tiles]` ([`winograd::tiles_len`]).
     tiles: OnceLock<Vec<f32>>,

@@ -191,8 +191,6 @@ pub(super) struct Transform {
     pub m: usize,
     /// Kernel side.
     pub r: usize,
-    /// Tile side, m + r − 1.
-    pub side: usize,
     /// The tiles' points and input transforms.
     tile: &'static Tile,
     /// Aᵀ on `side` vectors.
@@ -230,12 +228,17 @@ impl Transform {
             }
         }
         g[(side - 1) * r + r - 1] = 1.0;
-        Transform { m, r, side, tile, by_at, by_a, g, tables: Mutex::new(Vec::new()) }
+        Transform { m, r, tile, by_at, by_a, g, tables: Mutex::new(Vec::new()) }
+    }
+
+    /// Tile side, m + r − 1.
+    pub fn side(&self) -> usize {
+        self.m + self.r - 1
     }
 
     /// Positions in a tile (side²): the number of independent products.
     pub fn positions(&self) -> usize {
-        self.side * self.side
+        self.side() * self.side()
     }
 
     /// Tiles along a side of `size` pixels (edge tiles are cut off at the image border).
@@ -247,7 +250,7 @@ impl Transform {
     /// `wb` (row o, `rs` apart: `[cin, r, r]` from column 0): `U = G g Gᵀ`, on vectors over
     /// all (o, c) pairs.
     pub fn kernels(&self, wb: &[f32], rs: usize, cout: usize, cin: usize, u: &mut [f32]) {
-        let side = self.side;
+        let side = self.side();
         let (r, n) = (self.r, cout * cin);
         with_scratch(r * r * n + side * r * n, |buf| {
             let (taps, tmp) = buf.split_at_mut(r * r * n);
@@ -276,7 +279,7 @@ impl Transform {
     /// The adjoint of [`Transform::kernels`]: adds `Gᵀ dU G` of `du` (`[s²][cout][cin]`) to
     /// the kernels in the rows of `dwb` (row o `rs` apart, `[cin, r, r]` from column 0).
     pub fn kernels_adjoint(&self, du: &[f32], cout: usize, cin: usize, dwb: &mut [f32], rs: usize) {
-        let side = self.side;
+        let side = self.side();
         let (r, n) = (self.r, cout * cin);
         let g_col = |a: usize| -> Vec<f32> { (0..side).map(|i| self.g[i * r + a]).collect() };
         with_scratch(r * side * n + r * r * n, |buf| {
@@ -306,7 +309,7 @@ impl Transform {
 
     /// The tile grid of a block of `images` images of `h×w`.
     pub fn grid(&self, (h, w): (usize, usize), images: usize) -> Grid {
-        let side = self.side;
+        let side = self.side();
         let (nty, ntx, m) = (self.tiles(h), self.tiles(w), self.m);
         // Padded rows are whole phases of m columns: the last tile's window fits in.
         let phase = ntx + (side - m).div_ceil(m);
@@ -326,7 +329,7 @@ impl Transform {
     /// The [`Tables`] of a block of `images` images with `nty × ntx` tiles each and padded
     /// planes of `ph × pw`.
     fn build_tables(&self, (nty, ntx): (usize, usize), (ph, pw): (usize, usize), images: usize) -> Tables {
-        let side = self.side;
+        let side = self.side();
         let m = self.m;
         let tiles = (0..nty).flat_map(|ty| (0..ntx).map(move |tx| (ty * m, tx * m)));
         let block = |kl: usize| {
@@ -335,7 +338,7 @@ impl Transform {
                 .flat_map(move |i| tiles.clone().map(move |(y, x)| i * ph * pw + (y + kl / side) * pw + x + kl % side))
         };
         let window = Indices::new(match m >= GATHER_FROM {
-            true => (0..side * side).flat_map(block).collect(),
+            true => (0..self.positions()).flat_map(block).collect(),
             false => Vec::new(),
         });
         Tables { window }
@@ -356,12 +359,12 @@ impl Transform {
     /// Each image plane is padded and its tiles' windows gathered ([`Grid::gather`]); the two
     /// passes then run on vectors over all tiles of the block.
     pub fn inputs(&self, g: &Grid, planes: &[Vec<(&[f32], usize)>], channels: usize, v: &mut [f32]) {
-        let side = self.side;
+        let side = self.side();
         let (tiles, plane_len, padded_len) = (g.tiles(), g.h * g.w, g.ph * g.pw);
-        with_scratch((g.images + 1) * padded_len + 2 * side * side * tiles, |buf| {
+        with_scratch((g.images + 1) * padded_len + 2 * self.positions() * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.images * padded_len);
             let (phases, rest) = rest.split_at_mut(padded_len);
-            let (d, tmp) = rest.split_at_mut(side * side * tiles);
+            let (d, tmp) = rest.split_at_mut(self.positions() * tiles);
             padded.fill(0.0);
             let mut c = 0;
             for group in 0..planes.first().map_or(0, Vec::len) {
@@ -389,13 +392,13 @@ impl Transform {
     /// `dv` (`[s²][count][tiles]`): adds `B dV Bᵀ` back onto the overlapping input windows of
     /// each image's planes in `target`.
     pub fn inputs_adjoint(&self, g: &Grid, dv: &[f32], target: &mut InputGradient) {
-        let side = self.side;
+        let side = self.side();
         let (tiles, plane_len, pad, count) = (g.tiles(), g.h * g.w, self.r / 2, target.count);
         let padded_len = g.ph * g.pw;
-        with_scratch((g.images + 1) * padded_len + 2 * side * side * tiles, |buf| {
+        with_scratch((g.images + 1) * padded_len + 2 * self.positions() * tiles, |buf| {
             let (padded, rest) = buf.split_at_mut(g.images * padded_len);
             let (phases, rest) = rest.split_at_mut(padded_len);
-            let (dd, tmp) = rest.split_at_mut(side * side * tiles);
+            let (dd, tmp) = rest.split_at_mut(self.positions() * tiles);
             for c in 0..count {
                 // tmp = B dV, then dD = tmp Bᵀ.
                 for j in 0..side {
@@ -420,7 +423,7 @@ impl Transform {
     /// Adds the output tiles `Aᵀ M A` of `mm` (`[s²][cout][tiles]`) to the block's output
     /// planes `out` (`[images, cout, h, w]`), cut off at the image border.
     pub fn outputs(&self, g: &Grid, mm: &[f32], cout: usize, out: &mut [f32]) {
-        let side = self.side;
+        let side = self.side();
         let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
         with_scratch(2 * m * side * tiles, |buf| {
             let (tmp, y) = buf.split_at_mut(m * side * tiles);
@@ -449,10 +452,10 @@ impl Transform {
     /// The adjoint of [`Transform::outputs`]: writes `A dY Aᵀ` of the output gradient `dy`
     /// (`[images, cout, h, w]`, zero beyond the border) into `dm` (`[s²][cout][tiles]`).
     pub fn outputs_adjoint(&self, g: &Grid, dy: &[f32], cout: usize, dm: &mut [f32]) {
-        let side = self.side;
+        let side = self.side();
         let (tiles, m, plane_len, per_image) = (g.tiles(), self.m, g.h * g.w, g.per_image());
-        with_scratch(2 * side * side * tiles, |buf| {
-            let (s, tmp) = buf.split_at_mut(side * side * tiles);
+        with_scratch(2 * self.positions() * tiles, |buf| {
+            let (s, tmp) = buf.split_at_mut(self.positions() * tiles);
             for o in 0..cout {
                 for img in 0..g.images {
                     let plane = &dy[(img * cout + o) * plane_len..][..plane_len];
